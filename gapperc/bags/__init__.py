@@ -1,0 +1,1 @@
+"""gapperc.bags (see ARCHITECTURE.md)."""

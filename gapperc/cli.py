@@ -1,0 +1,114 @@
+"""The ``gapperc`` command: argument parsing only; each subcommand is one call into a stage."""
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robots that pass narrow gaps.",
+                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+
+
+def guarded(fn):
+    """Turn a user-caused :class:`GapperError` into one line on stderr and exit status 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from gapperc.errors import GapperError
+
+        try:
+            return fn(*args, **kwargs)
+        except GapperError as err:
+            typer.echo(f"gapperc: error: {err}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+@app.command("make-world")
+@guarded
+def make_world(
+    out: Path = typer.Option(..., "--out", help="Output folder of the world set (written atomically)."),
+    set_name: Optional[str] = typer.Option(None, "--set", help="Named world set: train (98), test (30) or smoke (3)."),
+    seed: int = typer.Option(0, help="Seed of a custom world (or of the first of --count custom worlds)."),
+    count: int = typer.Option(1, min=1, help="Number of custom worlds, seeds seed..seed+count-1."),
+    door_type: Optional[str] = typer.Option(None, help="Force a door type: plain, single, double, frame, threshold."),
+    width_min: Optional[float] = typer.Option(None, help="Minimum gap width, m (default 0.80)."),
+    width_max: Optional[float] = typer.Option(None, help="Maximum gap width, m (default 0.85)."),
+    clutter_max: Optional[int] = typer.Option(None, help="Maximum number of clutter boxes (default 3)."),
+    config: Optional[Path] = typer.Option(None, help="TOML file of DoorwayConfig keys (gapperc/world/doorway.py)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing non-empty output folder."),
+) -> None:
+    """Generate doorway worlds: one PLY mesh and one JSON sidecar each, plus set.json."""
+    from gapperc.config import build_config
+    from gapperc.world import DoorwayConfig, make_doorway, make_world_set, save_world_set
+
+    base = build_config(DoorwayConfig, config)
+    over = {}
+    if width_min is not None or width_max is not None:
+        over["width"] = (width_min if width_min is not None else base.width[0],
+                         width_max if width_max is not None else base.width[1])
+    if clutter_max is not None:
+        over["clutter"] = (min(base.clutter[0], clutter_max), clutter_max)
+    cfg = build_config(DoorwayConfig, config, **over)
+    if set_name is not None:
+        worlds = make_world_set(set_name, cfg)
+        info = {"set": set_name}
+    else:
+        worlds = [make_doorway(cfg, seed=seed + i, door_type=door_type) for i in range(count)]
+        info = {"set": "custom", "seed": seed}
+    save_world_set(worlds, out, info=info, overwrite=overwrite)
+    n_imp = sum(not w.meta.passable for w in worlds)
+    widths = [w.meta.width for w in worlds]
+    typer.echo(f"wrote {len(worlds)} worlds to {out} (widths {min(widths):.3f}-{max(widths):.3f} m, "
+               f"{n_imp} impassable)")
+
+
+@app.command("render-grid")
+@guarded
+def render_grid(
+    world: Path = typer.Argument(..., help="World sidecar, mesh or world-set folder."),
+    out: Path = typer.Option(..., "--out", help="Output PNG (one world) or folder (several)."),
+    x: Optional[float] = typer.Option(None, help="Pose x, m (default the gap behaviour's start pose)."),
+    y: Optional[float] = typer.Option(None, help="Pose y, m (default the start pose)."),
+    yaw: Optional[float] = typer.Option(None, help="Pose yaw, rad (default facing the gap)."),
+) -> None:
+    """Render the ground-truth 80x80 grid of a world at a pose as a PNG."""
+    import cv2
+    import numpy as np
+
+    from gapperc.evaluate.demo import start_pose
+    from gapperc.evaluate.render import grid_image
+    from gapperc.perception import ground_truth_grids
+    from gapperc.world import load_worlds
+
+    worlds = load_worlds(world)
+    for w in worlds:
+        pose = start_pose(w)
+        pose = np.array([pose[0] if x is None else x, pose[1] if y is None else y, pose[2] if yaw is None else yaw])
+        img = grid_image(ground_truth_grids(w, pose[None])[0])
+        path = out if len(worlds) == 1 else out / f"{w.name}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), img)
+        typer.echo(f"{w.name}: pose ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.2f}) -> {path}")
+
+
+@app.command()
+@guarded
+def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder.")) -> None:
+    """The main job on the embedded default (the smoke world set), end to end."""
+    from gapperc.evaluate.demo import run_demo
+
+    for p in run_demo(out):
+        typer.echo(f"wrote {p}")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""gapperc.dataset (see ARCHITECTURE.md)."""

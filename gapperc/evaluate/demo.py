@@ -1,0 +1,40 @@
+"""``make demo``: the main job on the embedded default, end to end as far as gapperc goes."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gapperc.perception.ground_truth import ground_truth_grids
+from gapperc.world import make_world_set, save_world_set
+from gapperc.world.world import World
+
+
+def start_pose(world: World, back_m: float = 1.5) -> np.ndarray:
+    """Centre of the gap behaviour's start distribution: ``back_m`` before m1, facing the gap. (3,)"""
+    n = np.asarray(world.meta.normal)
+    p = np.asarray(world.meta.markers[0]) - back_m * n
+    return np.array([p[0], p[1], np.arctan2(n[1], n[0])])
+
+
+def run_demo(out: str | Path, *, world_set: str = "smoke") -> list[Path]:
+    """Generate a world set, write it, render the ground-truth grid at each start pose. Returns files."""
+    import cv2
+
+    from gapperc.evaluate.render import grid_image, strip
+
+    out = Path(out)
+    worlds = make_world_set(world_set)
+    save_world_set(worlds, out / "worlds", info={"set": world_set}, overwrite=True)
+    written = []
+    images = []
+    for w in worlds:
+        g = ground_truth_grids(w, start_pose(w)[None])[0]
+        img = grid_image(g)
+        path = out / f"gt_{w.name}.png"
+        cv2.imwrite(str(path), img)
+        written.append(path)
+        images.append(img)
+    cv2.imwrite(str(out / "gt_strip.png"), strip(images))
+    written.append(out / "gt_strip.png")
+    return written

@@ -1,0 +1,34 @@
+"""Pictures of grids: robot facing up, free white, occupied/unknown black, the footprint in red."""
+from __future__ import annotations
+
+import numpy as np
+
+from gapperc import robot
+from gapperc.perception.crop import GRID_RES, GRID_SIZE
+
+
+def grid_image(grid: np.ndarray, *, scale: int = 4, footprint: bool = True, unknown: np.ndarray | None = None) -> np.ndarray:
+    """(80, 80) grid → (80*scale, 80*scale, 3) uint8 BGR image. Cells in ``unknown`` are grey."""
+    import cv2
+
+    img = np.where(np.asarray(grid)[..., None] > 0, 0, 255).astype(np.uint8).repeat(3, axis=-1)
+    if unknown is not None:
+        img[np.asarray(unknown, bool)] = 128
+    img = cv2.resize(img, (GRID_SIZE * scale, GRID_SIZE * scale), interpolation=cv2.INTER_NEAREST)
+    if footprint:
+        c = GRID_SIZE * scale / 2
+        hl, hw = robot.LENGTH_M / 2 / GRID_RES * scale, robot.WIDTH_M / 2 / GRID_RES * scale
+        cv2.rectangle(img, (int(c - hw), int(c - hl)), (int(c + hw), int(c + hl)), (0, 0, 255), 1)
+        cv2.arrowedLine(img, (int(c), int(c)), (int(c), int(c - hl)), (0, 0, 255), 1)
+    return img
+
+
+def strip(images: list[np.ndarray], *, gap: int = 4) -> np.ndarray:
+    """Images side by side with a grey gap."""
+    h = max(i.shape[0] for i in images)
+    out = []
+    for i, im in enumerate(images):
+        if i:
+            out.append(np.full((h, gap, 3), 160, np.uint8))
+        out.append(np.pad(im, ((0, h - im.shape[0]), (0, 0), (0, 0))))
+    return np.concatenate(out, axis=1)

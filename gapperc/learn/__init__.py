@@ -1,0 +1,1 @@
+"""gapperc.learn (see ARCHITECTURE.md)."""

@@ -1,0 +1,1 @@
+"""gapperc.sensors (see ARCHITECTURE.md)."""

@@ -1,0 +1,1 @@
+"""gapperc.sim (see ARCHITECTURE.md)."""

@@ -1,0 +1,29 @@
+"""Measure a world's opening from its mesh alone, by casting rays across it."""
+from __future__ import annotations
+
+import numpy as np
+
+from gapperc.world.world import World
+
+
+def opening_rays(world: World, *, n_depth: int = 9, heights=(0.15, 0.4, 0.7, 1.0, 1.3)):
+    """Ray origins on the gap's axis across the wall's thickness, (n, 3), and the tangent (3,)."""
+    m = world.meta
+    c, n, t = np.asarray(m.gap_centre), np.asarray(m.normal), m.wall_thickness
+    depth = np.linspace(-t / 2 + 1e-4, t / 2 - 1e-4, n_depth)
+    d, h = np.meshgrid(depth, heights, indexing="ij")
+    origins = c + d.reshape(-1, 1) * n + h.reshape(-1, 1) * np.array([0, 0, 1.0])
+    return origins, m.tangent
+
+
+def measure_width(world: World, **kw) -> float:
+    """Narrowest clear width of the opening, m: over heights and depths through the wall, the
+    distance from the left side to the right side along the wall's tangent. ``inf`` if open."""
+    origins, tangent = opening_rays(world, **kw)
+    o = np.concatenate([origins, origins])
+    d = np.concatenate([np.tile(tangent, (len(origins), 1)), np.tile(-tangent, (len(origins), 1))])
+    locs, ray_idx, _ = world.mesh.ray.intersects_location(o, d, multiple_hits=False)
+    dist = np.full(len(o), np.inf)
+    np.minimum.at(dist, ray_idx, np.linalg.norm(locs - o[ray_idx], axis=1))
+    k = len(origins)
+    return float(np.min(dist[:k] + dist[k:]))

@@ -1,0 +1,102 @@
+"""Ground-truth grids: the partial-cover rule, the crop conventions, the gap seen as free cells."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gapperc.perception import Raster, crop, ground_truth_grids, rasterize
+from gapperc.perception.crop import CELL_X, CELL_Y
+from gapperc.world.doorway import DoorwayConfig, assemble, make_doorway, _box
+from gapperc.world.world import DoorwayMeta
+
+
+def box_world(boxes):
+    """An open 10 x 10 m floor with the given (lo, hi) boxes."""
+    parts = [_box("floor", "floor", (-5, -5, -0.05), (5, 5, 0))]
+    parts += [_box(f"b{i}", "clutter", lo, hi) for i, (lo, hi) in enumerate(boxes)]
+    meta = DoorwayMeta((0, 0, 0), (1, 0, 0), 1.0, ((0, 0, 0),) * 4, "none", 0, True, 0.1, ((-5, -5), (5, 5)))
+    return assemble("boxes", parts, meta)
+
+
+def test_partial_cover_rule_exact():
+    # x edges 0.23 and 0.57 (inside cells), y edges exactly on cell borders 1.0 and 1.3
+    r = rasterize(box_world([((0.23, 1.0, 0), (0.57, 1.3, 0.5))]))
+    occ = np.argwhere(r.values)
+    x_cells = set(np.round(r.origin[0] + occ[:, 0] * 0.1, 6))
+    y_cells = set(np.round(r.origin[1] + occ[:, 1] * 0.1, 6))
+    assert x_cells == {0.2, 0.3, 0.4, 0.5}  # partly covered cells count
+    assert y_cells == {1.0, 1.1, 1.2}  # touching a border does not
+    assert len(occ) == 12
+
+
+def test_band_low_and_high_things_ignored():
+    r = rasterize(box_world([((1, 1, 0), (2, 2, 0.05)), ((-2, -2, 1.2), (-1, -1, 2.0)), ((3, 3, 0), (3.5, 3.5, 0.3))]))
+    assert r.values.sum() == 25  # only the 0.5 x 0.5 box in the band
+
+
+def test_obstacle_ahead_left_at_documented_cell():
+    # box centred at (1.25, 0.85), robot at the origin facing +x: row 39.5-12.5=27, column 39.5-8.5=31
+    w = box_world([((1.21, 0.81, 0), (1.29, 0.89, 0.5))])
+    g = ground_truth_grids(w, np.zeros((1, 3)))[0]
+    assert np.argwhere(g).tolist() == [[27, 31]]
+    # turned left by 90°, the box is now to the robot's right and ahead: rotated crop
+    g90 = ground_truth_grids(w, np.array([[0, 0, np.pi / 2]]))[0]
+    np.testing.assert_array_equal(g90, np.rot90(g, k=-1))
+
+
+def test_rotating_pose_rotates_crop(smoke_worlds):
+    w = smoke_worlds[1]
+    pose = np.array([-2.0, 0.05, 0.0])  # on a cell corner so the rotations are exact
+    poses = np.array([[pose[0], pose[1], k * np.pi / 2] for k in range(4)])
+    g = ground_truth_grids(w, poses)
+    for k in range(1, 4):
+        np.testing.assert_array_equal(g[k], np.rot90(g[0], k=-k))
+
+
+def test_gap_free_cells_match_width(smoke_worlds):
+    for w in smoke_worlds + [make_doorway(DoorwayConfig(), seed=s, door_type="frame") for s in range(3)]:
+        m = w.meta
+        y_lo, y_hi = m.gap_centre[1] - m.width / 2, m.gap_centre[1] + m.width / 2
+        pose = np.array([-1.0, 0.0, 0.0])
+        g = ground_truth_grids(w, pose[None])[0]
+        row = 30  # centre at x = -0.05: the raster cell [-0.1, 0] holds the entrance face and any frame
+        free = np.flatnonzero(g[row] == 0)
+        expected = [c for c in range(80) if y_lo <= pose[1] + CELL_Y[c] - 0.05 and pose[1] + CELL_Y[c] + 0.05 <= y_hi]
+        assert free.tolist() == expected, w.name
+        assert int(np.floor(m.width / 0.1)) - 1 <= len(free) <= int(np.floor(m.width / 0.1))
+
+
+def test_outside_world_is_occupied(smoke_worlds):
+    w = smoke_worlds[0]
+    g = ground_truth_grids(w, np.array([[100.0, 100.0, 0.3]]))
+    assert g.all()
+
+
+def test_batch_equals_one_by_one(smoke_worlds):
+    rng = np.random.default_rng(0)
+    w = smoke_worlds[2]
+    poses = np.column_stack([rng.uniform(-8, 6, 64), rng.uniform(-5, 5, 64), rng.uniform(-np.pi, np.pi, 64)])
+    batch = ground_truth_grids(w, poses)
+    for p, g in zip(poses, batch):
+        np.testing.assert_array_equal(ground_truth_grids(w, p[None])[0], g)
+
+
+def test_crop_matches_naive_reference():
+    rng = np.random.default_rng(1)
+    r = Raster(rng.integers(0, 2, (50, 60)).astype(np.uint8), (-2.0, -3.0), 0.1)
+    poses = np.column_stack([rng.uniform(-3, 4, 20), rng.uniform(-4, 4, 20), rng.uniform(-4, 4, 20)])
+    got = crop(r, poses)
+    for p, g in zip(poses, got):
+        for i in range(0, 80, 7):
+            for j in range(0, 80, 7):
+                c, s = np.cos(p[2]), np.sin(p[2])
+                x = p[0] + c * CELL_X[i] - s * CELL_Y[j]
+                y = p[1] + s * CELL_X[i] + c * CELL_Y[j]
+                ix, iy = int(np.floor((x + 2) / 0.1)), int(np.floor((y + 3) / 0.1))
+                want = r.values[ix, iy] if 0 <= ix < 50 and 0 <= iy < 60 else 1
+                assert g[i, j] == want
+
+
+def test_non_finite_pose_rejected(smoke_worlds):
+    with pytest.raises(ValueError):
+        ground_truth_grids(smoke_worlds[0], np.array([[np.nan, 0, 0]]))
