@@ -6,16 +6,8 @@ import pytest
 
 from gapperc.perception import Raster, crop, ground_truth_grids, rasterize
 from gapperc.perception.crop import CELL_X, CELL_Y
-from gapperc.world.doorway import DoorwayConfig, assemble, make_doorway, _box
-from gapperc.world.world import DoorwayMeta
-
-
-def box_world(boxes):
-    """An open 10 x 10 m floor with the given (lo, hi) boxes."""
-    parts = [_box("floor", "floor", (-5, -5, -0.05), (5, 5, 0))]
-    parts += [_box(f"b{i}", "clutter", lo, hi) for i, (lo, hi) in enumerate(boxes)]
-    meta = DoorwayMeta((0, 0, 0), (1, 0, 0), 1.0, ((0, 0, 0),) * 4, "none", 0, True, 0.1, ((-5, -5), (5, 5)))
-    return assemble("boxes", parts, meta)
+from gapperc.world.doorway import DoorwayConfig, make_doorway
+from helpers import box_world
 
 
 def test_partial_cover_rule_exact():

@@ -1,0 +1,319 @@
+"""The simulated VLP-16 on its spinning mount, raycast against a world with open3d (Embree).
+
+Per firing: the laser's direction in the ``velodyne`` frame (with jitter and divergence sub-rays),
+the velodyne frame at that instant from the gimbal angle and the interpolated robot pose, one
+``RaycastingScene.cast_rays`` call per revolution, then returns formed from the sub-ray hits
+(mixed pixels, strongest/last/dual), range noise, drop and intensity. The robot's body and
+payload (boxes in base_link) occlude beams and return points like any surface.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from gapperc import robot
+from gapperc.errors import SensorError
+from gapperc.sensors import vlp16
+from gapperc.sensors.mount import SensorConfig
+from gapperc.sensors.noise import NoiseConfig
+from gapperc.sensors.scan import POINT_DTYPE, Scan
+from gapperc.sensors.trajectory import Trajectory, rpy_to_matrix
+from gapperc.world.world import World
+
+ROBOT_BOXES = np.array([
+    [[-robot.LENGTH_M / 2, -robot.WIDTH_M / 2, 0.0], [robot.LENGTH_M / 2, robot.WIDTH_M / 2, robot.HEIGHT_M]],
+    [[-0.35, -0.30, robot.HEIGHT_M], [0.35, 0.30, 0.75]],
+])
+"""(2, 2, 3) body and payload boxes (lo, hi) in base_link, m."""
+ROBOT_REFLECTIVITY = 0.3
+
+
+@dataclass(frozen=True)
+class Beams:
+    """Firings of one time window: the rays in ``map`` and what the returns need. ``rotate`` maps
+    velodyne-frame vectors (n, 3) of the firings ``idx`` to map."""
+
+    t: np.ndarray        # (B,) s
+    laser: np.ndarray    # (B,) laser id
+    dv: np.ndarray       # (B, 3) unit direction in the velodyne frame (jittered)
+    ov_z: np.ndarray     # (B,) laser origin offset along velodyne z
+    rays: np.ndarray     # (B, 6) float32 origin and direction in map
+    down: np.ndarray     # (B,) bool: points below the horizon of base_link
+    rotate: object       # (idx, vecs) -> vecs in map
+    base_ray: object     # (idx) -> (origins, directions) in base_link
+
+    @property
+    def ow(self) -> np.ndarray:
+        return self.rays[:, :3]
+
+    @property
+    def dw(self) -> np.ndarray:
+        return self.rays[:, 3:]
+
+
+def _ray_box(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Slab test: distance along unit rays (n, 3) to an axis-aligned box, ``inf`` if missed."""
+    tmin = np.zeros(len(o), np.float32)
+    tmax = np.full(len(o), np.inf, np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(3):
+            inv = np.float32(1.0) / d[:, k].astype(np.float32)
+            t1 = (np.float32(lo[k]) - o[:, k]) * inv
+            t2 = (np.float32(hi[k]) - o[:, k]) * inv
+            np.maximum(tmin, np.minimum(t1, t2), out=tmin)
+            np.minimum(tmax, np.maximum(t1, t2), out=tmax)
+    return np.where((tmax >= tmin) & (tmin > 0), tmin, np.float32(np.inf))
+
+
+class LidarSimulator:
+    """Simulates scans of ``world`` along a ``trajectory``; ``seed`` fixes every random draw."""
+
+    def __init__(self, world: World, sensor: SensorConfig = SensorConfig(), noise: NoiseConfig = NoiseConfig(),
+                 *, seed: int = 0, self_occlusion: bool = True):
+        self.world, self.sensor, self.noise = world, sensor, noise
+        self.self_occlusion = self_occlusion
+        self.rng = np.random.default_rng(seed)
+        self.bias = self.rng.normal(0.0, noise.range_bias_sigma, 16) if noise.range_bias_sigma > 0 else np.zeros(16)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
+                                 o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
+        self.face_reflectivity = np.append(world.face_reflectivity, ROBOT_REFLECTIVITY).astype(np.float32)
+        self._tilt = sensor.tilt_matrix()
+        self._elev = np.deg2rad(vlp16.ELEVATION_DEG)
+        h, v = noise.divergence
+        n = noise.subrays if noise.n_subrays > 1 else 1
+        g = (np.arange(n) - (n - 1) / 2) / n if n > 1 else np.zeros(1)
+        gu, gv = np.meshgrid(g * h, g * v, indexing="ij")
+        self._sub_u, self._sub_v = gu.ravel(), gv.ravel()
+        w = np.exp(-0.5 * ((gu / max(h / 4, 1e-12)) ** 2 + (gv / max(v / 4, 1e-12)) ** 2)).ravel()
+        self._sub_w = (w / w.sum()).astype(np.float32)
+        self._centre = int(np.argmin(np.abs(self._sub_u) + np.abs(self._sub_v)))
+
+    # -- geometry -------------------------------------------------------------------------------
+    def _table(self, window: float):
+        """Firing offsets from the revolution start (B,), laser ids and unit directions (B, 3) in the
+        velodyne frame. Every revolution restarts its firing cycles at ``puck_azimuth0``, as the
+        driver cuts revolutions at a fixed azimuth, so the table is computed once per window."""
+        key = round(window, 9)
+        if getattr(self, "_table_key", None) != key:
+            rel, laser = vlp16.firing_times(0.0, window)
+            el = self._elev[laser]
+            az = self.sensor.puck_azimuth(rel)
+            ce = np.cos(el)
+            dv = np.column_stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)])
+            self._table_key, self._table_val = key, (rel, laser, dv, dv @ self._tilt.T)
+        return self._table_val
+
+    def beams(self, trajectory: Trajectory, t0: float, t1: float) -> Beams:
+        """Every firing in [t0, t1) with its ray in map (the sensor pose at each firing)."""
+        rel, laser, dv, dm = self._table(t1 - t0)
+        t = t0 + rel
+        if self.noise.angle_sigma > 0:
+            dv = dv + self.rng.normal(0.0, self.noise.angle_sigma, dv.shape)
+            dv /= np.linalg.norm(dv, axis=1, keepdims=True)
+            dm = dv @ self._tilt.T
+        ov_z = vlp16.VERTICAL_OFFSET_M[laser]
+        tilt_z = self._tilt[:, 2]
+        mount = np.asarray(self.sensor.mount_xyz, float)
+        phi = self.sensor.gimbal_angle(t)
+        rays = np.empty((len(t), 6), np.float32)
+        if trajectory.planar:
+            x, y, z = (np.interp(t, trajectory.times, trajectory.poses[:, i]) for i in (0, 1, 2))
+            yaw = np.interp(t, trajectory.times, trajectory.poses[:, 5])
+            psi = yaw + phi
+            c, s = np.cos(psi), np.sin(psi)
+            cy, sy = np.cos(yaw), np.sin(yaw)
+            rays[:, 3] = c * dm[:, 0] - s * dm[:, 1]
+            rays[:, 4] = s * dm[:, 0] + c * dm[:, 1]
+            rays[:, 5] = dm[:, 2]
+            rays[:, 0] = x + cy * mount[0] - sy * mount[1] + ov_z * (c * tilt_z[0] - s * tilt_z[1])
+            rays[:, 1] = y + sy * mount[0] + cy * mount[1] + ov_z * (s * tilt_z[0] + c * tilt_z[1])
+            rays[:, 2] = z + mount[2] + ov_z * tilt_z[2]
+
+            def rotate(idx, vecs):
+                vm = vecs @ self._tilt.T
+                cc, ss = c[idx][..., None], s[idx][..., None]
+                return np.stack([cc * vm[..., 0] - ss * vm[..., 1], ss * vm[..., 0] + cc * vm[..., 1], vm[..., 2]], -1)
+        else:
+            pose = trajectory.at(t)
+            r_wb = rpy_to_matrix(pose[:, 3:])
+            rz = np.zeros((len(t), 3, 3))
+            cp, sp = np.cos(phi), np.sin(phi)
+            rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = cp, -sp, sp, cp, 1
+            r_wm = r_wb @ rz
+            rays[:, 3:] = np.einsum("kij,kj->ki", r_wm, dm)
+            rays[:, :3] = pose[:, :3] + r_wb @ mount + np.einsum("kij,kj->ki", r_wm, ov_z[:, None] * tilt_z)
+
+            def rotate(idx, vecs):
+                return np.einsum("kij,k...j->k...i", r_wm[idx], vecs @ self._tilt.T)
+
+        def base_ray(idx):
+            cp, sp = np.cos(phi[idx]), np.sin(phi[idx])
+            m = dm[idx]
+            d = np.column_stack([cp * m[:, 0] - sp * m[:, 1], sp * m[:, 0] + cp * m[:, 1], m[:, 2]])
+            o = mount + ov_z[idx, None] * np.column_stack([cp * tilt_z[0] - sp * tilt_z[1], sp * tilt_z[0] + cp * tilt_z[1],
+                                                            np.full(len(idx), tilt_z[2])])
+            return o, d
+
+        return Beams(t, laser, dv, ov_z, rays, dm[:, 2] < 0, rotate, base_ray)
+
+    def _cast(self, rays: np.ndarray):
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, np.float32).reshape(-1, 6)))
+        t_hit = ans["t_hit"].numpy()
+        prim = ans["primitive_ids"].numpy().astype(np.int64)
+        nrm = ans["primitive_normals"].numpy()
+        prim[~np.isfinite(t_hit)] = -1
+        return t_hit, prim, nrm
+
+    # -- simulation -----------------------------------------------------------------------------
+    def scan(self, trajectory: Trajectory, t0: float, t1: float | None = None) -> Scan:
+        """Simulate the firings in [t0, t1) (default: one puck revolution) as one Scan."""
+        if t1 is None:
+            t1 = t0 + self.sensor.revolution_s
+        if not t1 > t0:
+            raise SensorError(f"empty time window [{t0}, {t1})")
+        nz = self.noise
+        b = self.beams(trajectory, t0, t1)
+        dw = b.dw
+        t_hit, prim, nrm = self._cast(b.rays)
+        if self.self_occlusion:
+            down = np.flatnonzero(b.down)
+            ob, db = b.base_ray(down)
+            tb = np.full(len(b.t), np.inf)
+            tb[down] = np.minimum(_ray_box(ob, db, *ROBOT_BOXES[0]), _ray_box(ob, db, *ROBOT_BOXES[1]))
+            body = tb < t_hit
+            t_hit = np.where(body, tb, t_hit).astype(np.float32)
+            prim[body] = len(self.face_reflectivity) - 1
+            nrm[body] = -dw[body]  # facing the beam: only the intensity uses it
+        r_min, r_max = self.sensor.range_min, self.sensor.range_max
+        hit = t_hit <= r_max
+        if nz.n_subrays > 1 or nz.drop_grazing > 0:
+            cos_inc = np.abs(np.einsum("ki,ki->k", nrm, dw))
+            refl = self.face_reflectivity[prim]
+        # returns: list of (beam index, range, energy share) tuples as arrays
+        if nz.n_subrays > 1:
+            beam_idx, rng_, inten = self._divergent_returns(b, dw, t_hit, prim, refl, cos_inc, hit)
+        else:
+            beam_idx = np.flatnonzero(hit)
+            rng_ = t_hit[beam_idx]
+            inten = self.face_reflectivity[prim[beam_idx]] * np.abs(np.einsum("ki,ki->k", nrm[beam_idx], dw[beam_idx]))
+        # range noise: along the ray, per laser bias plus Gaussian
+        if nz.range_sigma > 0 or nz.range_bias_sigma > 0:
+            rng_ = rng_ + self.bias[b.laser[beam_idx]] + self.rng.normal(0.0, nz.range_sigma, len(rng_))
+        # drop: random, with range and grazing incidence (per beam: all its returns go together)
+        ok = (rng_ >= r_min) & (rng_ <= r_max)
+        if nz.drop_rate > 0 or np.isfinite(nz.drop_range) or nz.drop_grazing > 0:
+            keep_p = np.full(len(b.t), 1.0 - nz.drop_rate)
+            if np.isfinite(nz.drop_range):
+                keep_p *= np.exp(-(np.where(hit, t_hit, 0.0) / nz.drop_range) ** 2)
+            if nz.drop_grazing > 0:
+                keep_p *= np.where(hit, 1.0 - np.exp(-cos_inc / nz.drop_grazing), 1.0)
+            ok &= (self.rng.random(len(b.t)) < keep_p)[beam_idx]
+        beam_idx, rng_, inten = beam_idx[ok], rng_[ok], inten[ok]
+        returned = np.zeros(len(b.t), bool)
+        returned[beam_idx] = True
+        nr = np.flatnonzero(~returned)
+
+        pts = np.empty(len(beam_idx), POINT_DTYPE)
+        xyz = b.dv[beam_idx] * rng_[:, None]
+        xyz[:, 2] += b.ov_z[beam_idx]
+        pts["x"], pts["y"], pts["z"] = xyz.T
+        pts["intensity"] = np.clip(inten * 255.0, 0, 255)
+        pts["ring"] = vlp16.RING[b.laser[beam_idx]]
+        pts["time"] = b.t[beam_idx] - t0
+        no = np.zeros(len(nr), POINT_DTYPE)
+        no["x"], no["y"], no["z"] = b.dv[nr].T
+        no["ring"] = vlp16.RING[b.laser[nr]]
+        no["time"] = b.t[nr] - t0
+        world = (b.ow[beam_idx] + dw[beam_idx] * rng_[:, None].astype(np.float32)).astype(np.float32)
+        return Scan(float(t0), pts, no, world)
+
+    def _divergent_returns(self, b: Beams, dw, t_hit, prim, refl, cos_inc, hit):
+        """Sub-rays across each beam's footprint → (beam index, range, intensity) of its returns."""
+        nz = self.noise
+        n_b, n_s = len(b.t), len(self._sub_w)
+        if nz.divergence_adaptive:
+            # the footprint (3 mrad) is about one azimuth step wide and far narrower than the 2° between
+            # lasers, so an edge inside it shows as a range jump to the same laser's next firing
+            r = np.where(hit, t_hit, np.float32(1e6))
+            a, c = r[:-16], r[16:]
+            jump = np.abs(a - c) > nz.edge_threshold * np.minimum(a, c)
+            edge = np.zeros(n_b, bool)
+            edge[:-16] |= jump
+            edge[16:] |= jump
+            sel = np.flatnonzero(edge)
+        else:
+            sel = np.arange(n_b)
+        # sub-ray directions: offsets along the puck's azimuth and elevation directions, in map
+        dv = b.dv[sel]
+        u = np.column_stack([-dv[:, 1], dv[:, 0], np.zeros(len(dv))])
+        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+        v = np.cross(dv, u)
+        d_sub = dv[:, None, :] + self._sub_u[None, :, None] * u[:, None, :] + self._sub_v[None, :, None] * v[:, None, :]
+        d_sub_w = b.rotate(sel, d_sub)
+        o_sub = np.broadcast_to(b.ow[sel][:, None, :], d_sub_w.shape)
+        th, pr, nm = self._cast(np.concatenate([o_sub, d_sub_w], axis=-1))
+        th, pr = th.reshape(len(sel), n_s), pr.reshape(len(sel), n_s)
+        nm = nm.reshape(len(sel), n_s, 3)
+        if self.self_occlusion:  # the body is centimetres away: the central ray decides for the footprint
+            body = prim[sel] == len(self.face_reflectivity) - 1
+            th[body], pr[body] = t_hit[sel][body, None], prim[sel][body, None]
+            nm[body] = -dw[sel][body, None, :]
+        h = np.isfinite(th) & (th <= self.sensor.range_max)
+        ci = np.abs(np.einsum("ksi,ksi->ks", nm, d_sub_w))
+        e = self._sub_w * self.face_reflectivity[pr] * ci / np.maximum(np.where(h, th, 1.0), 1.0) ** 2
+        e = np.where(h, e, 0.0)
+        w = np.where(h, self._sub_w, 0.0)
+        rr = np.where(h, th, np.nan)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rn, rf = np.nanmin(rr, axis=1), np.nanmax(rr, axis=1)
+            split = (rf - rn) > nz.merge_distance
+            mid = (rn + rf) / 2
+            near = h & (~split[:, None] | (th <= mid[:, None]))
+            far = h & split[:, None] & (th > mid[:, None])
+            out = []
+            for m in (near, far):
+                en = (e * m).sum(1)
+                wn = (w * m).sum(1)
+                rng_ = (e * m * np.where(m, th, 0)).sum(1) / en
+                inten = (w * m * self.face_reflectivity[pr] * ci).sum(1) / wn
+                out.append((en, wn >= nz.min_return_fraction, rng_, inten))
+        (en_n, ok_n, r_n, i_n), (en_f, ok_f, r_f, i_f) = out
+        mode = self.sensor.return_mode
+        if mode == "strongest":
+            pick_far = ok_f & (~ok_n | (en_f > en_n))
+            ok = ok_n | ok_f
+            r_sel, i_sel = np.where(pick_far, r_f, r_n), np.where(pick_far, i_f, i_n)
+            idx_s, r_s, i_s = sel[ok], r_sel[ok], i_sel[ok]
+        elif mode == "last":
+            ok = ok_n | ok_f
+            r_sel, i_sel = np.where(ok_f, r_f, r_n), np.where(ok_f, i_f, i_n)
+            idx_s, r_s, i_s = sel[ok], r_sel[ok], i_sel[ok]
+        else:  # dual: both surfaces where both return
+            idx_s = np.concatenate([sel[ok_n], sel[ok_f]])
+            r_s = np.concatenate([r_n[ok_n], r_f[ok_f]])
+            i_s = np.concatenate([i_n[ok_n], i_f[ok_f]])
+        # beams outside the adaptive selection: the central ray for the whole footprint
+        rest = np.ones(n_b, bool)
+        rest[sel] = False
+        rest &= hit
+        idx = np.concatenate([idx_s, np.flatnonzero(rest)])
+        rng_ = np.concatenate([r_s, t_hit[rest]]).astype(np.float64)
+        inten = np.concatenate([i_s, (refl * cos_inc)[rest]])
+        order = np.argsort(idx, kind="stable")
+        return idx[order], rng_[order], inten[order]
+
+    def simulate(self, trajectory: Trajectory, duration: float, *, t_start: float = 0.0, progress=None) -> list[Scan]:
+        """Consecutive revolutions covering [t_start, t_start + duration)."""
+        T = self.sensor.revolution_s
+        n = max(1, int(np.ceil(duration / T - 1e-9)))
+        scans = []
+        for k in range(n):
+            scans.append(self.scan(trajectory, t_start + k * T, t_start + min((k + 1) * T, duration)))
+            if progress is not None:
+                progress(1)
+        return scans

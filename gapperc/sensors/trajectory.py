@@ -1,0 +1,86 @@
+"""Robot trajectories: timed 6-DoF poses of ``base_link`` in ``map``, interpolated linearly."""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from gapperc.errors import SensorError
+
+
+def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
+    """(N, 3) roll, pitch, yaw → (N, 3, 3) R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = np.moveaxis(np.asarray(rpy, np.float64), -1, 0)
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """``times`` (M,) s, increasing; ``poses`` (M, 6) of x, y, z, roll, pitch, yaw (m, rad)."""
+
+    times: np.ndarray
+    poses: np.ndarray
+
+    def __post_init__(self):
+        t, p = np.asarray(self.times, float), np.asarray(self.poses, float)
+        if t.ndim != 1 or p.shape != (len(t), 6) or len(t) < 1:
+            raise SensorError(f"trajectory needs times (M,) and poses (M, 6), got {t.shape} and {p.shape}")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise SensorError("trajectory contains non-finite times or poses")
+        if np.any(np.diff(t) <= 0):
+            raise SensorError("trajectory times must increase strictly")
+        p = p.copy()
+        p[:, 3:] = np.unwrap(p[:, 3:], axis=0)
+        object.__setattr__(self, "times", t)
+        object.__setattr__(self, "poses", p)
+
+    @property
+    def planar(self) -> bool:
+        return bool(np.all(self.poses[:, 3:5] == 0))
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        """Poses at times ``t`` (K,) → (K, 6), clamped to the ends."""
+        t = np.asarray(t, float)
+        return np.stack([np.interp(t, self.times, self.poses[:, i]) for i in range(6)], -1)
+
+    def pose2d(self, t: np.ndarray) -> np.ndarray:
+        """(K, 3) x, y, yaw at times ``t``."""
+        p = self.at(t)
+        return p[:, [0, 1, 5]]
+
+    @classmethod
+    def straight(cls, start_xy, yaw: float, speed: float, duration: float) -> "Trajectory":
+        """Constant-speed straight drive from ``start_xy`` heading ``yaw``."""
+        t = np.array([0.0, max(duration, 1e-6)])
+        d = np.array([np.cos(yaw), np.sin(yaw)]) * speed * t[:, None]
+        xy = np.asarray(start_xy, float)[:2] + d
+        return cls(t, np.column_stack([xy, np.zeros(2), np.zeros(2), np.zeros(2), np.full(2, yaw)]))
+
+    @classmethod
+    def static(cls, pose2d) -> "Trajectory":
+        x, y, yaw = pose2d
+        return cls(np.array([0.0]), np.array([[x, y, 0, 0, 0, yaw]], float))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Trajectory":
+        """A CSV (``t,x,y,yaw`` or ``t,x,y,z,roll,pitch,yaw`` per line, '#' comments) or an ``.npz``
+        with ``times`` and ``poses``."""
+        try:
+            if str(path).endswith(".npz"):
+                with np.load(path) as f:
+                    return cls(f["times"], f["poses"])
+            a = np.loadtxt(path, delimiter=",", ndmin=2, comments="#")
+        except (OSError, ValueError, KeyError) as err:
+            raise SensorError(f"{path}: not a readable trajectory ({err})") from err
+        if a.shape[1] == 4:
+            z = np.zeros(len(a))
+            return cls(a[:, 0], np.column_stack([a[:, 1], a[:, 2], z, z, z, a[:, 3]]))
+        if a.shape[1] == 7:
+            return cls(a[:, 0], a[:, 1:])
+        raise SensorError(f"{path}: trajectory rows need 4 (t,x,y,yaw) or 7 columns, got {a.shape[1]}")

@@ -1,0 +1,232 @@
+"""The simulated VLP-16 against analytic geometry, an independent raycaster and its noise model."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from gapperc.sensors import LidarSimulator, NoiseConfig, SensorConfig, Trajectory, preset
+from gapperc.sensors import vlp16
+from gapperc.sensors.noise import OdometryNoise, believed_trajectory
+from helpers import box_world
+
+FIXED = SensorConfig(tilt_deg=0.0, gimbal_rev_s=0.0)
+WALL_X = 5.0
+
+
+@pytest.fixture(scope="module")
+def wall():
+    return box_world([((WALL_X, -7, 0), (WALL_X + 0.2, 7, 2.5))])
+
+
+def on_face(scan):
+    """Returns on the wall's front face, away from its ends and top (the geometry says so)."""
+    w = scan.world
+    return (np.abs(w[:, 0] - WALL_X) < 0.01) & (np.abs(w[:, 1]) < 6.9) & (w[:, 2] > 0.01) & (w[:, 2] < 2.49)
+
+
+def ranges(scan):
+    xyz = scan.xyz.astype(np.float64)
+    xyz[:, 2] -= vlp16.VERTICAL_OFFSET_M[np.argsort(vlp16.RING)][scan.points["ring"]]
+    return np.linalg.norm(xyz, axis=1), xyz
+
+
+def test_wall_at_known_distance_within_1mm(wall):
+    scan = LidarSimulator(wall, FIXED, self_occlusion=False).scan(Trajectory.static((0, 0, 0)), 0.0)
+    r, xyz = ranges(scan)
+    d = xyz / r[:, None]
+    z_at_wall = 0.85 + WALL_X * d[:, 2] / np.maximum(d[:, 0], 1e-9)
+    y_at_wall = WALL_X * d[:, 1] / np.maximum(d[:, 0], 1e-9)
+    on_wall = (d[:, 0] > 0.3) & (z_at_wall > 0.01) & (z_at_wall < 2.49) & (np.abs(y_at_wall) < 6.99)
+    expected = WALL_X / d[on_wall, 0]
+    assert on_wall.sum() > 3000
+    np.testing.assert_allclose(r[on_wall], expected, atol=1e-3)
+    np.testing.assert_allclose(scan.world[on_wall, 0], WALL_X, atol=1e-3)
+
+
+def test_ring_elevations_match_table(wall):
+    scan = LidarSimulator(wall, FIXED).scan(Trajectory.static((0, 0, 0)), 0.0)
+    r, xyz = ranges(scan)
+    el = np.rad2deg(np.arcsin(xyz[:, 2] / r))
+    table = np.sort(vlp16.ELEVATION_DEG)
+    np.testing.assert_allclose(el, table[scan.points["ring"]], atol=1e-3)
+    assert set(np.unique(scan.points["ring"])) <= set(range(16))
+
+
+@pytest.mark.parametrize("rpm", [300, 600, 1200])
+def test_points_per_revolution_theory(wall, rpm):
+    cfg = SensorConfig(rpm=rpm)
+    scan = LidarSimulator(wall, cfg).scan(Trajectory.static((0, 0, 0)), 0.0)
+    firings = len(scan) + len(scan.no_return)
+    theory = 16 * (60 / rpm) / 55.296e-6
+    assert abs(firings - theory) <= 16
+    assert vlp16.azimuth_step_deg(rpm) == pytest.approx({300: 0.1, 600: 0.2, 1200: 0.4}[rpm], rel=0.01)
+
+
+def test_hits_on_mesh_and_independent_raycaster(smoke_worlds):
+    w = smoke_worlds[1]
+    sim = LidarSimulator(w, SensorConfig(), self_occlusion=False)
+    traj = Trajectory.straight((-3.0, 0.1), 0.2, 0.5, 1.0)
+    scan = sim.scan(traj, 0.3)
+    idx = np.random.default_rng(0).choice(len(scan), 3000, replace=False)
+    _, dist, _ = trimesh.proximity.closest_point(w.mesh, scan.world[idx].astype(np.float64))
+    assert dist.max() < 1e-4
+    # the same rays through trimesh + embreex
+    b = sim.beams(traj, 0.3, 0.3 + sim.sensor.revolution_s)
+    t_o3d = sim._cast(b.rays)[0]
+    emb = trimesh.ray.ray_pyembree.RayMeshIntersector(w.mesh)
+    o, d = b.rays[:, :3].astype(np.float64), b.rays[:, 3:].astype(np.float64)
+    loc, ray_idx, _ = emb.intersects_location(o, d, multiple_hits=False)
+    t_emb = np.full(len(o), np.inf)
+    t_emb[ray_idx] = np.linalg.norm(loc - o[ray_idx], axis=1)
+    assert np.array_equal(np.isfinite(t_o3d), np.isfinite(t_emb))
+    f = np.isfinite(t_o3d)
+    np.testing.assert_allclose(t_o3d[f], t_emb[f], atol=1e-4)
+
+
+def test_gimbal_period_covers_sphere_above_tilt_limit(wall):
+    sim = LidarSimulator(wall, SensorConfig())  # 45°, 0.5 rev/s
+    b = sim.beams(Trajectory.static((0, 0, 0)), 0.0, 2.0)
+    _, d = b.base_ray(np.arange(len(b.t)))
+    el = np.rad2deg(np.arcsin(np.clip(d[:, 2], -1, 1)))
+    az = np.rad2deg(np.arctan2(d[:, 1], d[:, 0]))
+    limit = 45 + 15  # the puck's ±15° band about a spin axis tilted 45° from vertical
+    assert el.min() >= -limit - 0.01 and el.max() <= limit + 0.01
+    hist, _, _ = np.histogram2d(az, el, bins=[np.linspace(-180, 180, 37), np.linspace(-limit + 1, limit - 1, 30)])
+    assert (hist > 0).all()
+
+
+def test_motion_skew_matches_motion(wall):
+    v = 1.0
+    traj = Trajectory.straight((0, 0), 0.0, v, 1.0)
+    scan = LidarSimulator(wall, FIXED).scan(traj, 0.0)
+    r, xyz = ranges(scan)
+    front = on_face(scan)
+    # undistorted cloud: on the wall; raw cloud read at the start pose: short by v * time
+    np.testing.assert_allclose(scan.world[front, 0], WALL_X, atol=1e-3)
+    x_naive = xyz[front, 0] + vlp16.VERTICAL_OFFSET_M[0] * 0  # sensor at x = 0 at t = 0
+    slope = np.polyfit(scan.points["time"][front], x_naive - WALL_X, 1)[0]
+    assert slope == pytest.approx(-v, rel=0.01)
+
+
+def paired(world, noise, seed=3, sensor=FIXED):
+    traj = Trajectory.static((0, 0, 0))
+    clean = LidarSimulator(world, sensor, NoiseConfig(), seed=seed).scan(traj, 0.0)
+    noisy = LidarSimulator(world, sensor, noise, seed=seed).scan(traj, 0.0)
+    return clean, noisy
+
+
+def test_range_noise_changes_ranges_only(wall):
+    clean, noisy = paired(wall, NoiseConfig(range_sigma=0.02))
+    assert len(clean) == len(noisy)
+    rc, xc = ranges(clean)
+    rn, xn = ranges(noisy)
+    np.testing.assert_allclose(xn / rn[:, None], xc / rc[:, None], atol=1e-5)
+    dr = rn - rc
+    assert abs(dr.mean()) < 0.002 and dr.std() == pytest.approx(0.02, rel=0.05)
+    np.testing.assert_array_equal(noisy.points["ring"], clean.points["ring"])
+
+
+def test_per_laser_bias_is_constant_per_laser(wall):
+    clean, noisy = paired(wall, NoiseConfig(range_bias_sigma=0.01))
+    dr = ranges(noisy)[0] - ranges(clean)[0]
+    for ring in range(16):
+        m = noisy.points["ring"] == ring
+        if m.sum() > 10:
+            assert np.ptp(dr[m]) < 1e-5
+    assert np.std([dr[noisy.points["ring"] == k].mean() for k in range(16) if (noisy.points["ring"] == k).sum() > 10]) > 1e-3
+
+
+def test_angular_jitter_rms(wall):
+    sigma = 2e-3
+    clean, noisy = paired(wall, NoiseConfig(angle_sigma=sigma))
+    key = lambda s: s.points["time"].astype(np.float64) * 1e7 + s.points["ring"]  # noqa: E731
+    _, ic, i_n = np.intersect1d(key(clean), key(noisy), return_indices=True)
+    assert len(ic) > 0.99 * len(clean)
+    dc = (ranges(clean)[1] / ranges(clean)[0][:, None])[ic]
+    dn = (ranges(noisy)[1] / ranges(noisy)[0][:, None])[i_n]
+    ang = np.arccos(np.clip((dc * dn).sum(1), -1, 1))
+    assert np.sqrt(np.mean(ang**2)) == pytest.approx(sigma * np.sqrt(2), rel=0.05)
+
+
+def test_divergence_makes_mixed_pixels_at_an_edge():
+    # a plate ending at y = 0 at x = 3, a wall behind it at x = 3.5: edge beams fall between
+    w = box_world([((3.0, 0.0, 0), (3.05, 5, 2.5)), ((3.5, -7, 0), (3.7, 7, 2.5))])
+    div = NoiseConfig(divergence=(3e-3, 1.5e-3), subrays=3, divergence_adaptive=False)
+    clean, noisy = paired(w, div)
+    between = lambda s: ((s.world[:, 0] > 3.06) & (s.world[:, 0] < 3.49) & (s.world[:, 2] > 0.05)).sum()  # noqa: E731
+    assert between(clean) == 0 and between(noisy) > 5
+    # away from the edge the footprint gives the central range
+    wn = noisy.world
+    face = (wn[:, 1] < -0.5) & (wn[:, 1] > -6) & (wn[:, 2] > 0.05) & (wn[:, 2] < 2.4) & (wn[:, 0] > 3.2)
+    assert face.sum() > 1000 and np.abs(wn[face, 0] - 3.5).max() < 1e-3
+    # the adaptive footprint finds the same mixed pixels
+    _, adaptive = paired(w, div.replace(divergence_adaptive=True))
+    assert between(adaptive) == between(noisy)
+    # dual mode reports both surfaces where the edge splits a footprint more than merge_distance apart
+    _, dual = paired(w, div.replace(merge_distance=0.2), sensor=SensorConfig(tilt_deg=0, gimbal_rev_s=0, return_mode="dual"))
+    _, strongest = paired(w, div.replace(merge_distance=0.2))
+    assert len(dual) > len(strongest)
+
+
+def test_drop_removes_returns_and_flags_them(wall):
+    clean, noisy = paired(wall, NoiseConfig(drop_rate=0.3))
+    n_hits = len(clean)
+    assert len(noisy) == pytest.approx(0.7 * n_hits, rel=0.05)
+    assert len(noisy) + len(noisy.no_return) == len(clean) + len(clean.no_return)
+    kept = set(zip(noisy.points["time"].round(7), noisy.points["ring"]))
+    assert kept <= set(zip(clean.points["time"].round(7), clean.points["ring"]))
+    nr = noisy.no_return
+    np.testing.assert_allclose(np.linalg.norm(np.column_stack([nr["x"], nr["y"], nr["z"]]), axis=1), 1, atol=1e-5)
+    assert (nr["intensity"] == 0).all()
+
+
+def test_drop_grows_with_grazing_incidence(wall):
+    _, noisy = paired(wall, NoiseConfig(drop_grazing=0.3))
+    r, xyz = ranges(noisy)
+    cos = np.abs(xyz[:, 0] / r)  # wall normal is x
+    front = noisy.world[:, 0] > WALL_X - 0.01
+    assert cos[front].min() > 0.05  # the most grazing beams are gone
+
+
+def test_intensity_from_incidence_and_reflectivity():
+    w = box_world([((WALL_X, -7, 0), (WALL_X + 0.2, 7, 2.5))], reflectivity=0.8)
+    scan = LidarSimulator(w, FIXED).scan(Trajectory.static((0, 0, 0)), 0.0)
+    r, xyz = ranges(scan)
+    front = on_face(scan)
+    np.testing.assert_allclose(scan.points["intensity"][front], 255 * 0.8 * np.abs(xyz[front, 0] / r[front]), rtol=1e-4)
+
+
+def test_no_return_beams_are_flagged_not_ranged(wall):
+    scan = LidarSimulator(wall, FIXED).scan(Trajectory.static((0, 0, 0)), 0.0)
+    nr = scan.no_return
+    d = np.column_stack([nr["x"], nr["y"], nr["z"]])
+    assert len(nr) > 1000 and np.allclose(np.linalg.norm(d, axis=1), 1, atol=1e-5)
+    assert (d[:, 0] < 0.3).mean() > 0.99 or (d[:, 2] > 0).any()  # away from the wall, or to the sky
+
+
+def test_body_occludes_beams(wall):
+    cfg = SensorConfig(tilt_deg=45.0, gimbal_rev_s=0.5)
+    with_body = LidarSimulator(wall, cfg, self_occlusion=True).simulate(Trajectory.static((0, 0, 0)), 0.5)
+    without = LidarSimulator(wall, cfg, self_occlusion=False).simulate(Trajectory.static((0, 0, 0)), 0.5)
+    on_floor = lambda scans: sum(((np.abs(s.world[:, 2]) < 1e-3) & (np.hypot(s.world[:, 0], s.world[:, 1]) < 1.0)).sum() for s in scans)  # noqa: E731
+    assert on_floor(without) > 100 and on_floor(with_body) == 0
+
+
+def test_pose_error_goes_to_the_mapper_only():
+    true = Trajectory.straight((0, 0), 0.0, 1.0, 10.0)
+    b = believed_trajectory(true, OdometryNoise(drift_per_m=0.02), np.random.default_rng(0))
+    err = np.linalg.norm(b.poses[-1, :2] - true.poses[-1, :2])
+    assert err == pytest.approx(0.02 * 10, rel=1e-6)
+
+
+def test_presets_and_determinism(smoke_worlds):
+    w = smoke_worlds[0]
+    traj = Trajectory.straight((-3, 0), 0.0, 0.5, 1.0)
+    a = LidarSimulator(w, noise=preset("default"), seed=5).simulate(traj, 0.3)
+    b = LidarSimulator(w, noise=preset("default"), seed=5).simulate(traj, 0.3)
+    c = LidarSimulator(w, noise=preset("default"), seed=6).simulate(traj, 0.3)
+    assert all(x.points.tobytes() == y.points.tobytes() for x, y in zip(a, b))
+    assert a[0].points.tobytes() != c[0].points.tobytes()
+    with pytest.raises(Exception):
+        preset("loud")
