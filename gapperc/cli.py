@@ -96,6 +96,49 @@ def render_grid(
         typer.echo(f"{w.name}: pose ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.2f}) -> {path}")
 
 
+@app.command("raycast-world")
+@guarded
+def raycast_world(
+    world: Path = typer.Argument(..., help="World sidecar or mesh (with its sidecar beside it)."),
+    out: Path = typer.Option(..., "--out", help="Output .npz file (--format npz) or folder (other formats)."),
+    trajectory: Optional[Path] = typer.Option(None, help="Timed poses: CSV t,x,y,yaw (or t,x,y,z,roll,pitch,yaw) or .npz "
+                                                         "(default: straight through the gap at 0.5 m/s)."),
+    duration: Optional[float] = typer.Option(None, help="Seconds to simulate (default: the whole trajectory)."),
+    noise: str = typer.Option("default", help="Noise preset: none, default or harsh."),
+    odometry: str = typer.Option("none", help="Odometry error preset of the believed poses: none, default or harsh."),
+    rpm: float = typer.Option(600.0, help="Puck spin, 300-1200 RPM."),
+    return_mode: str = typer.Option("strongest", help="strongest (single), last or dual."),
+    tilt_deg: float = typer.Option(45.0, help="Puck tilt from vertical, degrees."),
+    gimbal_rev_s: float = typer.Option(0.5, help="Gimbal spin, rev/s (0: fixed puck)."),
+    mount_height: float = typer.Option(0.85, help="Gimbal height above base_link, m."),
+    range_max: float = typer.Option(100.0, help="Maximum range, m."),
+    fmt: str = typer.Option("npz", "--format", help="npz (one file), npz-per-rev, pcd or ply (one file per revolution)."),
+    frame: str = typer.Option("map", help="Frame of PCD/PLY clouds: map (undistorted) or sensor."),
+    seed: int = typer.Option(0, help="Seed of every random draw."),
+) -> None:
+    """Simulate the tilted spinning VLP-16 driving through a world; write its clouds."""
+    from tqdm import tqdm
+
+    from gapperc.errors import ConfigError
+    from gapperc.sensors import ODOMETRY_PRESETS, SensorConfig, Trajectory, preset
+    from gapperc.sensors.run import raycast_world as run, write_raycast
+    from gapperc.world import load_world
+
+    w = load_world(world)
+    if odometry not in ODOMETRY_PRESETS:
+        raise ConfigError(f"unknown odometry preset {odometry!r}; known: {', '.join(ODOMETRY_PRESETS)}")
+    sensor = SensorConfig(rpm=rpm, return_mode=return_mode, tilt_deg=tilt_deg, gimbal_rev_s=gimbal_rev_s,
+                          mount_xyz=(0.0, 0.0, mount_height), range_max=range_max)
+    traj = Trajectory.load(trajectory) if trajectory else None
+    with tqdm(desc="revolutions", unit="rev", disable=None) as bar:
+        res = run(w, traj, duration=duration, sensor=sensor, noise=preset(noise), odometry=ODOMETRY_PRESETS[odometry],
+                  seed=seed, progress=bar.update)
+    path = write_raycast(res, out, fmt, frame=frame)
+    s = res.summary()
+    typer.echo(f"{s['revolutions']} revolutions, {s['points']:,} points, no-return rate {s['no_return_rate']:.1%}, "
+               f"{s['wall_s']:.2f} s ({s['beams_per_s'] / 1e6:.2f} M beams/s) -> {path}")
+
+
 @app.command()
 @guarded
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder.")) -> None:

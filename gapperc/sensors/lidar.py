@@ -244,6 +244,11 @@ class LidarSimulator:
             edge = np.zeros(n_b, bool)
             edge[:-16] |= jump
             edge[16:] |= jump
+            if n_b >= 32:  # a revolution's first and last cycles are neighbours in azimuth
+                a, c = r[:16], r[-16:]
+                wrap = np.abs(a - c) > nz.edge_threshold * np.minimum(a, c)
+                edge[:16] |= wrap
+                edge[-16:] |= wrap
             sel = np.flatnonzero(edge)
         else:
             sel = np.arange(n_b)

@@ -24,8 +24,10 @@ class NoiseConfig:
     subrays: int = 1
     """Sub-rays per axis across the divergence footprint (3 → 3x3 = 9 per beam)."""
     divergence_adaptive: bool = True
-    """Cast the full footprint only where a beam's range differs from a neighbour's (edges), where
-    mixed pixels arise; elsewhere the central ray stands for the whole footprint."""
+    """Cast the full footprint only where a beam's range jumps against the same laser's next firing
+    (a vertical edge such as a door jamb, where the mixed pixels that fill narrow gaps arise);
+    elsewhere the central ray stands for the footprint. Mixed pixels at horizontal edges (box
+    tops, lintels) need ``False``, which casts every sub-ray of every beam."""
     edge_threshold: float = 0.05
     """Relative range difference between neighbouring beams that marks an edge (adaptive mode)."""
     merge_distance: float = 1.0

@@ -65,7 +65,7 @@ def write_cloud(points_xyz: np.ndarray, intensity: np.ndarray, path: str | os.Pa
     import open3d as o3d
 
     pc = o3d.t.geometry.PointCloud()
-    pc.point.positions = o3d.core.Tensor(np.asarray(points_xyz, np.float32))
-    pc.point.intensity = o3d.core.Tensor(np.asarray(intensity, np.float32).reshape(-1, 1))
+    pc.point.positions = o3d.core.Tensor(np.ascontiguousarray(points_xyz, np.float32))
+    pc.point.intensity = o3d.core.Tensor(np.ascontiguousarray(intensity, np.float32).reshape(-1, 1))
     if not o3d.t.io.write_point_cloud(str(path), pc):
         raise OSError(f"open3d could not write {path}")

@@ -86,6 +86,8 @@ def load_world(path: str | os.PathLike) -> World:
     """
     path = Path(path)
     side = path if path.suffix == ".json" else path.with_suffix(".json")
+    if not path.exists():
+        raise WorldError(f"{path}: no such file")
     if not side.is_file():
         raise WorldError(f"{path}: no sidecar {side.name} beside it (a world is a mesh plus a JSON sidecar)")
     try:
