@@ -17,11 +17,15 @@ def start_pose(world: World, back_m: float = 1.5) -> np.ndarray:
     return np.array([p[0], p[1], np.arctan2(n[1], n[0])])
 
 
-def run_demo(out: str | Path, *, world_set: str = "smoke") -> list[Path]:
-    """Generate a world set, write it, render the ground-truth grid at each start pose. Returns files."""
+def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 2.0) -> list[Path]:
+    """World → lidar → pictures: generate a world set and write it; simulate ``lidar_s`` seconds of the
+    VLP-16 (default noise) driving straight at each gap and write the clouds; render the ground-truth
+    grid at each start pose next to the lidar points seen so far. Returns the files written."""
     import cv2
 
-    from gapperc.evaluate.render import grid_image, strip
+    from gapperc.evaluate.render import cloud_image, grid_image, strip
+    from gapperc.sensors import preset
+    from gapperc.sensors.run import default_trajectory, raycast_world, write_raycast
 
     out = Path(out)
     worlds = make_world_set(world_set)
@@ -29,12 +33,16 @@ def run_demo(out: str | Path, *, world_set: str = "smoke") -> list[Path]:
     written = []
     images = []
     for w in worlds:
-        g = ground_truth_grids(w, start_pose(w)[None])[0]
+        pose = start_pose(w)
+        g = ground_truth_grids(w, pose[None])[0]
         img = grid_image(g)
         path = out / f"gt_{w.name}.png"
         cv2.imwrite(str(path), img)
         written.append(path)
-        images.append(img)
+        res = raycast_world(w, default_trajectory(w), duration=lidar_s, noise=preset("default"), seed=0)
+        written.append(write_raycast(res, out / f"lidar_{w.name}.npz"))
+        world_pts = np.concatenate([s.world for s in res.scans])
+        images.append(strip([img, cloud_image(world_pts, pose)]))
     cv2.imwrite(str(out / "gt_strip.png"), strip(images))
     written.append(out / "gt_strip.png")
     return written

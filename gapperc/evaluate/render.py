@@ -32,3 +32,23 @@ def strip(images: list[np.ndarray], *, gap: int = 4) -> np.ndarray:
             out.append(np.full((h, gap, 3), 160, np.uint8))
         out.append(np.pad(im, ((0, h - im.shape[0]), (0, 0), (0, 0))))
     return np.concatenate(out, axis=1)
+
+
+def cloud_image(points_world: np.ndarray, pose: np.ndarray, *, scale: int = 4, z_max: float = 2.5) -> np.ndarray:
+    """Bird's-eye view of map-frame points (n, 3) in the 8 x 8 m window of the grid at ``pose`` (3,),
+    oriented like :func:`grid_image`, coloured by height. (80*scale, 80*scale, 3) uint8 BGR."""
+    import cv2
+
+    x, y, yaw = pose
+    d = points_world[:, :2] - [x, y]
+    c, s = np.cos(yaw), np.sin(yaw)
+    bx, by = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    size = GRID_SIZE * scale
+    row = ((GRID_SIZE / 2 - bx / GRID_RES) * scale).astype(int)
+    col = ((GRID_SIZE / 2 - by / GRID_RES) * scale).astype(int)
+    ok = (row >= 0) & (row < size) & (col >= 0) & (col < size)
+    img = np.full((size, size, 3), 255, np.uint8)
+    hue = np.clip(points_world[ok, 2] / z_max, 0, 1)
+    colours = cv2.applyColorMap((hue * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
+    img[row[ok], col[ok]] = colours
+    return img

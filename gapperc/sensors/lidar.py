@@ -8,7 +8,9 @@ payload (boxes in base_link) occlude beams and return points like any surface.
 """
 from __future__ import annotations
 
+import os
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,16 +74,19 @@ class LidarSimulator:
     """Simulates scans of ``world`` along a ``trajectory``; ``seed`` fixes every random draw."""
 
     def __init__(self, world: World, sensor: SensorConfig = SensorConfig(), noise: NoiseConfig = NoiseConfig(),
-                 *, seed: int = 0, self_occlusion: bool = True):
+                 *, seed: int = 0, self_occlusion: bool = True, threads: int | None = None):
         self.world, self.sensor, self.noise = world, sensor, noise
         self.self_occlusion = self_occlusion
-        self.rng = np.random.default_rng(seed)
-        self.bias = self.rng.normal(0.0, noise.range_bias_sigma, 16) if noise.range_bias_sigma > 0 else np.zeros(16)
+        self.threads = threads if threads is not None else (os.cpu_count() or 1)
+        self.seed = seed
+        rng = np.random.default_rng([seed, 0])
+        self.bias = rng.normal(0.0, noise.range_bias_sigma, 16) if noise.range_bias_sigma > 0 else np.zeros(16)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
                                  o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
         self.face_reflectivity = np.append(world.face_reflectivity, ROBOT_REFLECTIVITY).astype(np.float32)
         self._tilt = sensor.tilt_matrix()
+        self._tables: dict = {}
         self._elev = np.deg2rad(vlp16.ELEVATION_DEG)
         h, v = noise.divergence
         n = noise.subrays if noise.n_subrays > 1 else 1
@@ -98,21 +103,27 @@ class LidarSimulator:
         velodyne frame. Every revolution restarts its firing cycles at ``puck_azimuth0``, as the
         driver cuts revolutions at a fixed azimuth, so the table is computed once per window."""
         key = round(window, 9)
-        if getattr(self, "_table_key", None) != key:
+        if key not in self._tables:
             rel, laser = vlp16.firing_times(0.0, window)
             el = self._elev[laser]
             az = self.sensor.puck_azimuth(rel)
             ce = np.cos(el)
             dv = np.column_stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)])
-            self._table_key, self._table_val = key, (rel, laser, dv, dv @ self._tilt.T)
-        return self._table_val
+            self._tables[key] = (rel, laser, dv, dv @ self._tilt.T)
+        return self._tables[key]
 
-    def beams(self, trajectory: Trajectory, t0: float, t1: float) -> Beams:
+    def _rng(self, t0: float) -> np.random.Generator:
+        """The random stream of the revolution starting at ``t0``: a pure function of seed and start,
+        so revolutions can be simulated in any order, in parallel, with the same bytes."""
+        return np.random.default_rng([self.seed, 1, int(round(t0 * 1e6))])
+
+    def beams(self, trajectory: Trajectory, t0: float, t1: float, rng: np.random.Generator | None = None) -> Beams:
         """Every firing in [t0, t1) with its ray in map (the sensor pose at each firing)."""
+        rng = rng or self._rng(t0)
         rel, laser, dv, dm = self._table(t1 - t0)
         t = t0 + rel
         if self.noise.angle_sigma > 0:
-            dv = dv + self.rng.normal(0.0, self.noise.angle_sigma, dv.shape)
+            dv = dv + rng.normal(0.0, self.noise.angle_sigma, dv.shape)
             dv /= np.linalg.norm(dv, axis=1, keepdims=True)
             dm = dv @ self._tilt.T
         ov_z = vlp16.VERTICAL_OFFSET_M[laser]
@@ -176,7 +187,8 @@ class LidarSimulator:
         if not t1 > t0:
             raise SensorError(f"empty time window [{t0}, {t1})")
         nz = self.noise
-        b = self.beams(trajectory, t0, t1)
+        rng = self._rng(t0)
+        b = self.beams(trajectory, t0, t1, rng)
         dw = b.dw
         t_hit, prim, nrm = self._cast(b.rays)
         if self.self_occlusion:
@@ -202,7 +214,7 @@ class LidarSimulator:
             inten = self.face_reflectivity[prim[beam_idx]] * np.abs(np.einsum("ki,ki->k", nrm[beam_idx], dw[beam_idx]))
         # range noise: along the ray, per laser bias plus Gaussian
         if nz.range_sigma > 0 or nz.range_bias_sigma > 0:
-            rng_ = rng_ + self.bias[b.laser[beam_idx]] + self.rng.normal(0.0, nz.range_sigma, len(rng_))
+            rng_ = rng_ + self.bias[b.laser[beam_idx]] + rng.normal(0.0, nz.range_sigma, len(rng_))
         # drop: random, with range and grazing incidence (per beam: all its returns go together)
         ok = (rng_ >= r_min) & (rng_ <= r_max)
         if nz.drop_rate > 0 or np.isfinite(nz.drop_range) or nz.drop_grazing > 0:
@@ -211,7 +223,7 @@ class LidarSimulator:
                 keep_p *= np.exp(-(np.where(hit, t_hit, 0.0) / nz.drop_range) ** 2)
             if nz.drop_grazing > 0:
                 keep_p *= np.where(hit, 1.0 - np.exp(-cos_inc / nz.drop_grazing), 1.0)
-            ok &= (self.rng.random(len(b.t)) < keep_p)[beam_idx]
+            ok &= (rng.random(len(b.t)) < keep_p)[beam_idx]
         beam_idx, rng_, inten = beam_idx[ok], rng_[ok], inten[ok]
         returned = np.zeros(len(b.t), bool)
         returned[beam_idx] = True
@@ -316,9 +328,15 @@ class LidarSimulator:
         """Consecutive revolutions covering [t_start, t_start + duration)."""
         T = self.sensor.revolution_s
         n = max(1, int(np.ceil(duration / T - 1e-9)))
-        scans = []
-        for k in range(n):
-            scans.append(self.scan(trajectory, t_start + k * T, t_start + min((k + 1) * T, duration)))
+
+        def one(k):
+            scan = self.scan(trajectory, t_start + k * T, t_start + min((k + 1) * T, duration))
             if progress is not None:
                 progress(1)
-        return scans
+            return scan
+
+        if n < 4 or self.threads <= 1:
+            return [one(k) for k in range(n)]
+        # numpy releases the GIL: revolutions in threads use every core (Embree already does)
+        with ThreadPoolExecutor(self.threads) as pool:
+            return list(pool.map(one, range(n)))
