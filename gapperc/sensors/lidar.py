@@ -56,7 +56,7 @@ class Beams:
         return self.rays[:, 3:]
 
 
-def _ray_box(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def ray_box_distance(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Slab test: distance along unit rays (n, 3) to an axis-aligned box, ``inf`` if missed."""
     tmin = np.zeros(len(o), np.float32)
     tmax = np.full(len(o), np.inf, np.float32)
@@ -195,7 +195,7 @@ class LidarSimulator:
             down = np.flatnonzero(b.down)
             ob, db = b.base_ray(down)
             tb = np.full(len(b.t), np.inf)
-            tb[down] = np.minimum(_ray_box(ob, db, *ROBOT_BOXES[0]), _ray_box(ob, db, *ROBOT_BOXES[1]))
+            tb[down] = np.minimum(ray_box_distance(ob, db, *ROBOT_BOXES[0]), ray_box_distance(ob, db, *ROBOT_BOXES[1]))
             body = tb < t_hit
             t_hit = np.where(body, tb, t_hit).astype(np.float32)
             prim[body] = len(self.face_reflectivity) - 1

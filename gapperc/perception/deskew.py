@@ -1,0 +1,52 @@
+"""De-skew: every point into ``map`` with the believed pose at its own firing time."""
+from __future__ import annotations
+
+import numpy as np
+
+from gapperc.sensors.mount import SensorConfig
+from gapperc.sensors.scan import Scan
+from gapperc.sensors.trajectory import Trajectory, rpy_to_matrix
+
+
+def sensor_frames(times: np.ndarray, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (n, 3, 3) and origins (n, 3) of the ``velodyne`` frame in ``map`` at ``times`` (n,)."""
+    r_bv, o_bv = sensor.base_from_velodyne(times)
+    pose = trajectory.at(times)
+    r_wb = rpy_to_matrix(pose[:, 3:])
+    return r_wb @ r_bv, pose[:, :3] + np.einsum("kij,kj->ki", r_wb, o_bv)
+
+
+def _planar(times, trajectory: Trajectory, sensor: SensorConfig, vecs: np.ndarray, translate: bool):
+    """Fast path for planar trajectories: map ← velodyne is Rz(yaw + gimbal) · tilt."""
+    yaw = np.interp(times, trajectory.times, trajectory.poses[:, 5])
+    psi = yaw + sensor.gimbal_angle(times)
+    m = vecs @ sensor.tilt_matrix().T
+    c, s = np.cos(psi), np.sin(psi)
+    out = np.column_stack([c * m[:, 0] - s * m[:, 1], s * m[:, 0] + c * m[:, 1], m[:, 2]])
+    origin = None
+    if translate:
+        mx, my, mz = sensor.mount_xyz
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        origin = np.column_stack([np.interp(times, trajectory.times, trajectory.poses[:, 0]) + cy * mx - sy * my,
+                                  np.interp(times, trajectory.times, trajectory.poses[:, 1]) + sy * mx + cy * my,
+                                  np.interp(times, trajectory.times, trajectory.poses[:, 2]) + mz])
+    return out, origin
+
+
+def deskew(scan: Scan, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points and no-return beams of ``scan`` in ``map``.
+
+    Returns ``(points (n, 3), origins (n, 3), nr_dirs (m, 3), nr_origins (m, 3))``: each return and
+    the sensor origin at its firing, each no-return beam's unit direction and origin. float64, m.
+    """
+    t = scan.stamp + scan.points["time"].astype(np.float64)
+    xyz = np.column_stack([scan.points["x"], scan.points["y"], scan.points["z"]]).astype(np.float64)
+    tn = scan.stamp + scan.no_return["time"].astype(np.float64)
+    dn = np.column_stack([scan.no_return["x"], scan.no_return["y"], scan.no_return["z"]]).astype(np.float64)
+    if trajectory.planar:
+        p, o = _planar(t, trajectory, sensor, xyz, True)
+        dnw, onw = _planar(tn, trajectory, sensor, dn, True)
+        return p + o, o, dnw, onw
+    r, o = sensor_frames(t, trajectory, sensor)
+    rn, on = sensor_frames(tn, trajectory, sensor)
+    return o + np.einsum("kij,kj->ki", r, xyz), o, np.einsum("kij,kj->ki", rn, dn), on
