@@ -141,6 +141,43 @@ def raycast_world(
 
 @app.command()
 @guarded
+def fuse(
+    clouds: Path = typer.Argument(..., help="Clouds .npz written by raycast-world (with its poses)."),
+    out: Path = typer.Option(..., "--out", help="Output grids .npz; STEM.png / STEM.mp4 previews and "
+                                                "STEM.metrics.json (with --world) beside it."),
+    world: Optional[Path] = typer.Option(None, help="The world the clouds came from: adds ground truth and metrics."),
+    use_true_poses: bool = typer.Option(False, help="Fuse with the true poses instead of the believed ones."),
+    preview: bool = typer.Option(True, help="Write the PNG strip and MP4 preview."),
+) -> None:
+    """Fuse lidar clouds into robot-centric 80x80 grids (perception stack)."""
+    from tqdm import tqdm
+
+    from gapperc.perception.run import fuse_scans, load_clouds, save_fused
+    from gapperc.world import load_world
+
+    scans, believed, true, sensor = load_clouds(clouds)
+    w = load_world(world) if world else None
+    with tqdm(total=len(scans), desc="scans", unit="scan", disable=None) as bar:
+        res = fuse_scans(scans, true if use_true_poses else believed, true=true, sensor=sensor, world=w,
+                         progress=bar.update)
+    path = save_fused(res, out)
+    written = [path]
+    if preview:
+        from gapperc.evaluate.preview import write_preview
+
+        written += write_preview(res, out.with_suffix(""))
+    line = f"{len(scans)} scans fused, {res.stats['points']:,} points, {res.stats['rejected_non_finite']} non-finite rejected"
+    if res.metrics:
+        m = res.metrics[-1]
+        line += (f"; last grid: occupied IoU {m['occupied']['iou']:.3f}, unknown {m['unknown_fraction']:.1%}, "
+                 f"gap {m['gap']['width_m']:.2f} m ({'open' if m['gap']['open'] else 'closed'})")
+    typer.echo(line)
+    for p in written:
+        typer.echo(f"wrote {p}")
+
+
+@app.command()
+@guarded
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder.")) -> None:
     """The main job on the embedded default (the smoke world set), end to end."""
     from gapperc.evaluate.demo import run_demo

@@ -6,7 +6,8 @@ Per scan (:meth:`PerceptionStack.update`):
    non-finite points (counted in ``stats``).
 2. **Ground / obstacle split, relative to the robot**: a rolling ground layer keeps, per cell, the
    lowest return seen; a point's ground is the lowest ground of its 3 x 3 neighbourhood, clamped to
-   ``ground_window`` of the robot's base height (cells never seen use the base height). Heights in
+   ``ground_window`` below and ``ground_rise`` above the robot's base height (cells never seen use
+   the base height). Heights in
    (``obstacle_min``, ``obstacle_max``] above that ground are obstacles; points higher than
    ``obstacle_max`` above the robot's base are ignored; a step up of more than ``obstacle_min``
    within a neighbourhood shows as an obstacle like any other.
@@ -15,8 +16,10 @@ Per scan (:meth:`PerceptionStack.update`):
    layers it passes through, never the box's. Each ray (sensor to return, or a no-return beam up
    to ``no_return_clear_m``) is clipped in 3D to every layer, and the cells under each clipped part
    are observed free in that layer. The sweep runs on a polar raster (``polar_deg`` x ``polar_m``
-   bins) about the cell centre nearest the scan's mean sensor position, out to ``clear_radius_m``;
-   ground returns also free their own cell.
+   bins) about the scan's mean sensor position, out to ``clear_radius_m``, each ray taken from
+   that centre along its own bearing: a ray is shifted sideways by at most its origin's distance
+   from the mean (the robot's motion during one revolution, centimetres); ground returns also free
+   their own cell.
 4. **Log-odds** (OctoMap defaults): each cell of each layer is updated at most once per scan, hit
    wins over miss; clamped. A column is occupied if any layer is; free if its lowest layer is
    observed free and none is occupied (anything the robot could hit stands on the floor or is
@@ -68,7 +71,10 @@ class PerceptionConfig:
     obstacle_max: float = robot.TOP_M
     """Top of the obstacle band above the robot's base; higher points pass overhead."""
     ground_window: float = 0.5
-    """How far the local ground may be from the robot's base height, m."""
+    """How far the local ground may lie below the robot's base height, m."""
+    ground_rise: float = 0.10
+    """How far the local ground may lie above the robot's base height, m: higher returns are never
+    ground, so the top of a box or a step up reads as an obstacle."""
     self_filter_margin: float = 0.05
     """Returns inside the robot's footprint box grown by this margin are the robot itself."""
     footprint_free: bool = True
@@ -126,16 +132,21 @@ class PerceptionStack:
         self._l_hit, self._l_miss = logit(config.prob_hit), logit(config.prob_miss)
         self._l_min, self._l_max = logit(config.clamp_min), logit(config.clamp_max)
         self._l_occ = logit(config.occupied_threshold)
-        # polar bin of every cell centre within clear_radius of a centre cell, (2R+1)^2
         R = int(np.ceil(config.clear_radius_m / config.res))
         self._n_t = int(round(360.0 / config.polar_deg))
         self._n_r = int(np.ceil(config.clear_radius_m / config.polar_m)) + 1
-        off = np.arange(-R, R + 1)
-        dx, dy = np.meshgrid(off * config.res, off * config.res, indexing="ij")
-        pt = np.floor((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * self._n_t).astype(np.int64) % self._n_t
-        pr = np.floor(np.hypot(dx, dy) / config.polar_m).astype(np.int64)
-        self._offsets = off
-        self._table = np.where(pr < self._n_r, pt * (self._n_r + 1) + pr, self._n_r)  # bin n_r is never set
+        self._offsets = np.arange(-R, R + 1)
+
+    def _polar_table(self, centre: np.ndarray, centre_cell: np.ndarray) -> np.ndarray:
+        """(2R+1, 2R+1) flat polar-raster index of each cell centre about ``centre_cell`` seen from
+        ``centre`` (x, y); ``n_r`` (a bin never set) beyond the clearing radius."""
+        res = self.cfg.res
+        cx = (centre_cell[0] + self._offsets + 0.5) * res - centre[0]
+        cy = (centre_cell[1] + self._offsets + 0.5) * res - centre[1]
+        pt = (np.floor((np.arctan2(cy[None, :], cx[:, None]) + np.pi) * (self._n_t / (2 * np.pi))).astype(np.int64)
+              % self._n_t)
+        pr = (np.hypot(cx[:, None], cy[None, :]) / self.cfg.polar_m).astype(np.int64)
+        return np.where(pr < self._n_r, pt * (self._n_r + 1) + pr, self._n_r)
 
     # -- the rolling window ---------------------------------------------------------------------
     def _recentre(self, xy: np.ndarray) -> None:
@@ -205,8 +216,8 @@ class PerceptionStack:
         self.stats.obstacle_points += int(obstacle.sum())
 
         # ray clearing, all layers in one sweep of the polar raster about the centre cell
-        centre_cell = np.floor((org.mean(0) if len(org) else base)[:2] / res).astype(np.int64)
-        centre = (centre_cell + 0.5) * res
+        centre = (org.mean(0) if len(org) else base)[:2]
+        centre_cell = np.floor(centre / res).astype(np.int64)
         o, e, gz, ext = org, pts, ground, h <= cfg.obstacle_min
         if len(nr_d):
             near_hit = self._nearest_hits(centre, pts[obstacle])
@@ -214,7 +225,7 @@ class PerceptionStack:
             e = np.concatenate([e, self._cap_no_returns(centre, nr_o, nr_d, near_hit)])
             gz = np.concatenate([gz, np.full(len(nr_o), base[2])])
             ext = np.concatenate([ext, np.zeros(len(nr_o), bool)])
-        free = self._sweep(centre, o, e, gz, ext)  # (K, 2R+1, 2R+1)
+        free = self._sweep(o, e, gz, ext, self._polar_table(centre, centre_cell))  # (K, 2R+1, 2R+1)
         win = centre_cell[:, None] + self._offsets[None, :]  # (2, 2R+1) world cell indices swept
         inwin = ((win[0] >= self.origin[0]) & (win[0] < self.origin[0] + n))[:, None] & \
                 ((win[1] >= self.origin[1]) & (win[1] < self.origin[1] + n))[None, :]
@@ -239,7 +250,7 @@ class PerceptionStack:
 
     def _local_ground(self, cells: np.ndarray, inside: np.ndarray, base_z: float) -> np.ndarray:
         """Ground height under each point (n,): the lowest of its 3 x 3 ground cells, clamped to
-        ``ground_window`` of the base height; ``base_z`` where nothing was seen."""
+        [base - ground_window, base + ground_rise]; ``base_z`` where nothing was seen."""
         n = self.cfg.map_cells
         low = np.full(len(cells), np.inf)
         ci = cells[inside]
@@ -248,8 +259,7 @@ class PerceptionStack:
                 v = self.ground[(ci[:, 0] + di) % n, (ci[:, 1] + dj) % n]
                 low[inside] = np.fmin(low[inside], v)
         low = np.where(np.isfinite(low), low, base_z)
-        w = self.cfg.ground_window
-        return np.clip(low, base_z - w, base_z + w)
+        return np.clip(low, base_z - self.cfg.ground_window, base_z + self.cfg.ground_rise)
 
     def _into_body(self, o: np.ndarray, d: np.ndarray, base: np.ndarray) -> np.ndarray:
         """(n,) whether beams o + t d point into the robot's own body or payload: a real VLP-16
@@ -258,10 +268,9 @@ class PerceptionStack:
         rel = o - base[:3]
         ob = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]])
         db = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]])
-        m = self.cfg.self_filter_margin
         hit = np.zeros(len(o), bool)
-        for lo, hi in ROBOT_BOXES:
-            hit |= np.isfinite(ray_box_distance(ob, db, lo - m, hi + m))
+        for lo, hi in ROBOT_BOXES:  # the body's exact boxes: the sensor sits just above the payload
+            hit |= np.isfinite(ray_box_distance(ob, db, lo - 0.01, hi + 0.01))
         return hit
 
     def _nearest_hits(self, centre: np.ndarray, hits: np.ndarray) -> np.ndarray:
@@ -282,17 +291,17 @@ class PerceptionStack:
         scale = np.minimum(1.0, np.maximum(near_hit[ti] - self.cfg.res, 0.0) / np.maximum(r_e, 1e-9))
         return o + (e - o) * scale[:, None]
 
-    def _sweep(self, centre: np.ndarray, o: np.ndarray, e: np.ndarray, gz: np.ndarray, extend: np.ndarray) -> np.ndarray:
-        """(K, 2R+1, 2R+1) masks of the cells about the centre cell that rays o→e (n, 3) pass
-        through in each layer (heights above ``gz`` (n,)), swept on the polar raster.
+    def _sweep(self, o: np.ndarray, e: np.ndarray, gz: np.ndarray, extend: np.ndarray, table: np.ndarray) -> np.ndarray:
+        """(K, 2R+1, 2R+1) masks of the cells (``table``: their polar bins) that rays o→e (n, 3)
+        pass through in each layer (heights above ``gz`` (n,)), swept on the polar raster.
 
-        A ray from near the centre is radial: its bearing is its end's, and its distance from the
-        centre grows linearly along it, so clipping in height is clipping of [r_o, r_e].
+        Each ray is laid from the raster's centre along its own bearing, its distance from its
+        origin growing linearly along it, so clipping in height is clipping of [0, |e - o|].
         ``extend`` rays (ground hits) also cover their own end in the lowest layer."""
         n_t, n_r, K = self._n_t, self._n_r, len(self.cfg.layers) - 1
-        de, do = e[:, :2] - centre, o[:, :2] - centre
-        r_o, r_e = np.hypot(do[:, 0], do[:, 1]), np.hypot(de[:, 0], de[:, 1])
-        ti = np.floor((np.arctan2(de[:, 1], de[:, 0]) + np.pi) * (n_t / (2 * np.pi))).astype(np.int64) % n_t
+        v = e[:, :2] - o[:, :2]
+        r_o, r_e = np.zeros(len(v)), np.hypot(v[:, 0], v[:, 1])
+        ti = np.floor((np.arctan2(v[:, 1], v[:, 0]) + np.pi) * (n_t / (2 * np.pi))).astype(np.int64) % n_t
         z_o, dz = o[:, 2] - gz, e[:, 2] - o[:, 2]
         layers = np.asarray(self.cfg.layers)[:, None]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -317,8 +326,7 @@ class PerceptionStack:
         diff -= np.bincount(base + r1[live], minlength=size).astype(np.int32)
         polar = np.cumsum(diff.reshape(K, n_t, w), axis=2, dtype=np.int32) > 0
         polar[:, :, -1] = False
-        flat_polar = polar.reshape(K, -1)
-        return flat_polar[:, self._table]
+        return polar.reshape(K, -1)[:, table]
 
     # -- output ---------------------------------------------------------------------------------
     def state_raster(self) -> Raster:
