@@ -53,7 +53,8 @@ def test_removed_box_is_cleared():
             break
     print(f"box cleared after {k} puck revolutions")
     assert need <= k <= 2 * gimbal_scans, f"box gone after {k} revolutions, expected {need} to {2 * gimbal_scans}"
-    assert (stack.states(np.array([pose]))[0][rows, cols] == FREE).mean() > 0.8
+    # its far half is seen free again (the near half's lowest layer lies in the body's shadow)
+    assert (stack.states(np.array([pose]))[0][20:22, cols] == FREE).mean() > 0.8
 
 
 def test_no_return_beams_clear_free_space():

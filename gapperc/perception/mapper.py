@@ -191,6 +191,10 @@ class PerceptionStack:
         base = poses.at(np.array([mid_t]))[0]
         self._recentre(base[:2])
         nr_ok = np.isfinite(nr_d).all(1) & np.isfinite(nr_o).all(1)
+        # beams rising out of the band above the robot's own footprint cannot clear anything
+        with np.errstate(divide="ignore", invalid="ignore"):
+            exit_h = (base[2] + cfg.obstacle_max - nr_o[:, 2]) / nr_d[:, 2] * np.hypot(nr_d[:, 0], nr_d[:, 1])
+        nr_ok &= ~((nr_d[:, 2] > 0) & (exit_h < robot.WIDTH_M / 2))
         nr_ok[nr_ok] = ~self._into_body(nr_o[nr_ok], nr_d[nr_ok], base)
         nr_d, nr_o = nr_d[nr_ok], nr_o[nr_ok]
         # the robot's own body, and returns too far to trust
