@@ -17,14 +17,18 @@ def start_pose(world: World, back_m: float = 1.5) -> np.ndarray:
     return np.array([p[0], p[1], np.arctan2(n[1], n[0])])
 
 
-def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 2.0) -> list[Path]:
-    """World → lidar → pictures: generate a world set and write it; simulate ``lidar_s`` seconds of the
-    VLP-16 (default noise) driving straight at each gap and write the clouds; render the ground-truth
-    grid at each start pose next to the lidar points seen so far. Returns the files written."""
+def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 8.0) -> list[Path]:
+    """World → lidar → grids → preview: generate a world set and write it; simulate ``lidar_s``
+    seconds of the VLP-16 (default noise, default odometry error) driving straight at each gap and
+    write the clouds; fuse them into grids with the believed poses and write grids, metrics and a
+    PNG / MP4 preview of perceived next to ground truth; render the ground-truth grid at each start
+    pose next to the lidar points. Returns the files written."""
     import cv2
 
+    from gapperc.evaluate.preview import write_preview
     from gapperc.evaluate.render import cloud_image, grid_image, strip
-    from gapperc.sensors import preset
+    from gapperc.perception.run import fuse_scans, save_fused
+    from gapperc.sensors import ODOMETRY_PRESETS, preset
     from gapperc.sensors.run import default_trajectory, raycast_world, write_raycast
 
     out = Path(out)
@@ -39,9 +43,13 @@ def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 2.0)
         path = out / f"gt_{w.name}.png"
         cv2.imwrite(str(path), img)
         written.append(path)
-        res = raycast_world(w, default_trajectory(w), duration=lidar_s, noise=preset("default"), seed=0)
+        res = raycast_world(w, default_trajectory(w), duration=lidar_s, noise=preset("default"),
+                            odometry=ODOMETRY_PRESETS["default"], seed=0)
         written.append(write_raycast(res, out / f"lidar_{w.name}.npz"))
-        world_pts = np.concatenate([s.world for s in res.scans])
+        fused = fuse_scans(res.scans, res.believed, true=res.trajectory, sensor=res.sensor, world=w)
+        written.append(save_fused(fused, out / f"grids_{w.name}.npz"))
+        written += write_preview(fused, out / f"preview_{w.name}")
+        world_pts = np.concatenate([s.world for s in res.scans[:20]])
         images.append(strip([img, cloud_image(world_pts, pose)]))
     cv2.imwrite(str(out / "gt_strip.png"), strip(images))
     written.append(out / "gt_strip.png")
