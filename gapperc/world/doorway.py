@@ -183,3 +183,21 @@ def assemble(name: str, boxes, meta: DoorwayMeta) -> World:
     mesh = trimesh.util.concatenate(meshes)
     mesh = trimesh.Trimesh(mesh.vertices.astype(np.float32).astype(np.float64), mesh.faces, process=False)
     return World(name, mesh, tuple(parts), meta)
+
+
+def swing_leaves(world: World, deltas) -> World:
+    """The same world with each leaf (in part order) turned by ``deltas`` (rad) about its hinge, as
+    the physics moves them; everything else keeps its triangles."""
+    deltas = list(np.atleast_1d(np.asarray(deltas, float)))
+    boxes, k = [], 0
+    for p in world.parts:
+        tf = np.asarray(p.transform, float)
+        hinge = p.hinge
+        if p.kind == "leaf":
+            hp, axis, angle = hinge
+            rot = trimesh.transformations.rotation_matrix(deltas[k], axis, hp)
+            tf = rot @ tf
+            hinge = (hp, axis, angle + deltas[k])
+            k += 1
+        boxes.append((p.name, p.kind, np.asarray(p.size), tf, p.reflectivity, hinge))
+    return assemble(world.name, boxes, world.meta)

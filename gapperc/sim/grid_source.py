@@ -1,0 +1,155 @@
+"""Where an environment's grids come from: ``gt`` (the paper's training map), ``lidar`` (the full
+simulated VLP-16 and perception stack) or ``gt+noise`` (ground truth corrupted the way lidar
+grids are wrong). All follow one protocol, so an environment takes any of them."""
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from gapperc.errors import ConfigError
+from gapperc.perception.crop import CELL_X, CELL_Y
+from gapperc.perception.ground_truth import ground_truth_grids
+from gapperc.sim.physics import CONTROL_DT, RobotSim
+from gapperc.world.doorway import swing_leaves
+from gapperc.world.world import World
+
+LEAF_RESYNC_RAD = np.deg2rad(2.0)
+"""A leaf that swung further than this is moved in the lidar's and ground truth's world too."""
+
+
+class GridSource(Protocol):
+    def reset(self, world: World, sim: RobotSim, rng: np.random.Generator) -> None: ...
+
+    def observe(self, sim: RobotSim) -> np.ndarray:
+        """(80, 80) uint8 grid at the robot's current pose, after a step (or the reset)."""
+        ...
+
+
+class _LeafTracking:
+    """Keeps a copy of the world whose leaves follow the physics."""
+
+    def _track_world(self, world: World, sim: RobotSim) -> bool:
+        if not sim.leaf_joints:
+            return False
+        angles = sim.leaf_angles()
+        if np.max(np.abs(angles - self._angles)) < LEAF_RESYNC_RAD:
+            return False
+        self._angles = angles
+        self.world = swing_leaves(self._base_world, angles)
+        return True
+
+
+class GroundTruthSource(_LeafTracking):
+    def reset(self, world, sim, rng):
+        self._base_world = self.world = world
+        self._angles = np.zeros(len(sim.leaf_joints))
+
+    def observe(self, sim):
+        self._track_world(self.world, sim)
+        return ground_truth_grids(self.world, sim.pose2d()[None])[0]
+
+
+class LidarSource(_LeafTracking):
+    """Simulates the revolution of the last control step and fuses it (0.1 s = one revolution at
+    600 RPM); ``warmup`` revolutions at the start pose before the first observation."""
+
+    def __init__(self, noise: str = "default", odometry: str = "none", warmup: int = 5, seed: int = 0):
+        from gapperc.sensors import ODOMETRY_PRESETS, SensorConfig, preset
+
+        self.sensor = SensorConfig()
+        self.noise = preset(noise)
+        if odometry not in ODOMETRY_PRESETS:
+            raise ConfigError(f"unknown odometry preset {odometry!r}")
+        self.odometry = ODOMETRY_PRESETS[odometry]
+        self.warmup, self.seed = warmup, seed
+
+    def reset(self, world, sim, rng):
+        from gapperc.perception import PerceptionStack
+        from gapperc.sensors import LidarSimulator, Trajectory
+
+        self._base_world = self.world = world
+        self._angles = np.zeros(len(sim.leaf_joints))
+        self._seed = int(rng.integers(2**31))
+        self.lidar = LidarSimulator(world, self.sensor, self.noise, seed=self._seed, threads=1)
+        self.stack = PerceptionStack(sensor=self.sensor)
+        self._drift = np.zeros(3)
+        self._drift_dir = rng.uniform(-np.pi, np.pi)
+        self._last = sim.pose6()
+        self._odo = 0.0
+        self._t = -self.warmup * CONTROL_DT
+        still = Trajectory.static(sim.pose2d())
+        for k in range(self.warmup):
+            t0 = self._t + k * CONTROL_DT
+            self.stack.update(self.lidar.scan(still, t0, t0 + CONTROL_DT), still)
+        self._t = 0.0
+
+    def _believed(self, pose6):
+        o = self.odometry
+        return pose6 + np.array([o.drift_per_m * self._odo * np.cos(self._drift_dir),
+                                 o.drift_per_m * self._odo * np.sin(self._drift_dir), 0, 0, 0,
+                                 o.yaw_drift_per_m * self._odo])
+
+    def observe(self, sim):
+        from gapperc.sensors import LidarSimulator, Trajectory
+
+        if self._track_world(self.world, sim):
+            self.lidar = LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, threads=1)
+        now = sim.pose6()
+        t0, t1 = sim.time - CONTROL_DT, sim.time
+        true = Trajectory(np.array([t0, t1]), np.stack([self._last, now]))
+        before = self._believed(self._last)
+        self._odo += float(np.linalg.norm(now[:2] - self._last[:2]))
+        believed = Trajectory(np.array([t0, t1]), np.stack([before, self._believed(now)]))
+        self.stack.update(self.lidar.scan(true, t0, t1), believed)
+        self._last = now
+        return self.stack.grid(self._believed(now)[[0, 1, 5]])
+
+
+class NoisyGroundTruthSource(GroundTruthSource):
+    """Ground truth corrupted as lidar grids are (measured by ``perception.metrics`` on the smoke
+    worlds): cells the sensor cannot see from the robot are unknown (shadows behind obstacles,
+    beyond ``view_m``); mixed pixels grow obstacle edges into free space (``p_dilate`` per free
+    neighbour of an obstacle cell); scattered false obstacles (``p_speckle``) and holes in thin
+    obstacles (``p_hole``); the whole crop shifted by up to ``shift_cells`` (pose error)."""
+
+    def __init__(self, p_dilate=0.3, p_speckle=0.002, p_hole=0.03, shift_cells=1, view_m=5.5):
+        self.p_dilate, self.p_speckle, self.p_hole = p_dilate, p_speckle, p_hole
+        self.shift_cells, self.view_m = shift_cells, view_m
+        # sample points along the line from the robot to every cell, for the shadow test
+        s = np.linspace(0.05, 0.95, 12)
+        self._ri = np.clip(np.round(39.5 - s[:, None, None] * (39.5 - np.arange(80))[None, :, None]), 0, 79).astype(int)
+        self._ci = np.clip(np.round(39.5 - s[:, None, None] * (39.5 - np.arange(80))[None, None, :]), 0, 79).astype(int)
+        self._dist = np.hypot(CELL_X[:, None], CELL_Y[None, :])
+
+    def reset(self, world, sim, rng):
+        super().reset(world, sim, rng)
+        self.rng = rng
+
+    def observe(self, sim):
+        return corrupt(super().observe(sim), self, self.rng)
+
+
+def corrupt(g: np.ndarray, p: NoisyGroundTruthSource, rng: np.random.Generator) -> np.ndarray:
+    occ = g.astype(bool)
+    k = int(rng.integers(-p.shift_cells, p.shift_cells + 1)) if p.shift_cells else 0
+    j = int(rng.integers(-p.shift_cells, p.shift_cells + 1)) if p.shift_cells else 0
+    occ = np.roll(occ, (k, j), axis=(0, 1))
+    edge = np.zeros_like(occ)
+    edge[1:] |= occ[:-1]
+    edge[:-1] |= occ[1:]
+    edge[:, 1:] |= occ[:, :-1]
+    edge[:, :-1] |= occ[:, 1:]
+    grow = edge & ~occ & (rng.random(occ.shape) < p.p_dilate)
+    holes = occ & (rng.random(occ.shape) < p.p_hole)
+    out = (occ | grow | (rng.random(occ.shape) < p.p_speckle)) & ~holes
+    shadow = occ[p._ri, p._ci].any(axis=0) & ~occ  # an obstacle between the robot and the cell
+    out |= shadow | (p._dist > p.view_m)
+    return out.astype(np.uint8)
+
+
+def make_grid_source(name: str, **kw) -> GridSource:
+    sources = {"gt": GroundTruthSource, "lidar": LidarSource, "gt+noise": NoisyGroundTruthSource}
+    if name not in sources:
+        raise ConfigError(f"unknown grid source {name!r}; known: {', '.join(sources)}")
+    return sources[name](**kw)
