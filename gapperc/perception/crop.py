@@ -35,6 +35,13 @@ class Raster:
         v = np.pad(self.values, pad, constant_values=self.fill)
         return Raster(v, (self.origin[0] - pad * self.res, self.origin[1] - pad * self.res), self.res, self.fill)
 
+    def _padded_cache(self, pad: int) -> "Raster":
+        """:meth:`padded`, kept on the raster: a raster's values must not change after a crop."""
+        cache = self.__dict__.setdefault("_pads", {})
+        if pad not in cache:
+            cache[pad] = self.padded(pad)
+        return cache[pad]
+
     def cell_of(self, xy: np.ndarray) -> np.ndarray:
         """(n, 2) int indices of the cells containing the points ``xy`` (n, 2)."""
         return np.floor((np.asarray(xy) - np.asarray(self.origin)) / self.res).astype(np.int64)
@@ -52,7 +59,7 @@ def crop(raster: Raster, poses: np.ndarray, *, chunk: int = 32) -> np.ndarray:
         raise ValueError("poses must be finite")
     res = raster.res
     reach = _REACH / res + 1
-    r = raster.padded(int(np.ceil(reach)) + 8)
+    r = raster._padded_cache(int(np.ceil(reach)) + 8)
     v = np.ascontiguousarray(r.values).reshape(-1)
     nx, ny = r.values.shape
     cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
@@ -64,6 +71,7 @@ def crop(raster: Raster, poses: np.ndarray, *, chunk: int = 32) -> np.ndarray:
     by = (cos[:, None] * CELL_Y / res).astype(np.float32)[:, None, :]
     inside = (px > reach) & (px < nx - reach) & (py > reach) & (py < ny - reach)
     out = np.empty((len(poses), GRID_SIZE, GRID_SIZE), v.dtype)
+    chunk = max(1, min(chunk, len(poses)))
     gx = np.empty((chunk, GRID_SIZE, GRID_SIZE), np.float32)
     gy, ix, iy = np.empty_like(gx), np.empty(gx.shape, np.int32), np.empty(gx.shape, np.int32)
     for s in range(0, len(poses), chunk):

@@ -73,6 +73,11 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
         tf = np.asarray(part.transform, float)
         half = np.asarray(part.size) / 2
         fr = p.floor_friction if part.kind in ("floor", "threshold") else p.wall_friction
+        if part.kind == "floor":  # the floor box's top face as a plane: the cheapest contact
+            top = tf[:3, 3] + tf[:3, :3] @ np.array([0, 0, half[2]])
+            static.append(f'<geom name="{part.name}" type="plane" size="{_fmt(half[:2])} 1" pos="{_fmt(top)}" '
+                          f'quat="{_fmt(_quat(tf[:3, :3]))}" friction="{fr} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
+            continue
         geom = (f'<geom name="{part.name}" type="box" size="{_fmt(half)}" pos="{_fmt(tf[:3, 3])}" '
                 f'quat="{_fmt(_quat(tf[:3, :3]))}" friction="{fr} 0.005 0.0001" rgba="0.7 0.7 0.7 1"/>')
         if part.kind == "leaf":
@@ -94,7 +99,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     hull_mass = p.mass * 0.8
     caps_mass = p.mass * 0.1
     return f"""<mujoco model="gapperc_{world.name}">
-  <option timestep="{p.timestep}" integrator="implicitfast" cone="elliptic"/>
+  <option timestep="{p.timestep}" integrator="implicitfast"/>
   <default><geom condim="3" solref="0.01 1" solimp="0.95 0.99 0.001"/></default>
   <worldbody>
     {''.join(static)}

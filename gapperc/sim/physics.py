@@ -1,6 +1,7 @@
 """One robot in one world in MuJoCo: commands in, poses and robot state out, 0.1 s per step."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -38,10 +39,10 @@ STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 
 def quat_to_rpy(q: np.ndarray) -> np.ndarray:
     """(w, x, y, z) → roll, pitch, yaw (rad), the ZYX convention of REP-103."""
-    w, x, y, z = q
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1, 1))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    w, x, y, z = (float(v) for v in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([roll, pitch, yaw])
 
 
@@ -62,6 +63,7 @@ class RobotSim:
         self.rng = np.random.default_rng(seed)
         self.ref = np.zeros(2)
         self.time = 0.0
+        self._pose = None
 
     def reset(self, pose, *, seed: int | None = None) -> None:
         if seed is not None:
@@ -71,6 +73,7 @@ class RobotSim:
         q = self.data.qpos
         q[self._qadr:self._qadr + 7] = [x, y, 0.0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         mujoco.mj_forward(self.model, self.data)
+        self._pose = None
         self.ref[:] = 0.0
         self.time = 0.0
         self._prev = self.pose6()
@@ -89,11 +92,14 @@ class RobotSim:
         self._prev = self.pose6()
         mujoco.mj_step(self.model, self.data, nstep=self._nsub)
         self.time += CONTROL_DT
+        self._pose = None
 
     def pose6(self) -> np.ndarray:
-        """(6,) x, y, z, roll, pitch, yaw of base_link in map."""
-        q = self.data.qpos[self._qadr:self._qadr + 7]
-        return np.concatenate([q[:3], quat_to_rpy(q[3:])])
+        """(6,) x, y, z, roll, pitch, yaw of base_link in map (cached until the next step)."""
+        if self._pose is None:
+            q = self.data.qpos[self._qadr:self._qadr + 7]
+            self._pose = np.concatenate([q[:3], quat_to_rpy(q[3:])])
+        return self._pose.copy()
 
     def pose2d(self) -> np.ndarray:
         p = self.pose6()

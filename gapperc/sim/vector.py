@@ -1,0 +1,180 @@
+"""N environments stepped in one call, with batched observations and explicit autoreset.
+
+Autoreset mode is ``SAME_STEP``: an episode that ends is reset inside the same ``step``; the
+returned observation is the new episode's first, and the last one of the ended episode is in
+``infos["final_obs"]`` (with ``infos["final_info"]``), so a learner can bootstrap the value at a
+180-step truncation instead of treating it as terminal.
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from gapperc.sim.envs import GapBehaviourEnv, _worlds
+
+
+def _stack(obs_list: list[dict]) -> dict:
+    return {k: np.stack([o[k] for o in obs_list]) for k in obs_list[0]}
+
+
+class GapVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` copies of ``env_cls`` sharing one world list, stepped in this process; see
+    :func:`make_vector_env` to spread them over worker processes."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
+        worlds = _worlds(worlds)
+        self.envs = [env_cls(worlds=worlds, **env_kwargs) for _ in range(num_envs)]
+        self.num_envs = num_envs
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.envs[0].action_space
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+
+    def reset(self, *, seed=None, options=None):
+        seeds = [None] * self.num_envs if seed is None else (
+            [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed))
+        out = [e.reset(seed=s, options=options) for e, s in zip(self.envs, seeds)]
+        return _stack([o for o, _ in out]), self._infos([i for _, i in out])
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        obs, rew = [], np.zeros(self.num_envs)
+        term, trunc = np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool)
+        infos, final_obs, final_info = [], [None] * self.num_envs, [None] * self.num_envs
+        for i, (e, a) in enumerate(zip(self.envs, actions)):
+            o, r, te, tr, info = e.step(a)
+            rew[i], term[i], trunc[i] = r, te, tr
+            if te or tr:
+                final_obs[i], final_info[i] = o, info
+                o, info = e.reset()
+            obs.append(o)
+            infos.append(info)
+        out = self._infos(infos)
+        done = term | trunc
+        if done.any():
+            out["final_obs"] = np.array(final_obs, dtype=object)
+            out["final_info"] = np.array(final_info, dtype=object)
+            out["_final_obs"] = done
+        return _stack(obs), rew, term, trunc, out
+
+    @staticmethod
+    def _infos(infos: list[dict]) -> dict:
+        """Per-env info dicts → dict of (N,) arrays; a dict value (reward terms) becomes a dict of
+        arrays, as gymnasium's vector envs give them."""
+        out = {}
+        for k in infos[0]:
+            vals = [i.get(k) for i in infos]
+            if isinstance(vals[0], dict):
+                out[k] = {kk: np.array([v[kk] for v in vals]) for kk in vals[0]}
+            else:
+                out[k] = np.array(vals, dtype=object if isinstance(vals[0], str) else None)
+        return out
+
+    def close_extras(self, **kwargs):
+        for e in self.envs:
+            e.close()
+
+
+def _merge_infos(parts: list[dict], sizes: list[int]) -> dict:
+    keys = {k for p in parts for k in p}
+    out = {}
+    for k in keys:
+        arrs = []
+        for p, n in zip(parts, sizes):
+            if k in p and isinstance(p[k], dict):
+                arrs.append(p[k])
+            elif k in p:
+                arrs.append(np.asarray(p[k], dtype=object) if k in ("final_obs", "final_info") else p[k])
+            elif k == "_final_obs":
+                arrs.append(np.zeros(n, bool))
+            else:
+                arrs.append(np.array([None] * n, dtype=object))
+        if isinstance(arrs[0], dict):
+            out[k] = {kk: np.concatenate([a[kk] for a in arrs]) for kk in arrs[0]}
+        else:
+            out[k] = np.concatenate(arrs)
+    return out
+
+
+def _worker(conn, n, env_cls, worlds, env_kwargs):
+    env = GapVectorEnv(n, env_cls, worlds, **env_kwargs)
+    while True:
+        cmd, arg = conn.recv()
+        if cmd == "step":
+            conn.send(env.step(arg))
+        elif cmd == "reset":
+            conn.send(env.reset(seed=arg[0], options=arg[1]))
+        else:
+            env.close()
+            conn.close()
+            return
+
+
+class SubprocGapVectorEnv(gym.vector.VectorEnv):
+    """The same contract as :class:`GapVectorEnv`, with the environments split over ``workers``
+    processes (one per core), each stepping its share in one call."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, workers: int, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
+        import multiprocessing as mp
+
+        worlds = _worlds(worlds)
+        self.num_envs = num_envs
+        self.sizes = [len(a) for a in np.array_split(np.arange(num_envs), workers) if len(a)]
+        ctx = mp.get_context("fork")
+        self.conns, self.procs = [], []
+        for n in self.sizes:
+            a, b = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(b, n, env_cls, worlds, env_kwargs), daemon=True)
+            p.start()
+            self.conns.append(a)
+            self.procs.append(p)
+        probe = env_cls(worlds=worlds[:1], **env_kwargs)
+        self.single_observation_space, self.single_action_space = probe.observation_space, probe.action_space
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+
+    def _gather(self):
+        res = [c.recv() for c in self.conns]
+        return res
+
+    def reset(self, *, seed=None, options=None):
+        start = 0
+        for c, n in zip(self.conns, self.sizes):
+            c.send(("reset", (None if seed is None else [seed + start + i for i in range(n)], options)))
+            start += n
+        res = self._gather()
+        return ({k: np.concatenate([o[k] for o, _ in res]) for k in res[0][0]},
+                _merge_infos([i for _, i in res], self.sizes))
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        start = 0
+        for c, n in zip(self.conns, self.sizes):
+            c.send(("step", actions[start:start + n]))
+            start += n
+        res = self._gather()
+        obs = {k: np.concatenate([r[0][k] for r in res]) for k in res[0][0]}
+        return (obs, np.concatenate([r[1] for r in res]), np.concatenate([r[2] for r in res]),
+                np.concatenate([r[3] for r in res]), _merge_infos([r[4] for r in res], self.sizes))
+
+    def close_extras(self, **kwargs):
+        for c in self.conns:
+            try:
+                c.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self.procs:
+            p.join(timeout=5)
+
+
+def make_vector_env(num_envs: int, *, workers: int = 1, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
+    """``num_envs`` environments in one process (``workers=1``) or spread over ``workers`` processes."""
+    if workers <= 1:
+        return GapVectorEnv(num_envs, env_cls, worlds, **env_kwargs)
+    return SubprocGapVectorEnv(num_envs, workers, env_cls, worlds, **env_kwargs)
