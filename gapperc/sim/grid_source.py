@@ -77,12 +77,10 @@ class LidarSource(_LeafTracking):
         self._drift_dir = rng.uniform(-np.pi, np.pi)
         self._last = sim.pose6()
         self._odo = 0.0
-        self._t = -self.warmup * CONTROL_DT
+        self._t0 = self.warmup * CONTROL_DT  # lidar time = simulation time + warm-up
         still = Trajectory.static(sim.pose2d())
         for k in range(self.warmup):
-            t0 = self._t + k * CONTROL_DT
-            self.stack.update(self.lidar.scan(still, t0, t0 + CONTROL_DT), still)
-        self._t = 0.0
+            self.stack.update(self.lidar.scan(still, k * CONTROL_DT, (k + 1) * CONTROL_DT), still)
 
     def _believed(self, pose6):
         o = self.odometry
@@ -96,7 +94,7 @@ class LidarSource(_LeafTracking):
         if self._track_world(self.world, sim):
             self.lidar = LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, threads=1)
         now = sim.pose6()
-        t0, t1 = sim.time - CONTROL_DT, sim.time
+        t0, t1 = self._t0 + sim.time - CONTROL_DT, self._t0 + sim.time
         true = Trajectory(np.array([t0, t1]), np.stack([self._last, now]))
         before = self._believed(self._last)
         self._odo += float(np.linalg.norm(now[:2] - self._last[:2]))

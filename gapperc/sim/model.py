@@ -5,7 +5,8 @@ Robot (base_link at track height 0, x forward): a free body of 90 kg; collision 
 front and rear sprockets (radius 0.10 m), so the tracks ride up a threshold and the body pitches.
 Payload box on top (visual and lidar only: it is in the raycaster's robot boxes too).
 
-Tracks, inside MuJoCo: two velocity servos (``track_left``, ``track_right``) push along body x at
+Leaves collide with the robot only (not with the jamb they hang on); their hinge range keeps them
+on the exit side. Tracks, inside MuJoCo: two velocity servos (``track_left``, ``track_right``) push along body x at
 y = ±0.39 m, so a speed difference turns the robot on the spot; their force range is each track's
 traction. A third velocity servo along body y with control 0 (``lateral_grip``) is the tracks'
 lateral grip: it resists sliding up to its force range, beyond that the robot slips sideways. A
@@ -85,12 +86,15 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
             hp = np.asarray(hp)
             # body frame at the hinge with the leaf at its current angle: qpos 0 is the initial pose
             rel = tf[:3, 3] - hp
+            sign = 1.0 if angle >= 0 else -1.0
+            lo, hi = sorted((-angle, sign * np.pi - angle))  # the leaf stays on the exit side
             leaves.append(
                 f'<body name="{part.name}" pos="{_fmt(hp)}">'
                 f'<joint name="{part.name}_hinge" type="hinge" axis="{_fmt(axis)}" damping="{p.leaf_damping}" '
-                f'stiffness="{p.leaf_stiffness}" range="-3.0 3.0" limited="true"/>'
+                f'stiffness="{p.leaf_stiffness}" range="{lo:.4f} {hi:.4f}" limited="true"/>'
                 f'<geom name="{part.name}" type="box" size="{_fmt(half)}" pos="{_fmt(rel)}" '
                 f'quat="{_fmt(_quat(tf[:3, :3]))}" mass="{p.leaf_mass}" friction="{p.wall_friction} 0.005 0.0001" '
+                f'contype="2" conaffinity="2" '
                 f'rgba="0.6 0.4 0.2 1"/></body>')
         else:
             static.append(geom)
@@ -99,6 +103,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     hull_mass = p.mass * 0.8
     caps_mass = p.mass * 0.1
     return f"""<mujoco model="gapperc_{world.name}">
+  <compiler angle="radian"/>
   <option timestep="{p.timestep}" integrator="implicitfast"/>
   <default><geom condim="3" solref="0.01 1" solimp="0.95 0.99 0.001"/></default>
   <worldbody>
@@ -106,11 +111,11 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     {''.join(leaves)}
     <body name="base_link" pos="0 0 0">
       <freejoint name="root"/>
-      <geom name="hull" type="box" size="{L / 2:.4f} {W / 2:.4f} {(H - r) / 2:.4f}" pos="0 0 {r + (H - r) / 2:.4f}"
+      <geom name="hull" type="box" contype="3" conaffinity="3" size="{L / 2:.4f} {W / 2:.4f} {(H - r) / 2:.4f}" pos="0 0 {r + (H - r) / 2:.4f}"
             mass="{hull_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001" rgba="0.2 0.3 0.2 1"/>
-      <geom name="sprocket_front" type="capsule" fromto="{L / 2 - r:.4f} {-W / 2 + r:.4f} {r} {L / 2 - r:.4f} {W / 2 - r:.4f} {r}"
+      <geom name="sprocket_front" type="capsule" contype="3" conaffinity="3" fromto="{L / 2 - r:.4f} {-W / 2 + r:.4f} {r} {L / 2 - r:.4f} {W / 2 - r:.4f} {r}"
             size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
-      <geom name="sprocket_rear" type="capsule" fromto="{-L / 2 + r:.4f} {-W / 2 + r:.4f} {r} {-L / 2 + r:.4f} {W / 2 - r:.4f} {r}"
+      <geom name="sprocket_rear" type="capsule" contype="3" conaffinity="3" fromto="{-L / 2 + r:.4f} {-W / 2 + r:.4f} {r} {-L / 2 + r:.4f} {W / 2 - r:.4f} {r}"
             size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
       <geom name="payload" type="box" size="0.35 0.30 0.125" pos="0 0 {H + 0.125}" mass="0.5" contype="0" conaffinity="0"
             rgba="0.3 0.3 0.3 1"/>

@@ -1,0 +1,172 @@
+"""MuJoCo robot, environments and scripted behaviours against physics and geometry we know."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import gapperc.perception
+import gapperc.sim  # noqa: F401  (registers the environments)
+from gapperc import robot
+from gapperc.sim import BehaviourSelectionEnv, GapBehaviourEnv, RobotSim
+from gapperc.sim.labels import polar, wrap
+from gapperc.sim.passability import attempt_gap
+from gapperc.sim.rewards import COEFFS, gap_reward, gap_reward_terms
+from gapperc.sim.vector import make_vector_env
+from gapperc.world import DoorwayConfig, make_doorway
+from helpers import box_world
+
+
+@pytest.mark.parametrize("env_id", ["gapperc/GapBehaviour-v0", "gapperc/BehaviourSelection-v0"])
+def test_check_env_and_determinism(env_id, smoke_worlds):
+    env = gym.make(env_id, worlds=smoke_worlds)
+    check_env(env.unwrapped, skip_render_check=True)
+
+    def rollout(seed):
+        obs, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        poses = []
+        for _ in range(15):
+            obs, *_ , info = env.step(env.action_space.sample())
+            poses.append(info["pose"])
+        return np.array(poses), obs["grid"]
+
+    a, ga = rollout(3)
+    b, gb = rollout(3)
+    c, _ = rollout(4)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ga, gb)
+    assert not np.allclose(a, c)
+
+
+def test_drives_into_wall_and_stops():
+    wall_x = 3.0
+    sim = RobotSim(box_world([((wall_x, -5, 0), (wall_x + 0.2, 5, 2.5))]))
+    sim.reset((0.0, 0.0, 0.0))
+    for _ in range(80):
+        sim.step(1.0, 0.0)
+    front = sim.pose2d()[0] + robot.LENGTH_M / 2
+    assert wall_x - 0.05 < front < wall_x + 0.01  # at the wall, not through it
+    assert abs(sim.robot_state()[0]) < 0.05 and sim.contacts_with(("clutter",)) > 0
+
+
+def test_pure_yaw_rate_turns_on_the_spot():
+    sim = RobotSim(box_world([]))
+    sim.reset((1.0, -1.0, 0.3))
+    for _ in range(30):
+        sim.step(0.0, 1.0)
+    p = sim.pose2d()
+    assert np.hypot(p[0] - 1.0, p[1] + 1.0) < 0.03
+    assert wrap(p[2] - 0.3) > 1.5
+
+
+def test_pushed_leaf_swings_and_springs_back():
+    w = make_doorway(DoorwayConfig(leaf_angle_deg=(90, 90)), seed=2, door_type="single")
+    leaf = next(p for p in w.parts if p.kind == "leaf")
+    hinge = np.asarray(leaf.hinge[0])
+    side = 1.0 if w.meta.params["hinge_side"] == "left" else -1.0
+    # the leaf stands along +x from its hinge; push its face sideways, from beyond its free end's side
+    sim = RobotSim(w)
+    sim.reset((hinge[0] + 0.6, hinge[1] + side * 1.2, -side * np.pi / 2))
+    for _ in range(25):
+        sim.step(0.4, 0.0)
+    pushed = sim.leaf_angles()[0]
+    assert abs(pushed) > 0.1
+    for _ in range(15):
+        sim.step(-0.5, 0.0)
+    for _ in range(40):
+        sim.step(0.0, 0.0)
+    assert abs(sim.leaf_angles()[0]) < abs(pushed) * 0.5
+
+
+def test_narrow_gap_blocked_wide_gap_passed():
+    narrow = make_doorway(DoorwayConfig(width=(0.72, 0.74)), seed=5, door_type="plain")
+    wide = make_doorway(DoorwayConfig(width=(0.85, 0.85)), seed=5, door_type="plain")
+    assert not attempt_gap(narrow)["success"]
+    r = attempt_gap(wide)
+    assert r["success"] and r["pose"][0] > 0
+
+
+def test_reward_terms_known_transition():
+    # one step of 0.1 m straight at a target 2 m ahead, heading 0.2 rad off, turning 0.5 rad/s
+    t = gap_reward_terms((0, 0), (0.1, 0), 0.2, (2.0, 0.0), 0.5, 0.1, -0.05, [0.5, 0.5], [0.5, 0.0], -0.2)
+    assert t["r_v"] == pytest.approx(1.0)
+    assert t["r_theta"] == pytest.approx(0.2)
+    assert t["r_a"] == pytest.approx(0.5)
+    assert t["r_phi"] == pytest.approx(0.15)
+    assert t["r_s"] == pytest.approx(0.25)
+    assert t["r_back"] == pytest.approx(0.2)
+    assert gap_reward(t) == pytest.approx(1.5 - 0.02 - 0.025 - 0.1125 - 0.00025 - 0.05)
+    assert COEFFS == {"r_v": 1.5, "r_theta": -0.1, "r_a": -0.05, "r_phi": -0.75, "r_s": -0.001, "r_back": -0.25}
+
+
+def test_start_distribution_and_target_switch(smoke_worlds):
+    env = GapBehaviourEnv(worlds=smoke_worlds)
+    for seed in range(20):
+        _, info = env.reset(seed=seed)
+        w = env.world
+        n = np.asarray(w.meta.normal)
+        c = np.asarray(w.meta.markers[0])[:2] - 1.5 * n[:2]
+        p = info["pose"]
+        assert np.hypot(*(p[:2] - c)) <= 1.5 + 1e-6
+        assert abs(wrap(p[2] - np.arctan2(n[1], n[0]))) <= 1.5 + 1e-6
+    # put the robot on m1: the target becomes m2
+    m1 = np.asarray(env.world.meta.markers[0])
+    env.reset(seed=0, options={"pose": [m1[0] - 0.3, m1[1], 0.0]})
+    _, _, _, _, info = env.step([0.5, 0.0])
+    assert info["target"] == "m2"
+
+
+def test_selection_labels_match_geometry(smoke_worlds):
+    env = BehaviourSelectionEnv(worlds=smoke_worlds)
+    obs, info = env.reset(seed=1)
+    for _ in range(40):
+        obs, r, term, trunc, info = env.step([1.0 if info["tau_label"] else 0.0])
+        w, p = env.world, info["pose"]
+        m = np.asarray(w.meta.markers)
+        np.testing.assert_allclose(info["aux"][0], w.meta.width)
+        np.testing.assert_allclose(info["aux"][1], np.hypot(*(m[1, :2] - p[:2])), atol=1e-4)
+        np.testing.assert_allclose(info["aux"][4], wrap(np.arctan2(*(m[2, :2] - p[:2])[::-1]) - p[2]), atol=1e-4)
+        assert r == pytest.approx(1.0)  # τ equal to its label scores 1
+        goal = m[0] if info["target"] == "m1" else m[3]
+        np.testing.assert_allclose(obs["goal"], polar(p, goal), atol=1e-4)
+
+
+def test_vector_env_truncates_at_180_steps_with_final_obs(smoke_worlds):
+    env = make_vector_env(2, worlds=smoke_worlds)
+    env.reset(seed=0)
+    for t in range(180):
+        obs, rew, term, trunc, info = env.step(np.zeros((2, 2)))  # standing still: never succeeds
+    assert trunc.all() and not term.any()
+    assert info["_final_obs"].all() and info["final_obs"][0]["grid"].shape == (1, 80, 80)
+    assert obs["state"].shape == (2, 5, 7) and rew.shape == (2,)
+
+
+def test_subprocess_vector_env_matches_in_process(smoke_worlds):
+    a = make_vector_env(4, workers=1, worlds=smoke_worlds)
+    b = make_vector_env(4, workers=2, worlds=smoke_worlds)
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    acts = np.tile([[0.6, 0.2]], (4, 1))
+    for _ in range(5):
+        oa, ra, *_ = a.step(acts)
+        ob, rb, *_ = b.step(acts)
+    np.testing.assert_array_equal(oa["grid"], ob["grid"])
+    np.testing.assert_allclose(ra, rb)
+    b.close()
+
+
+@pytest.mark.parametrize("source", ["lidar", "gt+noise"])
+def test_other_grid_sources(source, smoke_worlds):
+    env = GapBehaviourEnv(worlds=smoke_worlds[:1], grid_source=source)
+    m2 = np.asarray(smoke_worlds[0].meta.markers[1])
+    obs, _ = env.reset(seed=0, options={"pose": [m2[0] - 1.0, m2[1], 0.0]})
+    for _ in range(3):
+        obs, *_ = env.step([0.5, 0.0])
+    g = obs["grid"][0]
+    gt = gapperc.perception.ground_truth_grids(env.world, env.sim.pose2d()[None])[0]
+    assert g.shape == (80, 80) and 0.05 < g.mean() < 0.9
+    # both see the wall ahead where the ground truth has it
+    wall_rows = np.flatnonzero(gt[:, :30].mean(1) > 0.5)
+    assert len(wall_rows) and g[wall_rows.min():wall_rows.max() + 1, :30].mean() > 0.5
