@@ -15,6 +15,13 @@ from gymnasium.vector.utils import batch_space
 from gapperc.sim.envs import GapBehaviourEnv, _worlds
 
 
+def _objarray(values: list) -> np.ndarray:
+    """A 1-D object array of ``values`` (numpy would otherwise look inside them)."""
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out
+
+
 def _stack(obs_list: list[dict]) -> dict:
     return {k: np.stack([o[k] for o in obs_list]) for k in obs_list[0]}
 
@@ -56,8 +63,8 @@ class GapVectorEnv(gym.vector.VectorEnv):
         out = self._infos(infos)
         done = term | trunc
         if done.any():
-            out["final_obs"] = np.array(final_obs, dtype=object)
-            out["final_info"] = np.array(final_info, dtype=object)
+            out["final_obs"] = _objarray(final_obs)
+            out["final_info"] = _objarray(final_info)
             out["_final_obs"] = done
         return _stack(obs), rew, term, trunc, out
 
@@ -66,12 +73,16 @@ class GapVectorEnv(gym.vector.VectorEnv):
         """Per-env info dicts → dict of (N,) arrays; a dict value (reward terms) becomes a dict of
         arrays, as gymnasium's vector envs give them."""
         out = {}
-        for k in infos[0]:
+        keys = dict.fromkeys(k for i in infos for k in i)
+        for k in keys:
             vals = [i.get(k) for i in infos]
-            if isinstance(vals[0], dict):
-                out[k] = {kk: np.array([v[kk] for v in vals]) for kk in vals[0]}
+            first = next(v for v in vals if v is not None)
+            if isinstance(first, dict):  # missing after an autoreset: NaN
+                out[k] = {kk: np.array([np.nan if v is None else v[kk] for v in vals]) for kk in first}
+            elif any(v is None for v in vals) or isinstance(first, str):
+                out[k] = _objarray(vals)
             else:
-                out[k] = np.array(vals, dtype=object if isinstance(vals[0], str) else None)
+                out[k] = np.array(vals)
         return out
 
     def close_extras(self, **kwargs):
@@ -80,23 +91,25 @@ class GapVectorEnv(gym.vector.VectorEnv):
 
 
 def _merge_infos(parts: list[dict], sizes: list[int]) -> dict:
-    keys = {k for p in parts for k in p}
+    """Concatenate the info dicts of sub-batches; keys missing from one are filled (NaN, None)."""
+    keys = dict.fromkeys(k for p in parts for k in p)
     out = {}
     for k in keys:
+        sub = next((p[k] for p in parts if isinstance(p.get(k), dict)), None)
         arrs = []
         for p, n in zip(parts, sizes):
-            if k in p and isinstance(p[k], dict):
+            if k in p:
                 arrs.append(p[k])
-            elif k in p:
-                arrs.append(np.asarray(p[k], dtype=object) if k in ("final_obs", "final_info") else p[k])
+            elif sub is not None:
+                arrs.append({kk: np.full(n, np.nan) for kk in sub})
             elif k == "_final_obs":
                 arrs.append(np.zeros(n, bool))
             else:
-                arrs.append(np.array([None] * n, dtype=object))
-        if isinstance(arrs[0], dict):
-            out[k] = {kk: np.concatenate([a[kk] for a in arrs]) for kk in arrs[0]}
+                arrs.append(_objarray([None] * n))
+        if sub is not None:
+            out[k] = {kk: np.concatenate([a[kk] for a in arrs]) for kk in sub}
         else:
-            out[k] = np.concatenate(arrs)
+            out[k] = np.concatenate([a if a.dtype != object or a.ndim == 1 else _objarray(list(a)) for a in arrs])
     return out
 
 

@@ -1,0 +1,70 @@
+"""Environment steps per second with ground-truth and lidar grids, single and vectorised, next to
+the raw ``mujoco.mj_step`` rate of the same model in the same run.
+
+    .venv/bin/python tools/bench_env.py [--envs 16] [--steps 200]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import mujoco
+import numpy as np
+
+from gapperc.sim import GapBehaviourEnv, RobotSim
+from gapperc.sim.vector import make_vector_env
+from gapperc.world import make_world_set
+
+
+def rate(step, n):
+    step()
+    t = time.perf_counter()
+    for _ in range(n):
+        step()
+    return n / (time.perf_counter() - t)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=200)
+    args = ap.parse_args()
+    worlds = make_world_set("smoke")
+    out = {"bench": "env"}
+
+    sim = RobotSim(worlds[0])
+    sim.reset((-3.0, 0.0, 0.0))
+    sim.data.ctrl[:2] = 0.5
+    raw = rate(lambda: mujoco.mj_step(sim.model, sim.data), 20000)
+    substeps = int(round(0.1 / sim.model.opt.timestep))
+    out["mj_step_per_s"] = raw
+    out["raw_env_steps_per_s_bound"] = raw / substeps
+
+    rng = np.random.default_rng(0)
+    for source, n in (("gt", args.steps * 5), ("gt+noise", args.steps * 2), ("lidar", args.steps // 2)):
+        env = GapBehaviourEnv(worlds=worlds, grid_source=source)
+        env.reset(seed=0)
+
+        def one():
+            _, _, te, tr, _ = env.step(rng.uniform(-1, 1, 2))
+            if te or tr:
+                env.reset()
+
+        out[f"single_{source}_steps_per_s"] = rate(one, n)
+    for source, workers in (("gt", 1), ("gt", 2), ("gt+noise", 2), ("lidar", 2)):
+        k = args.envs if source != "lidar" else 4
+        venv = make_vector_env(k, workers=workers, worlds=worlds, grid_source=source)
+        venv.reset(seed=0)
+        acts = rng.uniform(-1, 1, (k, 2))
+        steps = args.steps if source != "lidar" else 10
+        out[f"vector{k}_w{workers}_{source}_steps_per_s"] = rate(lambda: venv.step(acts), steps) * k
+        venv.close()
+    for k, v in out.items():
+        if k != "bench":
+            print(f"{k:38s} {v:12,.0f}")
+    print(json.dumps({k: (round(v) if isinstance(v, float) else v) for k, v in out.items()}))
+
+
+if __name__ == "__main__":
+    main()
