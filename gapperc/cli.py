@@ -112,7 +112,9 @@ def raycast_world(
     gimbal_rev_s: float = typer.Option(0.5, help="Gimbal spin, rev/s (0: fixed puck)."),
     mount_height: float = typer.Option(0.85, help="Gimbal height above base_link, m."),
     range_max: float = typer.Option(100.0, help="Maximum range, m."),
-    fmt: str = typer.Option("npz", "--format", help="npz (one file), npz-per-rev, pcd or ply (one file per revolution)."),
+    fmt: str = typer.Option("npz", "--format", help="npz (one file), npz-per-rev, pcd or ply (one file per revolution), "
+                                                    "or bag (PointCloud2 and poses; see --storage)."),
+    storage: str = typer.Option("mcap", help="Bag storage for --format bag: mcap, sqlite3 or ros1."),
     frame: str = typer.Option("map", help="Frame of PCD/PLY clouds: map (undistorted) or sensor."),
     seed: int = typer.Option(0, help="Seed of every random draw."),
 ) -> None:
@@ -133,7 +135,12 @@ def raycast_world(
     with tqdm(desc="revolutions", unit="rev", disable=None) as bar:
         res = run(w, traj, duration=duration, sensor=sensor, noise=preset(noise), odometry=ODOMETRY_PRESETS[odometry],
                   seed=seed, progress=bar.update)
-    path = write_raycast(res, out, fmt, frame=frame)
+    if fmt == "bag":
+        from gapperc.bags.episode_io import write_raycast_bag
+
+        path = write_raycast_bag(res, out, storage=storage)
+    else:
+        path = write_raycast(res, out, fmt, frame=frame)
     s = res.summary()
     typer.echo(f"{s['revolutions']} revolutions, {s['points']:,} points, no-return rate {s['no_return_rate']:.1%}, "
                f"{s['wall_s']:.2f} s ({s['beams_per_s'] / 1e6:.2f} M beams/s) -> {path}")
@@ -173,6 +180,67 @@ def fuse(
                  f"gap {m['gap']['width_m']:.2f} m ({'open' if m['gap']['open'] else 'closed'})")
     typer.echo(line)
     for p in written:
+        typer.echo(f"wrote {p}")
+
+
+@app.command()
+@guarded
+def record(
+    world: Path = typer.Argument(..., help="World sidecar or mesh."),
+    out: Path = typer.Option(..., "--out", help="Output bag (a folder for ROS 2, a .bag file for ROS 1); never overwritten."),
+    storage: str = typer.Option("mcap", help="mcap (ROS 2), sqlite3 (ROS 2) or ros1."),
+    distro: str = typer.Option("humble", help="ROS 2 distribution of the type store: humble, iron, jazzy, foxy."),
+    seconds: float = typer.Option(15.0, help="Episode length after 0.5 s of standing still, s."),
+    noise: str = typer.Option("default", help="Lidar noise preset: none, default or harsh."),
+    odometry: str = typer.Option("none", help="Odometry error preset of /odom: none, default or harsh."),
+    seed: int = typer.Option(0, help="Seed of every random draw."),
+) -> None:
+    """Roll out one episode (scripted gap behaviour) with lidar and perception; write it as a bag."""
+    from tqdm import tqdm
+
+    from gapperc.bags.record import record_episode
+    from gapperc.errors import ConfigError
+    from gapperc.sensors import ODOMETRY_PRESETS
+    from gapperc.world import load_world
+
+    if odometry not in ODOMETRY_PRESETS:
+        raise ConfigError(f"unknown odometry preset {odometry!r}; known: {', '.join(ODOMETRY_PRESETS)}")
+    w = load_world(world)
+    with tqdm(total=int(round(seconds / 0.1)) + 5, desc="steps", unit="step", disable=None) as bar:
+        r = record_episode(w, out, storage=storage, distro=distro, seconds=seconds, noise=noise, odometry=odometry,
+                           seed=seed, progress=bar.update)
+    typer.echo(f"{r['steps']} steps, reached {r['reached']} -> {r['path']}")
+
+
+@app.command("bag-to-grid")
+@guarded
+def bag_to_grid(
+    bags: list[Path] = typer.Argument(..., help="Bags: ROS 2 folders (sqlite3 or mcap), bare .mcap files or ROS 1 .bag."),
+    out: Path = typer.Option(..., "--out", help="Output grid shard (.npz); a preview STEM.png beside it."),
+    lidar_topic: Optional[str] = typer.Option(None, help="Lidar topic (default: the first PointCloud2 or VelodyneScan)."),
+    pose_topic: Optional[str] = typer.Option(None, help="Odometry (or /tf) topic of the poses (default: auto)."),
+    pose_source: str = typer.Option("auto", help="auto, odom, tf or none (a static sensor)."),
+    sensor_height: Optional[float] = typer.Option(None, help="Static sensor's height above the ground, m "
+                                                             "(default: fitted to the ground plane)."),
+    clouds_out: Optional[Path] = typer.Option(None, help="Also write each revolution as PCD (sensor frame) here."),
+    bag_out: Optional[Path] = typer.Option(None, help="Also write a copy of the bag with /grid/bag_to_grid added."),
+    storage: str = typer.Option("mcap", help="Storage of --bag-out: mcap, sqlite3 or ros1."),
+    preview: bool = typer.Option(True, help="Write the PNG strip."),
+) -> None:
+    """Turn any recorded bag, real ones included, into robot-centric grids (perception stack)."""
+    from tqdm import tqdm
+
+    from gapperc.bags.to_grid import bag_to_grid as run
+
+    with tqdm(desc="scans", unit="scan", disable=None) as bar:
+        r = run(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
+                sensor_height=sensor_height, clouds_out=clouds_out, bag_out=bag_out, storage=storage, preview=preview,
+                progress=bar.update)
+    s = r["summary"]
+    typer.echo(f"read {s.messages} messages from {s.lidar_topic} (poses: {s.pose_source}), fused {s.scans} scans")
+    for why, n in s.skipped.items():
+        typer.echo(f"warning: skipped {n} x {why}", err=True)
+    for p in r["written"][:3]:
         typer.echo(f"wrote {p}")
 
 

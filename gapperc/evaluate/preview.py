@@ -37,3 +37,14 @@ def write_preview(result: FusedGrids, stem: str | Path, *, every: int = 10, fps:
     vw.release()
     tmp.replace(mp4)
     return [png, mp4]
+
+
+def write_strip(states: np.ndarray, stem: str | Path, *, every: int = 10) -> list[Path]:
+    """``STEM.png``: every ``every``-th three-state grid side by side (unknown grey)."""
+    import cv2
+
+    stem = Path(stem)
+    imgs = [grid_image(st != 0, unknown=st == UNKNOWN) for st in states[::every]]
+    png = stem.with_suffix(".png")
+    cv2.imwrite(str(png), strip(imgs))
+    return [png]

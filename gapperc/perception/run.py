@@ -43,7 +43,7 @@ def fuse_scans(scans: list[Scan], believed: Trajectory, *, true: Trajectory | No
         raise PerceptionError("no scans to fuse")
     true = true or believed
     stack = PerceptionStack(config, sensor)
-    times = np.array([s.stamp + (float(s.points["time"].max()) if len(s.points) else 0.0) for s in scans])
+    times = np.array([s.end for s in scans])
     states = np.empty((len(scans), 80, 80), np.uint8)
     for i, s in enumerate(scans):
         stack.update(s, believed)

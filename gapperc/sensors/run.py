@@ -19,7 +19,7 @@ from gapperc.sensors.scan import Scan, save_scans_npz, write_cloud
 from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.world import World
 
-FORMATS = ("npz", "npz-per-rev", "pcd", "ply")
+FORMATS = ("npz", "npz-per-rev", "pcd", "ply", "bag")
 
 
 def default_trajectory(world: World, speed: float = 0.5) -> Trajectory:

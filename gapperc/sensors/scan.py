@@ -31,6 +31,13 @@ class Scan:
         return len(self.points)
 
     @property
+    def end(self) -> float:
+        """Time of the revolution's last firing (return or not), s: grids are cropped then."""
+        last = max(float(self.points["time"].max()) if len(self.points) else 0.0,
+                   float(self.no_return["time"].max()) if len(self.no_return) else 0.0)
+        return self.stamp + last
+
+    @property
     def xyz(self) -> np.ndarray:
         return np.column_stack([self.points["x"], self.points["y"], self.points["z"]])
 
