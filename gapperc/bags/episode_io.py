@@ -28,4 +28,4 @@ def write_raycast_bag(result: RaycastResult, out: str | Path, *, storage: str = 
         for s in result.scans:
             w("cloud", C.cloud_msg(ts, s.points, C.to_ns(s.stamp)), s.stamp)
             w("no_return", C.cloud_msg(ts, s.no_return, C.to_ns(s.stamp)), s.stamp)
-    return Path(out)
+    return bag.final

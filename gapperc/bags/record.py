@@ -126,5 +126,5 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
             pose_prev = pose
             if progress is not None:
                 progress(1)
-    return {"path": Path(out), "steps": n_steps, "times": np.array(times), "perceived": np.array(perceived),
+    return {"path": bag.final, "steps": n_steps, "times": np.array(times), "perceived": np.array(perceived),
             "ground_truth": np.array(truth), "reached": f"m{target + 1}"}

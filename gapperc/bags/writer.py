@@ -1,7 +1,7 @@
 """Bags written atomically: to a hidden temporary name, renamed when complete.
 
-``storage``: ``mcap`` (ROS 2, default), ``sqlite3`` (ROS 2) or ``ros1`` (a ROS 1 ``.bag``). An
-interrupted recording leaves no file that looks whole.
+``storage``: ``mcap`` (ROS 2, default), ``sqlite3`` (ROS 2) or ``ros1`` (a ROS 1 ``.bag``; the
+suffix is added when missing). An interrupted recording leaves no file that looks whole.
 """
 from __future__ import annotations
 
@@ -27,6 +27,8 @@ class BagWriter:
         if storage not in STORAGES:
             raise BagError(f"unknown storage {storage!r}; known: {', '.join(STORAGES)}")
         self.final = Path(path)
+        if storage == "ros1" and self.final.suffix != ".bag":  # readers tell ROS 1 bags by their suffix
+            self.final = self.final.with_name(self.final.name + ".bag")
         if self.final.exists():
             raise BagError(f"{self.final}: exists (a bag is never overwritten)")
         self.final.parent.mkdir(parents=True, exist_ok=True)
