@@ -273,8 +273,9 @@ class PerceptionStack:
         ob = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]])
         db = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]])
         hit = np.zeros(len(o), bool)
+        down = np.flatnonzero(db[:, 2] < 0)  # the sensor is above the body: only beams going down reach it
         for lo, hi in ROBOT_BOXES:  # the body's exact boxes: the sensor sits just above the payload
-            hit |= np.isfinite(ray_box_distance(ob, db, lo - 0.01, hi + 0.01))
+            hit[down] |= np.isfinite(ray_box_distance(ob[down], db[down], lo - 0.01, hi + 0.01))
         return hit
 
     def _nearest_hits(self, centre: np.ndarray, hits: np.ndarray) -> np.ndarray:

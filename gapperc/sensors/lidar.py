@@ -9,7 +9,6 @@ payload (boxes in base_link) occlude beams and return points like any surface.
 from __future__ import annotations
 
 import os
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -284,10 +283,9 @@ class LidarSimulator:
         e = self._sub_w * self.face_reflectivity[pr] * ci / np.maximum(np.where(h, th, 1.0), 1.0) ** 2
         e = np.where(h, e, 0.0)
         w = np.where(h, self._sub_w, 0.0)
-        rr = np.where(h, th, np.nan)
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            rn, rf = np.nanmin(rr, axis=1), np.nanmax(rr, axis=1)
+        with np.errstate(all="ignore"):
+            rn = np.where(h, th, np.inf).min(axis=1)
+            rf = np.where(h, th, -np.inf).max(axis=1)
             split = (rf - rn) > nz.merge_distance
             mid = (rn + rf) / 2
             near = h & (~split[:, None] | (th <= mid[:, None]))
