@@ -53,4 +53,19 @@ def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 8.0)
         images.append(strip([img, cloud_image(world_pts, pose)]))
     cv2.imwrite(str(out / "gt_strip.png"), strip(images))
     written.append(out / "gt_strip.png")
+    written += _bag_round_trip(worlds[0], out)
     return written
+
+
+def _bag_round_trip(world: World, out: Path) -> list[Path]:
+    """One episode recorded as an mcap bag, then turned back into grids by bag-to-grid."""
+    import shutil
+
+    from gapperc.bags.record import record_episode
+    from gapperc.bags.to_grid import bag_to_grid
+
+    bag = out / f"episode_{world.name}"
+    shutil.rmtree(bag, ignore_errors=True)
+    rec = record_episode(world, bag, seconds=12.0, odometry="default", seed=0)
+    res = bag_to_grid([rec["path"]], out / f"bag_grids_{world.name}.npz")
+    return [rec["path"], *res["written"]]
