@@ -11,7 +11,8 @@ pitch beyond 1.2 rad); truncated after 180 steps of 0.1 s. Reward as PAPER.md, e
 ``BehaviourSelectionEnv`` — observation adds ``"goal": (2,)`` [distance, angle] of the current
 goal marker (m1, then m4 once m1 is reached) in base_link; action τ in [0, 1]: τ > 0.5 runs the
 gap behaviour (a callable ``f(obs, ctx) -> [v, w]``; the scripted one by default), otherwise the
-behaviour stack (a go-to-goal controller by default). Targets m1 → m2 → m3 → m4, each reached
+behaviour stack (``gapperc.sim.behaviours.StackController``: Hybrid A* path follow, decollide,
+orientation correction, over the same grid; ``"go_to_goal"`` for a plain controller). Targets m1 → m2 → m3 → m4, each reached
 within 0.5 m; reward 1 - τ² while the target is m1 or m4, 1 - (τ - 1)² while m2 or m3. Start
 uniform in a 1.5 m disc centred 4.5 m before m2, heading uniform. Success (terminated) on
 reaching m4; truncated after 300 steps (30 s). ``info`` carries ``aux`` [w, m2_dist, m2_angle,
@@ -162,8 +163,14 @@ class BehaviourSelectionEnv(_Base):
     max_steps = 300
 
     def __init__(self, worlds=None, grid_source="gt", gap_behaviour: Behaviour = scripted_gap,
-                 behaviour_stack: Behaviour = go_to_goal, **kw):
+                 behaviour_stack: Behaviour | str = "stack", **kw):
         super().__init__(worlds, grid_source, **kw)
+        if behaviour_stack == "stack":
+            from gapperc.sim.behaviours import StackController
+
+            behaviour_stack = StackController()
+        elif behaviour_stack == "go_to_goal":
+            behaviour_stack = go_to_goal
         self.gap_behaviour, self.behaviour_stack = gap_behaviour, behaviour_stack
         self.observation_space = spaces.Dict({**self.observation_space.spaces,
                                               "goal": spaces.Box(-np.inf, np.inf, (2,), np.float32)})
