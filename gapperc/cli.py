@@ -244,6 +244,88 @@ def bag_to_grid(
         typer.echo(f"wrote {p}")
 
 
+@app.command("build-dataset")
+@guarded
+def build_dataset(
+    spec: Path = typer.Argument(..., help="Dataset spec (TOML, see datasets/)."),
+    out: Path = typer.Option(..., "--out", help="Output folder; a killed build resumes when rerun with the same spec."),
+    workers: int = typer.Option(1, min=1, help="Worker processes rolling out episodes."),
+) -> None:
+    """Roll out a spec's episodes and write the dataset (zarr arrays, manifest)."""
+    import time
+
+    from tqdm import tqdm
+
+    from gapperc.dataset import build_dataset as run, load_spec
+
+    s = load_spec(spec)
+    t0 = time.perf_counter()
+    with tqdm(total=s.episodes, desc="episodes", unit="ep", disable=None) as bar:
+        samples = [0]
+
+        def progress(k, n):
+            samples[0] += n
+            bar.update(k)
+            bar.set_postfix(samples_per_s=f"{samples[0] / max(time.perf_counter() - t0, 1e-9):.0f}")
+
+        m = run(s, out, workers=workers, progress=progress)
+    typer.echo(f"{m['episodes']} episodes, {m['samples']} samples -> {out}")
+
+
+train_app = typer.Typer(help="Offline training of the selector network.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+def _train(mode, data, test_data, out, grid_source, epochs, seed, command):
+    from gapperc.dataset.torch_dataset import GapDataset
+    from gapperc.learn.offline import TrainConfig, evaluate, save_checkpoint, train
+
+    cfg = TrainConfig(mode=mode, grid_source=grid_source, epochs=epochs, seed=seed)
+    ds = GapDataset(data, grid_source)
+    model, losses = train(ds, cfg, progress=lambda e, l: typer.echo(f"epoch {e + 1}/{epochs}: loss {l:.4f}"))
+    test = {src: evaluate(model, GapDataset(test_data, src)) for src in ("gt", "lidar")}
+    metrics = {"train_losses": losses, "train": evaluate(model, ds), "test": test}
+    path = save_checkpoint(model, out, cfg=cfg, metrics=metrics, command=command,
+                           data={"train": str(data), "test": str(test_data), "train_samples": len(ds)})
+    for src, m in test.items():
+        typer.echo(f"test {src}: width {m['width_error_cm']:.2f} cm, distance {m['marker_distance_error_m']:.3f} m, "
+                   f"angle {m['marker_angle_error_deg']:.1f} deg, tau accuracy {m['tau_accuracy']:.3f}")
+    typer.echo(f"wrote {path}")
+
+
+@train_app.command("aux")
+@guarded
+def train_aux(
+    data: Path = typer.Option(..., help="Training dataset folder (build-dataset output)."),
+    test_data: Path = typer.Option(..., help="Test dataset folder (unseen worlds)."),
+    out: Path = typer.Option(..., "--out", help="Checkpoint stem: STEM.pt, STEM.md (model card), STEM.metrics.json."),
+    grid_source: str = typer.Option("gt", help="Training grids: gt, lidar or gt+noise."),
+    epochs: int = typer.Option(8, min=1, help="Epochs."),
+    seed: int = typer.Option(0, help="Seed."),
+) -> None:
+    """Train the auxiliary regressor alone (w, m2_dist, m2_angle, m3_dist, m3_angle; MSE)."""
+    _train("aux", data, test_data, out, grid_source, epochs, seed, " ".join(["gapperc", *sys.argv[1:]]))
+
+
+@train_app.command("selector")
+@guarded
+def train_selector(
+    data: Path = typer.Option(..., help="Training dataset folder."),
+    test_data: Path = typer.Option(..., help="Test dataset folder (unseen worlds)."),
+    out: Path = typer.Option(..., "--out", help="Checkpoint stem."),
+    supervised: bool = typer.Option(True, "--supervised/--rl", help="The paper's supervised baseline (RL: not yet)."),
+    grid_source: str = typer.Option("gt", help="Training grids: gt, lidar or gt+noise."),
+    epochs: int = typer.Option(8, min=1, help="Epochs."),
+    seed: int = typer.Option(0, help="Seed."),
+) -> None:
+    """Train the selector on the τ label (MSE) with the auxiliary loss."""
+    from gapperc.errors import ConfigError
+
+    if not supervised:
+        raise ConfigError("only --supervised training is available; RL training of the selector is not implemented")
+    _train("selector", data, test_data, out, grid_source, epochs, seed, " ".join(["gapperc", *sys.argv[1:]]))
+
+
 @app.command()
 @guarded
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder.")) -> None:

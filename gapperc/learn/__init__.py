@@ -1,1 +1,1 @@
-"""gapperc.learn (see ARCHITECTURE.md)."""
+"""Learning: the selector network, offline training and checkpoints."""

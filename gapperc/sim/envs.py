@@ -207,7 +207,7 @@ class BehaviourSelectionEnv(_Base):
         obs = self._obs()
         ctx = Context(self.world, self.sim.pose2d(), self._goal_xy())
         use_gap = tau > 0.5
-        a = (self.gap_behaviour if use_gap else self.behaviour_stack)(obs, ctx)
+        a = np.clip(np.asarray((self.gap_behaviour if use_gap else self.behaviour_stack)(obs, ctx), np.float64), -1, 1)
         self._drive(a)
         while self.target < 3 and self._reached(self.target):
             self.target += 1
@@ -215,4 +215,5 @@ class BehaviourSelectionEnv(_Base):
         reward = 1.0 - (tau - label) ** 2
         terminated = bool(success or self._tipped())
         truncated = bool(not terminated and self.steps >= self.max_steps)
-        return self._obs(), reward, terminated, truncated, self._info({"success": success, "gap_behaviour": use_gap})
+        return self._obs(), reward, terminated, truncated, self._info({"success": success, "gap_behaviour": use_gap,
+                                                                      "command": a.astype(np.float32)})

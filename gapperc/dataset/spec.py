@@ -1,0 +1,74 @@
+"""Dataset specs: TOML files in ``datasets/``, every key with its default here."""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+from gapperc.errors import ConfigError
+
+DRIVERS = ("scripted", "stack", "go_to_goal", "random")
+ENVS = ("selection", "gap")
+GRID_SOURCES = ("gt", "lidar", "gt+noise")
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What ``build-dataset`` rolls out. Each episode is a pure function of the spec and its index."""
+
+    world_set: str = "smoke"
+    """Named world set (train, test, smoke) or a world-set folder."""
+    episodes: int = 6
+    driver: str = "scripted"
+    """Who moves the robot: ``scripted`` (τ = its label; the scripted gap behaviour while τ > 0.5,
+    ``go_to_goal`` otherwise), ``stack`` (as scripted, with the Hybrid A* stack for τ = 0),
+    ``go_to_goal`` (never the gap behaviour) or ``random`` (uniform τ and random gap actions)."""
+    env: str = "selection"
+    """Start distribution: ``selection`` (4.5 m before m2, any heading) or ``gap`` (1.5 m before m1)."""
+    grid_sources: tuple[str, ...] = ("gt", "lidar")
+    """Grids stored per step; ``gt`` is always stored."""
+    three_state: bool = False
+    """Also store the perceived three-state grid (free / occupied / unknown)."""
+    noise: str = "default"
+    """Lidar noise preset of the lidar grids."""
+    odometry: str = "none"
+    max_steps: int = 150
+    seed: int = 0
+    bags: bool = False
+    """Also write each episode as a bag (not yet supported: refused)."""
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.max_steps < 1:
+            raise ConfigError("episodes and max_steps must be >= 1")
+        if self.driver not in DRIVERS:
+            raise ConfigError(f"driver must be one of {', '.join(DRIVERS)}, got {self.driver!r}")
+        if self.env not in ENVS:
+            raise ConfigError(f"env must be one of {', '.join(ENVS)}, got {self.env!r}")
+        bad = set(self.grid_sources) - set(GRID_SOURCES)
+        if bad:
+            raise ConfigError(f"unknown grid source(s) {sorted(bad)}; known: {', '.join(GRID_SOURCES)}")
+        if self.bags:
+            raise ConfigError("bags = true is not supported by build-dataset yet; use `gapperc record`")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_spec(path: str | Path) -> DatasetSpec:
+    """A spec from a TOML file with one ``[dataset]`` table; unknown keys are an error."""
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not a readable TOML spec ({err})") from err
+    values = doc.get("dataset")
+    if not isinstance(values, dict) or set(doc) - {"dataset"}:
+        raise ConfigError(f"{path}: a spec is one [dataset] table")
+    known = {f.name for f in fields(DatasetSpec)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    try:
+        return DatasetSpec(**values)
+    except TypeError as err:
+        raise ConfigError(f"{path}: {err}") from err

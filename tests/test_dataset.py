@@ -1,0 +1,119 @@
+"""build-dataset: labels against the worlds' geometry, determinism, resuming, training, bad input."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gapperc.dataset import DatasetSpec, build_dataset
+from gapperc.dataset.torch_dataset import GapDataset
+from gapperc.errors import ConfigError
+from gapperc.perception import ground_truth_grids
+from gapperc.world import make_world_set
+
+SPEC = DatasetSpec(world_set="smoke", episodes=3, grid_sources=("gt", "gt+noise"), max_steps=60, seed=5)
+
+
+def tree_bytes(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted((folder / "data.zarr").rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "smoke"
+    build_dataset(SPEC, out, workers=1)
+    return out
+
+
+def test_labels_equal_world_geometry(built):
+    ds = GapDataset(built)
+    a = ds.arrays()
+    import zarr
+
+    root = zarr.open_group(built / "data.zarr", mode="r")
+    pose, target = np.asarray(root["pose"]), np.asarray(root["target"])
+    worlds = make_world_set("smoke")
+    for i in range(0, len(pose), 7):
+        w = worlds[a["world"][i]]
+        m = np.asarray(w.meta.markers)
+        x, y, yaw = pose[i].astype(np.float64)
+        for k, marker in ((1, m[1]), (3, m[2])):
+            dx, dy = marker[0] - x, marker[1] - y
+            assert a["aux"][i, k] == pytest.approx(np.hypot(dx, dy), abs=1e-4)
+            ang = np.arctan2(dy, dx) - yaw
+            assert a["aux"][i, k + 1] == pytest.approx(np.arctan2(np.sin(ang), np.cos(ang)), abs=1e-4)
+        assert a["aux"][i, 0] == pytest.approx(w.meta.width)
+        assert a["tau_label"][i] == float(target[i] in (1, 2))
+        np.testing.assert_array_equal(a["grid"][i, 0], ground_truth_grids(w, pose[i][None].astype(np.float64))[0])
+    man = json.loads((built / "manifest.json").read_text())
+    assert man["samples"] == len(ds) and man["split"]["world_set"] == "smoke" and len(man["episode_seeds"]) == 3
+
+
+def test_same_spec_same_bytes_with_any_workers(built, tmp_path):
+    build_dataset(SPEC, tmp_path / "two", workers=2)
+    assert tree_bytes(built) == tree_bytes(tmp_path / "two")
+    other = DatasetSpec(**{**SPEC.to_dict(), "seed": 6})
+    build_dataset(other, tmp_path / "other", workers=1)
+    assert tree_bytes(built) != tree_bytes(tmp_path / "other")
+
+
+def test_killed_build_resumes_to_the_same_bytes(built, tmp_path):
+    spec_file = tmp_path / "spec.toml"
+    d = SPEC.to_dict()
+    spec_file.write_text("[dataset]\n" + "\n".join(
+        f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in d.items()).replace("false", "false"))
+    out = tmp_path / "resumed"
+    cmd = [sys.executable, "-m", "gapperc.cli", "build-dataset", str(spec_file), "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(600):
+        if list((out / "episodes").glob("ep_*.npz")) if (out / "episodes").exists() else []:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not (out / "manifest.json").exists()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert tree_bytes(out) == tree_bytes(built)
+
+
+def test_short_training_lowers_loss_and_beats_the_mean(built):
+    from gapperc.learn.offline import TrainConfig, evaluate, train
+
+    ds = GapDataset(built, "gt")
+    model, losses = train(ds, TrainConfig(mode="selector", epochs=12, lr=2e-3))
+    assert losses[-1] < 0.5 * losses[0]
+    m = evaluate(model, ds)
+    assert m["aux_mse"] < m["aux_mse_predicting_train_mean"]
+    assert m["tau_mse"] < np.var(ds.arrays(grid=False)["tau_label"])
+
+
+def test_bad_specs_outputs_and_checkpoints(built, tmp_path):
+    run = lambda *a: subprocess.run([sys.executable, "-m", "gapperc.cli", *a], capture_output=True, text=True)  # noqa: E731
+    bad = tmp_path / "bad.toml"
+    for text in ('[dataset]\nepisodes = 2\ncolour = "red"\n', "[dataset]\nepisodes = 0\n", '[dataset]\ndriver = "autopilot"\n',
+                 "[dataset\n"):
+        bad.write_text(text)
+        r = run("build-dataset", str(bad), "--out", str(tmp_path / "x"))
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists(), r.stderr
+    # an output folder holding another dataset: refused, nothing overwritten
+    before = (built / "manifest.json").read_bytes()
+    good = tmp_path / "good.toml"
+    good.write_text('[dataset]\nworld_set = "smoke"\nepisodes = 1\ngrid_sources = ["gt"]\nmax_steps = 5\n')
+    r = run("build-dataset", str(good), "--out", str(built))
+    assert r.returncode == 2 and (built / "manifest.json").read_bytes() == before
+    # a checkpoint of another architecture
+    import torch
+
+    from gapperc.learn.offline import load_checkpoint
+
+    torch.save({"arch": "SomethingElse/3", "state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(ConfigError, match="another architecture"):
+        load_checkpoint(tmp_path / "other.pt")
