@@ -54,7 +54,25 @@ def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 8.0)
     cv2.imwrite(str(out / "gt_strip.png"), strip(images))
     written.append(out / "gt_strip.png")
     written += _bag_round_trip(worlds[0], out)
+    written.append(_smoke_dataset(out))
     return written
+
+
+SMOKE_SPEC = Path(__file__).resolve().parents[2] / "datasets" / "smoke.toml"
+
+
+def _smoke_dataset(out: Path) -> Path:
+    """The smoke dataset (``datasets/smoke.toml``; the same spec embedded when run elsewhere)."""
+    import shutil
+
+    from gapperc.dataset import DatasetSpec, build_dataset, load_spec
+
+    spec = load_spec(SMOKE_SPEC) if SMOKE_SPEC.is_file() else DatasetSpec(
+        episodes=3, grid_sources=("gt", "lidar", "gt+noise"), seed=1)
+    target = out / "dataset_smoke"
+    shutil.rmtree(target, ignore_errors=True)
+    build_dataset(spec, target, workers=2)
+    return target / "manifest.json"
 
 
 def _bag_round_trip(world: World, out: Path) -> list[Path]:
