@@ -20,12 +20,15 @@ def build_config(cls: type[T], path: str | Path | None = None, section: str | No
             doc = tomllib.loads(Path(path).read_text())
         except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"{path}: not a readable TOML file ({err})") from err
-        values = doc.get(section, {}) if section else doc
+        if section is not None and (not isinstance(doc.get(section), dict) or set(doc) - {section}):
+            raise ConfigError(f"{path}: expected exactly one [{section}] table")
+        values = dict(doc[section]) if section else doc
     values.update({k: v for k, v in overrides.items() if v is not None})
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(values) - known)
     if unknown:
-        raise ConfigError(f"unknown {cls.__name__} key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        where = f"{path}: " if path is not None else ""
+        raise ConfigError(f"{where}unknown {cls.__name__} key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     try:
         return cls(**values)

@@ -1,10 +1,10 @@
 """Dataset specs: TOML files in ``datasets/``, every key with its default here."""
 from __future__ import annotations
 
-import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from gapperc.config import build_config
 from gapperc.errors import ConfigError
 
 DRIVERS = ("scripted", "stack", "go_to_goal", "random")
@@ -55,20 +55,5 @@ class DatasetSpec:
 
 
 def load_spec(path: str | Path) -> DatasetSpec:
-    """A spec from a TOML file with one ``[dataset]`` table; unknown keys are an error."""
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not a readable TOML spec ({err})") from err
-    values = doc.get("dataset")
-    if not isinstance(values, dict) or set(doc) - {"dataset"}:
-        raise ConfigError(f"{path}: a spec is one [dataset] table")
-    known = {f.name for f in fields(DatasetSpec)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-    try:
-        return DatasetSpec(**values)
-    except TypeError as err:
-        raise ConfigError(f"{path}: {err}") from err
+    """A spec from a TOML file's ``[dataset]`` table; unknown keys are an error."""
+    return build_config(DatasetSpec, path, section="dataset")
