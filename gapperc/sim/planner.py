@@ -56,7 +56,8 @@ class Footprint:
         self.hl, self.hw = robot.LENGTH_M / 2 + margin, robot.WIDTH_M / 2 + margin
         r = int(math.ceil(math.hypot(self.hl, self.hw) / GRID_RES)) + 1
         dr, dc = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
-        self.dr, self.dc = dr.ravel(), dc.ravel()
+        near = np.hypot(dr, dc) * GRID_RES <= math.hypot(self.hl, self.hw) + 2 * GRID_RES  # cells that can touch
+        self.dr, self.dc = dr[near], dc[near]
 
     def collides(self, occ: np.ndarray, x, y, th, clearance: np.ndarray | None = None) -> np.ndarray:
         """(n,) whether poses (n,) in base_link overlap an occupied cell (or leave the grid).
@@ -99,30 +100,43 @@ def clearance(occ: np.ndarray) -> np.ndarray:
     return (cv2.distanceTransform(free, cv2.DIST_L2, 5)[1:-1, 1:-1] - 0.5) * GRID_RES
 
 
+def _grid_graph():
+    """The 8-connected 80 x 80 grid as edge lists (i, j, length in m), built once."""
+    idx = np.arange(GRID_SIZE * GRID_SIZE).reshape(GRID_SIZE, GRID_SIZE)
+    src, dst, w = [], [], []
+    for dr, dc, length in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))):
+        rows = slice(0, GRID_SIZE - dr)
+        cols = slice(max(0, -dc), GRID_SIZE - max(0, dc))
+        a = idx[rows, cols]
+        b = idx[dr:dr + a.shape[0], max(0, dc):max(0, dc) + a.shape[1]]
+        src.append(a.ravel())
+        dst.append(b.ravel())
+        w.append(np.full(a.size, length * GRID_RES))
+    return np.concatenate(src), np.concatenate(dst), np.concatenate(w)
+
+
+_GRAPH = _grid_graph()
+
+
 def distance_heuristic(occ: np.ndarray, goal_xy, erode: float) -> np.ndarray:
-    """(80, 80) shortest 8-connected distance (m) from each cell to the goal over cells farther than
-    ``erode`` from any obstacle; inf where unreachable."""
+    """(80, 80) shortest 8-connected distance (m) from each cell to the goal over cells at least
+    ``erode`` from any obstacle edge; inf where unreachable (scipy's Dijkstra)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
     ok = clearance(occ) >= erode
     gr, gc = (int(round(float(v))) for v in _cells(*goal_xy))
     out = np.full(occ.shape, np.inf)
     if not (0 <= gr < GRID_SIZE and 0 <= gc < GRID_SIZE):
         return out
     ok[gr, gc] = True
-    out[gr, gc] = 0.0
-    heap = [(0.0, gr, gc)]
-    steps = [(-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0), (-1, -1, 1.414), (-1, 1, 1.414), (1, -1, 1.414), (1, 1, 1.414)]
-    while heap:
-        d, r, c = heapq.heappop(heap)
-        if d > out[r, c]:
-            continue
-        for a, b, w in steps:
-            r2, c2 = r + a, c + b
-            if 0 <= r2 < GRID_SIZE and 0 <= c2 < GRID_SIZE and ok[r2, c2]:
-                nd = d + w * GRID_RES
-                if nd < out[r2, c2]:
-                    out[r2, c2] = nd
-                    heapq.heappush(heap, (nd, r2, c2))
-    return out
+    src, dst, w = _GRAPH
+    flat = ok.ravel()
+    keep = flat[src] & flat[dst]
+    n = GRID_SIZE * GRID_SIZE
+    graph = csr_matrix((w[keep], (src[keep], dst[keep])), shape=(n, n))
+    d = dijkstra(graph, directed=False, indices=gr * GRID_SIZE + gc)
+    return d.reshape(occ.shape)
 
 
 def grid_astar(occ: np.ndarray, start_xy, goal_xy, erode: float) -> float:
