@@ -52,6 +52,8 @@ def _worlds(worlds) -> list[World]:
 class _Base(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     max_steps = 180
+    defer_grid = False
+    """Set by a vector env that computes the ground-truth grids of all its envs in one batch."""
 
     def __init__(self, worlds=None, grid_source: str | GridSource = "gt", drive: DriveParams = DriveParams(),
                  max_steps: int | None = None, render_mode: str | None = None):
@@ -93,9 +95,10 @@ class _Base(gym.Env):
         prev_xy = self.sim.pose2d()[:2]
         self.sim.step(a[0] * self.drive.v_max, a[1] * self.drive.w_max)
         self.steps += 1
-        self.states = np.roll(self.states, 1, axis=0)
+        self.states[1:] = self.states[:-1].copy()
         self.states[0] = self.sim.robot_state()
-        self.grid = self.source.observe(self.sim)
+        if not self.defer_grid:
+            self.grid = self.source.observe(self.sim)
         return a, prev_xy
 
     def _obs(self) -> dict:

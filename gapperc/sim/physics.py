@@ -108,11 +108,14 @@ class RobotSim:
     def robot_state(self) -> np.ndarray:
         """rs_t (7,) float32 by clipped finite differences over the last control step."""
         now, prev = self.pose6(), self._prev
-        dyaw = np.angle(np.exp(1j * (now[5] - prev[5])))
-        fwd = np.array([np.cos(prev[5]), np.sin(prev[5])]) @ (now[:2] - prev[:2])
-        d_rp = np.angle(np.exp(1j * (now[3:5] - prev[3:5])))
-        s = np.array([fwd / CONTROL_DT, now[3], now[4], now[5], *(d_rp / CONTROL_DT), dyaw / CONTROL_DT], np.float32)
-        return np.clip(s, -STATE_CLIP, STATE_CLIP)
+
+        def dwrap(a, b):
+            return math.remainder(float(a) - float(b), 2 * math.pi) / CONTROL_DT
+
+        fwd = (math.cos(prev[5]) * (now[0] - prev[0]) + math.sin(prev[5]) * (now[1] - prev[1])) / CONTROL_DT
+        s = np.array([fwd, now[3], now[4], now[5], dwrap(now[3], prev[3]), dwrap(now[4], prev[4]),
+                      dwrap(now[5], prev[5])], np.float32)
+        return np.minimum(np.maximum(s, -STATE_CLIP), STATE_CLIP)
 
     def leaf_angles(self) -> np.ndarray:
         """(n_leaves,) how far each leaf has swung from its initial angle, rad."""

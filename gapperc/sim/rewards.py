@@ -1,7 +1,7 @@
 """The gap behaviour's reward (PAPER.md), term by term, as a pure function."""
 from __future__ import annotations
 
-import numpy as np
+import math
 
 COEFFS = {"r_v": 1.5, "r_theta": -0.1, "r_a": -0.05, "r_phi": -0.75, "r_s": -0.001, "r_back": -0.25}
 """r = 1.5 r_v - 0.1 r_θ - 0.05 r_a - 0.75 r_φ - 0.001 r_s - 0.25 r_back."""
@@ -15,17 +15,18 @@ def gap_reward_terms(prev_xy, xy, yaw, target_xy, yaw_rate, roll, pitch, action,
     ``r_a``: |yaw rate|, rad/s; ``r_phi``: |roll| + |pitch|, rad; ``r_s``: squared change of the
     normalised action; ``r_back``: backward speed max(0, -v_x), m/s.
     """
-    prev_xy, xy, target_xy = np.asarray(prev_xy, float), np.asarray(xy, float), np.asarray(target_xy, float)
-    to = target_xy - prev_xy
-    u = to / max(np.linalg.norm(to), 1e-9)
-    bearing = np.arctan2(*(target_xy - xy)[::-1])
+    px, py = float(prev_xy[0]), float(prev_xy[1])
+    x, y = float(xy[0]), float(xy[1])
+    tx, ty = float(target_xy[0]), float(target_xy[1])
+    norm = max(math.hypot(tx - px, ty - py), 1e-9)
+    bearing = math.atan2(ty - y, tx - x)
     return {
-        "r_v": float((xy - prev_xy) @ u / dt),
-        "r_theta": float(abs(np.angle(np.exp(1j * (bearing - yaw))))),
-        "r_a": float(abs(yaw_rate)),
-        "r_phi": float(abs(roll) + abs(pitch)),
-        "r_s": float(np.sum((np.asarray(action) - np.asarray(prev_action)) ** 2)),
-        "r_back": float(max(0.0, -v_x)),
+        "r_v": ((x - px) * (tx - px) + (y - py) * (ty - py)) / norm / dt,
+        "r_theta": abs(math.remainder(bearing - float(yaw), 2 * math.pi)),
+        "r_a": abs(float(yaw_rate)),
+        "r_phi": abs(float(roll)) + abs(float(pitch)),
+        "r_s": float(sum((float(a) - float(b)) ** 2 for a, b in zip(action, prev_action))),
+        "r_back": max(0.0, -float(v_x)),
     }
 
 

@@ -12,7 +12,9 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.sim.envs import GapBehaviourEnv, _worlds
+from gapperc.sim.grid_source import GroundTruthSource
 
 
 def _objarray(values: list) -> np.ndarray:
@@ -36,6 +38,9 @@ class GapVectorEnv(gym.vector.VectorEnv):
         worlds = _worlds(worlds)
         self.envs = [env_cls(worlds=worlds, **env_kwargs) for _ in range(num_envs)]
         self.num_envs = num_envs
+        self._batched = [isinstance(e.source, GroundTruthSource) and type(e.source) is GroundTruthSource for e in self.envs]
+        for e, b in zip(self.envs, self._batched):
+            e.defer_grid = b
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
@@ -52,8 +57,9 @@ class GapVectorEnv(gym.vector.VectorEnv):
         obs, rew = [], np.zeros(self.num_envs)
         term, trunc = np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool)
         infos, final_obs, final_info = [], [None] * self.num_envs, [None] * self.num_envs
-        for i, (e, a) in enumerate(zip(self.envs, actions)):
-            o, r, te, tr, info = e.step(a)
+        stepped = [e.step(a) for e, a in zip(self.envs, actions)]
+        self._batch_grids(stepped)
+        for i, (e, (o, r, te, tr, info)) in enumerate(zip(self.envs, stepped)):
             rew[i], term[i], trunc[i] = r, te, tr
             if te or tr:
                 final_obs[i], final_info[i] = o, info
@@ -67,6 +73,20 @@ class GapVectorEnv(gym.vector.VectorEnv):
             out["final_info"] = _objarray(final_info)
             out["_final_obs"] = done
         return _stack(obs), rew, term, trunc, out
+
+    def _batch_grids(self, stepped) -> None:
+        """Ground-truth grids of every deferred env, one crop call per world (vectorised over envs)."""
+        groups: dict[int, list[int]] = {}
+        for i, (e, b) in enumerate(zip(self.envs, self._batched)):
+            if b:
+                e.source._track_world(e.source.world, e.sim)
+                groups.setdefault(id(e.source.world), []).append(i)
+        for idx in groups.values():
+            world = self.envs[idx[0]].source.world
+            grids = ground_truth_grids(world, np.stack([self.envs[i].sim.pose2d() for i in idx]))
+            for i, g in zip(idx, grids):
+                self.envs[i].grid = g
+                stepped[i][0]["grid"] = g[None].astype(np.uint8)
 
     @staticmethod
     def _infos(infos: list[dict]) -> dict:
