@@ -1,7 +1,7 @@
 """Environment steps per second with ground-truth and lidar grids, single and vectorised, next to
 the raw ``mujoco.mj_step`` rate of the same model in the same run.
 
-    .venv/bin/python tools/bench_env.py [--envs 16] [--steps 200]
+    .venv/bin/python tools/bench_env.py [--envs 32] [--steps 200]
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def rate(step, n):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--envs", type=int, default=32)
     ap.add_argument("--steps", type=int, default=200)
     args = ap.parse_args()
     worlds = make_world_set("smoke")
