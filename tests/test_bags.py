@@ -2,8 +2,6 @@
 simulated and real recordings; damaged and wrong input."""
 from __future__ import annotations
 
-import json
-import os
 import shutil
 import sqlite3
 import subprocess

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -117,3 +116,20 @@ def test_bad_specs_outputs_and_checkpoints(built, tmp_path):
     torch.save({"arch": "SomethingElse/3", "state_dict": {}}, tmp_path / "other.pt")
     with pytest.raises(ConfigError, match="another architecture"):
         load_checkpoint(tmp_path / "other.pt")
+
+
+@pytest.mark.parametrize("name", ["aux_regressor", "selector_supervised"])
+def test_committed_checkpoints_load_and_predict(name, built):
+    import torch
+
+    from gapperc.learn.offline import load_checkpoint
+
+    path = Path(__file__).resolve().parents[1] / "policies" / f"{name}.pt"
+    model = load_checkpoint(path)
+    a = GapDataset(built).arrays()
+    with torch.no_grad():
+        tau, aux = model(torch.from_numpy(a["grid"][:16]), torch.from_numpy(a["state"][:16]), torch.from_numpy(a["goal"][:16]))
+    assert tau.shape == (16,) and aux.shape == (16, 5) and torch.isfinite(aux).all()
+    assert ((tau >= 0) & (tau <= 1)).all()
+    card = path.with_suffix(".md").read_text()
+    assert "Made by" in card and "parameters" in card and path.with_suffix(".metrics.json").is_file()

@@ -5,11 +5,9 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
-from gapperc.perception import FREE, OCCUPIED, UNKNOWN, PerceptionConfig, PerceptionStack, ground_truth_grids
+from gapperc.perception import FREE, OCCUPIED, UNKNOWN, PerceptionConfig, PerceptionStack
 from gapperc.perception.deskew import deskew
-from gapperc.perception.metrics import compare, read_gap
 from gapperc.perception.run import fuse_scans
 from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory
 from gapperc.sensors.run import default_trajectory

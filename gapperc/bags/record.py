@@ -77,7 +77,7 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
         _write(bag, "tf_static", C.tf_msg(ts, [C.transform_msg(ts, "map", "odom", [0, 0, 0], [0, 0, 0], 0),
                                                C.transform_msg(ts, "lidar_mount", "velodyne", [0, 0, 0], [0, tilt, 0], 0)]), 0.0)
         _write(bag, "markers", C.markers_msg(ts, np.asarray(world.meta.markers), 0), 0.0)
-        pose_prev, t = sim.pose6(), 0.0
+        pose_prev = sim.pose6()
         target = 0
         n_steps = warmup + int(round(seconds / CONTROL_DT))
         for k in range(n_steps):

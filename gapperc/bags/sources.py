@@ -33,9 +33,6 @@ class PointCloud2Source:
         return Scan(_stamp_s(msg.header), pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
 
 
-def _stamp_key(h) -> tuple[int, int]:
-    return int(h.stamp.sec), int(h.stamp.nanosec)
-
 
 class VelodyneScanSource:
     """Raw VLP-16 packets. ``time`` of each point is made relative to the scan's first firing."""

@@ -10,7 +10,6 @@ clouds and a preview.
 from __future__ import annotations
 
 import os
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
