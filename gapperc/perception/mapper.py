@@ -183,6 +183,8 @@ class PerceptionStack:
     def update(self, scan: Scan, poses: Trajectory) -> None:
         """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times)."""
         cfg, res, n = self.cfg, self.cfg.res, self.cfg.map_cells
+        if poses.planar and len(scan.no_return):
+            scan = Scan(scan.stamp, scan.points, scan.no_return[self._may_clear(scan.no_return)], scan.world)
         pts, org, nr_d, nr_o = deskew(scan, poses, self.sensor)
         finite = np.isfinite(pts).all(1) & np.isfinite(org).all(1)
         self.stats.rejected_non_finite += int((~finite).sum())
@@ -264,6 +266,16 @@ class PerceptionStack:
                 low[inside] = np.fmin(low[inside], v)
         low = np.where(np.isfinite(low), low, base_z)
         return np.clip(low, base_z - self.cfg.ground_window, base_z + self.cfg.ground_rise)
+
+    def _may_clear(self, nr: np.ndarray) -> np.ndarray:
+        """(m,) no-return beams worth de-skewing on a planar trajectory: the others rise out of the
+        band above the footprint (their height gain does not depend on the gimbal or the yaw)."""
+        d = np.column_stack([nr["x"], nr["y"], nr["z"]]).astype(np.float64)
+        dz = d @ self.sensor.tilt_matrix()[2]
+        rise = self.cfg.obstacle_max - self.sensor.mount_xyz[2] + 0.02
+        with np.errstate(divide="ignore", invalid="ignore"):
+            reach = rise / dz * np.sqrt(np.maximum(0.0, 1 - dz**2))
+        return ~((dz > 0) & (reach < robot.WIDTH_M / 2)) | ~np.isfinite(d).all(1)
 
     def _into_body(self, o: np.ndarray, d: np.ndarray, base: np.ndarray) -> np.ndarray:
         """(n,) whether beams o + t d point into the robot's own body or payload: a real VLP-16
