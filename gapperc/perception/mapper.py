@@ -285,7 +285,12 @@ class PerceptionStack:
         ob = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]])
         db = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]])
         hit = np.zeros(len(o), bool)
-        down = np.flatnonzero(db[:, 2] < 0)  # the sensor is above the body: only beams going down reach it
+        # from above the body, only beams descending steeper than its nearest top edge can reach it
+        mx, my, mz = self.sensor.mount_xyz
+        slopes = [(mz - hi[2]) / np.hypot(max(abs(lo[0]), abs(hi[0])) + abs(mx), max(abs(lo[1]), abs(hi[1])) + abs(my))
+                  for lo, hi in ROBOT_BOXES]
+        steep = max(0.0, min(slopes)) * 0.9
+        down = np.flatnonzero(db[:, 2] < -steep / np.sqrt(1 + steep**2))
         for lo, hi in ROBOT_BOXES:  # the body's exact boxes: the sensor sits just above the payload
             hit[down] |= np.isfinite(ray_box_distance(ob[down], db[down], lo - 0.01, hi + 0.01))
         return hit
