@@ -121,19 +121,17 @@ def raycast_world(
     """Simulate the tilted spinning VLP-16 driving through a world; write its clouds."""
     from tqdm import tqdm
 
-    from gapperc.errors import ConfigError
-    from gapperc.sensors import ODOMETRY_PRESETS, SensorConfig, Trajectory, preset
+    from gapperc.sensors import SensorConfig, Trajectory, odometry_preset, preset
     from gapperc.sensors.run import raycast_world as run, write_raycast
     from gapperc.world import load_world
 
     w = load_world(world)
-    if odometry not in ODOMETRY_PRESETS:
-        raise ConfigError(f"unknown odometry preset {odometry!r}; known: {', '.join(ODOMETRY_PRESETS)}")
+    odo = odometry_preset(odometry)
     sensor = SensorConfig(rpm=rpm, return_mode=return_mode, tilt_deg=tilt_deg, gimbal_rev_s=gimbal_rev_s,
                           mount_xyz=(0.0, 0.0, mount_height), range_max=range_max)
     traj = Trajectory.load(trajectory) if trajectory else None
     with tqdm(desc="revolutions", unit="rev", disable=None) as bar:
-        res = run(w, traj, duration=duration, sensor=sensor, noise=preset(noise), odometry=ODOMETRY_PRESETS[odometry],
+        res = run(w, traj, duration=duration, sensor=sensor, noise=preset(noise), odometry=odo,
                   seed=seed, progress=bar.update)
     if fmt == "bag":
         from gapperc.bags.episode_io import write_raycast_bag
@@ -199,12 +197,10 @@ def record(
     from tqdm import tqdm
 
     from gapperc.bags.record import record_episode
-    from gapperc.errors import ConfigError
-    from gapperc.sensors import ODOMETRY_PRESETS
+    from gapperc.sensors import odometry_preset
     from gapperc.world import load_world
 
-    if odometry not in ODOMETRY_PRESETS:
-        raise ConfigError(f"unknown odometry preset {odometry!r}; known: {', '.join(ODOMETRY_PRESETS)}")
+    odometry_preset(odometry)
     w = load_world(world)
     with tqdm(total=int(round(seconds / 0.1)) + 5, desc="steps", unit="step", disable=None) as bar:
         r = record_episode(w, out, storage=storage, distro=distro, seconds=seconds, noise=noise, odometry=odometry,

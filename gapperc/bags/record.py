@@ -20,7 +20,7 @@ import numpy as np
 from gapperc.bags import convert as C
 from gapperc.bags.writer import BagWriter
 from gapperc.perception import PerceptionStack, ground_truth_grids
-from gapperc.sensors import ODOMETRY_PRESETS, LidarSimulator, SensorConfig, Trajectory, preset
+from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, drifted, odometry_preset, preset
 from gapperc.sim.labels import aux_labels
 from gapperc.sim.physics import CONTROL_DT, RobotSim
 from gapperc.sim.scripted import Context, scripted_gap
@@ -62,13 +62,12 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
     sim.reset(start)
     lidar = LidarSimulator(world, sensor, preset(noise), seed=seed, threads=1)
     stack = PerceptionStack(sensor=sensor)
-    odo = ODOMETRY_PRESETS[odometry]
+    odo = odometry_preset(odometry)
     drift_dir = rng.uniform(-np.pi, np.pi)
     travelled = 0.0
 
     def believed(p6, dist):
-        return p6 + np.array([odo.drift_per_m * dist * np.cos(drift_dir), odo.drift_per_m * dist * np.sin(drift_dir),
-                              0, 0, 0, odo.yaw_drift_per_m * dist])
+        return drifted(p6, odo, dist, drift_dir)
 
     perceived, truth, times = [], [], []
     with BagWriter(out, storage=storage, distro=distro) as bag:

@@ -94,6 +94,20 @@ ODOMETRY_PRESETS = {
 }
 
 
+def odometry_preset(name: str) -> OdometryNoise:
+    if name not in ODOMETRY_PRESETS:
+        raise ConfigError(f"unknown odometry preset {name!r}; known: {', '.join(ODOMETRY_PRESETS)}")
+    return ODOMETRY_PRESETS[name]
+
+
+def drifted(pose6: np.ndarray, noise: OdometryNoise, distance: float, direction: float) -> np.ndarray:
+    """A pose (6,) as odometry believes it after ``distance`` m of travel: position drift along
+    ``direction`` (rad) and heading drift, both growing with distance (no jitter)."""
+    return np.asarray(pose6, float) + np.array([noise.drift_per_m * distance * np.cos(direction),
+                                                noise.drift_per_m * distance * np.sin(direction), 0, 0, 0,
+                                                noise.yaw_drift_per_m * distance])
+
+
 def believed_trajectory(true: Trajectory, noise: OdometryNoise, rng: np.random.Generator) -> Trajectory:
     """The trajectory the robot believes: drift growing with distance travelled, plus jitter."""
     p = true.poses.copy()

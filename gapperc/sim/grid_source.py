@@ -55,13 +55,11 @@ class LidarSource(_LeafTracking):
     600 RPM); ``warmup`` revolutions at the start pose before the first observation."""
 
     def __init__(self, noise: str = "default", odometry: str = "none", warmup: int = 5, seed: int = 0):
-        from gapperc.sensors import ODOMETRY_PRESETS, SensorConfig, preset
+        from gapperc.sensors import SensorConfig, odometry_preset, preset
 
         self.sensor = SensorConfig()
         self.noise = preset(noise)
-        if odometry not in ODOMETRY_PRESETS:
-            raise ConfigError(f"unknown odometry preset {odometry!r}")
-        self.odometry = ODOMETRY_PRESETS[odometry]
+        self.odometry = odometry_preset(odometry)
         self.warmup, self.seed = warmup, seed
 
     def reset(self, world, sim, rng):
@@ -83,10 +81,9 @@ class LidarSource(_LeafTracking):
             self.stack.update(self.lidar.scan(still, k * CONTROL_DT, (k + 1) * CONTROL_DT), still)
 
     def _believed(self, pose6):
-        o = self.odometry
-        return pose6 + np.array([o.drift_per_m * self._odo * np.cos(self._drift_dir),
-                                 o.drift_per_m * self._odo * np.sin(self._drift_dir), 0, 0, 0,
-                                 o.yaw_drift_per_m * self._odo])
+        from gapperc.sensors import drifted
+
+        return drifted(pose6, self.odometry, self._odo, self._drift_dir)
 
     def observe(self, sim):
         from gapperc.sensors import LidarSimulator, Trajectory
