@@ -5,6 +5,7 @@ import numpy as np
 
 from gapperc.bags.types import LABELS_TYPE, BagError, make
 from gapperc.sensors.scan import POINT_DTYPE
+from gapperc.sensors.trajectory import quat_to_rpy, rpy_to_quat
 
 PC2_TYPES = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16, 5: np.int32, 6: np.uint32, 7: np.float32, 8: np.float64}
 """sensor_msgs/PointField datatype codes."""
@@ -88,22 +89,9 @@ def grid_from_msg(msg) -> np.ndarray:
     return st.T[::-1, ::-1].copy()
 
 
-def quat_from_rpy(roll, pitch, yaw) -> tuple[float, float, float, float]:
-    cr, sr, cp, sp, cy, sy = (np.cos(roll / 2), np.sin(roll / 2), np.cos(pitch / 2), np.sin(pitch / 2),
-                              np.cos(yaw / 2), np.sin(yaw / 2))
-    return (float(cr * cp * cy + sr * sp * sy), float(sr * cp * cy - cr * sp * sy),
-            float(cr * sp * cy + sr * cp * sy), float(cr * cp * sy - sr * sp * cy))
-
-
-def rpy_from_quat(w, x, y, z) -> np.ndarray:
-    return np.array([np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
-                     np.arcsin(np.clip(2 * (w * y - z * x), -1, 1)),
-                     np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
-
-
 def pose_msg(ts, pose6):
     x, y, z, r, p, yw = map(float, pose6)
-    w, qx, qy, qz = quat_from_rpy(r, p, yw)
+    w, qx, qy, qz = rpy_to_quat(r, p, yw)
     return make(ts, "geometry_msgs/msg/Pose", position=make(ts, "geometry_msgs/msg/Point", x=x, y=y, z=z),
                 orientation=make(ts, "geometry_msgs/msg/Quaternion", x=qx, y=qy, z=qz, w=w))
 
@@ -118,11 +106,11 @@ def odom_msg(ts, pose6, twist2, t_ns: int, frame="odom", child="base_link"):
 
 def odom_pose(msg) -> np.ndarray:
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    return np.concatenate([[p.x, p.y, p.z], rpy_from_quat(q.w, q.x, q.y, q.z)])
+    return np.concatenate([[p.x, p.y, p.z], quat_to_rpy(q.w, q.x, q.y, q.z)])
 
 
 def transform_msg(ts, parent: str, child: str, xyz, rpy, t_ns: int):
-    w, qx, qy, qz = quat_from_rpy(*rpy)
+    w, qx, qy, qz = rpy_to_quat(*map(float, rpy))
     tf = make(ts, "geometry_msgs/msg/Transform",
               translation=make(ts, "geometry_msgs/msg/Vector3", x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
               rotation=make(ts, "geometry_msgs/msg/Quaternion", x=qx, y=qy, z=qz, w=w))

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from gapperc.bags import convert as C
-from gapperc.bags.sources import LIDAR_SOURCES, VelodyneScanSource
+from gapperc.bags.sources import LIDAR_SOURCES
 from gapperc.bags.types import BagError, typestore
 from gapperc.perception import PerceptionStack
 from gapperc.perception.mapper import FREE
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan
-from gapperc.sensors.trajectory import Trajectory
+from gapperc.sensors.trajectory import Trajectory, quat_to_rpy
 
 PREFERRED_LIDAR = ("/velodyne_points", "/points", "/velodyne_packets", "/ouster/points")
 PREFERRED_POSE = ("/odom", "/odometry", "/ground_truth/odom")
@@ -133,7 +133,7 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
                     if tr.child_frame_id == "base_link":
                         pose_t.append(tr.header.stamp.sec + tr.header.stamp.nanosec * 1e-9)
                         q, p = tr.transform.rotation, tr.transform.translation
-                        poses.append(np.concatenate([[p.x, p.y, p.z], C.rpy_from_quat(q.w, q.x, q.y, q.z)]))
+                        poses.append(np.concatenate([[p.x, p.y, p.z], quat_to_rpy(q.w, q.x, q.y, q.z)]))
             elif conn.topic == "/tf_static":
                 for tr in msg.transforms:
                     statics[(tr.header.frame_id, tr.child_frame_id)] = tr.transform
@@ -223,7 +223,7 @@ def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static) -> SensorCo
     tr = statics.get(("lidar_mount", "velodyne"))
     if tr is not None:
         q = tr.rotation
-        tilt = float(np.rad2deg(C.rpy_from_quat(q.w, q.x, q.y, q.z)[1]))
+        tilt = float(np.rad2deg(quat_to_rpy(q.w, q.x, q.y, q.z)[1]))
     if len(gimbal) >= 2:
         t, a = np.asarray(gimbal_t), np.unwrap(np.asarray(gimbal))
         rate, phase = np.polyfit(t, a, 1)
@@ -305,4 +305,4 @@ def _copy_with_grids(paths, bag_out, storage, times, states) -> Path:
 
 
 
-__all__ = ["bag_to_grid", "fit_plane", "read_bag", "VelodyneScanSource"]
+__all__ = ["bag_to_grid", "fit_plane", "read_bag"]

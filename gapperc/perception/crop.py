@@ -42,10 +42,6 @@ class Raster:
             cache[pad] = self.padded(pad)
         return cache[pad]
 
-    def cell_of(self, xy: np.ndarray) -> np.ndarray:
-        """(n, 2) int indices of the cells containing the points ``xy`` (n, 2)."""
-        return np.floor((np.asarray(xy) - np.asarray(self.origin)) / self.res).astype(np.int64)
-
 
 def crop(raster: Raster, poses: np.ndarray, *, chunk: int = 32) -> np.ndarray:
     """Sample robot-centric grids at ``poses`` (N, 3) of (x, y, yaw) → (N, 80, 80) of raster values.

@@ -1,12 +1,29 @@
 """Robot trajectories: timed 6-DoF poses of ``base_link`` in ``map``, interpolated linearly."""
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from gapperc.errors import SensorError
+
+
+def quat_to_rpy(w: float, x: float, y: float, z: float) -> np.ndarray:
+    """Unit quaternion → roll, pitch, yaw (3,), rad, in the ZYX convention of REP-103."""
+    w, x, y, z = float(w), float(x), float(y), float(z)
+    return np.array([math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                     math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+                     math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))])
+
+
+def rpy_to_quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """Roll, pitch, yaw (rad) → unit quaternion (w, x, y, z), the inverse of :func:`quat_to_rpy`."""
+    cr, sr, cp, sp = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
 def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:

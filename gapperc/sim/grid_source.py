@@ -29,7 +29,7 @@ class GridSource(Protocol):
 class _LeafTracking:
     """Keeps a copy of the world whose leaves follow the physics."""
 
-    def _track_world(self, world: World, sim: RobotSim) -> bool:
+    def _track_world(self, sim: RobotSim) -> bool:
         if not sim.leaf_joints:
             return False
         angles = sim.leaf_angles()
@@ -46,7 +46,7 @@ class GroundTruthSource(_LeafTracking):
         self._angles = np.zeros(len(sim.leaf_joints))
 
     def observe(self, sim):
-        self._track_world(self.world, sim)
+        self._track_world(sim)
         return ground_truth_grids(self.world, sim.pose2d()[None])[0]
 
 
@@ -88,7 +88,7 @@ class LidarSource(_LeafTracking):
     def observe(self, sim):
         from gapperc.sensors import LidarSimulator, Trajectory
 
-        if self._track_world(self.world, sim):
+        if self._track_world(sim):
             self.lidar = LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, threads=1)
         now = sim.pose6()
         t0, t1 = self._t0 + sim.time - CONTROL_DT, self._t0 + sim.time

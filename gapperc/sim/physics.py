@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 
 from gapperc import robot
+from gapperc.sensors.trajectory import quat_to_rpy
 from gapperc.sim.model import RobotParams, build_mjcf
 from gapperc.world.world import World
 
@@ -35,15 +36,6 @@ class DriveParams:
 
 STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""
-
-
-def quat_to_rpy(q: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) → roll, pitch, yaw (rad), the ZYX convention of REP-103."""
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
 
 
 class RobotSim:
@@ -98,7 +90,7 @@ class RobotSim:
         """(6,) x, y, z, roll, pitch, yaw of base_link in map (cached until the next step)."""
         if self._pose is None:
             q = self.data.qpos[self._qadr:self._qadr + 7]
-            self._pose = np.concatenate([q[:3], quat_to_rpy(q[3:])])
+            self._pose = np.concatenate([q[:3], quat_to_rpy(*q[3:])])
         return self._pose.copy()
 
     def pose2d(self) -> np.ndarray:

@@ -79,7 +79,7 @@ class GapVectorEnv(gym.vector.VectorEnv):
         groups: dict[int, list[int]] = {}
         for i, (e, b) in enumerate(zip(self.envs, self._batched)):
             if b:
-                e.source._track_world(e.source.world, e.sim)
+                e.source._track_world(e.sim)
                 groups.setdefault(id(e.source.world), []).append(i)
         for idx in groups.values():
             world = self.envs[idx[0]].source.world
