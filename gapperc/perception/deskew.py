@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gapperc.perception.kernels import deskew_planar
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan
 from gapperc.sensors.trajectory import Trajectory, rpy_to_matrix
@@ -16,21 +17,13 @@ def sensor_frames(times: np.ndarray, trajectory: Trajectory, sensor: SensorConfi
     return r_wb @ r_bv, pose[:, :3] + np.einsum("kij,kj->ki", r_wb, o_bv)
 
 
-def _planar(times, trajectory: Trajectory, sensor: SensorConfig, vecs: np.ndarray, translate: bool):
-    """Fast path for planar trajectories: map ← velodyne is Rz(yaw + gimbal) · tilt."""
-    yaw = np.interp(times, trajectory.times, trajectory.poses[:, 5])
-    psi = yaw + sensor.gimbal_angle(times)
-    m = vecs @ sensor.tilt_matrix().T
-    c, s = np.cos(psi), np.sin(psi)
-    out = np.column_stack([c * m[:, 0] - s * m[:, 1], s * m[:, 0] + c * m[:, 1], m[:, 2]])
-    origin = None
-    if translate:
-        mx, my, mz = sensor.mount_xyz
-        cy, sy = np.cos(yaw), np.sin(yaw)
-        origin = np.column_stack([np.interp(times, trajectory.times, trajectory.poses[:, 0]) + cy * mx - sy * my,
-                                  np.interp(times, trajectory.times, trajectory.poses[:, 1]) + sy * mx + cy * my,
-                                  np.interp(times, trajectory.times, trajectory.poses[:, 2]) + mz])
-    return out, origin
+def _planar(times, trajectory: Trajectory, sensor: SensorConfig, vecs) -> tuple[np.ndarray, np.ndarray]:
+    """Fast path for planar trajectories: map ← velodyne is Rz(yaw + gimbal) · tilt. ``vecs`` is
+    (x, y, z) columns (n,); returns rotated vectors (n, 3) and sensor origins (n, 3)."""
+    p = trajectory.poses
+    return deskew_planar(*vecs, times, trajectory.times, p[:, 0], p[:, 1], p[:, 2], p[:, 5], sensor.tilt_matrix(),
+                         float(sensor.gimbal_phase), 2 * np.pi * float(sensor.gimbal_rev_s),
+                         np.asarray(sensor.mount_xyz, np.float64))
 
 
 def deskew(scan: Scan, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -40,13 +33,14 @@ def deskew(scan: Scan, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np
     the sensor origin at its firing, each no-return beam's unit direction and origin. float64, m.
     """
     t = scan.stamp + scan.points["time"].astype(np.float64)
-    xyz = np.column_stack([scan.points["x"], scan.points["y"], scan.points["z"]]).astype(np.float64)
     tn = scan.stamp + scan.no_return["time"].astype(np.float64)
-    dn = np.column_stack([scan.no_return["x"], scan.no_return["y"], scan.no_return["z"]]).astype(np.float64)
     if trajectory.planar:
-        p, o = _planar(t, trajectory, sensor, xyz, True)
-        dnw, onw = _planar(tn, trajectory, sensor, dn, True)
-        return p + o, o, dnw, onw
+        p, o = _planar(t, trajectory, sensor, (scan.points["x"], scan.points["y"], scan.points["z"]))
+        dnw, onw = _planar(tn, trajectory, sensor, (scan.no_return["x"], scan.no_return["y"], scan.no_return["z"]))
+        p += o
+        return p, o, dnw, onw
+    xyz = np.column_stack([scan.points["x"], scan.points["y"], scan.points["z"]]).astype(np.float64)
+    dn = np.column_stack([scan.no_return["x"], scan.no_return["y"], scan.no_return["z"]]).astype(np.float64)
     r, o = sensor_frames(t, trajectory, sensor)
     rn, on = sensor_frames(tn, trajectory, sensor)
     return o + np.einsum("kij,kj->ki", r, xyz), o, np.einsum("kij,kj->ki", rn, dn), on

@@ -1,0 +1,257 @@
+"""The mapper's inner loops, compiled with numba: one pass over a scan's beams, one over the
+clearing window. What they compute, and every threshold, is described in :mod:`.mapper`; these
+functions only make it fast (a scan of 30,000 beams in about a millisecond on one core).
+
+All lengths in m, angles in rad, world cells of ``res`` with ring index ``(ix % n) * n + iy % n``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+TWO_PI = 2.0 * math.pi
+
+
+@njit(**_JIT)
+def bearing_bin(x, y, n_t):
+    """Polar bearing bin (0 .. n_t-1) of the direction (x, y)."""
+    return int(math.floor((math.atan2(y, x) + math.pi) * (n_t / TWO_PI))) % n_t
+
+
+@njit(**_JIT)
+def deskew_planar(x, y, z, t, tt, tx, ty, tz, tyaw, tilt, phase, rate, mount):
+    """Vectors (x, y, z) (n,) in ``velodyne`` at times ``t`` (n,) rotated into ``map`` along a planar
+    trajectory (knots ``tt``, positions ``tx``/``ty``/``tz``, ``tyaw``), and the sensor origins:
+    map ← velodyne is Rz(yaw + gimbal(t)) · tilt. Returns (n, 3) vectors, (n, 3) origins."""
+    n = len(t)
+    px, py, pz, yaw = np.interp(t, tt, tx), np.interp(t, tt, ty), np.interp(t, tt, tz), np.interp(t, tt, tyaw)
+    vec, org = np.empty((n, 3)), np.empty((n, 3))
+    for i in range(n):
+        vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
+        mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
+        my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
+        mz = tilt[2, 0] * vx + tilt[2, 1] * vy + tilt[2, 2] * vz
+        psi = yaw[i] + (phase + rate * t[i])
+        c, s = math.cos(psi), math.sin(psi)
+        vec[i, 0], vec[i, 1], vec[i, 2] = c * mx - s * my, s * mx + c * my, mz
+        cy, sy = math.cos(yaw[i]), math.sin(yaw[i])
+        org[i, 0] = px[i] + cy * mount[0] - sy * mount[1]
+        org[i, 1] = py[i] + sy * mount[0] + cy * mount[1]
+        org[i, 2] = pz[i] + mount[2]
+    return vec, org
+
+
+@njit(**_JIT)
+def _hits_box(o, d, lo, hi):
+    """Whether the ray o + t d, t > 0, meets the axis-aligned box [lo, hi] (slab test)."""
+    tmin, tmax = 0.0, np.inf
+    for k in range(3):
+        if d[k] == 0.0:
+            if o[k] < lo[k] or o[k] > hi[k]:
+                return False
+            continue
+        t1, t2 = (lo[k] - o[k]) / d[k], (hi[k] - o[k]) / d[k]
+        tmin, tmax = max(tmin, min(t1, t2)), min(tmax, max(t1, t2))
+    return tmax >= tmin and tmin > 0
+
+
+@njit(**_JIT)
+def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origin, diff, P, layers, boxes, out_stats):
+    """Fuse one de-skewed scan into the ring-buffer map, in place.
+
+    ``pts``/``org`` (n, 3) returns and their sensor origins, ``nr_d``/``nr_o`` (m, 3) no-return
+    beams (unit directions, origins), ``base`` (6,) the believed pose at mid-scan, ``logodds``
+    (K, n*n) float32, ``ground`` (n*n,) float32 lowest return per cell (NaN: none), ``stamp``
+    (K, n*n) the last scan id that hit each cell, ``origin`` (2,) world cell of the window's low
+    corner, ``diff`` (K, n_t, n_r + 1) int32 scratch, ``boxes`` (2, 2, 3) the robot's body boxes.
+    ``P`` holds the scalar parameters in the order :class:`~.mapper.PerceptionStack` builds them.
+    ``out_stats`` (3,) receives rejected non-finite, self and obstacle point counts.
+    """
+    (res, n_f, margin, half_l, half_w, top, max_range, obstacle_min, obstacle_max, ground_window, ground_rise,
+     clear_m, polar_m, n_t_f, n_r_f, radius_cells_f, footprint_free, steep, l_hit, l_miss, l_min, l_max) = (
+        P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8], P[9], P[10], P[11], P[12], P[13], P[14], P[15],
+        P[16], P[17], P[18], P[19], P[20], P[21])
+    n, n_t, n_r, R = int(n_f), int(n_t_f), int(n_r_f), int(radius_cells_f)
+    l_hit, l_miss, l_min, l_max = np.float32(l_hit), np.float32(l_miss), np.float32(l_min), np.float32(l_max)
+    K = len(layers) - 1
+    c, s = math.cos(base[5]), math.sin(base[5])
+    m = len(pts)
+
+    # returns: reject non-finite, the robot itself and far points; update the ground layer
+    keep = np.zeros(m, np.bool_)
+    flat = np.empty(m, np.int64)
+    inside = np.zeros(m, np.bool_)
+    cx_of, cy_of = np.empty(m, np.int64), np.empty(m, np.int64)
+    n_bad = n_self = n_kept = 0
+    sx = sy = 0.0
+    for i in range(m):
+        px, py, pz, ox, oy, oz = pts[i, 0], pts[i, 1], pts[i, 2], org[i, 0], org[i, 1], org[i, 2]
+        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)
+                and np.isfinite(ox) and np.isfinite(oy) and np.isfinite(oz)):
+            n_bad += 1
+            continue
+        dx, dy = px - base[0], py - base[1]
+        bx, by = c * dx + s * dy, -s * dx + c * dy
+        if abs(bx) < half_l + margin and abs(by) < half_w + margin and pz - base[2] < top:
+            n_self += 1
+            continue
+        if (px - ox) ** 2 + (py - oy) ** 2 + (pz - oz) ** 2 > max_range * max_range:
+            continue
+        keep[i] = True
+        n_kept += 1
+        sx += ox
+        sy += oy
+        ix, iy = int(math.floor(px / res)), int(math.floor(py / res))
+        cx_of[i], cy_of[i] = ix, iy
+        flat[i] = (ix % n) * n + iy % n
+        if 0 <= ix - origin[0] < n and 0 <= iy - origin[1] < n:
+            inside[i] = True
+            g, z32 = ground[flat[i]], np.float32(pz)
+            if not g <= z32:
+                ground[flat[i]] = z32
+    centre_x, centre_y = (sx / n_kept, sy / n_kept) if n_kept else (base[0], base[1])
+
+    # local ground, layer and obstacle flag of each kept return; hits into the map
+    gz = np.empty(m)
+    extend = np.zeros(m, np.bool_)
+    near = np.full(n_t, np.inf)
+    n_obs = 0
+    for i in range(m):
+        if not keep[i]:
+            continue
+        low = np.inf
+        if inside[i]:
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    v = ground[((cx_of[i] + di) % n) * n + (cy_of[i] + dj) % n]
+                    if v < low:
+                        low = v
+        if not np.isfinite(low):
+            low = base[2]
+        g = min(max(low, base[2] - ground_window), base[2] + ground_rise)
+        gz[i] = g
+        h = pts[i, 2] - g
+        extend[i] = h <= obstacle_min
+        k = -1
+        while k < K and h > layers[k + 1]:
+            k += 1
+        if 0 <= k < K and inside[i]:
+            n_obs += 1
+            f = flat[i]
+            if stamp[k, f] != scan_id:
+                stamp[k, f] = scan_id
+                logodds[k, f] = min(max(logodds[k, f] + l_hit, l_min), l_max)
+            b = bearing_bin(pts[i, 0] - centre_x, pts[i, 1] - centre_y, n_t)
+            near[b] = min(near[b], math.hypot(pts[i, 0] - centre_x, pts[i, 1] - centre_y))
+
+    # ray clearing: difference array along range on the polar raster, per layer
+    diff[:] = 0
+    for i in range(m):
+        if keep[i]:
+            _lay_ray(org[i, 0], org[i, 1], org[i, 2], pts[i, 0], pts[i, 1], pts[i, 2], gz[i], extend[i],
+                     layers, polar_m, n_t, n_r, diff)
+    pitch_min = -steep / math.sqrt(1.0 + steep * steep)
+    ob, db = np.empty(3), np.empty(3)
+    for j in range(len(nr_d)):
+        dx, dy, dz, ox, oy, oz = nr_d[j, 0], nr_d[j, 1], nr_d[j, 2], nr_o[j, 0], nr_o[j, 1], nr_o[j, 2]
+        if not (np.isfinite(dx) and np.isfinite(dy) and np.isfinite(dz)
+                and np.isfinite(ox) and np.isfinite(oy) and np.isfinite(oz)):
+            continue
+        if dz > 0 and (base[2] + obstacle_max - oz) / dz * math.hypot(dx, dy) < half_w:
+            continue  # rises out of the band above the robot's own footprint
+        rx, ry = ox - base[0], oy - base[1]
+        ob[0], ob[1], ob[2] = c * rx + s * ry, -s * rx + c * ry, oz - base[2]
+        db[0], db[1], db[2] = c * dx + s * dy, -s * dx + c * dy, dz
+        if db[2] < pitch_min and (_hits_box(ob, db, boxes[0, 0] - 0.01, boxes[0, 1] + 0.01)
+                                  or _hits_box(ob, db, boxes[1, 0] - 0.01, boxes[1, 1] + 0.01)):
+            continue  # points into the robot's own body
+        ex, ey, ez = ox + dx * clear_m, oy + dy * clear_m, oz + dz * clear_m
+        r_e = math.hypot(ex - centre_x, ey - centre_y)
+        b = bearing_bin(ex - centre_x, ey - centre_y, n_t)
+        scale = min(1.0, max(near[b] - res, 0.0) / max(r_e, 1e-9))
+        _lay_ray(ox, oy, oz, ox + (ex - ox) * scale, oy + (ey - oy) * scale, oz + (ez - oz) * scale, base[2],
+                 False, layers, polar_m, n_t, n_r, diff)
+    for k in range(K):
+        for t in range(n_t):
+            run = 0
+            for r in range(n_r + 1):
+                run += diff[k, t, r]
+                diff[k, t, r] = 1 if run > 0 else 0
+
+    # misses on the window's cells not hit this scan
+    ccx, ccy = int(math.floor(centre_x / res)), int(math.floor(centre_y / res))
+    for a in range(-R, R + 1):
+        wx = ccx + a
+        if not 0 <= wx - origin[0] < n:
+            continue
+        for bb in range(-R, R + 1):
+            wy = ccy + bb
+            if not 0 <= wy - origin[1] < n:
+                continue
+            qx, qy = (wx + 0.5) * res, (wy + 0.5) * res
+            foot = False
+            if footprint_free:
+                fx, fy = qx - base[0], qy - base[1]
+                foot = abs(c * fx + s * fy) < half_l and abs(-s * fx + c * fy) < half_w
+            pr = int(math.hypot(qx - centre_x, qy - centre_y) / polar_m)
+            if pr >= n_r and not foot:
+                continue
+            pt = bearing_bin(qx - centre_x, qy - centre_y, n_t)
+            f = (wx % n) * n + wy % n
+            for k in range(K):
+                if (foot or (pr < n_r and diff[k, pt, pr])) and stamp[k, f] != scan_id:
+                    logodds[k, f] = min(max(logodds[k, f] + l_miss, l_min), l_max)
+    out_stats[0], out_stats[1], out_stats[2] = n_bad, n_self, n_obs
+
+
+@njit(**_JIT)
+def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff):
+    """Mark the ray o → e on the polar raster, laid from the raster's centre along its own bearing:
+    per layer (heights above ``gz``), +1 at the first range bin it covers, -1 past the last.
+    ``extend`` (a ground hit) also covers its end in the lowest layer."""
+    vx, vy = ex - ox, ey - oy
+    r_e = math.hypot(vx, vy)
+    t = bearing_bin(vx, vy, n_t)
+    z_o, dz = oz - gz, ez - oz
+    for k in range(len(layers) - 1):
+        lo, hi = layers[k], layers[k + 1]
+        if dz == 0.0:
+            s0, s1 = (0.0, 1.0) if lo < z_o <= hi else (1.0, 0.0)
+        else:
+            a, b = (lo - z_o) / dz, (hi - z_o) / dz
+            s0, s1 = (a, b) if dz > 0 else (b, a)
+            s0, s1 = min(max(s0, 0.0), 1.0), min(max(s1, 0.0), 1.0)
+        if k == 0 and extend:
+            s1 = 1.0
+        r0 = min(int(s0 * r_e / polar_m), n_r)
+        r1 = min(int(s1 * r_e / polar_m) + 1, n_r)
+        if s1 > s0 and r1 > r0:
+            diff[k, t, r0] += 1
+            diff[k, t, r1] -= 1
+
+
+@njit(**_JIT)
+def crop_states(logodds, origin, n, res, l_occ, poses, cell_x, cell_y, free, occupied, unknown, out):
+    """Three-state robot-centric crops straight from the ring buffer: ``poses`` (N, 3) → ``out``
+    (N, 80, 80) uint8. A crop cell reads the map cell containing its centre; occupied if any layer's
+    log-odds exceeds ``l_occ``, free if the lowest layer's is below 0, unknown otherwise or outside."""
+    K = logodds.shape[0]
+    for p in range(len(poses)):
+        c, s = math.cos(poses[p, 2]), math.sin(poses[p, 2])
+        for r in range(len(cell_x)):
+            for q in range(len(cell_y)):
+                ix = int(math.floor((poses[p, 0] + c * cell_x[r] - s * cell_y[q]) / res))
+                iy = int(math.floor((poses[p, 1] + s * cell_x[r] + c * cell_y[q]) / res))
+                v = unknown
+                if 0 <= ix - origin[0] < n and 0 <= iy - origin[1] < n:
+                    f = (ix % n) * n + iy % n
+                    if logodds[0, f] < 0:
+                        v = free
+                    for k in range(K):
+                        if logodds[k, f] > l_occ:
+                            v = occupied
+                out[p, r, q] = v
+    return out
