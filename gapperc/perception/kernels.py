@@ -15,45 +15,111 @@ _JIT = dict(cache=True, nogil=True, error_model="numpy")
 TWO_PI = 2.0 * math.pi
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def bearing_bin(x, y, n_t):
-    """Polar bearing bin (0 .. n_t-1) of the direction (x, y)."""
-    return int(math.floor((math.atan2(y, x) + math.pi) * (n_t / TWO_PI))) % n_t
+    """Polar bearing bin (0 .. n_t-1) of the direction (x, y): atan2 by a minimax polynomial
+    (error under 1e-5 rad, a thousandth of a 0.5° bin), several times cheaper than libm's."""
+    ax, ay = abs(x), abs(y)
+    hi, lo = max(ax, ay), min(ax, ay)
+    a = lo / hi if hi > 0.0 else 0.0
+    a2 = a * a
+    ang = a * (0.9998660 + a2 * (-0.3302995 + a2 * (0.1801410 + a2 * (-0.0851330 + a2 * 0.0208351))))
+    if ay > ax:
+        ang = 0.5 * math.pi - ang
+    if x < 0.0:
+        ang = math.pi - ang
+    if y < 0.0:
+        ang = -ang
+    b = int((ang + math.pi) * (n_t / TWO_PI))
+    return b - n_t if b >= n_t else b
+
+
+@njit(**_JIT)
+def _ring_rows(origin, n):
+    """Ring row of every window offset u = -1 .. n (index u + 1): (origin + u) mod n."""
+    rows = np.empty(n + 2, np.int64)
+    for u in range(-1, n + 1):
+        rows[u + 1] = (origin + u) % n
+    return rows
 
 
 @njit(**_JIT)
 def deskew_planar(x, y, z, t, tt, tx, ty, tz, tyaw, tilt, phase, rate, mount):
     """Vectors (x, y, z) (n,) in ``velodyne`` at times ``t`` (n,) rotated into ``map`` along a planar
     trajectory (knots ``tt``, positions ``tx``/``ty``/``tz``, ``tyaw``), and the sensor origins:
-    map ← velodyne is Rz(yaw + gimbal(t)) · tilt. Returns (n, 3) vectors, (n, 3) origins."""
+    map ← velodyne is Rz(yaw + gimbal(t)) · tilt. Returns (n, 3) vectors, (n, 3) origins.
+
+    Times come in firing order, so the rotation angle creeps: its sine and cosine are taken exactly
+    at a reference angle and stepped from there by the angle-sum formula (a 5th-order series in
+    the step, which stays under 0.01 rad), five times cheaper than libm per beam."""
     n = len(t)
-    px, py, pz, yaw = np.interp(t, tt, tx), np.interp(t, tt, ty), np.interp(t, tt, tz), np.interp(t, tt, tyaw)
     vec, org = np.empty((n, 3)), np.empty((n, 3))
+    last, j = len(tt) - 1, 0
+    ref, c_ref, s_ref = 0.0, 1.0, 0.0
     for i in range(n):
+        ti = t[i]
+        if not (tt[j] <= ti < tt[min(j + 1, last)]):  # times come sorted: the segment rarely changes
+            j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
+        if last == 0 or ti <= tt[0]:
+            px, py, pz, yw = tx[0], ty[0], tz[0], tyaw[0]
+        elif ti >= tt[last]:
+            px, py, pz, yw = tx[last], ty[last], tz[last], tyaw[last]
+        else:
+            w = (ti - tt[j]) / (tt[j + 1] - tt[j])
+            px, py = tx[j] + w * (tx[j + 1] - tx[j]), ty[j] + w * (ty[j + 1] - ty[j])
+            pz, yw = tz[j] + w * (tz[j + 1] - tz[j]), tyaw[j] + w * (tyaw[j + 1] - tyaw[j])
         vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
         mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
         my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
         mz = tilt[2, 0] * vx + tilt[2, 1] * vy + tilt[2, 2] * vz
-        psi = yaw[i] + (phase + rate * t[i])
-        c, s = math.cos(psi), math.sin(psi)
+        psi = yw + (phase + rate * ti)
+        dp = psi - ref
+        if abs(dp) > 0.01:  # new reference angle: exact sincos, then a small step from it
+            ref, c_ref, s_ref, dp = psi, math.cos(psi), math.sin(psi), 0.0
+        d2 = dp * dp
+        cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))  # error < 1e-15
+        c, s = c_ref * cd - s_ref * sd, s_ref * cd + c_ref * sd
         vec[i, 0], vec[i, 1], vec[i, 2] = c * mx - s * my, s * mx + c * my, mz
-        cy, sy = math.cos(yaw[i]), math.sin(yaw[i])
-        org[i, 0] = px[i] + cy * mount[0] - sy * mount[1]
-        org[i, 1] = py[i] + sy * mount[0] + cy * mount[1]
-        org[i, 2] = pz[i] + mount[2]
+        if mount[0] == 0.0 and mount[1] == 0.0:
+            org[i, 0], org[i, 1] = px, py
+        else:
+            cy, sy = math.cos(yw), math.sin(yw)
+            org[i, 0], org[i, 1] = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
+        org[i, 2] = pz + mount[2]
     return vec, org
 
 
 @njit(**_JIT)
-def _hits_box(o, d, lo, hi):
-    """Whether the ray o + t d, t > 0, meets the axis-aligned box [lo, hi] (slab test)."""
+def may_clear(x, y, z, tilt_z, rise, half_w):
+    """(m,) bool: which no-return beams, unit vectors (x, y, z) in ``velodyne``, can clear anything
+    on a planar trajectory. A beam climbing by ``tilt_z · v`` per metre leaves the band (``rise`` m
+    above the sensor) before it leaves the footprint (``half_w`` m) and is not worth de-skewing;
+    the climb depends on neither the gimbal nor the yaw. Non-finite beams are kept (the fusion
+    counts and drops them)."""
+    out = np.empty(len(x), np.bool_)
+    for i in range(len(x)):
+        dz = tilt_z[0] * x[i] + tilt_z[1] * y[i] + tilt_z[2] * z[i]
+        out[i] = not (dz > 0.0 and rise / dz * math.sqrt(max(0.0, 1.0 - dz * dz)) < half_w)
+    return out
+
+
+@njit(inline="always", **_JIT)
+def _hits_box(o0, o1, o2, d0, d1, d2, boxes, b, grow):
+    """Whether the ray o + t d, t > 0, meets box ``b`` of ``boxes`` (B, 2, 3), grown by ``grow`` m
+    (slab test; a ray from above through the top face, the common case, is settled first)."""
+    lo0, lo1, lo2 = boxes[b, 0, 0] - grow, boxes[b, 0, 1] - grow, boxes[b, 0, 2] - grow
+    hi0, hi1, hi2 = boxes[b, 1, 0] + grow, boxes[b, 1, 1] + grow, boxes[b, 1, 2] + grow
+    if o2 > hi2 and d2 < 0.0:
+        u = (hi2 - o2) / d2
+        if lo0 <= o0 + u * d0 <= hi0 and lo1 <= o1 + u * d1 <= hi1:
+            return True
     tmin, tmax = 0.0, np.inf
-    for k in range(3):
-        if d[k] == 0.0:
-            if o[k] < lo[k] or o[k] > hi[k]:
+    for o, d, lo, hi in ((o0, d0, lo0, hi0), (o1, d1, lo1, hi1), (o2, d2, lo2, hi2)):
+        if d == 0.0:
+            if o < lo or o > hi:
                 return False
             continue
-        t1, t2 = (lo[k] - o[k]) / d[k], (hi[k] - o[k]) / d[k]
+        t1, t2 = (lo - o) / d, (hi - o) / d
         tmin, tmax = max(tmin, min(t1, t2)), min(tmax, max(t1, t2))
     return tmax >= tmin and tmin > 0
 
@@ -66,7 +132,7 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
     beams (unit directions, origins), ``base`` (6,) the believed pose at mid-scan, ``logodds``
     (K, n*n) float32, ``ground`` (n*n,) float32 lowest return per cell (NaN: none), ``stamp``
     (K, n*n) the last scan id that hit each cell, ``origin`` (2,) world cell of the window's low
-    corner, ``diff`` (K, n_t, n_r + 1) int32 scratch, ``boxes`` (2, 2, 3) the robot's body boxes.
+    corner, ``diff`` (n_t, n_r + 1, K) int32 scratch, ``boxes`` (2, 2, 3) the robot's body boxes.
     ``P`` holds the scalar parameters in the order :class:`~.mapper.PerceptionStack` builds them.
     ``out_stats`` (3,) receives rejected non-finite, self and obstacle point counts.
     """
@@ -79,6 +145,7 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
     K = len(layers) - 1
     c, s = math.cos(base[5]), math.sin(base[5])
     m = len(pts)
+    rx_of, ry_of = _ring_rows(origin[0], n), _ring_rows(origin[1], n)
 
     # returns: reject non-finite, the robot itself and far points; update the ground layer
     keep = np.zeros(m, np.bool_)
@@ -105,9 +172,10 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
         sx += ox
         sy += oy
         ix, iy = int(math.floor(px / res)), int(math.floor(py / res))
-        cx_of[i], cy_of[i] = ix, iy
-        flat[i] = (ix % n) * n + iy % n
-        if 0 <= ix - origin[0] < n and 0 <= iy - origin[1] < n:
+        u, v = ix - origin[0], iy - origin[1]
+        if 0 <= u < n and 0 <= v < n:
+            cx_of[i], cy_of[i] = u, v
+            flat[i] = rx_of[u + 1] * n + ry_of[v + 1]
             inside[i] = True
             g, z32 = ground[flat[i]], np.float32(pz)
             if not g <= z32:
@@ -124,9 +192,10 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             continue
         low = np.inf
         if inside[i]:
-            for di in range(-1, 2):
-                for dj in range(-1, 2):
-                    v = ground[((cx_of[i] + di) % n) * n + (cy_of[i] + dj) % n]
+            for di in range(3):
+                row = rx_of[cx_of[i] + di] * n
+                for dj in range(3):
+                    v = ground[row + ry_of[cy_of[i] + dj]]
                     if v < low:
                         low = v
         if not np.isfinite(low):
@@ -145,7 +214,7 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
                 stamp[k, f] = scan_id
                 logodds[k, f] = min(max(logodds[k, f] + l_hit, l_min), l_max)
             b = bearing_bin(pts[i, 0] - centre_x, pts[i, 1] - centre_y, n_t)
-            near[b] = min(near[b], math.hypot(pts[i, 0] - centre_x, pts[i, 1] - centre_y))
+            near[b] = min(near[b], math.sqrt((pts[i, 0] - centre_x) ** 2 + (pts[i, 1] - centre_y) ** 2))
 
     # ray clearing: difference array along range on the polar raster, per layer
     diff[:] = 0
@@ -154,74 +223,76 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             _lay_ray(org[i, 0], org[i, 1], org[i, 2], pts[i, 0], pts[i, 1], pts[i, 2], gz[i], extend[i],
                      layers, polar_m, n_t, n_r, diff)
     pitch_min = -steep / math.sqrt(1.0 + steep * steep)
-    ob, db = np.empty(3), np.empty(3)
     for j in range(len(nr_d)):
         dx, dy, dz, ox, oy, oz = nr_d[j, 0], nr_d[j, 1], nr_d[j, 2], nr_o[j, 0], nr_o[j, 1], nr_o[j, 2]
         if not (np.isfinite(dx) and np.isfinite(dy) and np.isfinite(dz)
                 and np.isfinite(ox) and np.isfinite(oy) and np.isfinite(oz)):
             continue
-        if dz > 0 and (base[2] + obstacle_max - oz) / dz * math.hypot(dx, dy) < half_w:
+        if dz > 0 and (base[2] + obstacle_max - oz) / dz * math.sqrt(dx * dx + dy * dy) < half_w:
             continue  # rises out of the band above the robot's own footprint
-        rx, ry = ox - base[0], oy - base[1]
-        ob[0], ob[1], ob[2] = c * rx + s * ry, -s * rx + c * ry, oz - base[2]
-        db[0], db[1], db[2] = c * dx + s * dy, -s * dx + c * dy, dz
-        if db[2] < pitch_min and (_hits_box(ob, db, boxes[0, 0] - 0.01, boxes[0, 1] + 0.01)
-                                  or _hits_box(ob, db, boxes[1, 0] - 0.01, boxes[1, 1] + 0.01)):
-            continue  # points into the robot's own body
+        if dz < pitch_min:
+            rx, ry = ox - base[0], oy - base[1]
+            o0, o1, o2 = c * rx + s * ry, -s * rx + c * ry, oz - base[2]
+            d0, d1 = c * dx + s * dy, -s * dx + c * dy
+            if _hits_box(o0, o1, o2, d0, d1, dz, boxes, 0, 0.01) or _hits_box(o0, o1, o2, d0, d1, dz, boxes, 1, 0.01):
+                continue  # points into the robot's own body
         ex, ey, ez = ox + dx * clear_m, oy + dy * clear_m, oz + dz * clear_m
-        r_e = math.hypot(ex - centre_x, ey - centre_y)
+        r_e = math.sqrt((ex - centre_x) ** 2 + (ey - centre_y) ** 2)
         b = bearing_bin(ex - centre_x, ey - centre_y, n_t)
         scale = min(1.0, max(near[b] - res, 0.0) / max(r_e, 1e-9))
         _lay_ray(ox, oy, oz, ox + (ex - ox) * scale, oy + (ey - oy) * scale, oz + (ez - oz) * scale, base[2],
                  False, layers, polar_m, n_t, n_r, diff)
-    for k in range(K):
-        for t in range(n_t):
+    for t in range(n_t):
+        for k in range(K):
             run = 0
             for r in range(n_r + 1):
-                run += diff[k, t, r]
-                diff[k, t, r] = 1 if run > 0 else 0
+                run += diff[t, r, k]
+                diff[t, r, k] = 1 if run > 0 else 0
 
     # misses on the window's cells not hit this scan
     ccx, ccy = int(math.floor(centre_x / res)), int(math.floor(centre_y / res))
     for a in range(-R, R + 1):
         wx = ccx + a
-        if not 0 <= wx - origin[0] < n:
+        u = wx - origin[0]
+        if not 0 <= u < n:
             continue
         for bb in range(-R, R + 1):
             wy = ccy + bb
-            if not 0 <= wy - origin[1] < n:
+            v = wy - origin[1]
+            if not 0 <= v < n:
                 continue
             qx, qy = (wx + 0.5) * res, (wy + 0.5) * res
             foot = False
             if footprint_free:
                 fx, fy = qx - base[0], qy - base[1]
                 foot = abs(c * fx + s * fy) < half_l and abs(-s * fx + c * fy) < half_w
-            pr = int(math.hypot(qx - centre_x, qy - centre_y) / polar_m)
+            pr = int(math.sqrt((qx - centre_x) ** 2 + (qy - centre_y) ** 2) / polar_m)
             if pr >= n_r and not foot:
                 continue
             pt = bearing_bin(qx - centre_x, qy - centre_y, n_t)
-            f = (wx % n) * n + wy % n
+            f = rx_of[u + 1] * n + ry_of[v + 1]
             for k in range(K):
-                if (foot or (pr < n_r and diff[k, pt, pr])) and stamp[k, f] != scan_id:
+                if (foot or (pr < n_r and diff[pt, pr, k])) and stamp[k, f] != scan_id:
                     logodds[k, f] = min(max(logodds[k, f] + l_miss, l_min), l_max)
     out_stats[0], out_stats[1], out_stats[2] = n_bad, n_self, n_obs
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff):
     """Mark the ray o → e on the polar raster, laid from the raster's centre along its own bearing:
     per layer (heights above ``gz``), +1 at the first range bin it covers, -1 past the last.
     ``extend`` (a ground hit) also covers its end in the lowest layer."""
     vx, vy = ex - ox, ey - oy
-    r_e = math.hypot(vx, vy)
+    r_e = math.sqrt(vx * vx + vy * vy)
     t = bearing_bin(vx, vy, n_t)
     z_o, dz = oz - gz, ez - oz
+    inv_dz = 1.0 / dz if dz != 0.0 else 0.0
     for k in range(len(layers) - 1):
         lo, hi = layers[k], layers[k + 1]
         if dz == 0.0:
             s0, s1 = (0.0, 1.0) if lo < z_o <= hi else (1.0, 0.0)
         else:
-            a, b = (lo - z_o) / dz, (hi - z_o) / dz
+            a, b = (lo - z_o) * inv_dz, (hi - z_o) * inv_dz
             s0, s1 = (a, b) if dz > 0 else (b, a)
             s0, s1 = min(max(s0, 0.0), 1.0), min(max(s1, 0.0), 1.0)
         if k == 0 and extend:
@@ -229,8 +300,8 @@ def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff
         r0 = min(int(s0 * r_e / polar_m), n_r)
         r1 = min(int(s1 * r_e / polar_m) + 1, n_r)
         if s1 > s0 and r1 > r0:
-            diff[k, t, r0] += 1
-            diff[k, t, r1] -= 1
+            diff[t, r0, k] += 1
+            diff[t, r1, k] -= 1
 
 
 @njit(**_JIT)

@@ -39,7 +39,7 @@ from gapperc import robot
 from gapperc.errors import PerceptionError
 from gapperc.perception.crop import CELL_X, CELL_Y, GRID_RES, GRID_SIZE, Raster
 from gapperc.perception.deskew import deskew
-from gapperc.perception.kernels import crop_states, fuse_scan
+from gapperc.perception.kernels import crop_states, fuse_scan, may_clear
 from gapperc.sensors.lidar import ROBOT_BOXES
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan
@@ -134,13 +134,15 @@ class PerceptionStack:
         self._l_occ = logit(config.occupied_threshold)
         self._stamp = np.zeros((K, n * n), np.int64)  # last scan that hit each cell of each layer
         n_t, n_r = int(round(360.0 / config.polar_deg)), int(np.ceil(config.clear_radius_m / config.polar_m)) + 1
-        self._diff = np.zeros((K, n_t, n_r + 1), np.int32)
+        self._diff = np.zeros((n_t, n_r + 1, K), np.int32)
         self._layers = np.asarray(config.layers, np.float64)
         # from above the body, only beams descending steeper than its nearest top edge can reach it
         mx, my, mz = sensor.mount_xyz
         steep = max(0.0, min((mz - hi[2]) / np.hypot(max(abs(lo[0]), abs(hi[0])) + abs(mx),
                                                       max(abs(lo[1]), abs(hi[1])) + abs(my))
                              for lo, hi in ROBOT_BOXES)) * 0.9
+        self._tilt_z = sensor.tilt_matrix()[2]  # climb of a velodyne vector in map
+        self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for a sloped trajectory
         self._params = np.array([
             config.res, n, config.self_filter_margin, robot.LENGTH_M / 2, robot.WIDTH_M / 2, robot.TOP_M,
             config.max_range, config.obstacle_min, config.obstacle_max, config.ground_window, config.ground_rise,
@@ -174,6 +176,10 @@ class PerceptionStack:
     # -- fusion ---------------------------------------------------------------------------------
     def update(self, scan: Scan, poses: Trajectory) -> None:
         """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times)."""
+        if poses.planar and len(scan.no_return):
+            nr = scan.no_return
+            keep = may_clear(nr["x"], nr["y"], nr["z"], self._tilt_z, self._rise, robot.WIDTH_M / 2)
+            scan = Scan(scan.stamp, scan.points, nr[keep], scan.world)
         pts, org, nr_d, nr_o = deskew(scan, poses, self.sensor)
         mid_t = scan.stamp + (float(scan.points["time"].max()) / 2 if len(scan.points) else 0.0)
         base = poses.at(np.array([mid_t]))[0]
