@@ -17,13 +17,11 @@ def sensor_frames(times: np.ndarray, trajectory: Trajectory, sensor: SensorConfi
     return r_wb @ r_bv, pose[:, :3] + np.einsum("kij,kj->ki", r_wb, o_bv)
 
 
-def _planar(times, trajectory: Trajectory, sensor: SensorConfig, vecs) -> tuple[np.ndarray, np.ndarray]:
-    """Fast path for planar trajectories: map ← velodyne is Rz(yaw + gimbal) · tilt. ``vecs`` is
-    (x, y, z) columns (n,); returns rotated vectors (n, 3) and sensor origins (n, 3)."""
-    p = trajectory.poses
-    return deskew_planar(*vecs, times, trajectory.times, p[:, 0], p[:, 1], p[:, 2], p[:, 5], sensor.tilt_matrix(),
-                         float(sensor.gimbal_phase), 2 * np.pi * float(sensor.gimbal_rev_s),
-                         np.asarray(sensor.mount_xyz, np.float64))
+def _planar(cloud: np.ndarray, stamp: float, trajectory: Trajectory, sensor: SensorConfig, to_points: bool):
+    """Fast path for planar trajectories (:func:`~.kernels.deskew_planar`) on a POINT_DTYPE cloud."""
+    return deskew_planar(cloud["x"], cloud["y"], cloud["z"], cloud["time"], float(stamp), trajectory.times,
+                         trajectory.poses, sensor.tilt_matrix(), float(sensor.gimbal_phase),
+                         2 * np.pi * float(sensor.gimbal_rev_s), np.asarray(sensor.mount_xyz, np.float64), to_points)
 
 
 def deskew(scan: Scan, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -32,13 +30,11 @@ def deskew(scan: Scan, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np
     Returns ``(points (n, 3), origins (n, 3), nr_dirs (m, 3), nr_origins (m, 3))``: each return and
     the sensor origin at its firing, each no-return beam's unit direction and origin. float64, m.
     """
+    if trajectory.planar:
+        return (*_planar(scan.points, scan.stamp, trajectory, sensor, True),
+                *_planar(scan.no_return, scan.stamp, trajectory, sensor, False))
     t = scan.stamp + scan.points["time"].astype(np.float64)
     tn = scan.stamp + scan.no_return["time"].astype(np.float64)
-    if trajectory.planar:
-        p, o = _planar(t, trajectory, sensor, (scan.points["x"], scan.points["y"], scan.points["z"]))
-        dnw, onw = _planar(tn, trajectory, sensor, (scan.no_return["x"], scan.no_return["y"], scan.no_return["z"]))
-        p += o
-        return p, o, dnw, onw
     xyz = np.column_stack([scan.points["x"], scan.points["y"], scan.points["z"]]).astype(np.float64)
     dn = np.column_stack([scan.no_return["x"], scan.no_return["y"], scan.no_return["z"]]).astype(np.float64)
     r, o = sensor_frames(t, trajectory, sensor)

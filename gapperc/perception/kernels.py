@@ -44,30 +44,31 @@ def _ring_rows(origin, n):
 
 
 @njit(**_JIT)
-def deskew_planar(x, y, z, t, tt, tx, ty, tz, tyaw, tilt, phase, rate, mount):
-    """Vectors (x, y, z) (n,) in ``velodyne`` at times ``t`` (n,) rotated into ``map`` along a planar
-    trajectory (knots ``tt``, positions ``tx``/``ty``/``tz``, ``tyaw``), and the sensor origins:
-    map ← velodyne is Rz(yaw + gimbal(t)) · tilt. Returns (n, 3) vectors, (n, 3) origins.
+def deskew_planar(x, y, z, time, stamp, tt, poses, tilt, phase, rate, mount, to_points):
+    """Vectors (x, y, z) (n,) in ``velodyne``, fired at ``stamp + time`` (s), rotated into ``map``
+    along a planar trajectory (knot times ``tt`` (K,), ``poses`` (K, 6)); map ← velodyne is
+    Rz(yaw + gimbal(t)) · tilt with gimbal(t) = ``phase + rate t``. Returns (n, 3) vectors, plus
+    the sensor origin when ``to_points`` (returns become points), and the (n, 3) sensor origins.
 
     Times come in firing order, so the rotation angle creeps: its sine and cosine are taken exactly
     at a reference angle and stepped from there by the angle-sum formula (a 5th-order series in
     the step, which stays under 0.01 rad), five times cheaper than libm per beam."""
-    n = len(t)
+    n = len(time)
     vec, org = np.empty((n, 3)), np.empty((n, 3))
     last, j = len(tt) - 1, 0
     ref, c_ref, s_ref = 0.0, 1.0, 0.0
     for i in range(n):
-        ti = t[i]
+        ti = stamp + float(time[i])
         if not (tt[j] <= ti < tt[min(j + 1, last)]):  # times come sorted: the segment rarely changes
             j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
         if last == 0 or ti <= tt[0]:
-            px, py, pz, yw = tx[0], ty[0], tz[0], tyaw[0]
+            px, py, pz, yw = poses[0, 0], poses[0, 1], poses[0, 2], poses[0, 5]
         elif ti >= tt[last]:
-            px, py, pz, yw = tx[last], ty[last], tz[last], tyaw[last]
+            px, py, pz, yw = poses[last, 0], poses[last, 1], poses[last, 2], poses[last, 5]
         else:
             w = (ti - tt[j]) / (tt[j + 1] - tt[j])
-            px, py = tx[j] + w * (tx[j + 1] - tx[j]), ty[j] + w * (ty[j + 1] - ty[j])
-            pz, yw = tz[j] + w * (tz[j + 1] - tz[j]), tyaw[j] + w * (tyaw[j + 1] - tyaw[j])
+            px, py = poses[j, 0] + w * (poses[j + 1, 0] - poses[j, 0]), poses[j, 1] + w * (poses[j + 1, 1] - poses[j, 1])
+            pz, yw = poses[j, 2] + w * (poses[j + 1, 2] - poses[j, 2]), poses[j, 5] + w * (poses[j + 1, 5] - poses[j, 5])
         vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
         mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
         my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
@@ -79,13 +80,18 @@ def deskew_planar(x, y, z, t, tt, tx, ty, tz, tyaw, tilt, phase, rate, mount):
         d2 = dp * dp
         cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))  # error < 1e-15
         c, s = c_ref * cd - s_ref * sd, s_ref * cd + c_ref * sd
-        vec[i, 0], vec[i, 1], vec[i, 2] = c * mx - s * my, s * mx + c * my, mz
         if mount[0] == 0.0 and mount[1] == 0.0:
-            org[i, 0], org[i, 1] = px, py
+            ox, oy = px, py
         else:
             cy, sy = math.cos(yw), math.sin(yw)
-            org[i, 0], org[i, 1] = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
-        org[i, 2] = pz + mount[2]
+            ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
+        oz = pz + mount[2]
+        org[i, 0], org[i, 1], org[i, 2] = ox, oy, oz
+        vec[i, 0], vec[i, 1], vec[i, 2] = c * mx - s * my, s * mx + c * my, mz
+        if to_points:
+            vec[i, 0] += ox
+            vec[i, 1] += oy
+            vec[i, 2] += oz
     return vec, org
 
 
@@ -216,12 +222,13 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             b = bearing_bin(pts[i, 0] - centre_x, pts[i, 1] - centre_y, n_t)
             near[b] = min(near[b], math.sqrt((pts[i, 0] - centre_x) ** 2 + (pts[i, 1] - centre_y) ** 2))
 
-    # ray clearing: difference array along range on the polar raster, per layer
-    diff[:] = 0
+    # ray clearing: difference array along range on the polar raster, per layer (``diff`` is all
+    # zero between calls; ``reach`` bounds what this scan touches)
+    reach = np.zeros(n_t, np.int64)
     for i in range(m):
         if keep[i]:
             _lay_ray(org[i, 0], org[i, 1], org[i, 2], pts[i, 0], pts[i, 1], pts[i, 2], gz[i], extend[i],
-                     layers, polar_m, n_t, n_r, diff)
+                     layers, polar_m, n_t, n_r, diff, reach)
     pitch_min = -steep / math.sqrt(1.0 + steep * steep)
     for j in range(len(nr_d)):
         dx, dy, dz, ox, oy, oz = nr_d[j, 0], nr_d[j, 1], nr_d[j, 2], nr_o[j, 0], nr_o[j, 1], nr_o[j, 2]
@@ -241,22 +248,25 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
         b = bearing_bin(ex - centre_x, ey - centre_y, n_t)
         scale = min(1.0, max(near[b] - res, 0.0) / max(r_e, 1e-9))
         _lay_ray(ox, oy, oz, ox + (ex - ox) * scale, oy + (ey - oy) * scale, oz + (ez - oz) * scale, base[2],
-                 False, layers, polar_m, n_t, n_r, diff)
+                 False, layers, polar_m, n_t, n_r, diff, reach)
     for t in range(n_t):
         for k in range(K):
             run = 0
-            for r in range(n_r + 1):
+            for r in range(reach[t] + 1):
                 run += diff[t, r, k]
                 diff[t, r, k] = 1 if run > 0 else 0
 
     # misses on the window's cells not hit this scan
     ccx, ccy = int(math.floor(centre_x / res)), int(math.floor(centre_y / res))
+    r_clear = n_r * polar_m
     for a in range(-R, R + 1):
         wx = ccx + a
         u = wx - origin[0]
         if not 0 <= u < n:
             continue
-        for bb in range(-R, R + 1):
+        span = r_clear * r_clear - ((wx + 0.5) * res - centre_x) ** 2  # the clearing disc's chord
+        B = min(R, int(math.sqrt(span) / res) + 2) if span > 0 else 0
+        for bb in range(-B, B + 1):
             wy = ccy + bb
             v = wy - origin[1]
             if not 0 <= v < n:
@@ -274,14 +284,17 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             for k in range(K):
                 if (foot or (pr < n_r and diff[pt, pr, k])) and stamp[k, f] != scan_id:
                     logodds[k, f] = min(max(logodds[k, f] + l_miss, l_min), l_max)
+    for t in range(n_t):
+        diff[t, :reach[t] + 1] = 0
     out_stats[0], out_stats[1], out_stats[2] = n_bad, n_self, n_obs
 
 
 @njit(inline="always", **_JIT)
-def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff):
+def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff, reach):
     """Mark the ray o → e on the polar raster, laid from the raster's centre along its own bearing:
     per layer (heights above ``gz``), +1 at the first range bin it covers, -1 past the last.
-    ``extend`` (a ground hit) also covers its end in the lowest layer."""
+    ``extend`` (a ground hit) also covers its end in the lowest layer; ``reach`` (n_t,) keeps the
+    farthest bin marked per bearing."""
     vx, vy = ex - ox, ey - oy
     r_e = math.sqrt(vx * vx + vy * vy)
     t = bearing_bin(vx, vy, n_t)
@@ -302,6 +315,7 @@ def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff
         if s1 > s0 and r1 > r0:
             diff[t, r0, k] += 1
             diff[t, r1, k] -= 1
+            reach[t] = max(reach[t], r1)
 
 
 @njit(**_JIT)

@@ -179,7 +179,7 @@ class PerceptionStack:
         if poses.planar and len(scan.no_return):
             nr = scan.no_return
             keep = may_clear(nr["x"], nr["y"], nr["z"], self._tilt_z, self._rise, robot.WIDTH_M / 2)
-            scan = Scan(scan.stamp, scan.points, nr[keep], scan.world)
+            scan = Scan(scan.stamp, scan.points, np.compress(keep, nr), scan.world)
         pts, org, nr_d, nr_o = deskew(scan, poses, self.sensor)
         mid_t = scan.stamp + (float(scan.points["time"].max()) / 2 if len(scan.points) else 0.0)
         base = poses.at(np.array([mid_t]))[0]
