@@ -96,16 +96,19 @@ def deskew_planar(x, y, z, time, stamp, tt, poses, tilt, phase, rate, mount, to_
 
 
 @njit(**_JIT)
-def may_clear(x, y, z, tilt_z, rise, half_w):
-    """(m,) bool: which no-return beams, unit vectors (x, y, z) in ``velodyne``, can clear anything
-    on a planar trajectory. A beam climbing by ``tilt_z · v`` per metre leaves the band (``rise`` m
-    above the sensor) before it leaves the footprint (``half_w`` m) and is not worth de-skewing;
-    the climb depends on neither the gimbal nor the yaw. Non-finite beams are kept (the fusion
-    counts and drops them)."""
+def may_clear(x, y, z, tilt_z, rise, half_w, body_slope):
+    """(m,) bool: which no-return beams, unit vectors (x, y, z) in ``velodyne``, may clear anything;
+    the others need no de-skewing. The gimbal turns about the base's z axis, so a beam's climb
+    ``dz = tilt_z · v`` (per metre) in the base frame depends on neither the gimbal nor the yaw:
+    on a planar trajectory a beam climbing out of the band (``rise`` m above the sensor) before it
+    leaves the footprint (``half_w`` m) clears nothing, and a beam descending more steeply than
+    ``body_slope`` lands on the robot's own body whatever its bearing. Non-finite beams are kept
+    (the fusion counts and drops them)."""
     out = np.empty(len(x), np.bool_)
     for i in range(len(x)):
         dz = tilt_z[0] * x[i] + tilt_z[1] * y[i] + tilt_z[2] * z[i]
-        out[i] = not (dz > 0.0 and rise / dz * math.sqrt(max(0.0, 1.0 - dz * dz)) < half_w)
+        h = math.sqrt(max(0.0, 1.0 - dz * dz))
+        out[i] = not ((dz > 0.0 and rise * h < half_w * dz) or (dz < 0.0 and -dz > body_slope * h))
     return out
 
 
@@ -324,15 +327,17 @@ def crop_states(logodds, origin, n, res, l_occ, poses, cell_x, cell_y, free, occ
     (N, 80, 80) uint8. A crop cell reads the map cell containing its centre; occupied if any layer's
     log-odds exceeds ``l_occ``, free if the lowest layer's is below 0, unknown otherwise or outside."""
     K = logodds.shape[0]
+    rx_of, ry_of = _ring_rows(origin[0], n), _ring_rows(origin[1], n)
     for p in range(len(poses)):
         c, s = math.cos(poses[p, 2]), math.sin(poses[p, 2])
         for r in range(len(cell_x)):
+            ax, ay = poses[p, 0] + c * cell_x[r], poses[p, 1] + s * cell_x[r]
             for q in range(len(cell_y)):
-                ix = int(math.floor((poses[p, 0] + c * cell_x[r] - s * cell_y[q]) / res))
-                iy = int(math.floor((poses[p, 1] + s * cell_x[r] + c * cell_y[q]) / res))
+                u = int(math.floor((ax - s * cell_y[q]) / res)) - origin[0]
+                w = int(math.floor((ay + c * cell_y[q]) / res)) - origin[1]
                 v = unknown
-                if 0 <= ix - origin[0] < n and 0 <= iy - origin[1] < n:
-                    f = (ix % n) * n + iy % n
+                if 0 <= u < n and 0 <= w < n:
+                    f = rx_of[u + 1] * n + ry_of[w + 1]
                     if logodds[0, f] < 0:
                         v = free
                     for k in range(K):

@@ -141,8 +141,12 @@ class PerceptionStack:
         steep = max(0.0, min((mz - hi[2]) / np.hypot(max(abs(lo[0]), abs(hi[0])) + abs(mx),
                                                       max(abs(lo[1]), abs(hi[1])) + abs(my))
                              for lo, hi in ROBOT_BOXES)) * 0.9
-        self._tilt_z = sensor.tilt_matrix()[2]  # climb of a velodyne vector in map
+        self._tilt_z = sensor.tilt_matrix()[2]  # climb of a velodyne vector in base_link
         self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for a sloped trajectory
+        # a beam steeper than this lands inside the circle the sensor's xy inscribes in a box's top
+        self._body_slope = min([(mz - hi[2]) / r for lo, hi in ROBOT_BOXES
+                                if mz > hi[2] and (r := min(hi[0] - mx, mx - lo[0], hi[1] - my, my - lo[1])) > 0]
+                               or [np.inf])
         self._params = np.array([
             config.res, n, config.self_filter_margin, robot.LENGTH_M / 2, robot.WIDTH_M / 2, robot.TOP_M,
             config.max_range, config.obstacle_min, config.obstacle_max, config.ground_window, config.ground_rise,
@@ -178,7 +182,7 @@ class PerceptionStack:
         """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times)."""
         if poses.planar and len(scan.no_return):
             nr = scan.no_return
-            keep = may_clear(nr["x"], nr["y"], nr["z"], self._tilt_z, self._rise, robot.WIDTH_M / 2)
+            keep = may_clear(nr["x"], nr["y"], nr["z"], self._tilt_z, self._rise, robot.WIDTH_M / 2, self._body_slope)
             scan = Scan(scan.stamp, scan.points, np.compress(keep, nr), scan.world)
         pts, org, nr_d, nr_o = deskew(scan, poses, self.sensor)
         mid_t = scan.stamp + (float(scan.points["time"].max()) / 2 if len(scan.points) else 0.0)
