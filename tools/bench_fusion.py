@@ -50,7 +50,7 @@ def main() -> None:
         for pts, o in clouds:
             tree.insertPointCloud(pts, o, max_range=30.0)
 
-    t_oct = _time(octomap)
+    t_oct = min(_time(octomap) for _ in range(3))  # best of three, as for gapperc
     rate, rate_oct = n_pts / best, n_pts / t_oct
     print(f"gapperc: {len(scans) / best:7.1f} scans/s {rate / 1e6:6.2f} M points/s ({n_beams / best / 1e6:.2f} M beams/s "
           f"incl. no-returns)   OctoMap: {rate_oct / 1e6:6.3f} M points/s   ratio {rate / rate_oct:.1f}x")

@@ -261,7 +261,7 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
 
     # misses on the window's cells not hit this scan
     ccx, ccy = int(math.floor(centre_x / res)), int(math.floor(centre_y / res))
-    r_clear = n_r * polar_m
+    r_clear, foot_r2 = n_r * polar_m, half_l * half_l + half_w * half_w
     for a in range(-R, R + 1):
         wx = ccx + a
         u = wx - origin[0]
@@ -275,10 +275,9 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             if not 0 <= v < n:
                 continue
             qx, qy = (wx + 0.5) * res, (wy + 0.5) * res
-            foot = False
-            if footprint_free:
-                fx, fy = qx - base[0], qy - base[1]
-                foot = abs(c * fx + s * fy) < half_l and abs(-s * fx + c * fy) < half_w
+            fx, fy = qx - base[0], qy - base[1]
+            foot = (footprint_free and fx * fx + fy * fy < foot_r2
+                    and abs(c * fx + s * fy) < half_l and abs(-s * fx + c * fy) < half_w)
             pr = int(math.sqrt((qx - centre_x) ** 2 + (qy - centre_y) ** 2) / polar_m)
             if pr >= n_r and not foot:
                 continue
@@ -299,7 +298,7 @@ def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff
     ``extend`` (a ground hit) also covers its end in the lowest layer; ``reach`` (n_t,) keeps the
     farthest bin marked per bearing."""
     vx, vy = ex - ox, ey - oy
-    r_e = math.sqrt(vx * vx + vy * vy)
+    bins = math.sqrt(vx * vx + vy * vy) / polar_m  # the ray's length in range bins
     t = bearing_bin(vx, vy, n_t)
     z_o, dz = oz - gz, ez - oz
     inv_dz = 1.0 / dz if dz != 0.0 else 0.0
@@ -313,8 +312,8 @@ def _lay_ray(ox, oy, oz, ex, ey, ez, gz, extend, layers, polar_m, n_t, n_r, diff
             s0, s1 = min(max(s0, 0.0), 1.0), min(max(s1, 0.0), 1.0)
         if k == 0 and extend:
             s1 = 1.0
-        r0 = min(int(s0 * r_e / polar_m), n_r)
-        r1 = min(int(s1 * r_e / polar_m) + 1, n_r)
+        r0 = min(int(s0 * bins), n_r)
+        r1 = min(int(s1 * bins) + 1, n_r)
         if s1 > s0 and r1 > r0:
             diff[t, r0, k] += 1
             diff[t, r1, k] -= 1
