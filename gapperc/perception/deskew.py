@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gapperc.perception.kernels import deskew_planar
 from gapperc.sensors.mount import SensorConfig
+from gapperc.sensors.kernels import NO_OFFSET, planar_frames
 from gapperc.sensors.scan import Scan
 from gapperc.sensors.trajectory import Trajectory, rpy_to_matrix
 
@@ -18,10 +18,12 @@ def sensor_frames(times: np.ndarray, trajectory: Trajectory, sensor: SensorConfi
 
 
 def _planar(cloud: np.ndarray, stamp: float, trajectory: Trajectory, sensor: SensorConfig, to_points: bool):
-    """Fast path for planar trajectories (:func:`~.kernels.deskew_planar`) on a POINT_DTYPE cloud."""
-    return deskew_planar(cloud["x"], cloud["y"], cloud["z"], cloud["time"], float(stamp), trajectory.times,
+    """Fast path for planar trajectories (:func:`~gapperc.sensors.kernels.planar_frames`) on a
+    POINT_DTYPE cloud."""
+    return planar_frames(cloud["x"], cloud["y"], cloud["z"], NO_OFFSET, cloud["time"], float(stamp), trajectory.times,
                          trajectory.poses, sensor.tilt_matrix(), float(sensor.gimbal_phase),
-                         2 * np.pi * float(sensor.gimbal_rev_s), np.asarray(sensor.mount_xyz, np.float64), to_points)
+                         2 * np.pi * float(sensor.gimbal_rev_s), np.asarray(sensor.mount_xyz, np.float64), to_points,
+                         np.empty((len(cloud), 3)), np.empty((len(cloud), 3)))
 
 
 def deskew(scan: Scan, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -11,6 +11,8 @@ import math
 import numpy as np
 from numba import njit
 
+from gapperc.sensors.kernels import ray_box
+
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 TWO_PI = 2.0 * math.pi
 
@@ -44,58 +46,6 @@ def _ring_rows(origin, n):
 
 
 @njit(**_JIT)
-def deskew_planar(x, y, z, time, stamp, tt, poses, tilt, phase, rate, mount, to_points):
-    """Vectors (x, y, z) (n,) in ``velodyne``, fired at ``stamp + time`` (s), rotated into ``map``
-    along a planar trajectory (knot times ``tt`` (K,), ``poses`` (K, 6)); map ← velodyne is
-    Rz(yaw + gimbal(t)) · tilt with gimbal(t) = ``phase + rate t``. Returns (n, 3) vectors, plus
-    the sensor origin when ``to_points`` (returns become points), and the (n, 3) sensor origins.
-
-    Times come in firing order, so the rotation angle creeps: its sine and cosine are taken exactly
-    at a reference angle and stepped from there by the angle-sum formula (a 5th-order series in
-    the step, which stays under 0.01 rad), five times cheaper than libm per beam."""
-    n = len(time)
-    vec, org = np.empty((n, 3)), np.empty((n, 3))
-    last, j = len(tt) - 1, 0
-    ref, c_ref, s_ref = 0.0, 1.0, 0.0
-    for i in range(n):
-        ti = stamp + float(time[i])
-        if not (tt[j] <= ti < tt[min(j + 1, last)]):  # times come sorted: the segment rarely changes
-            j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
-        if last == 0 or ti <= tt[0]:
-            px, py, pz, yw = poses[0, 0], poses[0, 1], poses[0, 2], poses[0, 5]
-        elif ti >= tt[last]:
-            px, py, pz, yw = poses[last, 0], poses[last, 1], poses[last, 2], poses[last, 5]
-        else:
-            w = (ti - tt[j]) / (tt[j + 1] - tt[j])
-            px, py = poses[j, 0] + w * (poses[j + 1, 0] - poses[j, 0]), poses[j, 1] + w * (poses[j + 1, 1] - poses[j, 1])
-            pz, yw = poses[j, 2] + w * (poses[j + 1, 2] - poses[j, 2]), poses[j, 5] + w * (poses[j + 1, 5] - poses[j, 5])
-        vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
-        mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
-        my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
-        mz = tilt[2, 0] * vx + tilt[2, 1] * vy + tilt[2, 2] * vz
-        psi = yw + (phase + rate * ti)
-        dp = psi - ref
-        if abs(dp) > 0.01:  # new reference angle: exact sincos, then a small step from it
-            ref, c_ref, s_ref, dp = psi, math.cos(psi), math.sin(psi), 0.0
-        d2 = dp * dp
-        cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))  # error < 1e-15
-        c, s = c_ref * cd - s_ref * sd, s_ref * cd + c_ref * sd
-        if mount[0] == 0.0 and mount[1] == 0.0:
-            ox, oy = px, py
-        else:
-            cy, sy = math.cos(yw), math.sin(yw)
-            ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
-        oz = pz + mount[2]
-        org[i, 0], org[i, 1], org[i, 2] = ox, oy, oz
-        vec[i, 0], vec[i, 1], vec[i, 2] = c * mx - s * my, s * mx + c * my, mz
-        if to_points:
-            vec[i, 0] += ox
-            vec[i, 1] += oy
-            vec[i, 2] += oz
-    return vec, org
-
-
-@njit(**_JIT)
 def may_clear(x, y, z, tilt_z, rise, half_w, body_slope):
     """(m,) bool: which no-return beams, unit vectors (x, y, z) in ``velodyne``, may clear anything;
     the others need no de-skewing. The gimbal turns about the base's z axis, so a beam's climb
@@ -110,27 +60,6 @@ def may_clear(x, y, z, tilt_z, rise, half_w, body_slope):
         h = math.sqrt(max(0.0, 1.0 - dz * dz))
         out[i] = not ((dz > 0.0 and rise * h < half_w * dz) or (dz < 0.0 and -dz > body_slope * h))
     return out
-
-
-@njit(inline="always", **_JIT)
-def _hits_box(o0, o1, o2, d0, d1, d2, boxes, b, grow):
-    """Whether the ray o + t d, t > 0, meets box ``b`` of ``boxes`` (B, 2, 3), grown by ``grow`` m
-    (slab test; a ray from above through the top face, the common case, is settled first)."""
-    lo0, lo1, lo2 = boxes[b, 0, 0] - grow, boxes[b, 0, 1] - grow, boxes[b, 0, 2] - grow
-    hi0, hi1, hi2 = boxes[b, 1, 0] + grow, boxes[b, 1, 1] + grow, boxes[b, 1, 2] + grow
-    if o2 > hi2 and d2 < 0.0:
-        u = (hi2 - o2) / d2
-        if lo0 <= o0 + u * d0 <= hi0 and lo1 <= o1 + u * d1 <= hi1:
-            return True
-    tmin, tmax = 0.0, np.inf
-    for o, d, lo, hi in ((o0, d0, lo0, hi0), (o1, d1, lo1, hi1), (o2, d2, lo2, hi2)):
-        if d == 0.0:
-            if o < lo or o > hi:
-                return False
-            continue
-        t1, t2 = (lo - o) / d, (hi - o) / d
-        tmin, tmax = max(tmin, min(t1, t2)), min(tmax, max(t1, t2))
-    return tmax >= tmin and tmin > 0
 
 
 @njit(**_JIT)
@@ -244,7 +173,8 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             rx, ry = ox - base[0], oy - base[1]
             o0, o1, o2 = c * rx + s * ry, -s * rx + c * ry, oz - base[2]
             d0, d1 = c * dx + s * dy, -s * dx + c * dy
-            if _hits_box(o0, o1, o2, d0, d1, dz, boxes, 0, 0.01) or _hits_box(o0, o1, o2, d0, d1, dz, boxes, 1, 0.01):
+            if (ray_box(o0, o1, o2, d0, d1, dz, boxes, 0, 0.01) < np.inf
+                    or ray_box(o0, o1, o2, d0, d1, dz, boxes, 1, 0.01) < np.inf):
                 continue  # points into the robot's own body
         ex, ey, ez = ox + dx * clear_m, oy + dy * clear_m, oz + dz * clear_m
         r_e = math.sqrt((ex - centre_x) ** 2 + (ey - centre_y) ** 2)

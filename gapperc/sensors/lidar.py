@@ -20,6 +20,7 @@ from gapperc.errors import SensorError
 from gapperc.sensors import vlp16
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig
+from gapperc.sensors.kernels import NO_OFFSET, body_range, fill_clouds, planar_frames, surface_hits
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 from gapperc.sensors.trajectory import Trajectory, rpy_to_matrix
 from gapperc.world.world import World
@@ -30,6 +31,8 @@ ROBOT_BOXES = np.array([
 ])
 """(2, 2, 3) body and payload boxes (lo, hi) in base_link, m."""
 ROBOT_REFLECTIVITY = 0.3
+_AT_REST = (np.zeros(1), np.zeros((1, 6)))
+"""A trajectory that stays at the origin: frames in base_link."""
 
 
 @dataclass(frozen=True)
@@ -55,20 +58,6 @@ class Beams:
         return self.rays[:, 3:]
 
 
-def ray_box_distance(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Slab test: distance along unit rays (n, 3) to an axis-aligned box, ``inf`` if missed."""
-    tmin = np.zeros(len(o), np.float32)
-    tmax = np.full(len(o), np.inf, np.float32)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(3):
-            inv = np.float32(1.0) / d[:, k].astype(np.float32)
-            t1 = (np.float32(lo[k]) - o[:, k]) * inv
-            t2 = (np.float32(hi[k]) - o[:, k]) * inv
-            np.maximum(tmin, np.minimum(t1, t2), out=tmin)
-            np.minimum(tmax, np.maximum(t1, t2), out=tmax)
-    return np.where((tmax >= tmin) & (tmin > 0), tmin, np.float32(np.inf))
-
-
 class LidarSimulator:
     """Simulates scans of ``world`` along a ``trajectory``; ``seed`` fixes every random draw."""
 
@@ -85,6 +74,8 @@ class LidarSimulator:
                                  o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
         self.face_reflectivity = np.append(world.face_reflectivity, ROBOT_REFLECTIVITY).astype(np.float32)
         self._tilt = sensor.tilt_matrix()
+        self._mount = np.asarray(sensor.mount_xyz, np.float64)
+        self._spin = (float(sensor.gimbal_phase), 2 * np.pi * float(sensor.gimbal_rev_s))  # gimbal angle at 0, rate
         self._tables: dict = {}
         self._elev = np.deg2rad(vlp16.ELEVATION_DEG)
         h, v = noise.divergence
@@ -126,28 +117,20 @@ class LidarSimulator:
             dv /= np.linalg.norm(dv, axis=1, keepdims=True)
             dm = dv @ self._tilt.T
         ov_z = vlp16.VERTICAL_OFFSET_M[laser]
-        tilt_z = self._tilt[:, 2]
-        mount = np.asarray(self.sensor.mount_xyz, float)
-        phi = self.sensor.gimbal_angle(t)
+        tilt_z, mount, spin = self._tilt[:, 2], self._mount, self._spin
         rays = np.empty((len(t), 6), np.float32)
         if trajectory.planar:
-            x, y, z = (np.interp(t, trajectory.times, trajectory.poses[:, i]) for i in (0, 1, 2))
-            yaw = np.interp(t, trajectory.times, trajectory.poses[:, 5])
-            psi = yaw + phi
-            c, s = np.cos(psi), np.sin(psi)
-            cy, sy = np.cos(yaw), np.sin(yaw)
-            rays[:, 3] = c * dm[:, 0] - s * dm[:, 1]
-            rays[:, 4] = s * dm[:, 0] + c * dm[:, 1]
-            rays[:, 5] = dm[:, 2]
-            rays[:, 0] = x + cy * mount[0] - sy * mount[1] + ov_z * (c * tilt_z[0] - s * tilt_z[1])
-            rays[:, 1] = y + sy * mount[0] + cy * mount[1] + ov_z * (s * tilt_z[0] + c * tilt_z[1])
-            rays[:, 2] = z + mount[2] + ov_z * tilt_z[2]
+            poses = (trajectory.times, trajectory.poses)
+            planar_frames(*dv.T, ov_z, rel, t0, *poses, self._tilt, *spin, mount, False, rays[:, 3:], rays[:, :3])
 
             def rotate(idx, vecs):
-                vm = vecs @ self._tilt.T
-                cc, ss = c[idx][..., None], s[idx][..., None]
-                return np.stack([cc * vm[..., 0] - ss * vm[..., 1], ss * vm[..., 0] + cc * vm[..., 1], vm[..., 2]], -1)
+                flat = vecs.reshape(-1, 3)
+                times = np.repeat(rel[idx], len(flat) // max(len(idx), 1))
+                out, org = np.empty_like(flat), np.empty_like(flat)
+                planar_frames(*flat.T, NO_OFFSET, times, t0, *poses, self._tilt, *spin, mount, False, out, org)
+                return out.reshape(vecs.shape)
         else:
+            phi = self.sensor.gimbal_angle(t)
             pose = trajectory.at(t)
             r_wb = rpy_to_matrix(pose[:, 3:])
             rz = np.zeros((len(t), 3, 3))
@@ -161,11 +144,8 @@ class LidarSimulator:
                 return np.einsum("kij,k...j->k...i", r_wm[idx], vecs @ self._tilt.T)
 
         def base_ray(idx):
-            cp, sp = np.cos(phi[idx]), np.sin(phi[idx])
-            m = dm[idx]
-            d = np.column_stack([cp * m[:, 0] - sp * m[:, 1], sp * m[:, 0] + cp * m[:, 1], m[:, 2]])
-            o = mount + ov_z[idx, None] * np.column_stack([cp * tilt_z[0] - sp * tilt_z[1], sp * tilt_z[0] + cp * tilt_z[1],
-                                                            np.full(len(idx), tilt_z[2])])
+            o, d = np.empty((len(idx), 3)), np.empty((len(idx), 3))
+            planar_frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, self._tilt, *spin, mount, False, d, o)
             return o, d
 
         return Beams(t, laser, dv, ov_z, rays, dm[:, 2] < 0, rotate, base_ray)
@@ -190,27 +170,19 @@ class LidarSimulator:
         b = self.beams(trajectory, t0, t1, rng)
         dw = b.dw
         t_hit, prim, nrm = self._cast(b.rays)
-        if self.self_occlusion:
-            down = np.flatnonzero(b.down)
-            ob, db = b.base_ray(down)
-            tb = np.full(len(b.t), np.inf)
-            tb[down] = np.minimum(ray_box_distance(ob, db, *ROBOT_BOXES[0]), ray_box_distance(ob, db, *ROBOT_BOXES[1]))
-            body = tb < t_hit
-            t_hit = np.where(body, tb, t_hit).astype(np.float32)
-            prim[body] = len(self.face_reflectivity) - 1
-            nrm[body] = -dw[body]  # facing the beam: only the intensity uses it
+        t_body = (body_range(b.dv, b.ov_z, b.t - t0, t0, self._tilt, *self._spin, self._mount, ROBOT_BOXES)
+                  if self.self_occlusion else np.full(len(b.t), np.inf, np.float32))
+        cos_inc, refl = surface_hits(t_hit, prim, nrm, dw, t_body, len(self.face_reflectivity) - 1,
+                                     self.face_reflectivity)
         r_min, r_max = self.sensor.range_min, self.sensor.range_max
         hit = t_hit <= r_max
-        if nz.n_subrays > 1 or nz.drop_grazing > 0:
-            cos_inc = np.abs(np.einsum("ki,ki->k", nrm, dw))
-            refl = self.face_reflectivity[prim]
         # returns: list of (beam index, range, energy share) tuples as arrays
         if nz.n_subrays > 1:
             beam_idx, rng_, inten = self._divergent_returns(b, dw, t_hit, prim, refl, cos_inc, hit)
         else:
             beam_idx = np.flatnonzero(hit)
             rng_ = t_hit[beam_idx]
-            inten = self.face_reflectivity[prim[beam_idx]] * np.abs(np.einsum("ki,ki->k", nrm[beam_idx], dw[beam_idx]))
+            inten = refl[beam_idx] * cos_inc[beam_idx]
         # range noise: along the ray, per laser bias plus Gaussian
         if nz.range_sigma > 0 or nz.range_bias_sigma > 0:
             rng_ = rng_ + self.bias[b.laser[beam_idx]] + rng.normal(0.0, nz.range_sigma, len(rng_))
@@ -224,22 +196,10 @@ class LidarSimulator:
                 keep_p *= np.where(hit, 1.0 - np.exp(-cos_inc / nz.drop_grazing), 1.0)
             ok &= (rng.random(len(b.t)) < keep_p)[beam_idx]
         beam_idx, rng_, inten = beam_idx[ok], rng_[ok], inten[ok]
-        returned = np.zeros(len(b.t), bool)
-        returned[beam_idx] = True
-        nr = np.flatnonzero(~returned)
-
-        pts = np.empty(len(beam_idx), POINT_DTYPE)
-        xyz = b.dv[beam_idx] * rng_[:, None]
-        xyz[:, 2] += b.ov_z[beam_idx]
-        pts["x"], pts["y"], pts["z"] = xyz.T
-        pts["intensity"] = np.clip(inten * 255.0, 0, 255)
-        pts["ring"] = vlp16.RING[b.laser[beam_idx]]
-        pts["time"] = b.t[beam_idx] - t0
-        no = np.zeros(len(nr), POINT_DTYPE)
-        no["x"], no["y"], no["z"] = b.dv[nr].T
-        no["ring"] = vlp16.RING[b.laser[nr]]
-        no["time"] = b.t[nr] - t0
-        world = (b.ow[beam_idx] + dw[beam_idx] * rng_[:, None].astype(np.float32)).astype(np.float32)
+        n_returned = np.count_nonzero(np.bincount(beam_idx, minlength=len(b.t))) if len(beam_idx) else 0
+        pts, no = np.empty(len(beam_idx), POINT_DTYPE), np.empty(len(b.t) - n_returned, POINT_DTYPE)
+        world = np.empty((len(beam_idx), 3), np.float32)
+        fill_clouds(beam_idx, rng_, inten, b.dv, b.ov_z, vlp16.RING[b.laser], b.t - t0, b.rays, pts, world, no)
         return Scan(float(t0), pts, no, world)
 
     def _divergent_returns(self, b: Beams, dw, t_hit, prim, refl, cos_inc, hit):

@@ -1,0 +1,174 @@
+"""Compiled (numba) per-beam geometry of the spinning mount, shared by the lidar simulation and the
+perception's de-skew: velodyne vectors into ``map`` along a planar trajectory, and rays against
+the robot's body boxes. Lengths in m, angles in rad, times in s.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+NO_OFFSET = np.empty(0)
+"""``off_z`` for vectors without a per-beam origin offset."""
+
+
+@njit(**_JIT)
+def planar_frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mount, to_points, vec, org):
+    """Velodyne vectors (x, y, z) (n,), fired at ``stamp + time`` (n,), into ``map`` along a planar
+    trajectory (knot times ``tt`` (K,), ``poses`` (K, 6), linearly interpolated, clamped at the
+    ends): map ← velodyne is Rz(yaw + gimbal) · ``tilt``, gimbal = ``phase + rate t``; the sensor
+    sits at ``mount`` (3,) in base_link.
+
+    Fills and returns ``vec`` (n, 3), the rotated vectors, and ``org`` (n, 3), the origins: the sensor
+    plus, when ``off_z`` is (n,), each laser's offset along velodyne z (any float arrays, views of a
+    ray buffer included). With ``to_points`` the origin is added to the vectors (returns become
+    points).
+
+    Times come in firing order, so the rotation angle creeps: its sine and cosine are taken exactly
+    at a reference angle and stepped from there by the angle-sum formula (a 5th-order series in a
+    step under 0.01 rad, error below 1e-15), several times cheaper than libm per beam.
+    """
+    n = len(time)
+    last, j = len(tt) - 1, 0
+    ref, c_ref, s_ref = 0.0, 1.0, 0.0
+    tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
+    offset = len(off_z) == n
+    for i in range(n):
+        ti = stamp + float(time[i])
+        if not (tt[j] <= ti < tt[min(j + 1, last)]):  # sorted times: the segment rarely changes
+            j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
+        if last == 0 or ti <= tt[0]:
+            px, py, pz, yw = poses[0, 0], poses[0, 1], poses[0, 2], poses[0, 5]
+        elif ti >= tt[last]:
+            px, py, pz, yw = poses[last, 0], poses[last, 1], poses[last, 2], poses[last, 5]
+        else:
+            w = (ti - tt[j]) / (tt[j + 1] - tt[j])
+            px, py = poses[j, 0] + w * (poses[j + 1, 0] - poses[j, 0]), poses[j, 1] + w * (poses[j + 1, 1] - poses[j, 1])
+            pz, yw = poses[j, 2] + w * (poses[j + 1, 2] - poses[j, 2]), poses[j, 5] + w * (poses[j + 1, 5] - poses[j, 5])
+        vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
+        mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
+        my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
+        mz = tilt[2, 0] * vx + tilt[2, 1] * vy + tilt[2, 2] * vz
+        c, s, ref, c_ref, s_ref = _step_sincos(yw + (phase + rate * ti), ref, c_ref, s_ref)
+        if mount[0] == 0.0 and mount[1] == 0.0:
+            ox, oy = px, py
+        else:
+            cy, sy = math.cos(yw), math.sin(yw)
+            ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
+        oz = pz + mount[2]
+        if offset:
+            h = off_z[i]
+            ox, oy, oz = ox + h * (c * tzx - s * tzy), oy + h * (s * tzx + c * tzy), oz + h * tzz
+        org[i, 0], org[i, 1], org[i, 2] = ox, oy, oz
+        vx, vy, vz = c * mx - s * my, s * mx + c * my, mz
+        if to_points:
+            vx, vy, vz = vx + ox, vy + oy, vz + oz
+        vec[i, 0], vec[i, 1], vec[i, 2] = vx, vy, vz
+    return vec, org
+
+
+@njit(inline="always", **_JIT)
+def _step_sincos(psi, ref, c_ref, s_ref):
+    """(cos psi, sin psi) and the (possibly new) reference: exact at the reference, stepped from it
+    by the angle-sum formula while the step stays under 0.01 rad (error below 1e-15)."""
+    dp = psi - ref
+    if abs(dp) > 0.01:
+        ref, c_ref, s_ref, dp = psi, math.cos(psi), math.sin(psi), 0.0
+    d2 = dp * dp
+    cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
+    return c_ref * cd - s_ref * sd, s_ref * cd + c_ref * sd, ref, c_ref, s_ref
+
+
+@njit(inline="always", **_JIT)
+def ray_box(o0, o1, o2, d0, d1, d2, boxes, b, grow):
+    """Distance along the ray o + t d (t > 0) to box ``b`` of ``boxes`` (B, 2, 3) (lo, hi) grown
+    by ``grow``, ``inf`` if missed (slab test; a ray from above through the top face, the common
+    case, is settled first)."""
+    lo0, lo1, lo2 = boxes[b, 0, 0] - grow, boxes[b, 0, 1] - grow, boxes[b, 0, 2] - grow
+    hi0, hi1, hi2 = boxes[b, 1, 0] + grow, boxes[b, 1, 1] + grow, boxes[b, 1, 2] + grow
+    if o2 > hi2 and d2 < 0.0:
+        u = (hi2 - o2) / d2
+        if lo0 <= o0 + u * d0 <= hi0 and lo1 <= o1 + u * d1 <= hi1:
+            return u
+    tmin, tmax = 0.0, np.inf
+    for o, d, lo, hi in ((o0, d0, lo0, hi0), (o1, d1, lo1, hi1), (o2, d2, lo2, hi2)):
+        if d == 0.0:
+            if o < lo or o > hi:
+                return np.inf
+            continue
+        t1, t2 = (lo - o) / d, (hi - o) / d
+        tmin, tmax = max(tmin, min(t1, t2)), min(tmax, max(t1, t2))
+    return tmin if tmax >= tmin and tmin > 0 else np.inf
+
+
+@njit(**_JIT)
+def body_range(dv, ov_z, rel, stamp, tilt, phase, rate, mount, boxes):
+    """Range (B,) float32 along each firing (unit direction ``dv`` (B, 3) in velodyne, laser offset
+    ``ov_z``, fired at ``stamp + rel``) to the nearest of the robot's ``boxes`` (B, 2, 3) in
+    base_link, ``inf`` where it misses them or points upwards. The firing's base_link frame is
+    Rz(gimbal) · ``tilt`` about ``mount``, whatever the robot's pose."""
+    out = np.full(len(rel), np.inf, np.float32)
+    ref, c_ref, s_ref = 0.0, 1.0, 0.0
+    tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
+    for i in range(len(rel)):
+        vx, vy, vz = dv[i, 0], dv[i, 1], dv[i, 2]
+        mz = tilt[2, 0] * vx + tilt[2, 1] * vy + tilt[2, 2] * vz
+        if not mz < 0.0:
+            continue
+        mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
+        my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
+        c, s, ref, c_ref, s_ref = _step_sincos(phase + rate * (stamp + rel[i]), ref, c_ref, s_ref)
+        h = ov_z[i]
+        o0, o1, o2 = mount[0] + h * (c * tzx - s * tzy), mount[1] + h * (s * tzx + c * tzy), mount[2] + h * tzz
+        d0, d1 = c * mx - s * my, s * mx + c * my
+        best = np.inf
+        for b in range(len(boxes)):
+            best = min(best, ray_box(o0, o1, o2, d0, d1, mz, boxes, b, 0.0))
+        out[i] = best
+    return out
+
+
+@njit(**_JIT)
+def surface_hits(t_hit, prim, nrm, dw, t_body, body_prim, reflectivity):
+    """Merge the body's occlusion into open3d's answer, in place: where ``t_body`` (B,) is nearer
+    than ``t_hit`` (B,) float32, the beam hits the body (primitive ``body_prim``, facing the beam).
+    Returns the incidence cosines |n · d| (B,) and the reflectivity (B,) of what each beam hit
+    (``prim`` -1: nothing; both 0 there)."""
+    cos_inc, refl = np.zeros(len(t_hit), np.float32), np.zeros(len(t_hit), np.float32)
+    for i in range(len(t_hit)):
+        if t_body[i] < t_hit[i]:
+            t_hit[i], prim[i] = t_body[i], body_prim
+            cos_inc[i] = 1.0
+        elif prim[i] >= 0:
+            cos_inc[i] = abs(nrm[i, 0] * dw[i, 0] + nrm[i, 1] * dw[i, 1] + nrm[i, 2] * dw[i, 2])
+        if prim[i] >= 0:
+            refl[i] = reflectivity[prim[i]]
+    return cos_inc, refl
+
+
+@njit(**_JIT)
+def fill_clouds(beam_idx, rng, inten, dv, ov_z, ring, rel, rays, pts, world, no):
+    """Scan clouds from the returns (``beam_idx`` (n,), ranges ``rng`` (n,), intensities 0-1 ``inten``
+    (n,)) of the firings (unit directions ``dv`` (B, 3) in velodyne, laser origin offsets ``ov_z``,
+    ``ring`` and time ``rel`` since the revolution's start, ``rays`` (B, 6) in map): fills ``pts``
+    (n,) POINT_DTYPE in velodyne, ``world`` (n, 3) in map, and ``no`` with the firings that gave no
+    return (unit direction, ring, time, intensity 0), which must be as long as their number."""
+    returned = np.zeros(len(rel), np.bool_)
+    for i in range(len(beam_idx)):
+        b, r = beam_idx[i], rng[i]
+        returned[b] = True
+        p = pts[i]
+        p.x, p.y, p.z = dv[b, 0] * r, dv[b, 1] * r, dv[b, 2] * r + ov_z[b]
+        p.intensity = min(max(inten[i] * 255.0, 0.0), 255.0)
+        p.ring, p.time = ring[b], rel[b]
+        r32 = np.float32(r)
+        for k in range(3):
+            world[i, k] = rays[b, k] + rays[b, 3 + k] * r32
+    j = 0
+    for b in range(len(rel)):
+        if not returned[b]:
+            q = no[j]
+            q.x, q.y, q.z, q.intensity, q.ring, q.time = dv[b, 0], dv[b, 1], dv[b, 2], 0.0, ring[b], rel[b]
+            j += 1
