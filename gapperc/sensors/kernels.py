@@ -31,22 +31,13 @@ def planar_frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mou
     step under 0.01 rad, error below 1e-15), several times cheaper than libm per beam.
     """
     n = len(time)
-    last, j = len(tt) - 1, 0
+    j = 0
     ref, c_ref, s_ref = 0.0, 1.0, 0.0
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     offset = len(off_z) == n
     for i in range(n):
         ti = stamp + float(time[i])
-        if not (tt[j] <= ti < tt[min(j + 1, last)]):  # sorted times: the segment rarely changes
-            j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
-        if last == 0 or ti <= tt[0]:
-            px, py, pz, yw = poses[0, 0], poses[0, 1], poses[0, 2], poses[0, 5]
-        elif ti >= tt[last]:
-            px, py, pz, yw = poses[last, 0], poses[last, 1], poses[last, 2], poses[last, 5]
-        else:
-            w = (ti - tt[j]) / (tt[j + 1] - tt[j])
-            px, py = poses[j, 0] + w * (poses[j + 1, 0] - poses[j, 0]), poses[j, 1] + w * (poses[j + 1, 1] - poses[j, 1])
-            pz, yw = poses[j, 2] + w * (poses[j + 1, 2] - poses[j, 2]), poses[j, 5] + w * (poses[j + 1, 5] - poses[j, 5])
+        j, px, py, pz, yw = _pose_at(ti, j, tt, poses)
         vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
         mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
         my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
@@ -67,6 +58,22 @@ def planar_frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mou
             vx, vy, vz = vx + ox, vy + oy, vz + oz
         vec[i, 0], vec[i, 1], vec[i, 2] = vx, vy, vz
     return vec, org
+
+
+@njit(inline="always", **_JIT)
+def _pose_at(ti, j, tt, poses):
+    """(segment, x, y, z, yaw) of a planar trajectory at time ``ti``, linear between knots ``tt``,
+    clamped at the ends; ``j`` is the previous segment, kept while ``ti`` stays in it."""
+    last = len(tt) - 1
+    if not (tt[j] <= ti < tt[min(j + 1, last)]):
+        j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
+    if last == 0 or ti <= tt[0]:
+        return j, poses[0, 0], poses[0, 1], poses[0, 2], poses[0, 5]
+    if ti >= tt[last]:
+        return j, poses[last, 0], poses[last, 1], poses[last, 2], poses[last, 5]
+    w = (ti - tt[j]) / (tt[j + 1] - tt[j])
+    return (j, poses[j, 0] + w * (poses[j + 1, 0] - poses[j, 0]), poses[j, 1] + w * (poses[j + 1, 1] - poses[j, 1]),
+            poses[j, 2] + w * (poses[j + 1, 2] - poses[j, 2]), poses[j, 5] + w * (poses[j + 1, 5] - poses[j, 5]))
 
 
 @njit(inline="always", **_JIT)
@@ -104,30 +111,87 @@ def ray_box(o0, o1, o2, d0, d1, d2, boxes, b, grow):
 
 
 @njit(**_JIT)
-def body_range(dv, ov_z, rel, stamp, tilt, phase, rate, mount, boxes):
-    """Range (B,) float32 along each firing (unit direction ``dv`` (B, 3) in velodyne, laser offset
+def boxes_min_slope2(boxes, mount, h):
+    """Square of the gentlest descent (drop per horizontal metre) that can reach any of ``boxes``
+    from a laser within ``h`` of ``mount``: the drop to a box's top over its farthest corner's reach
+    (0 where the mount is not above every box)."""
+    best = np.inf
+    for b in range(len(boxes)):
+        drop = mount[2] - h - boxes[b, 1, 2]
+        if drop <= 0.0:
+            return 0.0
+        rx = max(abs(boxes[b, 0, 0] - mount[0]), abs(boxes[b, 1, 0] - mount[0])) + h
+        ry = max(abs(boxes[b, 0, 1] - mount[1]), abs(boxes[b, 1, 1] - mount[1])) + h
+        best = min(best, drop * drop / (rx * rx + ry * ry))
+    return best
+
+
+@njit(inline="always", **_JIT)
+def _body_hit(mx, my, mz, h, c, s, tilt, mount, boxes, slope2):
+    """Range to the nearest of ``boxes`` along a firing with mount-frame direction (mx, my, mz) and
+    laser offset ``h`` when the gimbal angle has cosine and sine (c, s); base_link. A firing that
+    descends too gently to get below the boxes' tops within their reach of the mount (``slope2``
+    from :func:`boxes_min_slope2`, a bound for any gimbal angle) misses them without a slab test."""
+    if mz * mz < slope2 * (mx * mx + my * my):
+        return np.inf
+    o0 = mount[0] + h * (c * tilt[0, 2] - s * tilt[1, 2])
+    o1, o2 = mount[1] + h * (s * tilt[0, 2] + c * tilt[1, 2]), mount[2] + h * tilt[2, 2]
+    d0, d1 = c * mx - s * my, s * mx + c * my
+    best = np.inf
+    for b in range(len(boxes)):
+        best = min(best, ray_box(o0, o1, o2, d0, d1, mz, boxes, b, 0.0))
+    return best
+
+
+@njit(**_JIT)
+def body_range(dm, ov_z, rel, stamp, tilt, phase, rate, mount, boxes):
+    """Range (B,) float32 along each firing (direction ``dm`` (B, 3) in lidar_mount, laser offset
     ``ov_z``, fired at ``stamp + rel``) to the nearest of the robot's ``boxes`` (B, 2, 3) in
     base_link, ``inf`` where it misses them or points upwards. The firing's base_link frame is
     Rz(gimbal) · ``tilt`` about ``mount``, whatever the robot's pose."""
     out = np.full(len(rel), np.inf, np.float32)
     ref, c_ref, s_ref = 0.0, 1.0, 0.0
-    tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
+    slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
     for i in range(len(rel)):
-        vx, vy, vz = dv[i, 0], dv[i, 1], dv[i, 2]
-        mz = tilt[2, 0] * vx + tilt[2, 1] * vy + tilt[2, 2] * vz
-        if not mz < 0.0:
-            continue
-        mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
-        my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
-        c, s, ref, c_ref, s_ref = _step_sincos(phase + rate * (stamp + rel[i]), ref, c_ref, s_ref)
-        h = ov_z[i]
-        o0, o1, o2 = mount[0] + h * (c * tzx - s * tzy), mount[1] + h * (s * tzx + c * tzy), mount[2] + h * tzz
-        d0, d1 = c * mx - s * my, s * mx + c * my
-        best = np.inf
-        for b in range(len(boxes)):
-            best = min(best, ray_box(o0, o1, o2, d0, d1, mz, boxes, b, 0.0))
-        out[i] = best
+        if dm[i, 2] < 0.0:
+            c, s, ref, c_ref, s_ref = _step_sincos(phase + rate * (stamp + rel[i]), ref, c_ref, s_ref)
+            out[i] = _body_hit(dm[i, 0], dm[i, 1], dm[i, 2], ov_z[i], c, s, tilt, mount, boxes, slope2)
     return out
+
+
+@njit(**_JIT)
+def fire_planar(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays, t_body):
+    """The rays of a revolution's firings along a planar trajectory, and their range to the robot's
+    body, in one pass: directions ``dm`` (B, 3) in lidar_mount, laser offsets ``ov_z`` (B,), fired
+    at ``stamp + rel`` (B,). Fills ``rays`` (B, 6) float32 (origin, direction in map; as
+    :func:`planar_frames`) and ``t_body`` (B,) float32 (as :func:`body_range`; pass an empty array to
+    skip the body)."""
+    j = 0
+    ref, c_ref, s_ref = 0.0, 1.0, 0.0
+    gref, gc_ref, gs_ref = 0.0, 1.0, 0.0
+    tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
+    occlude = len(t_body) == len(rel)
+    slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
+    for i in range(len(rel)):
+        ti = stamp + rel[i]
+        j, px, py, pz, yw = _pose_at(ti, j, tt, poses)
+        mx, my, mz, h = dm[i, 0], dm[i, 1], dm[i, 2], ov_z[i]
+        gimbal = phase + rate * ti
+        c, s, ref, c_ref, s_ref = _step_sincos(yw + gimbal, ref, c_ref, s_ref)
+        if mount[0] == 0.0 and mount[1] == 0.0:
+            ox, oy = px, py
+        else:
+            cy, sy = math.cos(yw), math.sin(yw)
+            ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
+        rays[i, 0] = ox + h * (c * tzx - s * tzy)
+        rays[i, 1] = oy + h * (s * tzx + c * tzy)
+        rays[i, 2] = pz + mount[2] + h * tzz
+        rays[i, 3], rays[i, 4], rays[i, 5] = c * mx - s * my, s * mx + c * my, mz
+        if occlude:
+            t_body[i] = np.inf
+            if mz < 0.0:
+                gc, gs, gref, gc_ref, gs_ref = _step_sincos(gimbal, gref, gc_ref, gs_ref)
+                t_body[i] = _body_hit(mx, my, mz, h, gc, gs, tilt, mount, boxes, slope2)
 
 
 @njit(**_JIT)

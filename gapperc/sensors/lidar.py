@@ -20,7 +20,7 @@ from gapperc.errors import SensorError
 from gapperc.sensors import vlp16
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig
-from gapperc.sensors.kernels import NO_OFFSET, body_range, fill_clouds, planar_frames, surface_hits
+from gapperc.sensors.kernels import NO_OFFSET, body_range, fill_clouds, fire_planar, planar_frames, surface_hits
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 from gapperc.sensors.trajectory import Trajectory, rpy_to_matrix
 from gapperc.world.world import World
@@ -45,6 +45,7 @@ class Beams:
     dv: np.ndarray       # (B, 3) unit direction in the velodyne frame (jittered)
     ov_z: np.ndarray     # (B,) laser origin offset along velodyne z
     rays: np.ndarray     # (B, 6) float32 origin and direction in map
+    t_body: np.ndarray   # (B,) float32 range to the robot's own body, inf where missed (or not simulated)
     down: np.ndarray     # (B,) bool: points below the horizon of base_link
     rotate: object       # (idx, vecs) -> vecs in map
     base_ray: object     # (idx) -> (origins, directions) in base_link
@@ -119,9 +120,11 @@ class LidarSimulator:
         ov_z = vlp16.VERTICAL_OFFSET_M[laser]
         tilt_z, mount, spin = self._tilt[:, 2], self._mount, self._spin
         rays = np.empty((len(t), 6), np.float32)
+        t_body = np.full(len(t), np.inf, np.float32)
         if trajectory.planar:
             poses = (trajectory.times, trajectory.poses)
-            planar_frames(*dv.T, ov_z, rel, t0, *poses, self._tilt, *spin, mount, False, rays[:, 3:], rays[:, :3])
+            fire_planar(dm, ov_z, rel, t0, *poses, self._tilt, *spin, mount, ROBOT_BOXES, rays,
+                        t_body if self.self_occlusion else t_body[:0])
 
             def rotate(idx, vecs):
                 flat = vecs.reshape(-1, 3)
@@ -140,6 +143,9 @@ class LidarSimulator:
             rays[:, 3:] = np.einsum("kij,kj->ki", r_wm, dm)
             rays[:, :3] = pose[:, :3] + r_wb @ mount + np.einsum("kij,kj->ki", r_wm, ov_z[:, None] * tilt_z)
 
+            if self.self_occlusion:
+                t_body = body_range(dm, ov_z, rel, t0, self._tilt, *spin, mount, ROBOT_BOXES)
+
             def rotate(idx, vecs):
                 return np.einsum("kij,k...j->k...i", r_wm[idx], vecs @ self._tilt.T)
 
@@ -148,7 +154,7 @@ class LidarSimulator:
             planar_frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, self._tilt, *spin, mount, False, d, o)
             return o, d
 
-        return Beams(t, laser, dv, ov_z, rays, dm[:, 2] < 0, rotate, base_ray)
+        return Beams(t, laser, dv, ov_z, rays, t_body, dm[:, 2] < 0, rotate, base_ray)
 
     def _cast(self, rays: np.ndarray):
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, np.float32).reshape(-1, 6)))
@@ -170,9 +176,7 @@ class LidarSimulator:
         b = self.beams(trajectory, t0, t1, rng)
         dw = b.dw
         t_hit, prim, nrm = self._cast(b.rays)
-        t_body = (body_range(b.dv, b.ov_z, b.t - t0, t0, self._tilt, *self._spin, self._mount, ROBOT_BOXES)
-                  if self.self_occlusion else np.full(len(b.t), np.inf, np.float32))
-        cos_inc, refl = surface_hits(t_hit, prim, nrm, dw, t_body, len(self.face_reflectivity) - 1,
+        cos_inc, refl = surface_hits(t_hit, prim, nrm, dw, b.t_body, len(self.face_reflectivity) - 1,
                                      self.face_reflectivity)
         r_min, r_max = self.sensor.range_min, self.sensor.range_max
         hit = t_hit <= r_max
