@@ -90,8 +90,8 @@ class LidarSimulator:
 
     # -- geometry -------------------------------------------------------------------------------
     def _table(self, window: float):
-        """Firing offsets from the revolution start (B,), laser ids and unit directions (B, 3) in the
-        velodyne frame. Every revolution restarts its firing cycles at ``puck_azimuth0``, as the
+        """Firing offsets from the revolution start (B,), laser ids, unit directions (B, 3) in the
+        velodyne and lidar_mount frames, laser origin offsets (B,) and rings (B,). Every revolution restarts its firing cycles at ``puck_azimuth0``, as the
         driver cuts revolutions at a fixed azimuth, so the table is computed once per window."""
         key = round(window, 9)
         if key not in self._tables:
@@ -100,7 +100,7 @@ class LidarSimulator:
             az = self.sensor.puck_azimuth(rel)
             ce = np.cos(el)
             dv = np.column_stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)])
-            self._tables[key] = (rel, laser, dv, dv @ self._tilt.T)
+            self._tables[key] = (rel, laser, dv, dv @ self._tilt.T, vlp16.VERTICAL_OFFSET_M[laser], vlp16.RING[laser])
         return self._tables[key]
 
     def _rng(self, t0: float) -> np.random.Generator:
@@ -110,14 +110,13 @@ class LidarSimulator:
 
     def beams(self, trajectory: Trajectory, t0: float, t1: float, rng: np.random.Generator | None = None) -> Beams:
         """Every firing in [t0, t1) with its ray in map (the sensor pose at each firing)."""
-        rng = rng or self._rng(t0)
-        rel, laser, dv, dm = self._table(t1 - t0)
+        rel, laser, dv, dm, ov_z, _ = self._table(t1 - t0)
         t = t0 + rel
         if self.noise.angle_sigma > 0:
+            rng = rng or self._rng(t0)
             dv = dv + rng.normal(0.0, self.noise.angle_sigma, dv.shape)
             dv /= np.linalg.norm(dv, axis=1, keepdims=True)
             dm = dv @ self._tilt.T
-        ov_z = vlp16.VERTICAL_OFFSET_M[laser]
         tilt_z, mount, spin = self._tilt[:, 2], self._mount, self._spin
         rays = np.empty((len(t), 6), np.float32)
         t_body = np.full(len(t), np.inf, np.float32)
@@ -172,7 +171,7 @@ class LidarSimulator:
         if not t1 > t0:
             raise SensorError(f"empty time window [{t0}, {t1})")
         nz = self.noise
-        rng = self._rng(t0)
+        rng = self._rng(t0) if nz.random else None
         b = self.beams(trajectory, t0, t1, rng)
         dw = b.dw
         t_hit, prim, nrm = self._cast(b.rays)
@@ -203,7 +202,8 @@ class LidarSimulator:
         n_returned = np.count_nonzero(np.bincount(beam_idx, minlength=len(b.t))) if len(beam_idx) else 0
         pts, no = np.empty(len(beam_idx), POINT_DTYPE), np.empty(len(b.t) - n_returned, POINT_DTYPE)
         world = np.empty((len(beam_idx), 3), np.float32)
-        fill_clouds(beam_idx, rng_, inten, b.dv, b.ov_z, vlp16.RING[b.laser], b.t - t0, b.rays, pts, world, no)
+        rel, ring = self._table(t1 - t0)[::5]
+        fill_clouds(beam_idx, rng_, inten, b.dv, b.ov_z, ring, rel, b.rays, pts, world, no)
         return Scan(float(t0), pts, no, world)
 
     def _divergent_returns(self, b: Beams, dw, t_hit, prim, refl, cos_inc, hit):

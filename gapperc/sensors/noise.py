@@ -51,6 +51,12 @@ class NoiseConfig:
             raise ConfigError("drop_range must be > 0")
 
     @property
+    def random(self) -> bool:
+        """Whether a revolution draws random numbers."""
+        return (self.range_sigma > 0 or self.range_bias_sigma > 0 or self.angle_sigma > 0 or self.drop_rate > 0 or np.isfinite(self.drop_range)
+                or self.drop_grazing > 0)
+
+    @property
     def n_subrays(self) -> int:
         return self.subrays**2 if self.subrays > 1 and max(self.divergence) > 0 else 1
 
