@@ -264,3 +264,42 @@ def test_cli_raycast_outputs_and_bad_input(tmp_path, smoke_worlds):
         r = cli("--out", str(tmp_path / "bad.npz"), *args)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
         assert not (tmp_path / "bad.npz").exists()
+
+
+def _curving_trajectory(roll: float = 0.0) -> Trajectory:
+    """A drive that turns (yaw changes between knots); a non-zero ``roll`` takes the general 3D path."""
+    t = np.linspace(0.0, 1.0, 7)
+    poses = np.column_stack([np.cos(t) * t, np.sin(2 * t), 0.02 * t, np.full_like(t, roll), np.zeros_like(t), 1.3 * t])
+    return Trajectory(t, poses)
+
+
+def test_planar_kernel_matches_general_rotations(wall):
+    """The compiled planar path against the rotation-matrix path of any trajectory (a 1e-12 rad
+    roll forces it), with the mount off the spin axis and the robot turning."""
+    cfg = SensorConfig(mount_xyz=(0.2, -0.1, 0.85), gimbal_phase=0.4)
+    sim = LidarSimulator(wall, cfg, NoiseConfig(angle_sigma=1e-3), seed=3)
+    a = sim.beams(_curving_trajectory(), 0.41, 0.51, np.random.default_rng(0))
+    b = sim.beams(_curving_trajectory(1e-12), 0.41, 0.51, np.random.default_rng(0))
+    np.testing.assert_allclose(a.rays, b.rays, atol=2e-6)
+    np.testing.assert_array_equal(a.t_body, b.t_body)
+    idx = np.arange(0, len(a.t), 7)
+    sub = np.stack([a.dv[idx], a.dv[idx] * 0.5 + 0.1], 1)
+    np.testing.assert_allclose(a.rotate(idx, sub), b.rotate(idx, sub), atol=1e-9)
+
+
+def test_body_range_matches_an_independent_raycaster(wall):
+    """Each firing's range to the robot's body and payload against trimesh's ray caster (embreex)
+    on the same boxes as meshes, in base_link."""
+    from gapperc.sensors.lidar import ROBOT_BOXES
+
+    sim = LidarSimulator(wall, SensorConfig(mount_xyz=(0.1, 0.05, 0.85)))
+    b = sim.beams(Trajectory.static((0, 0, 0)), 0.0, 0.3)
+    o, d = b.base_ray(np.arange(len(b.t)))
+    boxes = trimesh.util.concatenate([trimesh.creation.box(bounds=bx) for bx in ROBOT_BOXES])
+    loc, ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(boxes).intersects_location(o, d, multiple_hits=False)
+    expect = np.full(len(o), np.inf)
+    expect[ray] = np.linalg.norm(loc - o[ray], axis=1)
+    hit = np.isfinite(expect)
+    assert hit.sum() > 1000 and (~hit).sum() > 1000
+    np.testing.assert_array_equal(np.isfinite(b.t_body), hit)
+    np.testing.assert_allclose(b.t_body[hit], expect[hit], atol=1e-5)

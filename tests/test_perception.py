@@ -9,7 +9,7 @@ import numpy as np
 from gapperc.perception import FREE, OCCUPIED, UNKNOWN, PerceptionConfig, PerceptionStack
 from gapperc.perception.deskew import deskew
 from gapperc.perception.run import fuse_scans
-from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory
+from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, preset
 from gapperc.sensors.run import default_trajectory
 from helpers import box_world
 
@@ -132,3 +132,49 @@ def test_cli_fuse(tmp_path, smoke_worlds):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     r = run("fuse", str(tmp_path / "junk.npz"), "--out", str(tmp_path / "x.npz"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.npz").exists()
+
+
+def _turning(roll: float = 0.0) -> Trajectory:
+    """A drive that turns; a non-zero ``roll`` takes the general 3D path of the de-skew."""
+    t = np.linspace(0.0, 2.0, 9)
+    poses = np.column_stack([-3 + t, 0.3 * np.sin(t), np.zeros_like(t), np.full_like(t, roll), np.zeros_like(t), 0.4 * t])
+    return Trajectory(t, poses)
+
+
+def test_planar_deskew_matches_general_rotations(smoke_worlds):
+    sensor = SensorConfig(mount_xyz=(0.15, -0.05, 0.85))
+    scan = LidarSimulator(smoke_worlds[1], sensor, seed=0).scan(_turning(), 0.7)
+    fast, slow = deskew(scan, _turning(), sensor), deskew(scan, _turning(1e-12), sensor)
+    for a, b in zip(fast, slow):
+        assert len(a) > 1000
+        np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_skipping_hopeless_no_returns_changes_nothing(smoke_worlds):
+    """On a planar drive the stack drops, before de-skewing, no-return beams that climb out of the
+    band or land on the body; the general path (a 1e-12 rad roll) fuses every beam and must give
+    the same map."""
+    sensor = SensorConfig()
+    traj = default_trajectory(smoke_worlds[1])
+    scans = LidarSimulator(smoke_worlds[1], sensor, preset("default"), seed=0).simulate(traj, 1.0)  # drops clear
+    general = Trajectory(traj.times, traj.poses + np.r_[0, 0, 0, 1e-12, 0, 0])
+    a, b = PerceptionStack(sensor=sensor), PerceptionStack(sensor=sensor)
+    for s in scans:
+        a.update(s, traj)
+        b.update(s, general)
+    assert (a.logodds != 0).sum() > 5000
+    assert (a.logodds != b.logodds).sum() <= 10  # the 1e-12 roll may move a beam across a bin edge
+
+
+def test_bearing_bins_match_arctan2():
+    from gapperc.perception.kernels import bearing_bin
+
+    xy = np.random.default_rng(0).normal(size=(20000, 2))
+    xy[::2, 1] *= 1e-3  # near the axes too
+    bins = (np.arctan2(xy[:, 1], xy[:, 0]) + np.pi) / (2 * np.pi) * 720
+    got = np.array([bearing_bin(x, y, 720) for x, y in xy])
+    edge = np.abs(bins - np.round(bins)) < 2e-3  # the polynomial's 1e-5 rad is 1e-3 of a bin
+    assert edge.sum() < 1000
+    np.testing.assert_array_equal(got[~edge], np.floor(bins[~edge]).astype(int) % 720)
+    assert (np.abs(got[edge] - bins[edge]) < 1.01).all()
+    assert bearing_bin(1.0, 0.0, 720) == 360 and bearing_bin(-1.0, -1e-12, 720) == 0 and bearing_bin(0.0, 0.0, 720) == 360

@@ -20,7 +20,7 @@ TWO_PI = 2.0 * math.pi
 @njit(inline="always", **_JIT)
 def bearing_bin(x, y, n_t):
     """Polar bearing bin (0 .. n_t-1) of the direction (x, y): atan2 by a minimax polynomial
-    (error under 1e-5 rad, a thousandth of a 0.5° bin), several times cheaper than libm's."""
+    (error about 1e-5 rad, a thousandth of a 0.5° bin), several times cheaper than libm's."""
     ax, ay = abs(x), abs(y)
     hi, lo = max(ax, ay), min(ax, ay)
     a = lo / hi if hi > 0.0 else 0.0
