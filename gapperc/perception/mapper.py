@@ -40,6 +40,7 @@ from gapperc.errors import PerceptionError
 from gapperc.perception.crop import CELL_X, CELL_Y, GRID_RES, GRID_SIZE, Raster
 from gapperc.perception.deskew import deskew
 from gapperc.perception.kernels import crop_states, fuse_scan, may_clear
+from gapperc.sensors.kernels import boxes_min_slope2
 from gapperc.sensors.lidar import ROBOT_BOXES
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan
@@ -136,11 +137,9 @@ class PerceptionStack:
         n_t, n_r = int(round(360.0 / config.polar_deg)), int(np.ceil(config.clear_radius_m / config.polar_m)) + 1
         self._diff = np.zeros((n_t, n_r + 1, K), np.int32)
         self._layers = np.asarray(config.layers, np.float64)
-        # from above the body, only beams descending steeper than its nearest top edge can reach it
+        # from above the body, only beams descending more steeply than this can reach it
         mx, my, mz = sensor.mount_xyz
-        steep = max(0.0, min((mz - hi[2]) / np.hypot(max(abs(lo[0]), abs(hi[0])) + abs(mx),
-                                                      max(abs(lo[1]), abs(hi[1])) + abs(my))
-                             for lo, hi in ROBOT_BOXES)) * 0.9
+        steep = 0.9 * np.sqrt(boxes_min_slope2(ROBOT_BOXES, np.asarray(sensor.mount_xyz, np.float64), 0.0))
         self._tilt_z = sensor.tilt_matrix()[2]  # climb of a velodyne vector in base_link
         self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for a sloped trajectory
         # a beam steeper than this lands inside the circle the sensor's xy inscribes in a box's top
