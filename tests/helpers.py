@@ -1,6 +1,10 @@
-"""Small hand-made worlds whose geometry the tests know exactly."""
+"""Small hand-made worlds whose geometry the tests know exactly, and numpy references for the
+compiled kernels."""
 from __future__ import annotations
 
+import numpy as np
+
+from gapperc.sensors.trajectory import rpy_to_matrix
 from gapperc.world.doorway import _box, assemble
 from gapperc.world.world import DoorwayMeta
 
@@ -11,3 +15,12 @@ def box_world(boxes, half: float = 8.0, reflectivity: float = 0.5):
     parts += [_box(f"b{i}", "clutter", lo, hi, reflectivity) for i, (lo, hi) in enumerate(boxes)]
     meta = DoorwayMeta((0, 0, 0), (1, 0, 0), 1.0, ((0, 0, 0),) * 4, "none", 0, True, 0.1, ((-half, -half), (half, half)))
     return assemble("boxes", parts, meta)
+
+
+def sensor_frames(times, trajectory, sensor):
+    """Reference (numpy, rotation matrices) for the compiled kernels: rotations (n, 3, 3) and origins
+    (n, 3) of the ``velodyne`` frame in ``map`` at ``times`` (n,)."""
+    r_bv, o_bv = sensor.base_from_velodyne(times)
+    pose = trajectory.at(times)
+    r_wb = rpy_to_matrix(pose[:, 3:])
+    return r_wb @ r_bv, pose[:, :3] + np.einsum("kij,kj->ki", r_wb, o_bv)

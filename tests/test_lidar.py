@@ -8,7 +8,7 @@ import trimesh
 from gapperc.sensors import LidarSimulator, NoiseConfig, SensorConfig, Trajectory, preset
 from gapperc.sensors import vlp16
 from gapperc.sensors.noise import OdometryNoise, believed_trajectory
-from helpers import box_world
+from helpers import box_world, sensor_frames
 
 FIXED = SensorConfig(tilt_deg=0.0, gimbal_rev_s=0.0)
 WALL_X = 5.0
@@ -266,25 +266,27 @@ def test_cli_raycast_outputs_and_bad_input(tmp_path, smoke_worlds):
         assert not (tmp_path / "bad.npz").exists()
 
 
-def _curving_trajectory(roll: float = 0.0) -> Trajectory:
-    """A drive that turns (yaw changes between knots); a non-zero ``roll`` takes the general 3D path."""
+def _curving_trajectory(lean: float = 0.0) -> Trajectory:
+    """A drive that turns (yaw changes between knots), rolling and pitching by up to ``lean`` rad."""
     t = np.linspace(0.0, 1.0, 7)
-    poses = np.column_stack([np.cos(t) * t, np.sin(2 * t), 0.02 * t, np.full_like(t, roll), np.zeros_like(t), 1.3 * t])
+    poses = np.column_stack([np.cos(t) * t, np.sin(2 * t), 0.02 * t, lean * np.sin(5 * t), -lean * t, 1.3 * t])
     return Trajectory(t, poses)
 
 
-def test_planar_kernel_matches_general_rotations(wall):
-    """The compiled planar path against the rotation-matrix path of any trajectory (a 1e-12 rad
-    roll forces it), with the mount off the spin axis and the robot turning."""
+@pytest.mark.parametrize("lean", [0.0, 0.15])
+def test_ray_kernel_matches_rotation_matrices(wall, lean):
+    """The compiled rays against rotation matrices composed in numpy (tests/helpers.py), with the
+    mount off the spin axis and the robot turning, flat and leaning."""
     cfg = SensorConfig(mount_xyz=(0.2, -0.1, 0.85), gimbal_phase=0.4)
     sim = LidarSimulator(wall, cfg, NoiseConfig(angle_sigma=1e-3), seed=3)
-    a = sim.beams(_curving_trajectory(), 0.41, 0.51, np.random.default_rng(0))
-    b = sim.beams(_curving_trajectory(1e-12), 0.41, 0.51, np.random.default_rng(0))
-    np.testing.assert_allclose(a.rays, b.rays, atol=2e-6)
-    np.testing.assert_array_equal(a.t_body, b.t_body)
-    idx = np.arange(0, len(a.t), 7)
-    sub = np.stack([a.dv[idx], a.dv[idx] * 0.5 + 0.1], 1)
-    np.testing.assert_allclose(a.rotate(idx, sub), b.rotate(idx, sub), atol=1e-9)
+    traj = _curving_trajectory(lean)
+    b = sim.beams(traj, 0.41, 0.51, np.random.default_rng(0))
+    r, o = sensor_frames(b.t, traj, cfg)
+    np.testing.assert_allclose(b.rays[:, 3:], np.einsum("kij,kj->ki", r, b.dv), atol=2e-6)
+    np.testing.assert_allclose(b.rays[:, :3], o + r[:, :, 2] * b.ov_z[:, None], atol=2e-6)
+    idx = np.arange(0, len(b.t), 7)
+    sub = np.stack([b.dv[idx], b.dv[idx] * 0.5 + 0.1], 1)
+    np.testing.assert_allclose(b.rotate(idx, sub), np.einsum("kij,ksj->ksi", r[idx], sub), atol=1e-9)
 
 
 def test_body_range_matches_an_independent_raycaster(wall):

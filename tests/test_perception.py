@@ -5,13 +5,14 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from gapperc.perception import FREE, OCCUPIED, UNKNOWN, PerceptionConfig, PerceptionStack
 from gapperc.perception.deskew import deskew
 from gapperc.perception.run import fuse_scans
 from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, preset
 from gapperc.sensors.run import default_trajectory
-from helpers import box_world
+from helpers import box_world, sensor_frames
 
 
 def test_noise_off_matches_ground_truth_and_gap_open(smoke_worlds):
@@ -134,36 +135,47 @@ def test_cli_fuse(tmp_path, smoke_worlds):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.npz").exists()
 
 
-def _turning(roll: float = 0.0) -> Trajectory:
-    """A drive that turns; a non-zero ``roll`` takes the general 3D path of the de-skew."""
+def _turning(lean: float = 0.0) -> Trajectory:
+    """A drive that turns, rolling and pitching by up to ``lean`` rad."""
     t = np.linspace(0.0, 2.0, 9)
-    poses = np.column_stack([-3 + t, 0.3 * np.sin(t), np.zeros_like(t), np.full_like(t, roll), np.zeros_like(t), 0.4 * t])
+    poses = np.column_stack([-3 + t, 0.3 * np.sin(t), np.zeros_like(t), lean * np.cos(3 * t), lean * np.sin(t), 0.4 * t])
     return Trajectory(t, poses)
 
 
-def test_planar_deskew_matches_general_rotations(smoke_worlds):
+@pytest.mark.parametrize("lean", [0.0, 0.2])
+def test_deskew_matches_rotation_matrices(smoke_worlds, lean):
+    """The compiled de-skew against rotation matrices composed in numpy (tests/helpers.py)."""
     sensor = SensorConfig(mount_xyz=(0.15, -0.05, 0.85))
-    scan = LidarSimulator(smoke_worlds[1], sensor, seed=0).scan(_turning(), 0.7)
-    fast, slow = deskew(scan, _turning(), sensor), deskew(scan, _turning(1e-12), sensor)
-    for a, b in zip(fast, slow):
-        assert len(a) > 1000
-        np.testing.assert_allclose(a, b, atol=1e-9)
+    scan = LidarSimulator(smoke_worlds[1], sensor, seed=0).scan(_turning(lean), 0.7)
+    pts, org, nr_d, nr_o = deskew(scan, _turning(lean), sensor)
+    for cloud, vec, o, is_point in ((scan.points, pts, org, True), (scan.no_return, nr_d, nr_o, False)):
+        assert len(cloud) > 1000
+        r, o_ref = sensor_frames(scan.stamp + cloud["time"].astype(np.float64), _turning(lean), sensor)
+        v = np.einsum("kij,kj->ki", r, np.column_stack([cloud["x"], cloud["y"], cloud["z"]]).astype(np.float64))
+        np.testing.assert_allclose(o, o_ref, atol=1e-9)
+        np.testing.assert_allclose(vec, v + o_ref if is_point else v, atol=1e-9)
 
 
-def test_skipping_hopeless_no_returns_changes_nothing(smoke_worlds):
-    """On a planar drive the stack drops, before de-skewing, no-return beams that climb out of the
-    band or land on the body; the general path (a 1e-12 rad roll) fuses every beam and must give
-    the same map."""
+class _EveryBeam(PerceptionStack):
+    def _may_clear(self, no_return, poses):
+        return np.ones(len(no_return), bool)
+
+
+@pytest.mark.parametrize("lean", [0.0, 0.06])
+def test_skipping_hopeless_no_returns_changes_nothing(smoke_worlds, lean):
+    """The stack drops, before de-skewing, no-return beams that climb out of the band or land on the
+    body; fusing every beam must give the same map."""
     sensor = SensorConfig()
     traj = default_trajectory(smoke_worlds[1])
+    traj = Trajectory(traj.times, traj.poses + lean * np.array([0, 0, 0, 1.0, -0.5, 0]))
     scans = LidarSimulator(smoke_worlds[1], sensor, preset("default"), seed=0).simulate(traj, 1.0)  # drops clear
-    general = Trajectory(traj.times, traj.poses + np.r_[0, 0, 0, 1e-12, 0, 0])
-    a, b = PerceptionStack(sensor=sensor), PerceptionStack(sensor=sensor)
+    a, b = PerceptionStack(sensor=sensor), _EveryBeam(sensor=sensor)
     for s in scans:
         a.update(s, traj)
-        b.update(s, general)
+        b.update(s, traj)
     assert (a.logodds != 0).sum() > 5000
-    assert (a.logodds != b.logodds).sum() <= 10  # the 1e-12 roll may move a beam across a bin edge
+    assert a.stats.points == b.stats.points
+    np.testing.assert_array_equal(a.logodds, b.logodds)
 
 
 def test_bearing_bins_match_arctan2():

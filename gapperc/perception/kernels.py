@@ -46,19 +46,20 @@ def _ring_rows(origin, n):
 
 
 @njit(**_JIT)
-def may_clear(x, y, z, tilt_z, rise, half_w, body_slope):
+def may_clear(x, y, z, tilt_z, rise, half_w, body_slope, tilt):
     """(m,) bool: which no-return beams, unit vectors (x, y, z) in ``velodyne``, may clear anything;
     the others need no de-skewing. The gimbal turns about the base's z axis, so a beam's climb
-    ``dz = tilt_z · v`` (per metre) in the base frame depends on neither the gimbal nor the yaw:
-    on a planar trajectory a beam climbing out of the band (``rise`` m above the sensor) before it
-    leaves the footprint (``half_w`` m) clears nothing, and a beam descending more steeply than
-    ``body_slope`` lands on the robot's own body whatever its bearing. Non-finite beams are kept
-    (the fusion counts and drops them)."""
+    ``dz = tilt_z · v`` per metre in base_link depends on neither the gimbal nor the yaw, and in
+    map it is within ``tilt`` (the most the base's z axis leans, rad) of that. A beam climbing out
+    of the band (``rise`` m above the sensor) before it leaves the footprint (``half_w`` m) clears
+    nothing, nor does one descending more steeply than ``body_slope``, which lands on the robot's
+    own body whatever its bearing. Non-finite beams are kept (the fusion counts and drops them)."""
     out = np.empty(len(x), np.bool_)
     for i in range(len(x)):
         dz = tilt_z[0] * x[i] + tilt_z[1] * y[i] + tilt_z[2] * z[i]
-        h = math.sqrt(max(0.0, 1.0 - dz * dz))
-        out[i] = not ((dz > 0.0 and rise * h < half_w * dz) or (dz < 0.0 and -dz > body_slope * h))
+        up = dz - tilt
+        out[i] = not ((up > 0.0 and rise * math.sqrt(max(0.0, 1.0 - up * up)) < half_w * up)
+                      or (dz < 0.0 and -dz > body_slope * math.sqrt(max(0.0, 1.0 - dz * dz))))
     return out
 
 

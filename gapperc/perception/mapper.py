@@ -141,7 +141,7 @@ class PerceptionStack:
         mx, my, mz = sensor.mount_xyz
         steep = 0.9 * np.sqrt(boxes_min_slope2(ROBOT_BOXES, np.asarray(sensor.mount_xyz, np.float64), 0.0))
         self._tilt_z = sensor.tilt_matrix()[2]  # climb of a velodyne vector in base_link
-        self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for a sloped trajectory
+        self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for the robot's climb in a scan
         # a beam steeper than this lands inside the circle the sensor's xy inscribes in a box's top
         self._body_slope = min([(mz - hi[2]) / r for lo, hi in ROBOT_BOXES
                                 if mz > hi[2] and (r := min(hi[0] - mx, mx - lo[0], hi[1] - my, my - lo[1])) > 0]
@@ -179,10 +179,9 @@ class PerceptionStack:
     # -- fusion ---------------------------------------------------------------------------------
     def update(self, scan: Scan, poses: Trajectory) -> None:
         """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times)."""
-        if poses.planar and len(scan.no_return):
-            nr = scan.no_return
-            keep = may_clear(nr["x"], nr["y"], nr["z"], self._tilt_z, self._rise, robot.WIDTH_M / 2, self._body_slope)
-            scan = Scan(scan.stamp, scan.points, np.compress(keep, nr), scan.world)
+        if len(scan.no_return):
+            scan = Scan(scan.stamp, scan.points, np.compress(self._may_clear(scan.no_return, poses), scan.no_return),
+                        scan.world)
         pts, org, nr_d, nr_o = deskew(scan, poses, self.sensor)
         mid_t = scan.stamp + (float(scan.points["time"].max()) / 2 if len(scan.points) else 0.0)
         base = poses.at(np.array([mid_t]))[0]
@@ -196,6 +195,17 @@ class PerceptionStack:
         self.stats.obstacle_points += int(counts[2])
         self.stats.scans += 1
         self.stats.points += len(scan.points)
+
+    def _may_clear(self, no_return: np.ndarray, poses: Trajectory) -> np.ndarray:
+        """(m,) bool: the no-return beams worth de-skewing (:func:`~.kernels.may_clear`); all of them
+        when the robot leans more than 0.1 rad (roll and pitch bound the lean: cos r cos p >= cos
+        hypot(r, p))."""
+        lean = float(np.hypot(poses.poses[:, 3], poses.poses[:, 4]).max())
+        if lean > 0.1:
+            return np.ones(len(no_return), bool)
+        return may_clear(no_return["x"], no_return["y"], no_return["z"], self._tilt_z,
+                         self._rise + float(np.linalg.norm(self.sensor.mount_xyz)) * lean, robot.WIDTH_M / 2,
+                         self._body_slope, lean)
 
     # -- output ---------------------------------------------------------------------------------
     def state_raster(self) -> Raster:

@@ -1,6 +1,11 @@
 """Compiled (numba) per-beam geometry of the spinning mount, shared by the lidar simulation and the
-perception's de-skew: velodyne vectors into ``map`` along a planar trajectory, and rays against
-the robot's body boxes. Lengths in m, angles in rad, times in s.
+perception's de-skew: velodyne vectors into ``map`` along a trajectory, rays against the robot's
+body boxes, and the clouds of a scan. Lengths in m, angles in rad, times in s.
+
+map ← velodyne at time t is R_wb(t) · Rz(gimbal(t)) · tilt about the sensor at ``mount`` in
+base_link, with R_wb = Rz(yaw) Ry(pitch) Rx(roll) of the trajectory's pose interpolated linearly
+between knots (clamped at the ends) and gimbal(t) = ``phase + rate t``. On a planar pose (roll and
+pitch exactly 0) this is Rz(yaw + gimbal) · tilt.
 """
 from __future__ import annotations
 
@@ -14,78 +19,101 @@ NO_OFFSET = np.empty(0)
 """``off_z`` for vectors without a per-beam origin offset."""
 
 
+@njit(inline="always", **_JIT)
+def _pose_at(ti, j, tt, poses):
+    """(segment, x, y, z, roll, pitch, yaw) of the trajectory at time ``ti``, linear between knots
+    ``tt``, clamped at the ends; ``j`` is the previous segment, kept while ``ti`` stays in it."""
+    last = len(tt) - 1
+    if not (tt[j] <= ti < tt[min(j + 1, last)]):
+        j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
+    if last == 0 or ti <= tt[0]:
+        k, w = 0, 0.0
+    elif ti >= tt[last]:
+        k, w = last, 0.0
+    else:
+        k, w = j, (ti - tt[j]) / (tt[j + 1] - tt[j])
+    q = min(k + 1, last)
+    return (j, poses[k, 0] + w * (poses[q, 0] - poses[k, 0]), poses[k, 1] + w * (poses[q, 1] - poses[k, 1]),
+            poses[k, 2] + w * (poses[q, 2] - poses[k, 2]), poses[k, 3] + w * (poses[q, 3] - poses[k, 3]),
+            poses[k, 4] + w * (poses[q, 4] - poses[k, 4]), poses[k, 5] + w * (poses[q, 5] - poses[k, 5]))
+
+
+@njit(inline="always", **_JIT)
+def _sincos(angle, st, k):
+    """(cos, sin) of ``angle``. Angles come in firing order and creep, so each of the stepped angles
+    ``k`` keeps a reference (``st[k]`` = angle, cos, sin) taken exactly with libm and steps from it
+    by the angle-sum formula while the step stays under 0.01 rad (a 5th-order series, error below
+    1e-15): several times cheaper than libm per beam."""
+    dp = angle - st[k, 0]
+    if abs(dp) > 0.01:
+        st[k, 0], st[k, 1], st[k, 2], dp = angle, math.cos(angle), math.sin(angle), 0.0
+    d2 = dp * dp
+    cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
+    return st[k, 1] * cd - st[k, 2] * sd, st[k, 2] * cd + st[k, 1] * sd
+
+
+@njit(inline="always", **_JIT)
+def _map_from_mount(ti, j, tt, poses, phase, rate, mount, st):
+    """The frame of lidar_mount in map at time ``ti``: (segment, R (9 entries, row-major), origin
+    (3)); ``st`` (5, 3) holds the stepped angles (yaw + gimbal, roll, pitch, yaw, gimbal)."""
+    j, px, py, pz, roll, pitch, yaw = _pose_at(ti, j, tt, poses)
+    gimbal = phase + rate * ti
+    if roll == 0.0 and pitch == 0.0:
+        c, s = _sincos(yaw + gimbal, st, 0)
+        if mount[0] == 0.0 and mount[1] == 0.0:
+            ox, oy = px, py
+        else:
+            cy, sy = _sincos(yaw, st, 3)
+            ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
+        return j, c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0, ox, oy, pz + mount[2]
+    cr, sr = _sincos(roll, st, 1)
+    cp, sp = _sincos(pitch, st, 2)
+    cy, sy = _sincos(yaw, st, 3)
+    cg, sg = _sincos(gimbal, st, 4)
+    b00, b01, b02 = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    b10, b11, b12 = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    b20, b21, b22 = -sp, cp * sr, cp * cr
+    return (j, b00 * cg + b01 * sg, b01 * cg - b00 * sg, b02, b10 * cg + b11 * sg, b11 * cg - b10 * sg, b12,
+            b20 * cg + b21 * sg, b21 * cg - b20 * sg, b22,
+            px + b00 * mount[0] + b01 * mount[1] + b02 * mount[2],
+            py + b10 * mount[0] + b11 * mount[1] + b12 * mount[2],
+            pz + b20 * mount[0] + b21 * mount[1] + b22 * mount[2])
+
+
 @njit(**_JIT)
-def planar_frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mount, to_points, vec, org):
-    """Velodyne vectors (x, y, z) (n,), fired at ``stamp + time`` (n,), into ``map`` along a planar
-    trajectory (knot times ``tt`` (K,), ``poses`` (K, 6), linearly interpolated, clamped at the
-    ends): map ← velodyne is Rz(yaw + gimbal) · ``tilt``, gimbal = ``phase + rate t``; the sensor
-    sits at ``mount`` (3,) in base_link.
+def frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mount, to_points, vec, org):
+    """Velodyne vectors (x, y, z) (n,), fired at ``stamp + time`` (n,), into ``map`` along the
+    trajectory of knot times ``tt`` (K,) and ``poses`` (K, 6) (see the module docstring).
 
     Fills and returns ``vec`` (n, 3), the rotated vectors, and ``org`` (n, 3), the origins: the sensor
     plus, when ``off_z`` is (n,), each laser's offset along velodyne z (any float arrays, views of a
     ray buffer included). With ``to_points`` the origin is added to the vectors (returns become
     points).
-
-    Times come in firing order, so the rotation angle creeps: its sine and cosine are taken exactly
-    at a reference angle and stepped from there by the angle-sum formula (a 5th-order series in a
-    step under 0.01 rad, error below 1e-15), several times cheaper than libm per beam.
     """
     n = len(time)
     j = 0
-    ref, c_ref, s_ref = 0.0, 1.0, 0.0
+    st = np.zeros((5, 3))
+    st[:, 1] = 1.0
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     offset = len(off_z) == n
     for i in range(n):
-        ti = stamp + float(time[i])
-        j, px, py, pz, yw = _pose_at(ti, j, tt, poses)
+        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz = _map_from_mount(
+            stamp + float(time[i]), j, tt, poses, phase, rate, mount, st)
         vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
         mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
         my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
         mz = tilt[2, 0] * vx + tilt[2, 1] * vy + tilt[2, 2] * vz
-        c, s, ref, c_ref, s_ref = _step_sincos(yw + (phase + rate * ti), ref, c_ref, s_ref)
-        if mount[0] == 0.0 and mount[1] == 0.0:
-            ox, oy = px, py
-        else:
-            cy, sy = math.cos(yw), math.sin(yw)
-            ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
-        oz = pz + mount[2]
         if offset:
             h = off_z[i]
-            ox, oy, oz = ox + h * (c * tzx - s * tzy), oy + h * (s * tzx + c * tzy), oz + h * tzz
+            ox += h * (r00 * tzx + r01 * tzy + r02 * tzz)
+            oy += h * (r10 * tzx + r11 * tzy + r12 * tzz)
+            oz += h * (r20 * tzx + r21 * tzy + r22 * tzz)
         org[i, 0], org[i, 1], org[i, 2] = ox, oy, oz
-        vx, vy, vz = c * mx - s * my, s * mx + c * my, mz
+        vx, vy, vz = r00 * mx + r01 * my + r02 * mz, r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz
         if to_points:
             vx, vy, vz = vx + ox, vy + oy, vz + oz
         vec[i, 0], vec[i, 1], vec[i, 2] = vx, vy, vz
     return vec, org
-
-
-@njit(inline="always", **_JIT)
-def _pose_at(ti, j, tt, poses):
-    """(segment, x, y, z, yaw) of a planar trajectory at time ``ti``, linear between knots ``tt``,
-    clamped at the ends; ``j`` is the previous segment, kept while ``ti`` stays in it."""
-    last = len(tt) - 1
-    if not (tt[j] <= ti < tt[min(j + 1, last)]):
-        j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
-    if last == 0 or ti <= tt[0]:
-        return j, poses[0, 0], poses[0, 1], poses[0, 2], poses[0, 5]
-    if ti >= tt[last]:
-        return j, poses[last, 0], poses[last, 1], poses[last, 2], poses[last, 5]
-    w = (ti - tt[j]) / (tt[j + 1] - tt[j])
-    return (j, poses[j, 0] + w * (poses[j + 1, 0] - poses[j, 0]), poses[j, 1] + w * (poses[j + 1, 1] - poses[j, 1]),
-            poses[j, 2] + w * (poses[j + 1, 2] - poses[j, 2]), poses[j, 5] + w * (poses[j + 1, 5] - poses[j, 5]))
-
-
-@njit(inline="always", **_JIT)
-def _step_sincos(psi, ref, c_ref, s_ref):
-    """(cos psi, sin psi) and the (possibly new) reference: exact at the reference, stepped from it
-    by the angle-sum formula while the step stays under 0.01 rad (error below 1e-15)."""
-    dp = psi - ref
-    if abs(dp) > 0.01:
-        ref, c_ref, s_ref, dp = psi, math.cos(psi), math.sin(psi), 0.0
-    d2 = dp * dp
-    cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
-    return c_ref * cd - s_ref * sd, s_ref * cd + c_ref * sd, ref, c_ref, s_ref
 
 
 @njit(inline="always", **_JIT)
@@ -144,53 +172,34 @@ def _body_hit(mx, my, mz, h, c, s, tilt, mount, boxes, slope2):
 
 
 @njit(**_JIT)
-def body_range(dm, ov_z, rel, stamp, tilt, phase, rate, mount, boxes):
-    """Range (B,) float32 along each firing (direction ``dm`` (B, 3) in lidar_mount, laser offset
-    ``ov_z``, fired at ``stamp + rel``) to the nearest of the robot's ``boxes`` (B, 2, 3) in
-    base_link, ``inf`` where it misses them or points upwards. The firing's base_link frame is
-    Rz(gimbal) · ``tilt`` about ``mount``, whatever the robot's pose."""
-    out = np.full(len(rel), np.inf, np.float32)
-    ref, c_ref, s_ref = 0.0, 1.0, 0.0
-    slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
-    for i in range(len(rel)):
-        if dm[i, 2] < 0.0:
-            c, s, ref, c_ref, s_ref = _step_sincos(phase + rate * (stamp + rel[i]), ref, c_ref, s_ref)
-            out[i] = _body_hit(dm[i, 0], dm[i, 1], dm[i, 2], ov_z[i], c, s, tilt, mount, boxes, slope2)
-    return out
-
-
-@njit(**_JIT)
-def fire_planar(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays, t_body):
-    """The rays of a revolution's firings along a planar trajectory, and their range to the robot's
-    body, in one pass: directions ``dm`` (B, 3) in lidar_mount, laser offsets ``ov_z`` (B,), fired
-    at ``stamp + rel`` (B,). Fills ``rays`` (B, 6) float32 (origin, direction in map; as
-    :func:`planar_frames`) and ``t_body`` (B,) float32 (as :func:`body_range`; pass an empty array to
-    skip the body)."""
+def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays, t_body):
+    """The rays of a revolution's firings along a trajectory, and their range to the robot's body,
+    in one pass: directions ``dm`` (B, 3) in lidar_mount, laser offsets ``ov_z`` (B,), fired at
+    ``stamp + rel`` (B,). Fills ``rays`` (B, 6) float32 (origin, direction in map; as
+    :func:`frames`) and ``t_body`` (B,) float32, the range to the nearest of ``boxes`` (B, 2, 3) in
+    base_link, ``inf`` where missed (pass an empty array to skip the body)."""
     j = 0
-    ref, c_ref, s_ref = 0.0, 1.0, 0.0
-    gref, gc_ref, gs_ref = 0.0, 1.0, 0.0
+    st = np.zeros((5, 3))
+    st[:, 1] = 1.0
+    gst = st.copy()
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     occlude = len(t_body) == len(rel)
     slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
     for i in range(len(rel)):
         ti = stamp + rel[i]
-        j, px, py, pz, yw = _pose_at(ti, j, tt, poses)
+        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz = _map_from_mount(
+            ti, j, tt, poses, phase, rate, mount, st)
         mx, my, mz, h = dm[i, 0], dm[i, 1], dm[i, 2], ov_z[i]
-        gimbal = phase + rate * ti
-        c, s, ref, c_ref, s_ref = _step_sincos(yw + gimbal, ref, c_ref, s_ref)
-        if mount[0] == 0.0 and mount[1] == 0.0:
-            ox, oy = px, py
-        else:
-            cy, sy = math.cos(yw), math.sin(yw)
-            ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
-        rays[i, 0] = ox + h * (c * tzx - s * tzy)
-        rays[i, 1] = oy + h * (s * tzx + c * tzy)
-        rays[i, 2] = pz + mount[2] + h * tzz
-        rays[i, 3], rays[i, 4], rays[i, 5] = c * mx - s * my, s * mx + c * my, mz
+        rays[i, 0] = ox + h * (r00 * tzx + r01 * tzy + r02 * tzz)
+        rays[i, 1] = oy + h * (r10 * tzx + r11 * tzy + r12 * tzz)
+        rays[i, 2] = oz + h * (r20 * tzx + r21 * tzy + r22 * tzz)
+        rays[i, 3] = r00 * mx + r01 * my + r02 * mz
+        rays[i, 4] = r10 * mx + r11 * my + r12 * mz
+        rays[i, 5] = r20 * mx + r21 * my + r22 * mz
         if occlude:
             t_body[i] = np.inf
             if mz < 0.0:
-                gc, gs, gref, gc_ref, gs_ref = _step_sincos(gimbal, gref, gc_ref, gs_ref)
+                gc, gs = _sincos(phase + rate * ti, gst, 4)
                 t_body[i] = _body_hit(mx, my, mz, h, gc, gs, tilt, mount, boxes, slope2)
 
 

@@ -20,9 +20,9 @@ from gapperc.errors import SensorError
 from gapperc.sensors import vlp16
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig
-from gapperc.sensors.kernels import NO_OFFSET, body_range, fill_clouds, fire_planar, planar_frames, surface_hits
+from gapperc.sensors.kernels import NO_OFFSET, fill_clouds, fire, frames, surface_hits
 from gapperc.sensors.scan import POINT_DTYPE, Scan
-from gapperc.sensors.trajectory import Trajectory, rpy_to_matrix
+from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.world import World
 
 ROBOT_BOXES = np.array([
@@ -117,40 +117,22 @@ class LidarSimulator:
             dv = dv + rng.normal(0.0, self.noise.angle_sigma, dv.shape)
             dv /= np.linalg.norm(dv, axis=1, keepdims=True)
             dm = dv @ self._tilt.T
-        tilt_z, mount, spin = self._tilt[:, 2], self._mount, self._spin
+        mount, spin, poses = self._mount, self._spin, (trajectory.times, trajectory.poses)
         rays = np.empty((len(t), 6), np.float32)
         t_body = np.full(len(t), np.inf, np.float32)
-        if trajectory.planar:
-            poses = (trajectory.times, trajectory.poses)
-            fire_planar(dm, ov_z, rel, t0, *poses, self._tilt, *spin, mount, ROBOT_BOXES, rays,
-                        t_body if self.self_occlusion else t_body[:0])
+        fire(dm, ov_z, rel, t0, *poses, self._tilt, *spin, mount, ROBOT_BOXES, rays,
+             t_body if self.self_occlusion else t_body[:0])
 
-            def rotate(idx, vecs):
-                flat = vecs.reshape(-1, 3)
-                times = np.repeat(rel[idx], len(flat) // max(len(idx), 1))
-                out, org = np.empty_like(flat), np.empty_like(flat)
-                planar_frames(*flat.T, NO_OFFSET, times, t0, *poses, self._tilt, *spin, mount, False, out, org)
-                return out.reshape(vecs.shape)
-        else:
-            phi = self.sensor.gimbal_angle(t)
-            pose = trajectory.at(t)
-            r_wb = rpy_to_matrix(pose[:, 3:])
-            rz = np.zeros((len(t), 3, 3))
-            cp, sp = np.cos(phi), np.sin(phi)
-            rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = cp, -sp, sp, cp, 1
-            r_wm = r_wb @ rz
-            rays[:, 3:] = np.einsum("kij,kj->ki", r_wm, dm)
-            rays[:, :3] = pose[:, :3] + r_wb @ mount + np.einsum("kij,kj->ki", r_wm, ov_z[:, None] * tilt_z)
-
-            if self.self_occlusion:
-                t_body = body_range(dm, ov_z, rel, t0, self._tilt, *spin, mount, ROBOT_BOXES)
-
-            def rotate(idx, vecs):
-                return np.einsum("kij,k...j->k...i", r_wm[idx], vecs @ self._tilt.T)
+        def rotate(idx, vecs):
+            flat = vecs.reshape(-1, 3)
+            times = np.repeat(rel[idx], len(flat) // max(len(idx), 1))
+            out, org = np.empty_like(flat), np.empty_like(flat)
+            frames(*flat.T, NO_OFFSET, times, t0, *poses, self._tilt, *spin, mount, False, out, org)
+            return out.reshape(vecs.shape)
 
         def base_ray(idx):
             o, d = np.empty((len(idx), 3)), np.empty((len(idx), 3))
-            planar_frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, self._tilt, *spin, mount, False, d, o)
+            frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, self._tilt, *spin, mount, False, d, o)
             return o, d
 
         return Beams(t, laser, dv, ov_z, rays, t_body, dm[:, 2] < 0, rotate, base_ray)

@@ -57,10 +57,6 @@ class Trajectory:
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "poses", p)
 
-    @property
-    def planar(self) -> bool:
-        return bool(np.all(self.poses[:, 3:5] == 0))
-
     def at(self, t: np.ndarray) -> np.ndarray:
         """Poses at times ``t`` (K,) → (K, 6), clamped to the ends."""
         t = np.asarray(t, float)
