@@ -39,37 +39,44 @@ def _pose_at(ti, j, tt, poses):
 
 
 @njit(inline="always", **_JIT)
-def _sincos(angle, st, k):
-    """(cos, sin) of ``angle``. Angles come in firing order and creep, so each of the stepped angles
-    ``k`` keeps a reference (``st[k]`` = angle, cos, sin) taken exactly with libm and steps from it
-    by the angle-sum formula while the step stays under 0.01 rad (a 5th-order series, error below
-    1e-15): several times cheaper than libm per beam."""
-    dp = angle - st[k, 0]
+def _sincos(angle, ref):
+    """(cos, sin) of ``angle`` and the new reference. Angles come in firing order and creep, so
+    each stepped angle keeps a reference ``ref`` = (angle, cos, sin) taken exactly with libm and
+    steps from it by the angle-sum formula while the step stays under 0.01 rad (a 5th-order
+    series, error below 1e-15): several times cheaper than libm per beam."""
+    dp = angle - ref[0]
     if abs(dp) > 0.01:
-        st[k, 0], st[k, 1], st[k, 2], dp = angle, math.cos(angle), math.sin(angle), 0.0
+        ref, dp = (angle, math.cos(angle), math.sin(angle)), 0.0
     d2 = dp * dp
     cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
-    return st[k, 1] * cd - st[k, 2] * sd, st[k, 2] * cd + st[k, 1] * sd
+    return ref[1] * cd - ref[2] * sd, ref[2] * cd + ref[1] * sd, ref
+
+
+FRESH = (0.0, 1.0, 0.0)
+"""A reference for :func:`_sincos`: angle 0."""
 
 
 @njit(inline="always", **_JIT)
-def _map_from_mount(ti, j, tt, poses, phase, rate, mount, st):
+def _map_from_mount(ti, j, tt, poses, phase, rate, mount, refs):
     """The frame of lidar_mount in map at time ``ti``: (segment, R (9 entries, row-major), origin
-    (3)); ``st`` (5, 3) holds the stepped angles (yaw + gimbal, roll, pitch, yaw, gimbal)."""
+    (3), refs); ``refs`` are the :func:`_sincos` references of (yaw + gimbal, roll, pitch, yaw,
+    gimbal)."""
     j, px, py, pz, roll, pitch, yaw = _pose_at(ti, j, tt, poses)
+    r_psi, r_roll, r_pitch, r_yaw, r_gimbal = refs
     gimbal = phase + rate * ti
     if roll == 0.0 and pitch == 0.0:
-        c, s = _sincos(yaw + gimbal, st, 0)
+        c, s, r_psi = _sincos(yaw + gimbal, r_psi)
         if mount[0] == 0.0 and mount[1] == 0.0:
             ox, oy = px, py
         else:
-            cy, sy = _sincos(yaw, st, 3)
+            cy, sy, r_yaw = _sincos(yaw, r_yaw)
             ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
-        return j, c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0, ox, oy, pz + mount[2]
-    cr, sr = _sincos(roll, st, 1)
-    cp, sp = _sincos(pitch, st, 2)
-    cy, sy = _sincos(yaw, st, 3)
-    cg, sg = _sincos(gimbal, st, 4)
+        return (j, c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0, ox, oy, pz + mount[2],
+                (r_psi, r_roll, r_pitch, r_yaw, r_gimbal))
+    cr, sr, r_roll = _sincos(roll, r_roll)
+    cp, sp, r_pitch = _sincos(pitch, r_pitch)
+    cy, sy, r_yaw = _sincos(yaw, r_yaw)
+    cg, sg, r_gimbal = _sincos(gimbal, r_gimbal)
     b00, b01, b02 = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
     b10, b11, b12 = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
     b20, b21, b22 = -sp, cp * sr, cp * cr
@@ -77,7 +84,8 @@ def _map_from_mount(ti, j, tt, poses, phase, rate, mount, st):
             b20 * cg + b21 * sg, b21 * cg - b20 * sg, b22,
             px + b00 * mount[0] + b01 * mount[1] + b02 * mount[2],
             py + b10 * mount[0] + b11 * mount[1] + b12 * mount[2],
-            pz + b20 * mount[0] + b21 * mount[1] + b22 * mount[2])
+            pz + b20 * mount[0] + b21 * mount[1] + b22 * mount[2],
+            (r_psi, r_roll, r_pitch, r_yaw, r_gimbal))
 
 
 @njit(**_JIT)
@@ -91,14 +99,12 @@ def frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mount, to_
     points).
     """
     n = len(time)
-    j = 0
-    st = np.zeros((5, 3))
-    st[:, 1] = 1.0
+    j, refs = 0, (FRESH, FRESH, FRESH, FRESH, FRESH)
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     offset = len(off_z) == n
     for i in range(n):
-        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz = _map_from_mount(
-            stamp + float(time[i]), j, tt, poses, phase, rate, mount, st)
+        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
+            stamp + float(time[i]), j, tt, poses, phase, rate, mount, refs)
         vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
         mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
         my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
@@ -178,17 +184,14 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
     ``stamp + rel`` (B,). Fills ``rays`` (B, 6) float32 (origin, direction in map; as
     :func:`frames`) and ``t_body`` (B,) float32, the range to the nearest of ``boxes`` (B, 2, 3) in
     base_link, ``inf`` where missed (pass an empty array to skip the body)."""
-    j = 0
-    st = np.zeros((5, 3))
-    st[:, 1] = 1.0
-    gst = st.copy()
+    j, refs, r_body = 0, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     occlude = len(t_body) == len(rel)
     slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
     for i in range(len(rel)):
         ti = stamp + rel[i]
-        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz = _map_from_mount(
-            ti, j, tt, poses, phase, rate, mount, st)
+        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
+            ti, j, tt, poses, phase, rate, mount, refs)
         mx, my, mz, h = dm[i, 0], dm[i, 1], dm[i, 2], ov_z[i]
         rays[i, 0] = ox + h * (r00 * tzx + r01 * tzy + r02 * tzz)
         rays[i, 1] = oy + h * (r10 * tzx + r11 * tzy + r12 * tzz)
@@ -199,7 +202,7 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
         if occlude:
             t_body[i] = np.inf
             if mz < 0.0:
-                gc, gs = _sincos(phase + rate * ti, gst, 4)
+                gc, gs, r_body = _sincos(phase + rate * ti, r_body)
                 t_body[i] = _body_hit(mx, my, mz, h, gc, gs, tilt, mount, boxes, slope2)
 
 
