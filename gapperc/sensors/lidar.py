@@ -18,9 +18,9 @@ import open3d as o3d
 from gapperc import robot
 from gapperc.errors import SensorError
 from gapperc.sensors import vlp16
+from gapperc.sensors.kernels import NO_OFFSET, fill_clouds, fire, frames, surface_hits
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig
-from gapperc.sensors.kernels import NO_OFFSET, fill_clouds, fire, frames, surface_hits
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.world import World
@@ -46,7 +46,6 @@ class Beams:
     ov_z: np.ndarray     # (B,) laser origin offset along velodyne z
     rays: np.ndarray     # (B, 6) float32 origin and direction in map
     t_body: np.ndarray   # (B,) float32 range to the robot's own body, inf where missed (or not simulated)
-    down: np.ndarray     # (B,) bool: points below the horizon of base_link
     rotate: object       # (idx, vecs) -> vecs in map
     base_ray: object     # (idx) -> (origins, directions) in base_link
 
@@ -91,8 +90,9 @@ class LidarSimulator:
     # -- geometry -------------------------------------------------------------------------------
     def _table(self, window: float):
         """Firing offsets from the revolution start (B,), laser ids, unit directions (B, 3) in the
-        velodyne and lidar_mount frames, laser origin offsets (B,) and rings (B,). Every revolution restarts its firing cycles at ``puck_azimuth0``, as the
-        driver cuts revolutions at a fixed azimuth, so the table is computed once per window."""
+        velodyne and lidar_mount frames, laser origin offsets (B,) and rings (B,). Every revolution
+        restarts its firing cycles at ``puck_azimuth0``, as the driver cuts revolutions at a fixed
+        azimuth, so the table is computed once per window."""
         key = round(window, 9)
         if key not in self._tables:
             rel, laser = vlp16.firing_times(0.0, window)
@@ -135,7 +135,7 @@ class LidarSimulator:
             frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, self._tilt, *spin, mount, False, d, o)
             return o, d
 
-        return Beams(t, laser, dv, ov_z, rays, t_body, dm[:, 2] < 0, rotate, base_ray)
+        return Beams(t, laser, dv, ov_z, rays, t_body, rotate, base_ray)
 
     def _cast(self, rays: np.ndarray):
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, np.float32).reshape(-1, 6)))
@@ -184,7 +184,7 @@ class LidarSimulator:
         n_returned = np.count_nonzero(np.bincount(beam_idx, minlength=len(b.t))) if len(beam_idx) else 0
         pts, no = np.empty(len(beam_idx), POINT_DTYPE), np.empty(len(b.t) - n_returned, POINT_DTYPE)
         world = np.empty((len(beam_idx), 3), np.float32)
-        rel, ring = self._table(t1 - t0)[::5]
+        rel, _, _, _, _, ring = self._table(t1 - t0)
         fill_clouds(beam_idx, rng_, inten, b.dv, b.ov_z, ring, rel, b.rays, pts, world, no)
         return Scan(float(t0), pts, no, world)
 
