@@ -156,7 +156,7 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             near[b] = min(near[b], math.sqrt((pts[i, 0] - centre_x) ** 2 + (pts[i, 1] - centre_y) ** 2))
 
     # ray clearing: difference array along range on the polar raster, per layer (``diff`` is all
-    # zero between calls; ``reach`` bounds what this scan touches)
+    # zero between calls; ``reach`` bounds what this scan touches), summed into per-layer bits
     reach = np.zeros(n_t, np.int64)
     for i in range(m):
         if keep[i]:
@@ -183,12 +183,18 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
         scale = min(1.0, max(near[b] - res, 0.0) / max(r_e, 1e-9))
         _lay_ray(ox, oy, oz, ox + (ex - ox) * scale, oy + (ey - oy) * scale, oz + (ez - oz) * scale, base[2],
                  False, layers, polar_m, n_t, n_r, diff, reach)
+    free = np.empty((n_t, n_r + 1), np.uint8)  # bit k: layer k seen free; valid up to reach
+    run = np.zeros(K, np.int64)
     for t in range(n_t):
-        for k in range(K):
-            run = 0
-            for r in range(reach[t] + 1):
-                run += diff[t, r, k]
-                diff[t, r, k] = 1 if run > 0 else 0
+        run[:] = 0
+        for r in range(reach[t] + 1):
+            bits = 0
+            for k in range(K):
+                run[k] += diff[t, r, k]
+                diff[t, r, k] = 0
+                if run[k] > 0:
+                    bits |= 1 << k
+            free[t, r] = bits
 
     # misses on the window's cells not hit this scan
     ccx, ccy = int(math.floor(centre_x / res)), int(math.floor(centre_y / res))
@@ -212,13 +218,19 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             pr = int(math.sqrt((qx - centre_x) ** 2 + (qy - centre_y) ** 2) / polar_m)
             if pr >= n_r and not foot:
                 continue
-            pt = bearing_bin(qx - centre_x, qy - centre_y, n_t)
+            bits = 0
+            if pr < n_r:
+                pt = bearing_bin(qx - centre_x, qy - centre_y, n_t)
+                if pr <= reach[pt]:
+                    bits = free[pt, pr]
+            if foot:
+                bits = (1 << K) - 1
+            if bits == 0:
+                continue
             f = rx_of[u + 1] * n + ry_of[v + 1]
             for k in range(K):
-                if (foot or (pr < n_r and diff[pt, pr, k])) and stamp[k, f] != scan_id:
+                if bits >> k & 1 and stamp[k, f] != scan_id:
                     logodds[k, f] = min(max(logodds[k, f] + l_miss, l_min), l_max)
-    for t in range(n_t):
-        diff[t, :reach[t] + 1] = 0
     out_stats[0], out_stats[1], out_stats[2] = n_bad, n_self, n_obs
 
 

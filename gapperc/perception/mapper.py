@@ -103,6 +103,8 @@ class PerceptionConfig:
         if (len(self.layers) < 2 or list(self.layers) != sorted(self.layers) or self.layers[0] != self.obstacle_min
                 or self.layers[-1] != self.obstacle_max):
             raise PerceptionError("layers must increase from obstacle_min to obstacle_max")
+        if len(self.layers) > 9:
+            raise PerceptionError("at most 8 layers (9 boundaries)")
         if not 2 * self.clear_radius_m < self.map_cells * self.res:
             raise PerceptionError("clear_radius_m must be under half the map's side")
 
