@@ -1,7 +1,7 @@
 """Scans and points fused per second, end to end from a cloud to an updated crop, next to OctoMap
 (``pyoctomap``, ``OcTree(0.1).insertPointCloud``) on the same clouds in the same run.
 
-    OMP_NUM_THREADS=1 .venv/bin/python tools/bench_fusion.py [--seconds 3]
+    OMP_NUM_THREADS=1 .venv/bin/python tools/bench_fusion.py [--seconds 3] [--repeats 5]
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from gapperc.world import make_world_set
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--repeats", type=int, default=5, help="best of this many runs, for each side")
     args = ap.parse_args()
     import pyoctomap
 
@@ -39,7 +40,7 @@ def main() -> None:
             st.grids(p)
 
     ours()
-    best = min(_time(ours) for _ in range(3))
+    best = min(_time(ours) for _ in range(args.repeats))
     clouds = []
     for s in scans:
         pts, org, _, _ = deskew(s, traj, sensor)
@@ -50,7 +51,7 @@ def main() -> None:
         for pts, o in clouds:
             tree.insertPointCloud(pts, o, max_range=30.0)
 
-    t_oct = min(_time(octomap) for _ in range(3))  # best of three, as for gapperc
+    t_oct = min(_time(octomap) for _ in range(args.repeats))  # best of as many, as for gapperc
     rate, rate_oct = n_pts / best, n_pts / t_oct
     print(f"gapperc: {len(scans) / best:7.1f} scans/s {rate / 1e6:6.2f} M points/s ({n_beams / best / 1e6:.2f} M beams/s "
           f"incl. no-returns)   OctoMap: {rate_oct / 1e6:6.3f} M points/s   ratio {rate / rate_oct:.1f}x")

@@ -135,6 +135,8 @@ class PerceptionStack:
         self.origin = None  # world cell index (ix, iy) of the window's low corner
         self.stats = FusionStats()
         self._l_occ = logit(config.occupied_threshold)
+        self._logodds_flat, self._ground_flat = self.logodds.reshape(K, -1), self.ground.reshape(-1)  # views
+        self._counts = np.zeros(3, np.int64)
         self._stamp = np.zeros((K, n * n), np.int64)  # last scan that hit each cell of each layer
         n_t, n_r = int(round(360.0 / config.polar_deg)), int(np.ceil(config.clear_radius_m / config.polar_m)) + 1
         self._diff = np.zeros((n_t, n_r + 1, K), np.int32)
@@ -144,6 +146,7 @@ class PerceptionStack:
         steep = 0.9 * np.sqrt(boxes_min_slope2(ROBOT_BOXES, np.asarray(sensor.mount_xyz, np.float64), 0.0))
         self._tilt_z = sensor.tilt_matrix()[2]  # climb of a velodyne vector in base_link
         self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for the robot's climb in a scan
+        self._mount_r = float(np.linalg.norm(sensor.mount_xyz))  # how far a lean moves the sensor, per rad
         # a beam steeper than this lands inside the circle the sensor's xy inscribes in a box's top
         self._body_slope = min([(mz - hi[2]) / r for lo, hi in ROBOT_BOXES
                                 if mz > hi[2] and (r := min(hi[0] - mx, mx - lo[0], hi[1] - my, my - lo[1])) > 0]
@@ -188,9 +191,8 @@ class PerceptionStack:
         mid_t = scan.stamp + (float(scan.points["time"].max()) / 2 if len(scan.points) else 0.0)
         base = poses.at(np.array([mid_t]))[0]
         self._recentre(base[:2])
-        counts = np.zeros(3, np.int64)
-        K = len(self._layers) - 1
-        fuse_scan(pts, org, nr_d, nr_o, base, self.logodds.reshape(K, -1), self.ground.reshape(-1), self._stamp,
+        counts = self._counts
+        fuse_scan(pts, org, nr_d, nr_o, base, self._logodds_flat, self._ground_flat, self._stamp,
                   self.stats.scans + 1, self.origin, self._diff, self._params, self._layers, ROBOT_BOXES, counts)
         self.stats.rejected_non_finite += int(counts[0])
         self.stats.self_points += int(counts[1])
@@ -200,14 +202,11 @@ class PerceptionStack:
 
     def _may_clear(self, no_return: np.ndarray, poses: Trajectory) -> np.ndarray:
         """(m,) bool: the no-return beams worth de-skewing (:func:`~.kernels.may_clear`); all of them
-        when the robot leans more than 0.1 rad (roll and pitch bound the lean: cos r cos p >= cos
-        hypot(r, p))."""
-        lean = float(np.hypot(poses.poses[:, 3], poses.poses[:, 4]).max())
-        if lean > 0.1:
+        when the robot leans more than 0.1 rad."""
+        if poses.lean > 0.1:
             return np.ones(len(no_return), bool)
         return may_clear(no_return["x"], no_return["y"], no_return["z"], self._tilt_z,
-                         self._rise + float(np.linalg.norm(self.sensor.mount_xyz)) * lean, robot.WIDTH_M / 2,
-                         self._body_slope, lean)
+                         self._rise + self._mount_r * poses.lean, robot.WIDTH_M / 2, self._body_slope, poses.lean)
 
     # -- output ---------------------------------------------------------------------------------
     def state_raster(self) -> Raster:

@@ -39,7 +39,8 @@ def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """``times`` (M,) s, increasing; ``poses`` (M, 6) of x, y, z, roll, pitch, yaw (m, rad)."""
+    """``times`` (M,) s, increasing; ``poses`` (M, 6) of x, y, z, roll, pitch, yaw (m, rad); ``lean``
+    the most the base leans from vertical, rad."""
 
     times: np.ndarray
     poses: np.ndarray
@@ -56,6 +57,9 @@ class Trajectory:
         p[:, 3:] = np.unwrap(p[:, 3:], axis=0)
         object.__setattr__(self, "times", t)
         object.__setattr__(self, "poses", p)
+        # the most the base's z axis leans from vertical, rad: hypot(roll, pitch) at the knots bounds it
+        # (cos r cos p >= cos hypot(r, p), and hypot is convex between knots)
+        object.__setattr__(self, "lean", float(np.hypot(p[:, 3], p[:, 4]).max()))
 
     def at(self, t: np.ndarray) -> np.ndarray:
         """Poses at times ``t`` (K,) → (K, 6), clamped to the ends."""
