@@ -71,7 +71,8 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
     beams (unit directions, origins), ``base`` (6,) the believed pose at mid-scan, ``logodds``
     (K, n*n) float32, ``ground`` (n*n,) float32 lowest return per cell (NaN: none), ``stamp``
     (K, n*n) the last scan id that hit each cell, ``origin`` (2,) world cell of the window's low
-    corner, ``diff`` (n_t, n_r + 1, K) int32 scratch, ``boxes`` (2, 2, 3) the robot's body boxes.
+    corner, ``diff`` (n_t, n_r + 1, K) int32 scratch, all zero (and left so), ``boxes`` (2, 2, 3) the
+    robot's body boxes.
     ``P`` holds the scalar parameters in the order :class:`~.mapper.PerceptionStack` builds them.
     ``out_stats`` (3,) receives rejected non-finite, self and obstacle point counts.
     """
