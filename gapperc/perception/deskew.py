@@ -1,8 +1,6 @@
 """De-skew: every point into ``map`` with the believed pose at its own firing time."""
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 
 from gapperc.sensors.kernels import NO_OFFSET, frames
@@ -11,17 +9,10 @@ from gapperc.sensors.scan import Scan
 from gapperc.sensors.trajectory import Trajectory
 
 
-@lru_cache(maxsize=64)
-def _mount_params(sensor: SensorConfig) -> tuple:
-    """(tilt (3, 3), gimbal phase, gimbal rate rad/s, mount (3,)) as the kernels take them."""
-    return (sensor.tilt_matrix(), float(sensor.gimbal_phase), 2 * np.pi * float(sensor.gimbal_rev_s),
-            np.asarray(sensor.mount_xyz, np.float64))
-
-
 def _to_map(cloud: np.ndarray, stamp: float, trajectory: Trajectory, sensor: SensorConfig, to_points: bool):
     """A POINT_DTYPE cloud's vectors and sensor origins in map (:func:`~gapperc.sensors.kernels.frames`)."""
     return frames(cloud["x"], cloud["y"], cloud["z"], NO_OFFSET, cloud["time"], float(stamp), trajectory.times,
-                  trajectory.poses, *_mount_params(sensor), to_points, np.empty((len(cloud), 3)),
+                  trajectory.poses, *sensor.frame_params, to_points, np.empty((len(cloud), 3)),
                   np.empty((len(cloud), 3)))
 
 

@@ -143,8 +143,8 @@ class PerceptionStack:
         self._layers = np.asarray(config.layers, np.float64)
         # from above the body, only beams descending more steeply than this can reach it
         mx, my, mz = sensor.mount_xyz
-        steep = 0.9 * np.sqrt(boxes_min_slope2(ROBOT_BOXES, np.asarray(sensor.mount_xyz, np.float64), 0.0))
-        self._tilt_z = sensor.tilt_matrix()[2]  # climb of a velodyne vector in base_link
+        steep = 0.9 * np.sqrt(boxes_min_slope2(ROBOT_BOXES, sensor.frame_params[3], 0.0))
+        self._tilt_z = sensor.frame_params[0][2]  # climb of a velodyne vector in base_link
         self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for the robot's climb in a scan
         self._mount_r = float(np.linalg.norm(sensor.mount_xyz))  # how far a lean moves the sensor, per rad
         # a beam steeper than this lands inside the circle the sensor's xy inscribes in a box's top

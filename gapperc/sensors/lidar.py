@@ -73,9 +73,7 @@ class LidarSimulator:
         self.scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
                                  o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
         self.face_reflectivity = np.append(world.face_reflectivity, ROBOT_REFLECTIVITY).astype(np.float32)
-        self._tilt = sensor.tilt_matrix()
-        self._mount = np.asarray(sensor.mount_xyz, np.float64)
-        self._spin = (float(sensor.gimbal_phase), 2 * np.pi * float(sensor.gimbal_rev_s))  # gimbal angle at 0, rate
+        self._tilt = sensor.frame_params[0]
         self._tables: dict = {}
         self._elev = np.deg2rad(vlp16.ELEVATION_DEG)
         h, v = noise.divergence
@@ -117,22 +115,22 @@ class LidarSimulator:
             dv = dv + rng.normal(0.0, self.noise.angle_sigma, dv.shape)
             dv /= np.linalg.norm(dv, axis=1, keepdims=True)
             dm = dv @ self._tilt.T
-        mount, spin, poses = self._mount, self._spin, (trajectory.times, trajectory.poses)
+        frame, poses = self.sensor.frame_params, (trajectory.times, trajectory.poses)
         rays = np.empty((len(t), 6), np.float32)
         t_body = np.full(len(t), np.inf, np.float32)
-        fire(dm, ov_z, rel, t0, *poses, self._tilt, *spin, mount, ROBOT_BOXES, rays,
+        fire(dm, ov_z, rel, t0, *poses, *frame, ROBOT_BOXES, rays,
              t_body if self.self_occlusion else t_body[:0])
 
         def rotate(idx, vecs):
             flat = vecs.reshape(-1, 3)
             times = np.repeat(rel[idx], len(flat) // max(len(idx), 1))
             out, org = np.empty_like(flat), np.empty_like(flat)
-            frames(*flat.T, NO_OFFSET, times, t0, *poses, self._tilt, *spin, mount, False, out, org)
+            frames(*flat.T, NO_OFFSET, times, t0, *poses, *frame, False, out, org)
             return out.reshape(vecs.shape)
 
         def base_ray(idx):
             o, d = np.empty((len(idx), 3)), np.empty((len(idx), 3))
-            frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, self._tilt, *spin, mount, False, d, o)
+            frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, *frame, False, d, o)
             return o, d
 
         return Beams(t, laser, dv, ov_z, rays, t_body, rotate, base_ray)

@@ -53,8 +53,8 @@ class NoiseConfig:
     @property
     def random(self) -> bool:
         """Whether a revolution draws random numbers."""
-        return (self.range_sigma > 0 or self.range_bias_sigma > 0 or self.angle_sigma > 0 or self.drop_rate > 0 or np.isfinite(self.drop_range)
-                or self.drop_grazing > 0)
+        return (self.range_sigma > 0 or self.range_bias_sigma > 0 or self.angle_sigma > 0 or self.drop_rate > 0
+                or np.isfinite(self.drop_range) or self.drop_grazing > 0)
 
     @property
     def n_subrays(self) -> int:
