@@ -229,8 +229,7 @@ class PerceptionStack:
         if not np.all(np.isfinite(poses)):
             raise PerceptionError("poses must be finite")
         out = np.empty((len(poses), GRID_SIZE, GRID_SIZE), np.uint8)
-        K, n = self.logodds.shape[0], self.cfg.map_cells
-        return crop_states(self.logodds.reshape(K, -1), self.origin, n, self.cfg.res, self._l_occ, poses,
+        return crop_states(self._logodds_flat, self.origin, self.cfg.map_cells, self.cfg.res, self._l_occ, poses,
                            CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN, out)
 
     def grids(self, poses: np.ndarray) -> np.ndarray:
