@@ -305,3 +305,25 @@ def test_body_range_matches_an_independent_raycaster(wall):
     assert hit.sum() > 1000 and (~hit).sum() > 1000
     np.testing.assert_array_equal(np.isfinite(b.t_body), hit)
     np.testing.assert_allclose(b.t_body[hit], expect[hit], atol=1e-5)
+
+
+def test_world_in_front_of_the_body_is_seen():
+    """A plank over the robot's payload, between the sensor and the body: the beams that would
+    stop at the payload there hit the plank (the simulator only probes them for occlusion), and every
+    beam's first hit, world and body together, matches trimesh + embreex on one combined mesh."""
+    from gapperc.sensors.lidar import ROBOT_BOXES
+
+    w = box_world([((5.0, -7, 0), (5.2, 7, 2.5)), ((0.1, -0.2, 0.78), (0.3, 0.2, 0.8))])
+    sim = LidarSimulator(w, SensorConfig(tilt_deg=45.0, gimbal_rev_s=0.5))
+    b = sim.beams(Trajectory.static((0, 0, 0)), 0.0, 0.5)
+    t_hit, prim, _, _ = sim.hits(b)
+    body = np.isfinite(b.t_body)
+    plank = body & (prim != len(sim.face_reflectivity) - 1)
+    assert body.sum() > 5000 and plank.sum() > 100
+    both = trimesh.util.concatenate([w.mesh] + [trimesh.creation.box(bounds=bx) for bx in ROBOT_BOXES])
+    o, d = b.rays[:, :3].astype(np.float64), b.rays[:, 3:].astype(np.float64)
+    loc, ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(both).intersects_location(o, d, multiple_hits=False)
+    expect = np.full(len(o), np.inf)
+    expect[ray] = np.linalg.norm(loc - o[ray], axis=1)
+    np.testing.assert_array_equal(np.isfinite(t_hit), np.isfinite(expect))
+    np.testing.assert_allclose(t_hit[np.isfinite(t_hit)], expect[np.isfinite(expect)], atol=1e-4)

@@ -183,15 +183,24 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
     in one pass: directions ``dm`` (B, 3) in lidar_mount, laser offsets ``ov_z`` (B,), fired at
     ``stamp + rel`` (B,). Fills ``rays`` (B, 6) float32 (origin, direction in map; as
     :func:`frames`) and ``t_body`` (B,) float32, the range to the nearest of ``boxes`` (B, 2, 3) in
-    base_link, ``inf`` where missed (pass an empty array to skip the body)."""
-    j, refs, r_body = 0, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH
+    base_link, ``inf`` where missed (pass an empty array to skip the body). A flat trajectory (no
+    roll or pitch at any knot) with the mount on the z axis takes a loop of one sine and cosine per
+    firing, with the same bytes as the general one."""
+    j, refs, r_body, r_psi = 0, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH, FRESH
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     occlude = len(t_body) == len(rel)
     slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
+    flat = mount[0] == 0.0 and mount[1] == 0.0 and not np.any(poses[:, 3:5])
     for i in range(len(rel)):
         ti = stamp + rel[i]
-        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
-            ti, j, tt, poses, phase, rate, mount, refs)
+        gimbal = phase + rate * ti
+        if flat:
+            j, ox, oy, oz, _, _, yaw = _pose_at(ti, j, tt, poses)
+            c, s, r_psi = _sincos(yaw + gimbal, r_psi)
+            r00, r01, r02, r10, r11, r12, r20, r21, r22, oz = c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0, oz + mount[2]
+        else:
+            j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
+                ti, j, tt, poses, phase, rate, mount, refs)
         mx, my, mz, h = dm[i, 0], dm[i, 1], dm[i, 2], ov_z[i]
         rays[i, 0] = ox + h * (r00 * tzx + r01 * tzy + r02 * tzz)
         rays[i, 1] = oy + h * (r10 * tzx + r11 * tzy + r12 * tzz)
@@ -202,26 +211,76 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
         if occlude:
             t_body[i] = np.inf
             if mz < 0.0:
-                gc, gs, r_body = _sincos(phase + rate * ti, r_body)
+                gc, gs, r_body = _sincos(gimbal, r_body)
                 t_body[i] = _body_hit(mx, my, mz, h, gc, gs, tilt, mount, boxes, slope2)
 
 
 @njit(**_JIT)
-def surface_hits(t_hit, prim, nrm, dw, t_body, body_prim, reflectivity):
-    """Merge the body's occlusion into open3d's answer, in place: where ``t_body`` (B,) is nearer
-    than ``t_hit`` (B,) float32, the beam hits the body (primitive ``body_prim``, facing the beam).
-    Returns the incidence cosines |n · d| (B,) and the reflectivity (B,) of what each beam hit
-    (``prim`` -1: nothing; both 0 there)."""
-    cos_inc, refl = np.zeros(len(t_hit), np.float32), np.zeros(len(t_hit), np.float32)
+def split_at_body(rays, t_body, world, world_idx, probes, probe_idx):
+    """Sort a revolution's rays (B, 6) by whether they stop at the robot's body (``t_body`` (B,)
+    finite): the others into ``world`` (B, 6) with their beam indices in ``world_idx`` (B,), those
+    that do into ``probes`` (B, 6) and ``probe_idx``, each direction scaled by its range to the body,
+    so that an occlusion test with tfar = 1 asks whether the world lies in front of the body.
+    Returns the counts (n_world, n_probes)."""
+    n_w = n_p = 0
+    for i in range(len(t_body)):
+        t = t_body[i]
+        if t < np.inf:
+            for k in range(3):
+                probes[n_p, k], probes[n_p, 3 + k] = rays[i, k], rays[i, 3 + k] * t
+            probe_idx[n_p] = i
+            n_p += 1
+        else:
+            for k in range(6):
+                world[n_w, k] = rays[i, k]
+            world_idx[n_w] = i
+            n_w += 1
+    return n_w, n_p
+
+
+@njit(**_JIT)
+def body_hits(t_body, body_prim, reflectivity):
+    """What each beam hits when only the robot's body is there: range (B,) float32 (``t_body``,
+    ``inf`` where missed), primitive (B,) int64 (``body_prim``; -1 nothing), incidence cosine (B,)
+    (the body faces the beam) and reflectivity (B,)."""
+    n = len(t_body)
+    t_hit, prim = np.full(n, np.inf, np.float32), np.full(n, -1, np.int64)
+    cos_inc, refl = np.zeros(n, np.float32), np.zeros(n, np.float32)
+    for i in range(n):
+        if t_body[i] < np.inf:
+            t_hit[i], prim[i], cos_inc[i], refl[i] = t_body[i], body_prim, 1.0, reflectivity[body_prim]
+    return t_hit, prim, cos_inc, refl
+
+
+@njit(**_JIT)
+def merge_hits(idx, t_cast, prim_cast, nrm_cast, dw, reflectivity, t_hit, prim, cos_inc, refl):
+    """Merge open3d's answer for the beams ``idx`` (n,) (``t_hit``, ``primitive_ids`` and
+    ``primitive_normals`` as it gives them) into the hits of :func:`body_hits`, in place: a world
+    surface wins where it is no farther than the body. The incidence cosine is |n · d| with ``dw``
+    (B, 3) the beams' directions."""
+    for k in range(len(idx)):
+        t = t_cast[k]
+        i = idx[k]
+        if t < np.inf and t <= t_hit[i]:
+            p = np.int64(prim_cast[k])
+            t_hit[i], prim[i], refl[i] = t, p, reflectivity[p]
+            cos_inc[i] = abs(nrm_cast[k, 0] * dw[i, 0] + nrm_cast[k, 1] * dw[i, 1] + nrm_cast[k, 2] * dw[i, 2])
+
+
+@njit(**_JIT)
+def central_returns(t_hit, refl, cos_inc, r_max):
+    """The returns of beams seen by their central ray alone: beam indices (n,), ranges (n,) float64 and
+    intensities (n,) (reflectivity × incidence cosine) of the hits within ``r_max``."""
+    n = 0
     for i in range(len(t_hit)):
-        if t_body[i] < t_hit[i]:
-            t_hit[i], prim[i] = t_body[i], body_prim
-            cos_inc[i] = 1.0
-        elif prim[i] >= 0:
-            cos_inc[i] = abs(nrm[i, 0] * dw[i, 0] + nrm[i, 1] * dw[i, 1] + nrm[i, 2] * dw[i, 2])
-        if prim[i] >= 0:
-            refl[i] = reflectivity[prim[i]]
-    return cos_inc, refl
+        n += t_hit[i] <= r_max
+    idx, rng, inten = np.empty(n, np.int64), np.empty(n), np.empty(n, np.float32)
+    k = 0
+    for i in range(len(t_hit)):
+        if t_hit[i] <= r_max:
+            idx[k], rng[k], inten[k] = i, t_hit[i], refl[i] * cos_inc[i]
+            k += 1
+    return idx, rng, inten
 
 
 @njit(**_JIT)

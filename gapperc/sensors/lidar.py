@@ -18,7 +18,8 @@ import open3d as o3d
 from gapperc import robot
 from gapperc.errors import SensorError
 from gapperc.sensors import vlp16
-from gapperc.sensors.kernels import NO_OFFSET, fill_clouds, fire, frames, surface_hits
+from gapperc.sensors.kernels import (NO_OFFSET, body_hits, central_returns, fill_clouds, fire, frames, merge_hits,
+                                     split_at_body)
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig
 from gapperc.sensors.scan import POINT_DTYPE, Scan
@@ -143,6 +144,27 @@ class LidarSimulator:
         prim[~np.isfinite(t_hit)] = -1
         return t_hit, prim, nrm
 
+    def hits(self, b: Beams):
+        """What each beam's central ray hits first, the robot's body included: range (B,) float32
+        (``inf``: nothing), primitive (B,) (the body is the last; -1 nothing), incidence cosine (B,)
+        and reflectivity (B,). Only beams that miss the body are cast in full; of those that reach
+        it, the world is only asked whether it lies in front (it does where the world reaches into
+        the robot's space, rarely), which is several times cheaper."""
+        n, body_prim = len(b.t), len(self.face_reflectivity) - 1
+        t_hit, prim, cos_inc, refl = body_hits(b.t_body, body_prim, self.face_reflectivity)
+        world, probes = np.empty((n, 6), np.float32), np.empty((n, 6), np.float32)
+        w_idx, p_idx = np.empty(n, np.int64), np.empty(n, np.int64)
+        n_w, n_p = split_at_body(b.rays, b.t_body, world, w_idx, probes, p_idx)
+        if n_p:
+            front = self.scene.test_occlusions(o3d.core.Tensor.from_numpy(probes[:n_p]), tfar=1.0).numpy()
+            k = p_idx[:n_p][front]
+            world[n_w:n_w + len(k)], w_idx[n_w:n_w + len(k)] = b.rays[k], k
+            n_w += len(k)
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(world[:n_w]))
+        merge_hits(w_idx[:n_w], ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), ans["primitive_normals"].numpy(),
+                   b.dw, self.face_reflectivity, t_hit, prim, cos_inc, refl)
+        return t_hit, prim, cos_inc, refl
+
     # -- simulation -----------------------------------------------------------------------------
     def scan(self, trajectory: Trajectory, t0: float, t1: float | None = None) -> Scan:
         """Simulate the firings in [t0, t1) (default: one puck revolution) as one Scan."""
@@ -154,18 +176,14 @@ class LidarSimulator:
         rng = self._rng(t0) if nz.random else None
         b = self.beams(trajectory, t0, t1, rng)
         dw = b.dw
-        t_hit, prim, nrm = self._cast(b.rays)
-        cos_inc, refl = surface_hits(t_hit, prim, nrm, dw, b.t_body, len(self.face_reflectivity) - 1,
-                                     self.face_reflectivity)
+        t_hit, prim, cos_inc, refl = self.hits(b)
         r_min, r_max = self.sensor.range_min, self.sensor.range_max
         hit = t_hit <= r_max
         # returns: list of (beam index, range, energy share) tuples as arrays
         if nz.n_subrays > 1:
             beam_idx, rng_, inten = self._divergent_returns(b, dw, t_hit, prim, refl, cos_inc, hit)
         else:
-            beam_idx = np.flatnonzero(hit)
-            rng_ = t_hit[beam_idx]
-            inten = refl[beam_idx] * cos_inc[beam_idx]
+            beam_idx, rng_, inten = central_returns(t_hit, refl, cos_inc, r_max)
         # range noise: along the ray, per laser bias plus Gaussian
         if nz.range_sigma > 0 or nz.range_bias_sigma > 0:
             rng_ = rng_ + self.bias[b.laser[beam_idx]] + rng.normal(0.0, nz.range_sigma, len(rng_))
