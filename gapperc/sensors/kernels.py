@@ -216,26 +216,28 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
 
 
 @njit(**_JIT)
-def split_at_body(rays, t_body, world, world_idx, probes, probe_idx):
-    """Sort a revolution's rays (B, 6) by whether they stop at the robot's body (``t_body`` (B,)
-    finite): the others into ``world`` (B, 6) with their beam indices in ``world_idx`` (B,), those
-    that do into ``probes`` (B, 6) and ``probe_idx``, each direction scaled by its range to the body,
-    so that an occlusion test with tfar = 1 asks whether the world lies in front of the body.
-    Returns the counts (n_world, n_probes)."""
-    n_w = n_p = 0
+def split_at_body(rays, t_body, cast, idx):
+    """The rays to cast for a revolution's rays (B, 6), into ``cast`` (B, 6) with their beam indices in
+    ``idx`` (B,): first every ray that misses the robot's body (``t_body`` (B,) ``inf``), then,
+    for each ray that reaches it, a probe from the body back to the ray's origin, its direction
+    scaled so that t = 1 is the origin (the world is in front of the body where the probe hits before
+    that). Returns the number of rays that miss the body."""
+    n_w = 0
+    for i in range(len(t_body)):
+        if t_body[i] == np.inf:
+            for k in range(6):
+                cast[n_w, k] = rays[i, k]
+            idx[n_w] = i
+            n_w += 1
+    n = n_w
     for i in range(len(t_body)):
         t = t_body[i]
         if t < np.inf:
             for k in range(3):
-                probes[n_p, k], probes[n_p, 3 + k] = rays[i, k], rays[i, 3 + k] * t
-            probe_idx[n_p] = i
-            n_p += 1
-        else:
-            for k in range(6):
-                world[n_w, k] = rays[i, k]
-            world_idx[n_w] = i
-            n_w += 1
-    return n_w, n_p
+                cast[n, k], cast[n, 3 + k] = rays[i, k] + rays[i, 3 + k] * t, -rays[i, 3 + k] * t
+            idx[n] = i
+            n += 1
+    return n_w
 
 
 @njit(**_JIT)
@@ -254,7 +256,7 @@ def body_hits(t_body, body_prim, reflectivity):
 
 @njit(**_JIT)
 def merge_hits(idx, t_cast, prim_cast, nrm_cast, dw, reflectivity, t_hit, prim, cos_inc, refl):
-    """Merge open3d's answer for the beams ``idx`` (n,) (``t_hit``, ``primitive_ids`` and
+    """Merge open3d's answer for the rays of the beams ``idx`` (n,) (``t_hit``, ``primitive_ids`` and
     ``primitive_normals`` as it gives them) into the hits of :func:`body_hits`, in place: a world
     surface wins where it is no farther than the body. The incidence cosine is |n · d| with ``dw``
     (B, 3) the beams' directions."""

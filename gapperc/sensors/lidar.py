@@ -147,27 +147,34 @@ class LidarSimulator:
     def hits(self, b: Beams):
         """What each beam's central ray hits first, the robot's body included: range (B,) float32
         (``inf``: nothing), primitive (B,) (the body is the last; -1 nothing), incidence cosine (B,)
-        and reflectivity (B,). Only beams that miss the body are cast in full; of those that reach
-        it, the world is only asked whether it lies in front (it does where the world reaches into
-        the robot's space, rarely), which is several times cheaper."""
+        and reflectivity (B,). Only beams that miss the body are cast in full; for those that reach
+        it, a probe from the body back to the sensor asks whether the world lies in front (it does
+        where the world reaches into the robot's space, rarely). The probes mostly fly off into the
+        sky, which costs Embree far less than full beams that would go on to the ground."""
         n, body_prim = len(b.t), len(self.face_reflectivity) - 1
         t_hit, prim, cos_inc, refl = body_hits(b.t_body, body_prim, self.face_reflectivity)
-        world, probes = np.empty((n, 6), np.float32), np.empty((n, 6), np.float32)
-        w_idx, p_idx = np.empty(n, np.int64), np.empty(n, np.int64)
-        n_w, n_p = split_at_body(b.rays, b.t_body, world, w_idx, probes, p_idx)
-        if n_p:
-            front = self.scene.test_occlusions(o3d.core.Tensor.from_numpy(probes[:n_p]), tfar=1.0).numpy()
-            k = p_idx[:n_p][front]
-            world[n_w:n_w + len(k)], w_idx[n_w:n_w + len(k)] = b.rays[k], k
-            n_w += len(k)
-        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(world[:n_w]))
-        merge_hits(w_idx[:n_w], ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), ans["primitive_normals"].numpy(),
-                   b.dw, self.face_reflectivity, t_hit, prim, cos_inc, refl)
+        cast, idx = np.empty((n, 6), np.float32), np.empty(n, np.int64)
+        n_w = split_at_body(b.rays, b.t_body, cast, idx)
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(cast))
+        t_cast = ans["t_hit"].numpy()
+        ray = ans["primitive_ids"].numpy(), ans["primitive_normals"].numpy()
+        merge_hits(idx[:n_w], t_cast[:n_w], ray[0][:n_w], ray[1][:n_w], b.dw, self.face_reflectivity,
+                   t_hit, prim, cos_inc, refl)
+        front = idx[n_w:][t_cast[n_w:] < 1.0]
+        if len(front):
+            th, pr, nm = self._cast(b.rays[front])
+            merge_hits(front, th, pr, nm, b.dw, self.face_reflectivity, t_hit, prim, cos_inc, refl)
         return t_hit, prim, cos_inc, refl
 
     # -- simulation -----------------------------------------------------------------------------
-    def scan(self, trajectory: Trajectory, t0: float, t1: float | None = None) -> Scan:
-        """Simulate the firings in [t0, t1) (default: one puck revolution) as one Scan."""
+    def returns_per_beam(self) -> int:
+        """The most returns one beam can give: 2 in dual mode."""
+        return 2 if self.sensor.return_mode == "dual" else 1
+
+    def scan(self, trajectory: Trajectory, t0: float, t1: float | None = None, *, out=None) -> Scan:
+        """Simulate the firings in [t0, t1) (default: one puck revolution) as one Scan. With ``out``
+        (points (m,) POINT_DTYPE, world (m, 3) float32; m at least the firings times
+        :meth:`returns_per_beam`) the clouds are views of those arrays."""
         if t1 is None:
             t1 = t0 + self.sensor.revolution_s
         if not t1 > t0:
@@ -198,8 +205,9 @@ class LidarSimulator:
             ok &= (rng.random(len(b.t)) < keep_p)[beam_idx]
         beam_idx, rng_, inten = beam_idx[ok], rng_[ok], inten[ok]
         n_returned = np.count_nonzero(np.bincount(beam_idx, minlength=len(b.t))) if len(beam_idx) else 0
-        pts, no = np.empty(len(beam_idx), POINT_DTYPE), np.empty(len(b.t) - n_returned, POINT_DTYPE)
-        world = np.empty((len(beam_idx), 3), np.float32)
+        n_ret, n_no = len(beam_idx), len(b.t) - n_returned
+        slab, w_slab = out if out is not None else (np.empty(n_ret + n_no, POINT_DTYPE), np.empty((n_ret, 3), np.float32))
+        pts, no, world = slab[:n_ret], slab[n_ret:n_ret + n_no], w_slab[:n_ret]
         rel, _, _, _, _, ring = self._table(t1 - t0)
         fill_clouds(beam_idx, rng_, inten, b.dv, b.ov_z, ring, rel, b.rays, pts, world, no)
         return Scan(float(t0), pts, no, world)
@@ -285,12 +293,18 @@ class LidarSimulator:
         return idx[order], rng_[order], inten[order]
 
     def simulate(self, trajectory: Trajectory, duration: float, *, t_start: float = 0.0, progress=None) -> list[Scan]:
-        """Consecutive revolutions covering [t_start, t_start + duration)."""
+        """Consecutive revolutions covering [t_start, t_start + duration). Their clouds share one
+        allocation: a large block is mapped in huge pages, many small ones page by page, which on a
+        VM costs about as much as simulating the points."""
         T = self.sensor.revolution_s
         n = max(1, int(np.ceil(duration / T - 1e-9)))
+        windows = [(t_start + k * T, t_start + min((k + 1) * T, duration)) for k in range(n)]
+        ends = np.cumsum([0] + [len(self._table(t1 - t0)[0]) * self.returns_per_beam() for t0, t1 in windows])
+        slab, w_slab = np.empty(ends[-1], POINT_DTYPE), np.empty((ends[-1], 3), np.float32)
 
         def one(k):
-            scan = self.scan(trajectory, t_start + k * T, t_start + min((k + 1) * T, duration))
+            part = slice(ends[k], ends[k + 1])
+            scan = self.scan(trajectory, *windows[k], out=(slab[part], w_slab[part]))
             if progress is not None:
                 progress(1)
             return scan
