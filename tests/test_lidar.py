@@ -307,19 +307,21 @@ def test_body_range_matches_an_independent_raycaster(wall):
     np.testing.assert_allclose(b.t_body[hit], expect[hit], atol=1e-5)
 
 
-def test_world_in_front_of_the_body_is_seen():
+@pytest.mark.parametrize("plank", [True, False])
+def test_world_in_front_of_the_body_is_seen(plank):
     """A plank over the robot's payload, between the sensor and the body: the beams that would
-    stop at the payload there hit the plank (the simulator only probes them for occlusion), and every
-    beam's first hit, world and body together, matches trimesh + embreex on one combined mesh."""
+    stop at the payload there hit the plank (the simulator only probes them for occlusion, and only
+    when the world comes near), and every beam's first hit, world and body together, matches
+    trimesh + embreex on one combined mesh, with the plank and without."""
     from gapperc.sensors.lidar import ROBOT_BOXES
 
-    w = box_world([((5.0, -7, 0), (5.2, 7, 2.5)), ((0.1, -0.2, 0.78), (0.3, 0.2, 0.8))])
+    w = box_world([((5.0, -7, 0), (5.2, 7, 2.5))] + [((0.1, -0.2, 0.78), (0.3, 0.2, 0.8))] * plank)
     sim = LidarSimulator(w, SensorConfig(tilt_deg=45.0, gimbal_rev_s=0.5))
     b = sim.beams(Trajectory.static((0, 0, 0)), 0.0, 0.5)
     t_hit, prim, _, _ = sim.hits(b)
     body = np.isfinite(b.t_body)
-    plank = body & (prim != len(sim.face_reflectivity) - 1)
-    assert body.sum() > 5000 and plank.sum() > 100
+    in_front = body & (prim != len(sim.face_reflectivity) - 1)
+    assert body.sum() > 5000 and (in_front.sum() > 100 if plank else in_front.sum() == 0)
     both = trimesh.util.concatenate([w.mesh] + [trimesh.creation.box(bounds=bx) for bx in ROBOT_BOXES])
     o, d = b.rays[:, :3].astype(np.float64), b.rays[:, 3:].astype(np.float64)
     loc, ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(both).intersects_location(o, d, multiple_hits=False)

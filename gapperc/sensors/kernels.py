@@ -216,12 +216,14 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
 
 
 @njit(**_JIT)
-def split_at_body(rays, t_body, cast, idx):
+def split_at_body(rays, t_body, cast, idx, bounds):
     """The rays to cast for a revolution's rays (B, 6), into ``cast`` (B, 6) with their beam indices in
     ``idx`` (B,): first every ray that misses the robot's body (``t_body`` (B,) ``inf``), then,
     for each ray that reaches it, a probe from the body back to the ray's origin, its direction
     scaled so that t = 1 is the origin (the world is in front of the body where the probe hits before
-    that). Returns the number of rays that miss the body."""
+    that). Fills ``bounds`` (2, 3) with the box (lo, hi) that holds every probe. Returns the number of
+    rays that miss the body."""
+    bounds[0], bounds[1] = np.inf, -np.inf
     n_w = 0
     for i in range(len(t_body)):
         if t_body[i] == np.inf:
@@ -235,6 +237,8 @@ def split_at_body(rays, t_body, cast, idx):
         if t < np.inf:
             for k in range(3):
                 cast[n, k], cast[n, 3 + k] = rays[i, k] + rays[i, 3 + k] * t, -rays[i, 3 + k] * t
+                for e in (rays[i, k], cast[n, k]):
+                    bounds[0, k], bounds[1, k] = min(bounds[0, k], e), max(bounds[1, k], e)
             idx[n] = i
             n += 1
     return n_w

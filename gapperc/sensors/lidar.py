@@ -149,18 +149,23 @@ class LidarSimulator:
         (``inf``: nothing), primitive (B,) (the body is the last; -1 nothing), incidence cosine (B,)
         and reflectivity (B,). Only beams that miss the body are cast in full; for those that reach
         it, a probe from the body back to the sensor asks whether the world lies in front (it does
-        where the world reaches into the robot's space, rarely). The probes mostly fly off into the
-        sky, which costs Embree far less than full beams that would go on to the ground."""
+        where the world reaches into the robot's space, rarely), unless the world is nowhere near
+        them. The probes mostly fly off into the sky, which costs Embree far less than full beams
+        that would go on to the ground."""
         n, body_prim = len(b.t), len(self.face_reflectivity) - 1
         t_hit, prim, cos_inc, refl = body_hits(b.t_body, body_prim, self.face_reflectivity)
-        cast, idx = np.empty((n, 6), np.float32), np.empty(n, np.int64)
-        n_w = split_at_body(b.rays, b.t_body, cast, idx)
+        cast, idx, bounds = np.empty((n, 6), np.float32), np.empty(n, np.int64), np.empty((2, 3), np.float32)
+        n_w = split_at_body(b.rays, b.t_body, cast, idx, bounds)
+        if n_w < n:  # no probe can meet the world when none of it comes near the box that holds them all
+            centre, reach = bounds.mean(0, keepdims=True), np.linalg.norm(bounds[1] - bounds[0]) / 2
+            if self.scene.compute_distance(o3d.core.Tensor.from_numpy(centre)).numpy()[0] > reach * 1.001 + 1e-4:
+                cast = cast[:n_w]
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(cast))
         t_cast = ans["t_hit"].numpy()
         ray = ans["primitive_ids"].numpy(), ans["primitive_normals"].numpy()
         merge_hits(idx[:n_w], t_cast[:n_w], ray[0][:n_w], ray[1][:n_w], b.dw, self.face_reflectivity,
                    t_hit, prim, cos_inc, refl)
-        front = idx[n_w:][t_cast[n_w:] < 1.0]
+        front = idx[n_w:len(t_cast)][t_cast[n_w:] < 1.0]
         if len(front):
             th, pr, nm = self._cast(b.rays[front])
             merge_hits(front, th, pr, nm, b.dw, self.face_reflectivity, t_hit, prim, cos_inc, refl)
