@@ -20,22 +20,30 @@ NO_OFFSET = np.empty(0)
 
 
 @njit(inline="always", **_JIT)
-def _pose_at(ti, j, tt, poses):
+def _pose_at(ti, seg, tt, poses):
     """(segment, x, y, z, roll, pitch, yaw) of the trajectory at time ``ti``, linear between knots
-    ``tt``, clamped at the ends; ``j`` is the previous segment, kept while ``ti`` stays in it."""
+    ``tt``, clamped at the ends. ``seg`` = (j, 1 / (tt[j + 1] - tt[j])) is the previous segment, kept
+    while ``ti`` stays in it (:data:`NO_SEGMENT` to start): the reciprocal spares a division per
+    firing, the costliest step here."""
+    j, inv = seg
     last = len(tt) - 1
-    if not (tt[j] <= ti < tt[min(j + 1, last)]):
+    if j < 0 or not (tt[j] <= ti < tt[min(j + 1, last)]):
         j = min(max(np.searchsorted(tt, ti, side="right") - 1, 0), max(last - 1, 0))
+        inv = 1.0 / (tt[j + 1] - tt[j]) if last > 0 else 0.0
     if last == 0 or ti <= tt[0]:
         k, w = 0, 0.0
     elif ti >= tt[last]:
         k, w = last, 0.0
     else:
-        k, w = j, (ti - tt[j]) / (tt[j + 1] - tt[j])
+        k, w = j, (ti - tt[j]) * inv
     q = min(k + 1, last)
-    return (j, poses[k, 0] + w * (poses[q, 0] - poses[k, 0]), poses[k, 1] + w * (poses[q, 1] - poses[k, 1]),
+    return ((j, inv), poses[k, 0] + w * (poses[q, 0] - poses[k, 0]), poses[k, 1] + w * (poses[q, 1] - poses[k, 1]),
             poses[k, 2] + w * (poses[q, 2] - poses[k, 2]), poses[k, 3] + w * (poses[q, 3] - poses[k, 3]),
             poses[k, 4] + w * (poses[q, 4] - poses[k, 4]), poses[k, 5] + w * (poses[q, 5] - poses[k, 5]))
+
+
+NO_SEGMENT = (-1, 0.0)
+"""The state of :func:`_pose_at` before the first firing."""
 
 
 @njit(inline="always", **_JIT)
@@ -43,12 +51,12 @@ def _sincos(angle, ref):
     """(cos, sin) of ``angle`` and the new reference. Angles come in firing order and creep, so
     each stepped angle keeps a reference ``ref`` = (angle, cos, sin) taken exactly with libm and
     steps from it by the angle-sum formula while the step stays under 0.01 rad (a 5th-order
-    series, error below 1e-15): several times cheaper than libm per beam."""
+    series, error below 1e-15, without divisions): several times cheaper than libm per beam."""
     dp = angle - ref[0]
     if abs(dp) > 0.01:
         ref, dp = (angle, math.cos(angle), math.sin(angle)), 0.0
     d2 = dp * dp
-    cd, sd = 1.0 - d2 * (0.5 - d2 / 24.0), dp * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
+    cd, sd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0)), dp * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0)))
     return ref[1] * cd - ref[2] * sd, ref[2] * cd + ref[1] * sd, ref
 
 
@@ -99,7 +107,7 @@ def frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mount, to_
     points).
     """
     n = len(time)
-    j, refs = 0, (FRESH, FRESH, FRESH, FRESH, FRESH)
+    j, refs = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH)
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     offset = len(off_z) == n
     for i in range(n):
@@ -186,7 +194,7 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
     base_link, ``inf`` where missed (pass an empty array to skip the body). A flat trajectory (no
     roll or pitch at any knot) with the mount on the z axis takes a loop of one sine and cosine per
     firing, with the same bytes as the general one."""
-    j, refs, r_body, r_psi = 0, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH, FRESH
+    j, refs, r_body, r_psi = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH, FRESH
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     occlude = len(t_body) == len(rel)
     slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
