@@ -298,9 +298,10 @@ class LidarSimulator:
         return idx[order], rng_[order], inten[order]
 
     def simulate(self, trajectory: Trajectory, duration: float, *, t_start: float = 0.0, progress=None) -> list[Scan]:
-        """Consecutive revolutions covering [t_start, t_start + duration). Their clouds share one
-        allocation: a large block is mapped in huge pages, many small ones page by page, which on a
-        VM costs about as much as simulating the points."""
+        """Consecutive revolutions covering [t_start, t_start + duration). Their clouds are views of
+        one block: a large block is mapped in huge pages, many small ones page by page, which on a VM
+        costs about as much as simulating the points (a scan kept alone keeps the block alive; copy
+        its arrays to keep just them)."""
         T = self.sensor.revolution_s
         n = max(1, int(np.ceil(duration / T - 1e-9)))
         windows = [(t_start + k * T, t_start + min((k + 1) * T, duration)) for k in range(n)]
