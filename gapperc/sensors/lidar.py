@@ -4,7 +4,8 @@ Per firing: the laser's direction in the ``velodyne`` frame (with jitter and div
 the velodyne frame at that instant from the gimbal angle and the interpolated robot pose, one
 ``RaycastingScene.cast_rays`` call per revolution, then returns formed from the sub-ray hits
 (mixed pixels, strongest/last/dual), range noise, drop and intensity. The robot's body and
-payload (boxes in base_link) occlude beams and return points like any surface.
+payload (boxes in base_link) occlude beams and return points like any surface; beams that stop at
+them are found analytically and not cast (see :meth:`LidarSimulator.hits`).
 """
 from __future__ import annotations
 
