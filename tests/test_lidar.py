@@ -240,13 +240,15 @@ def test_threads_do_not_change_bytes(smoke_worlds):
     two = LidarSimulator(w, noise=preset("default"), seed=2, threads=2).simulate(traj, 0.6)
     assert [s.points.tobytes() for s in one] == [s.points.tobytes() for s in two]
     # simulate's clouds share one block (dual returns: up to two a beam); each revolution alone gives the same bytes
-    sim = LidarSimulator(w, SensorConfig(return_mode="dual"), preset("default"), seed=2, threads=2)
-    dual = sim.simulate(traj, 0.55)
-    assert sum(len(s) for s in dual[:5]) > sum(len(s) for s in two[:5])
-    for s in dual:
-        alone = sim.scan(traj, s.stamp, min(s.stamp + sim.sensor.revolution_s, 0.55))
-        for part in ("points", "no_return", "world"):
-            assert getattr(s, part).tobytes() == getattr(alone, part).tobytes()
+    for mode in ("strongest", "dual"):
+        sim = LidarSimulator(w, SensorConfig(return_mode=mode), preset("default"), seed=2, threads=2)
+        scans = sim.simulate(traj, 0.55)
+        for s in scans:
+            alone = sim.scan(traj, s.stamp, min(s.stamp + sim.sensor.revolution_s, 0.55))
+            for part in ("points", "no_return", "world"):
+                assert getattr(s, part).tobytes() == getattr(alone, part).tobytes()
+        if mode == "dual":
+            assert sum(len(s) for s in scans[:5]) > sum(len(s) for s in two[:5])
 
 
 def test_cli_raycast_outputs_and_bad_input(tmp_path, smoke_worlds):
