@@ -3,10 +3,28 @@ compiled kernels."""
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 from gapperc.sensors.trajectory import rpy_to_matrix
 from gapperc.world.doorway import _box, assemble
 from gapperc.world.world import DoorwayMeta
+
+
+def embree_ranges(mesh, o, d):
+    """Independent reference: range (n,) along each ray (origins ``o``, unit directions ``d``, (n, 3))
+    to its first hit on ``mesh`` by trimesh + embreex, ``inf`` where it misses."""
+    o, d = np.asarray(o, np.float64), np.asarray(d, np.float64)
+    loc, ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh).intersects_location(o, d, multiple_hits=False)
+    t = np.full(len(o), np.inf)
+    t[ray] = np.linalg.norm(loc - o[ray], axis=1)
+    return t
+
+
+def body_mesh():
+    """The robot's body and payload boxes (``ROBOT_BOXES``) as one mesh, in base_link."""
+    from gapperc.sensors.lidar import ROBOT_BOXES
+
+    return trimesh.util.concatenate([trimesh.creation.box(bounds=bx) for bx in ROBOT_BOXES])
 
 
 def box_world(boxes, half: float = 8.0, reflectivity: float = 0.5):

@@ -8,7 +8,7 @@ import trimesh
 from gapperc.sensors import LidarSimulator, NoiseConfig, SensorConfig, Trajectory, preset
 from gapperc.sensors import vlp16
 from gapperc.sensors.noise import OdometryNoise, believed_trajectory
-from helpers import box_world, sensor_frames
+from helpers import body_mesh, box_world, embree_ranges, sensor_frames
 
 FIXED = SensorConfig(tilt_deg=0.0, gimbal_rev_s=0.0)
 WALL_X = 5.0
@@ -74,11 +74,7 @@ def test_hits_on_mesh_and_independent_raycaster(smoke_worlds):
     # the same rays through trimesh + embreex
     b = sim.beams(traj, 0.3, 0.3 + sim.sensor.revolution_s)
     t_o3d = sim._cast(b.rays)[0]
-    emb = trimesh.ray.ray_pyembree.RayMeshIntersector(w.mesh)
-    o, d = b.rays[:, :3].astype(np.float64), b.rays[:, 3:].astype(np.float64)
-    loc, ray_idx, _ = emb.intersects_location(o, d, multiple_hits=False)
-    t_emb = np.full(len(o), np.inf)
-    t_emb[ray_idx] = np.linalg.norm(loc - o[ray_idx], axis=1)
+    t_emb = embree_ranges(w.mesh, b.rays[:, :3], b.rays[:, 3:])
     assert np.array_equal(np.isfinite(t_o3d), np.isfinite(t_emb))
     f = np.isfinite(t_o3d)
     np.testing.assert_allclose(t_o3d[f], t_emb[f], atol=1e-4)
@@ -302,15 +298,9 @@ def test_ray_kernel_matches_rotation_matrices(wall, lean):
 def test_body_range_matches_an_independent_raycaster(wall):
     """Each firing's range to the robot's body and payload against trimesh's ray caster (embreex)
     on the same boxes as meshes, in base_link."""
-    from gapperc.sensors.lidar import ROBOT_BOXES
-
     sim = LidarSimulator(wall, SensorConfig(mount_xyz=(0.1, 0.05, 0.85)))
     b = sim.beams(Trajectory.static((0, 0, 0)), 0.0, 0.3)
-    o, d = b.base_ray(np.arange(len(b.t)))
-    boxes = trimesh.util.concatenate([trimesh.creation.box(bounds=bx) for bx in ROBOT_BOXES])
-    loc, ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(boxes).intersects_location(o, d, multiple_hits=False)
-    expect = np.full(len(o), np.inf)
-    expect[ray] = np.linalg.norm(loc - o[ray], axis=1)
+    expect = embree_ranges(body_mesh(), *b.base_ray(np.arange(len(b.t))))
     hit = np.isfinite(expect)
     assert hit.sum() > 1000 and (~hit).sum() > 1000
     np.testing.assert_array_equal(np.isfinite(b.t_body), hit)
@@ -323,8 +313,6 @@ def test_world_in_front_of_the_body_is_seen(plank):
     stop at the payload there hit the plank (the simulator only probes them for occlusion, and only
     when the world comes near), and every beam's first hit, world and body together, matches
     trimesh + embreex on one combined mesh, with the plank and without."""
-    from gapperc.sensors.lidar import ROBOT_BOXES
-
     w = box_world([((5.0, -7, 0), (5.2, 7, 2.5))] + [((0.1, -0.2, 0.78), (0.3, 0.2, 0.8))] * plank)
     sim = LidarSimulator(w, SensorConfig(tilt_deg=45.0, gimbal_rev_s=0.5))
     b = sim.beams(Trajectory.static((0, 0, 0)), 0.0, 0.5)
@@ -332,10 +320,6 @@ def test_world_in_front_of_the_body_is_seen(plank):
     body = np.isfinite(b.t_body)
     in_front = body & (prim != len(sim.face_reflectivity) - 1)
     assert body.sum() > 5000 and (in_front.sum() > 100 if plank else in_front.sum() == 0)
-    both = trimesh.util.concatenate([w.mesh] + [trimesh.creation.box(bounds=bx) for bx in ROBOT_BOXES])
-    o, d = b.rays[:, :3].astype(np.float64), b.rays[:, 3:].astype(np.float64)
-    loc, ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(both).intersects_location(o, d, multiple_hits=False)
-    expect = np.full(len(o), np.inf)
-    expect[ray] = np.linalg.norm(loc - o[ray], axis=1)
+    expect = embree_ranges(trimesh.util.concatenate([w.mesh, body_mesh()]), b.rays[:, :3], b.rays[:, 3:])
     np.testing.assert_array_equal(np.isfinite(t_hit), np.isfinite(expect))
     np.testing.assert_allclose(t_hit[np.isfinite(t_hit)], expect[np.isfinite(expect)], atol=1e-4)
