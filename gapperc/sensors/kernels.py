@@ -65,11 +65,11 @@ FRESH = (0.0, 1.0, 0.0)
 
 
 @njit(inline="always", **_JIT)
-def _map_from_mount(ti, j, tt, poses, phase, rate, mount, refs):
+def _map_from_mount(ti, seg, tt, poses, phase, rate, mount, refs):
     """The frame of lidar_mount in map at time ``ti``: (segment, R (9 entries, row-major), origin
     (3), refs); ``refs`` are the :func:`_sincos` references of (yaw + gimbal, roll, pitch, yaw,
     gimbal)."""
-    j, px, py, pz, roll, pitch, yaw = _pose_at(ti, j, tt, poses)
+    seg, px, py, pz, roll, pitch, yaw = _pose_at(ti, seg, tt, poses)
     r_psi, r_roll, r_pitch, r_yaw, r_gimbal = refs
     gimbal = phase + rate * ti
     if roll == 0.0 and pitch == 0.0:
@@ -79,7 +79,7 @@ def _map_from_mount(ti, j, tt, poses, phase, rate, mount, refs):
         else:
             cy, sy, r_yaw = _sincos(yaw, r_yaw)
             ox, oy = px + cy * mount[0] - sy * mount[1], py + sy * mount[0] + cy * mount[1]
-        return (j, c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0, ox, oy, pz + mount[2],
+        return (seg, c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0, ox, oy, pz + mount[2],
                 (r_psi, r_roll, r_pitch, r_yaw, r_gimbal))
     cr, sr, r_roll = _sincos(roll, r_roll)
     cp, sp, r_pitch = _sincos(pitch, r_pitch)
@@ -88,7 +88,7 @@ def _map_from_mount(ti, j, tt, poses, phase, rate, mount, refs):
     b00, b01, b02 = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
     b10, b11, b12 = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
     b20, b21, b22 = -sp, cp * sr, cp * cr
-    return (j, b00 * cg + b01 * sg, b01 * cg - b00 * sg, b02, b10 * cg + b11 * sg, b11 * cg - b10 * sg, b12,
+    return (seg, b00 * cg + b01 * sg, b01 * cg - b00 * sg, b02, b10 * cg + b11 * sg, b11 * cg - b10 * sg, b12,
             b20 * cg + b21 * sg, b21 * cg - b20 * sg, b22,
             px + b00 * mount[0] + b01 * mount[1] + b02 * mount[2],
             py + b10 * mount[0] + b11 * mount[1] + b12 * mount[2],
@@ -107,12 +107,12 @@ def frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mount, to_
     points).
     """
     n = len(time)
-    j, refs = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH)
+    seg, refs = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH)
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     offset = len(off_z) == n
     for i in range(n):
-        j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
-            stamp + float(time[i]), j, tt, poses, phase, rate, mount, refs)
+        seg, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
+            stamp + float(time[i]), seg, tt, poses, phase, rate, mount, refs)
         vx, vy, vz = float(x[i]), float(y[i]), float(z[i])
         mx = tilt[0, 0] * vx + tilt[0, 1] * vy + tilt[0, 2] * vz
         my = tilt[1, 0] * vx + tilt[1, 1] * vy + tilt[1, 2] * vz
@@ -194,7 +194,7 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
     base_link, ``inf`` where missed (pass an empty array to skip the body). A flat trajectory (no
     roll or pitch at any knot) with the mount on the z axis takes a loop of one sine and cosine per
     firing, with the same bytes as the general one."""
-    j, refs, r_body, r_psi = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH, FRESH
+    seg, refs, r_body, r_psi = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH, FRESH
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     occlude = len(t_body) == len(rel)
     slope2 = boxes_min_slope2(boxes, mount, np.abs(ov_z).max() if len(ov_z) else 0.0)
@@ -203,12 +203,12 @@ def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays,
         ti = stamp + rel[i]
         gimbal = phase + rate * ti
         if flat:
-            j, ox, oy, oz, _, _, yaw = _pose_at(ti, j, tt, poses)
+            seg, ox, oy, oz, _, _, yaw = _pose_at(ti, seg, tt, poses)
             c, s, r_psi = _sincos(yaw + gimbal, r_psi)
             r00, r01, r02, r10, r11, r12, r20, r21, r22, oz = c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0, oz + mount[2]
         else:
-            j, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
-                ti, j, tt, poses, phase, rate, mount, refs)
+            seg, r00, r01, r02, r10, r11, r12, r20, r21, r22, ox, oy, oz, refs = _map_from_mount(
+                ti, seg, tt, poses, phase, rate, mount, refs)
         mx, my, mz, h = dm[i, 0], dm[i, 1], dm[i, 2], ov_z[i]
         rays[i, 0] = ox + h * (r00 * tzx + r01 * tzy + r02 * tzz)
         rays[i, 1] = oy + h * (r10 * tzx + r11 * tzy + r12 * tzz)

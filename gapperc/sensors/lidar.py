@@ -212,7 +212,9 @@ class LidarSimulator:
         beam_idx, rng_, inten = beam_idx[ok], rng_[ok], inten[ok]
         n_returned = np.count_nonzero(np.bincount(beam_idx, minlength=len(b.t))) if len(beam_idx) else 0
         n_ret, n_no = len(beam_idx), len(b.t) - n_returned
-        slab, w_slab = out if out is not None else (np.empty(n_ret + n_no, POINT_DTYPE), np.empty((n_ret, 3), np.float32))
+        if out is None:
+            out = np.empty(n_ret + n_no, POINT_DTYPE), np.empty((n_ret, 3), np.float32)
+        slab, w_slab = out
         pts, no, world = slab[:n_ret], slab[n_ret:n_ret + n_no], w_slab[:n_ret]
         rel, _, _, _, _, ring = self._table(t1 - t0)
         fill_clouds(beam_idx, rng_, inten, b.dv, b.ov_z, ring, rel, b.rays, pts, world, no)
