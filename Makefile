@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml tools/setup_system.sh
 	touch $(STAMP)
 
 demo: setup
-	$(VENV)/bin/gapperc demo --out $(DEMO_OUT)
+	$(VENV)/bin/gapperc demo --out $(DEMO_OUT) --overwrite
 
 test: setup
 	$(PY) -m pytest -q

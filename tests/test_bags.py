@@ -32,7 +32,7 @@ def episode(tmp_path_factory, smoke_worlds):
 def test_bag_to_grid_reproduces_simulation_grids_exactly(episode, tmp_path):
     path, rec = episode
     r = bag_to_grid([path], tmp_path / "g.npz", pose_topic="/ground_truth/odom", preview=False)
-    np.testing.assert_array_equal(r["states"], rec["perceived"])
+    np.testing.assert_array_equal(r.states, rec["perceived"])
     with np.load(tmp_path / "g.npz") as f:
         np.testing.assert_array_equal(np.unpackbits(f["grids"], axis=-1), (rec["perceived"] != 0).astype(np.uint8))
 
@@ -51,7 +51,8 @@ def test_round_trip_clouds_poses_grids(tmp_path, smoke_worlds):
                                                                        C.to_ns(s.stamp)), C.to_ns(s.stamp))
             grid = np.random.default_rng(0).integers(0, 3, (80, 80)).astype(np.uint8)
             bag.write("/grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, grid, 0), 0)
-        back, traj_b, _, summary = read_bag([out], pose_topic="/odom")
+        data = read_bag([out], pose_topic="/odom")
+        back, traj_b, summary = data.scans, data.trajectory, data.summary
         assert summary.scans == len(scans)
         for a, b in zip(scans, back):
             assert a.points.tobytes() == b.points.tobytes() and a.stamp == pytest.approx(b.stamp, abs=1e-9)
@@ -110,7 +111,8 @@ def test_sqlite3_bag_checked_with_python_sqlite3(tmp_path, smoke_worlds):
 
 
 def test_real_vlp16_packets_decode_to_what_the_sensor_saw(real_packets_bag, tmp_path):
-    scans, traj, sensor, summary = read_bag([real_packets_bag])
+    data = read_bag([real_packets_bag])
+    scans, sensor, summary = data.scans, data.sensor, data.summary
     assert summary.lidar_topic == "/velodyne_packets" and summary.pose_source == "none" and len(scans) == 4
     xyz = np.concatenate([s.xyz for s in scans]).astype(np.float64)
     ring = np.concatenate([s.points["ring"] for s in scans])
@@ -137,7 +139,7 @@ def test_real_vlp16_packets_decode_to_what_the_sensor_saw(real_packets_bag, tmp_
         best = max(best, int((np.abs((xyz - a) @ nrm) < 0.03).sum()))
     assert best > 0.08 * len(xyz)
     out = bag_to_grid([real_packets_bag], tmp_path / "real.npz", clouds_out=tmp_path / "pcd")
-    with np.load(out["written"][0]) as f:
+    with np.load(out.written[0]) as f:
         assert f["states"].shape == (4, 80, 80) and (f["states"][-1] == 0).mean() > 0.1
     assert len(list((tmp_path / "pcd").glob("*.pcd"))) == 4
 
@@ -174,7 +176,7 @@ def test_fuzz_truncated_and_bit_flipped_bags(real_packets_bag, episode, tmp_path
             out = tmp_path / f"fz{cases}.npz"
             try:
                 res = bag_to_grid([bag], out, preview=False)
-                assert out.exists() and res["states"].shape[1:] == (80, 80)
+                assert out.exists() and res.states.shape[1:] == (80, 80)
             except BagError:
                 assert not out.exists()
             cases += 1

@@ -44,7 +44,8 @@ def main() -> None:
                 r.deserialize(raw, c.msgtype)
         t_deser = time.perf_counter() - t
         t = time.perf_counter()
-        scans, traj, sensor, summary = read_bag([bag])
+        data = read_bag([bag])
+        scans, traj, sensor = data.scans, data.trajectory, data.sensor
         t_decode = time.perf_counter() - t  # read + deserialise + points by name and offset
         t = time.perf_counter()
         PerceptionStack(sensor=sensor).update(scans[0], traj)  # loads the compiled kernels, once a process

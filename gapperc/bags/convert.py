@@ -58,6 +58,8 @@ def cloud_points(msg, required=("x", "y", "z")) -> np.ndarray:
         if f.datatype not in PC2_TYPES:
             raise BagError(f"point field {name!r} has unknown datatype {f.datatype}")
         dt = np.dtype(PC2_TYPES[f.datatype]).newbyteorder("<")
+        if not 0 <= int(f.offset) <= step - dt.itemsize:
+            raise BagError(f"point field {name!r} at offset {f.offset} does not fit a point of {step} bytes")
         view = np.ndarray((n,), dtype=dt, buffer=raw, offset=int(f.offset), strides=(step,))
         vals = view.astype(np.float64)
         if name == "time" and f.name == "t":  # Ouster: nanoseconds from the scan start

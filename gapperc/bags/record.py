@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from gapperc.bags import convert as C
+from gapperc.bags.types import BagError
 from gapperc.bags.writer import BagWriter
 from gapperc.perception import PerceptionStack, ground_truth_grids
 from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, drifted, odometry_preset, preset
@@ -25,6 +26,9 @@ from gapperc.sim.labels import aux_labels
 from gapperc.sim.physics import CONTROL_DT, RobotSim
 from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.world.world import World
+
+MAX_EPISODE_S = 3600.0
+"""Longest episode ``record`` rolls out, s (its grids are kept in memory for the summary)."""
 
 TOPICS = {
     "cloud": ("/velodyne_points", "sensor_msgs/msg/PointCloud2"),
@@ -52,6 +56,8 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
                    start=None, warmup: int = 5, progress=None) -> dict:
     """Roll out one episode of the scripted gap behaviour and write it as a bag at ``out``.
     Returns a summary with the in-simulation grids (``perceived`` three-state, ``ground_truth``)."""
+    if not (np.isfinite(seconds) and 0 < seconds <= MAX_EPISODE_S):
+        raise BagError(f"an episode lasts 0-{MAX_EPISODE_S:.0f} s, got {seconds}")
     sensor = SensorConfig()
     rng = np.random.default_rng(seed)
     sim = RobotSim(world, seed=seed)

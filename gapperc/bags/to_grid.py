@@ -16,8 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from gapperc.bags import convert as C
+from gapperc.bags.reader import BagSet
 from gapperc.bags.sources import LIDAR_SOURCES
-from gapperc.bags.types import BagError, typestore
+from gapperc.bags.types import BagError
+from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_TIME_S
 from gapperc.perception import PerceptionStack
 from gapperc.perception.mapper import FREE
 from gapperc.sensors.mount import SensorConfig
@@ -30,29 +32,74 @@ PREFERRED_POSE = ("/odom", "/odometry", "/ground_truth/odom")
 
 @dataclass
 class BagSummary:
+    """What a read used and what it skipped: ``skipped`` maps (topic, why) to the indices (per topic,
+    from 0) of the messages left out; ``notes`` are damage of the storage itself, one line each."""
+
     messages: int = 0
     scans: int = 0
     skipped: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
     lidar_topic: str = ""
     pose_source: str = ""
 
-    def skip(self, why: str) -> None:
-        self.skipped[why] = self.skipped.get(why, 0) + 1
+    def skip(self, topic: str, index: int, why: str) -> None:
+        self.skipped.setdefault((topic, why), []).append(index)
+
+    def warn(self, text: str) -> None:
+        self.notes.append(text)
+
+    def lines(self) -> list[str]:
+        """One warning line per kind of damage, naming the topic and the first message indices."""
+        out = list(self.notes)
+        for (topic, why), idx in self.skipped.items():
+            shown = ", ".join(f"#{i}" for i in idx[:5]) + (", ..." if len(idx) > 5 else "")
+            out.append(f"skipped {len(idx)} {topic} message(s) ({shown}): {why}")
+        return out
 
 
-def _open(paths):
-    from rosbags.highlevel import AnyReader
+@dataclass(frozen=True, eq=False)
+class BagData:
+    """What :func:`read_bag` gets from a bag: the scans in time order, the poses, the sensor and
+    the summary of what was read and skipped."""
 
-    paths = [Path(p) for p in paths]
-    for p in paths:
-        if not p.exists():
-            raise BagError(f"{p}: no such bag")
-    try:
-        reader = AnyReader(paths, default_typestore=typestore())
-        reader.open()
-    except Exception as err:  # rosbags raises a family of reader errors for damaged files
-        raise BagError(f"{paths[0]}: not a readable bag ({type(err).__name__}: {err})") from err
-    return reader
+    scans: list[Scan]
+    trajectory: Trajectory
+    sensor: SensorConfig
+    summary: BagSummary
+
+
+@dataclass(frozen=True, eq=False)
+class BagGrids:
+    """What :func:`bag_to_grid` made: the three-state grids (T, 80, 80) at the scans' end ``times``
+    (T,), the sensor it fused with, the summary and the files written."""
+
+    states: np.ndarray
+    times: np.ndarray
+    sensor: SensorConfig
+    summary: BagSummary
+    written: list[Path]
+
+
+MAX_QUAT_NORM_ERROR = 0.1
+"""How far a quaternion's norm may be from 1 before its message is skipped (it is normalised)."""
+
+
+def _stamp(h) -> float:
+    return h.stamp.sec + h.stamp.nanosec * 1e-9
+
+
+def _pose6(p, q, stamp: float) -> np.ndarray | None:
+    """x, y, z, roll, pitch, yaw of a position and quaternion, or None when any value is
+    non-finite, out of range, or the quaternion is not a rotation."""
+    v = np.array([p.x, p.y, p.z, q.w, q.x, q.y, q.z, stamp], np.float64)
+    if not np.all(np.isfinite(v)) or np.abs(v[:3]).max() > MAX_COORD_M or abs(stamp) > MAX_TIME_S \
+            or np.abs(v[3:7]).max() > 2:
+        return None
+    n = float(np.linalg.norm(v[3:7]))
+    if abs(n - 1.0) > MAX_QUAT_NORM_ERROR:
+        return None
+    w, x, y, z = v[3:7] / n
+    return np.concatenate([v[:3], quat_to_rpy(w, x, y, z)])
 
 
 def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.0, iters: int = 300,
@@ -91,65 +138,94 @@ def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.
 
 
 def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = None, pose_source: str = "auto",
-             sensor_height: float | None = None, progress=None):
-    """Scans, poses and sensor of a bag: ``(scans, trajectory, sensor, summary, connections)``."""
+             sensor_height: float | None = None, progress=None) -> BagData:
+    """Scans, poses and sensor of one or more bags (all of them used, or refused). A message that is
+    damaged, undecodable, non-finite or out of range is skipped and counted by topic and index."""
     summary = BagSummary()
-    reader = _open(paths)
-    try:
-        conns = reader.connections
-        by_topic = {c.topic: c for c in conns}
-        lidar = _pick_lidar(conns, lidar_topic)
-        summary.lidar_topic = lidar.topic
-        source = LIDAR_SOURCES[lidar.msgtype]()
-        pose_conn, kind = _pick_pose(conns, pose_topic, pose_source)
-        summary.pose_source = kind if pose_conn is None else f"{kind}:{pose_conn.topic}"
-        nr_conn = by_topic.get(f"{lidar.topic}/no_return")
-        wanted = [lidar] + ([pose_conn] if pose_conn is not None else []) + ([nr_conn] if nr_conn is not None else [])
-        wanted += [by_topic[t] for t in ("/tf_static", "/joint_states") if t in by_topic]
-        scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns = [], [], [], [], [], {}, {}
-        for conn, t_ns, raw in _messages(reader, wanted, summary):
-            try:
-                msg = reader.deserialize(raw, conn.msgtype)
-            except Exception as err:  # a damaged message: skip it, count it
-                summary.skip(f"undecodable {conn.msgtype} ({type(err).__name__})")
-                continue
-            if conn is lidar:
-                try:
-                    scans.append(source.scan(msg, t_ns))
-                except BagError as err:
-                    summary.skip(str(err))
+    bags = BagSet(paths, warn=summary.warn)
+    conns = bags.connections
+    lidar = _pick_lidar(conns, lidar_topic)
+    summary.lidar_topic = lidar.topic
+    source = LIDAR_SOURCES[lidar.msgtype]()
+    pose_topic_name, kind = _pick_pose(conns, pose_topic, pose_source)
+    summary.pose_source = kind if pose_topic_name is None else f"{kind}:{pose_topic_name}"
+    used = {lidar.topic, f"{lidar.topic}/no_return", "/tf_static", "/joint_states"} | {pose_topic_name}
+    wanted = [c for c in conns if c.topic in used]
+    for s in bags.storages:  # every bag named is used, or refused
+        if not any(c.topic in used for c in s.connections):
+            raise BagError(f"{s.path}: holds none of the topics this conversion reads "
+                           f"({', '.join(sorted(t for t in used if t))}); leave it out or convert it on its own")
+    scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns = [], [], [], [], [], {}, {}
+    index: dict[str, int] = {}
+    scan_k, pose_k, gimbal_k = [], [], []  # the message index of each, for warnings
+    for conn, t_ns, raw in bags.messages(wanted):
+        summary.messages += 1
+        k = index[conn.topic] = index.get(conn.topic, -1) + 1
+        try:
+            if not bags.intact(conn, t_ns, raw):
+                raise BagError("checksum mismatch (damaged in the file)")
+            msg = bags.deserialize(raw, conn)
+            if conn.topic == lidar.topic:
+                if conn.msgtype != lidar.msgtype:
+                    raise BagError(f"of type {conn.msgtype}, not {lidar.msgtype} as in the first bag")
+                scan = source.scan(msg, t_ns)
+                if not (np.isfinite(scan.stamp) and abs(scan.stamp) <= MAX_TIME_S):
+                    raise BagError(f"stamp {scan.stamp} is not a time")
+                scans.append(scan)
+                scan_k.append(k)
                 if progress is not None:
                     progress(1)
-            elif conn is nr_conn:
-                try:
-                    no_returns[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = C.cloud_points(msg)
-                except BagError as err:
-                    summary.skip(f"no-return cloud: {err}")
-            elif conn is pose_conn and kind == "odom":
-                pose_t.append(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
-                poses.append(C.odom_pose(msg))
-            elif conn is pose_conn and kind == "tf":
+            elif conn.topic == f"{lidar.topic}/no_return":
+                t = _stamp(msg.header)
+                no_returns[_key(t) if np.isfinite(t) and abs(t) <= MAX_TIME_S else None] = C.cloud_points(msg)
+            elif conn.topic == pose_topic_name and kind == "odom":
+                p6 = _pose6(msg.pose.pose.position, msg.pose.pose.orientation, _stamp(msg.header))
+                if p6 is None:
+                    raise BagError("non-finite or out-of-range pose or stamp, or a quaternion that is no rotation")
+                pose_t.append(_stamp(msg.header))
+                poses.append(p6)
+                pose_k.append(k)
+            elif conn.topic == pose_topic_name and kind == "tf":
                 for tr in msg.transforms:
                     if tr.child_frame_id == "base_link":
-                        pose_t.append(tr.header.stamp.sec + tr.header.stamp.nanosec * 1e-9)
-                        q, p = tr.transform.rotation, tr.transform.translation
-                        poses.append(np.concatenate([[p.x, p.y, p.z], quat_to_rpy(q.w, q.x, q.y, q.z)]))
+                        p6 = _pose6(tr.transform.translation, tr.transform.rotation, _stamp(tr.header))
+                        if p6 is None:
+                            raise BagError("non-finite or out-of-range transform to base_link")
+                        pose_t.append(_stamp(tr.header))
+                        poses.append(p6)
+                        pose_k.append(k)
             elif conn.topic == "/tf_static":
                 for tr in msg.transforms:
+                    if _pose6(tr.transform.translation, tr.transform.rotation, 0.0) is None:
+                        raise BagError(f"non-finite or out-of-range transform {tr.header.frame_id} -> {tr.child_frame_id}")
                     statics[(tr.header.frame_id, tr.child_frame_id)] = tr.transform
             elif conn.topic == "/joint_states" and "gimbal" in list(msg.name):
-                gimbal_t.append(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
-                gimbal.append(float(msg.position[list(msg.name).index("gimbal")]))
-    finally:
-        reader.close()
+                t, a = _stamp(msg.header), float(np.asarray(msg.position)[list(msg.name).index("gimbal")])
+                if not (np.isfinite(t) and np.isfinite(a) and abs(t) <= MAX_TIME_S):
+                    raise BagError("non-finite gimbal angle or stamp")
+                gimbal_t.append(t)
+                gimbal.append(a)
+                gimbal_k.append(k)
+        except (BagError, ValueError, TypeError, IndexError, KeyError, AttributeError, OverflowError) as err:
+            summary.skip(conn.topic, k, str(err) if isinstance(err, BagError) else f"malformed ({type(err).__name__})")
+    bags.close()
+    keep = _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)
+    scans = [s for s, ok in zip(scans, keep) if ok]
+    keep = _in_span(pose_t, pose_k, pose_topic_name, summary)
+    pose_t, poses = [t for t, ok in zip(pose_t, keep) if ok], [p for p, ok in zip(poses, keep) if ok]
+    keep = _in_span(gimbal_t, gimbal_k, "/joint_states", summary)
+    gimbal_t, gimbal = [t for t, ok in zip(gimbal_t, keep) if ok], [a for a, ok in zip(gimbal, keep) if ok]
     if not scans:
         raise BagError(f"{summary.lidar_topic}: no usable scans ({_why(summary)})")
+    scans.sort(key=lambda s: s.stamp)
     if no_returns:  # the companion topic's beams, matched to their revolution by stamp
         scans = [Scan(s.stamp, s.points, no_returns.get(_key(s.stamp), s.no_return), s.world) for s in scans]
-    if pose_conn is not None and not poses:
-        raise BagError(f"pose source {summary.pose_source} never arrives in the bag")
-    sensor = _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static=pose_conn is None)
-    if pose_conn is None:
+    if pose_topic_name is not None and not poses:
+        raise BagError(f"pose source {summary.pose_source} never arrives in the bag ({_why(summary)})")
+    if sensor_height is not None and len(gimbal) >= 2:
+        summary.warn(f"--sensor-height {sensor_height} m is the gimbal's height above base_link here")
+    sensor = _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static=pose_topic_name is None)
+    if pose_topic_name is None:
         traj = Trajectory.static((0.0, 0.0, 0.0))
     else:
         order = np.argsort(pose_t, kind="stable")
@@ -157,7 +233,19 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
         keep = np.concatenate([[True], np.diff(t) > 0])
         traj = Trajectory(t[keep], p[keep])
     summary.scans = len(scans)
-    return scans, traj, sensor, summary
+    return BagData(scans, traj, sensor, summary)
+
+
+def _in_span(stamps: list[float], index: list[int], topic: str, summary: BagSummary) -> np.ndarray:
+    """(n,) bool: the stamps within MAX_BAG_SPAN_S of their topic's median; the others are counted
+    as skipped (a damaged stamp, decades off, would stretch the trajectory or add a stray grid)."""
+    t = np.asarray(stamps, np.float64)
+    if not len(t):
+        return np.ones(0, bool)
+    keep = np.abs(t - np.median(t)) <= MAX_BAG_SPAN_S
+    for k in np.asarray(index)[~keep]:
+        summary.skip(topic, int(k), "stamp more than a day from the topic's other stamps")
+    return keep
 
 
 def _key(t: float) -> tuple[int, int]:
@@ -166,18 +254,12 @@ def _key(t: float) -> tuple[int, int]:
 
 
 def _why(summary: BagSummary) -> str:
-    return "; ".join(f"{n} x {w}" for w, n in summary.skipped.items()) or "none in the bag"
+    return "; ".join(summary.lines()) or "none in the bag"
 
 
-def _messages(reader, conns, summary):
-    try:
-        for conn, t_ns, raw in reader.messages(connections=conns):
-            summary.messages += 1
-            yield conn, t_ns, raw
-    except Exception as err:  # a truncated or corrupted file part-way through
-        if summary.messages == 0:
-            raise BagError(f"bag cannot be read ({type(err).__name__}: {err})") from err
-        summary.skip(f"unreadable rest of the bag after {summary.messages} messages ({type(err).__name__})")
+NO_RETURN_SUFFIX = "/no_return"
+"""The companion topic of a lidar topic that holds the beams that returned nothing (unit
+directions, intensity 0): never fused as returns."""
 
 
 def _pick_lidar(conns, topic):
@@ -185,10 +267,13 @@ def _pick_lidar(conns, topic):
         c = next((c for c in conns if c.topic == topic), None)
         if c is None:
             raise BagError(f"no topic {topic!r} in the bag (topics: {', '.join(sorted({c.topic for c in conns}))})")
+        if topic.endswith(NO_RETURN_SUFFIX):
+            raise BagError(f"{topic} holds the directions of beams that returned nothing, not returns; "
+                           f"use {topic[:-len(NO_RETURN_SUFFIX)] or '/'} (its no-return beams are read with it)")
         if c.msgtype not in LIDAR_SOURCES:
             raise BagError(f"{topic}: unknown lidar message type {c.msgtype} (known: {', '.join(LIDAR_SOURCES)})")
         return c
-    cands = [c for c in conns if c.msgtype in LIDAR_SOURCES]
+    cands = [c for c in conns if c.msgtype in LIDAR_SOURCES and not c.topic.endswith(NO_RETURN_SUFFIX)]
     if not cands:
         raise BagError("the bag has no lidar topic (PointCloud2 or VelodyneScan); topics: "
                        + ", ".join(f"{c.topic} [{c.msgtype}]" for c in conns))
@@ -196,23 +281,28 @@ def _pick_lidar(conns, topic):
     return cands[0]
 
 
-def _pick_pose(conns, topic, kind):
+POSE_TYPES = {"nav_msgs/msg/Odometry": "odom", "tf2_msgs/msg/TFMessage": "tf"}
+
+
+def _pick_pose(conns, topic, kind) -> tuple[str | None, str]:
+    """The pose topic and its kind (odom, tf), or (None, "none") for a static sensor."""
     if kind not in ("auto", "odom", "tf", "none"):
         raise BagError(f"pose source must be auto, odom, tf or none, got {kind!r}")
     if kind == "none":
         return None, "none"
-    odoms = [c for c in conns if c.msgtype == "nav_msgs/msg/Odometry"]
     if topic is not None:
         c = next((c for c in conns if c.topic == topic), None)
         if c is None:
             raise BagError(f"no pose topic {topic!r} in the bag")
-        return c, "odom" if c.msgtype == "nav_msgs/msg/Odometry" else "tf"
+        if c.msgtype not in POSE_TYPES:
+            raise BagError(f"pose topic {topic} is {c.msgtype}; poses come from {' or '.join(POSE_TYPES)}")
+        return c.topic, POSE_TYPES[c.msgtype]
+    odoms = sorted({c.topic for c in conns if c.msgtype == "nav_msgs/msg/Odometry"},
+                   key=lambda t: PREFERRED_POSE.index(t) if t in PREFERRED_POSE else 99)
     if kind in ("auto", "odom") and odoms:
-        odoms.sort(key=lambda c: PREFERRED_POSE.index(c.topic) if c.topic in PREFERRED_POSE else 99)
         return odoms[0], "odom"
-    tf = next((c for c in conns if c.topic == "/tf"), None)
-    if kind in ("auto", "tf") and tf is not None:
-        return tf, "tf"
+    if kind in ("auto", "tf") and any(c.topic == "/tf" for c in conns):
+        return "/tf", "tf"
     if kind != "auto":
         raise BagError(f"the bag has no {kind} pose source")
     return None, "none"
@@ -228,7 +318,7 @@ def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static) -> SensorCo
         t, a = np.asarray(gimbal_t), np.unwrap(np.asarray(gimbal))
         rate, phase = np.polyfit(t, a, 1)
         return SensorConfig(tilt_deg=tilt, gimbal_rev_s=float(rate / (2 * np.pi)), gimbal_phase=float(phase),
-                            mount_xyz=(0.0, 0.0, 0.85))
+                            mount_xyz=(0.0, 0.0, 0.85 if sensor_height is None else float(sensor_height)))
     if static:
         h = sensor_height
         if h is None:  # put base_link on the ground plane under the sensor
@@ -237,15 +327,29 @@ def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static) -> SensorCo
             except BagError:
                 h = 0.0
         return SensorConfig(tilt_deg=tilt, gimbal_rev_s=0.0, mount_xyz=(0.0, 0.0, float(h)), range_min=0.0)
-    return SensorConfig(tilt_deg=tilt)
+    return SensorConfig(tilt_deg=tilt, mount_xyz=(0.0, 0.0, 0.85 if sensor_height is None else float(sensor_height)))
 
 
 def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=None, pose_source="auto",
-                sensor_height=None, clouds_out=None, bag_out=None, storage="mcap", preview=True, progress=None) -> dict:
+                sensor_height=None, clouds_out=None, bag_out=None, storage="mcap", preview=True, overwrite=False,
+                progress=None) -> BagGrids:
     """Fuse a bag's scans into grids at the pose of each scan's end; write ``out`` (.npz) and the
-    optional extras. Returns the summary and the grids."""
-    scans, traj, sensor, summary = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic,
-                                            pose_source=pose_source, sensor_height=sensor_height, progress=progress)
+    optional extras. Every output is checked before the bag is read: none may be an input, and an
+    existing one is replaced only with ``overwrite`` (a bag never). Returns the summary and the grids."""
+    from gapperc.files import atomic_output, claim_output
+
+    paths = [Path(p) for p in paths]
+    out = Path(out)
+    claim_output(out, inputs=paths, overwrite=overwrite, what="grids")
+    if preview:
+        claim_output(out.with_suffix(".png"), inputs=paths, overwrite=overwrite, what="preview")
+    if clouds_out is not None:
+        claim_output(clouds_out, inputs=paths, overwrite=overwrite, folder=True, what="--clouds-out")
+    if bag_out is not None:
+        claim_output(bag_out, inputs=paths, overwrite=False, folder=True, what="--bag-out (a bag is never overwritten)")
+    data = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
+                    sensor_height=sensor_height, progress=progress)
+    scans, traj, sensor, summary = data.scans, data.trajectory, data.sensor, data.summary
     stack = PerceptionStack(sensor=sensor)
     states, times = [], []
     for s in scans:
@@ -255,54 +359,51 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
         times.append(t_end)
     states = np.array(states)
     if stack.stats.rejected_non_finite:
-        summary.skip(f"{stack.stats.rejected_non_finite} non-finite points rejected")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.npz")
+        summary.warn(f"{stack.stats.rejected_non_finite} non-finite points rejected")
     written = []
-    try:
-        np.savez_compressed(tmp, times=np.array(times), poses=traj.pose2d(np.array(times)), states=states,
-                            grids=np.packbits((states != FREE).astype(np.uint8), axis=-1))
+    with atomic_output(out) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, times=np.array(times), poses=traj.pose2d(np.array(times)), states=states,
+                                grids=np.packbits((states != FREE).astype(np.uint8), axis=-1))
         if clouds_out is not None:
             from gapperc.sensors.scan import write_cloud
 
-            Path(clouds_out).mkdir(parents=True, exist_ok=True)
-            for i, s in enumerate(scans):
-                p = Path(clouds_out) / f"scan_{i:05d}.pcd"
-                write_cloud(s.xyz, s.points["intensity"], p)
-                written.append(p)
+            with atomic_output(clouds_out, folder=True) as folder:
+                for i, s in enumerate(scans):
+                    write_cloud(s.xyz, s.points["intensity"], folder / f"scan_{i:05d}.pcd")
+            written += [Path(clouds_out) / f"scan_{i:05d}.pcd" for i in range(len(scans))]
         if bag_out is not None:
-            written.append(_copy_with_grids(paths, bag_out, storage, np.array(times), states))
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+            written.append(_copy_with_grids(paths, bag_out, storage, np.array(times), states, summary))
     written.insert(0, out)
     if preview and len(states):
         from gapperc.evaluate.preview import write_strip
 
         written += write_strip(states, out.with_suffix(""))
-    return {"summary": summary, "states": states, "times": np.array(times), "written": written, "sensor": sensor}
+    return BagGrids(states, np.array(times), sensor, summary, written)
 
 
-def _copy_with_grids(paths, bag_out, storage, times, states) -> Path:
+def _copy_with_grids(paths, bag_out, storage, times, states, summary: BagSummary) -> Path:
+    """Every message of the bags that decodes and that the target store can hold, plus
+    ``/grid/bag_to_grid``; what is left out is counted in ``summary``."""
     from gapperc.bags.writer import BagWriter
 
-    reader = _open(paths)
+    bags = BagSet(paths, warn=lambda text: None)  # damage was reported when the bag was read
+    left_out: dict[str, int] = {}
     try:
         with BagWriter(bag_out, storage=storage) as bag:
-            for conn, t_ns, raw in reader.messages():
+            for conn, t_ns, raw in bags.messages(bags.connections):
                 try:
-                    msg = reader.deserialize(raw, conn.msgtype)
-                    bag.write(conn.topic, conn.msgtype, msg, t_ns)
-                except Exception:  # noqa: BLE001  a message the target store cannot hold is left out
-                    continue
+                    bag.write(conn.topic, conn.msgtype, bags.deserialize(raw, conn), t_ns)
+                except Exception:  # noqa: BLE001  undecodable, or a type the target store lacks
+                    left_out[conn.topic] = left_out.get(conn.topic, 0) + 1
             for t, st in zip(times, states):
                 bag.write("/grid/bag_to_grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, st, C.to_ns(t)), C.to_ns(t))
     finally:
-        reader.close()
+        bags.close()
+    if left_out:
+        summary.warn("--bag-out left out " + ", ".join(f"{n} x {t}" for t, n in sorted(left_out.items()))
+                     + " (undecodable, or of a type the target storage cannot hold)")
     return Path(bag_out)
-
 
 
 __all__ = ["bag_to_grid", "fit_plane", "read_bag"]

@@ -24,6 +24,16 @@ string target
 """τ, its label, the auxiliary labels [w, m2_dist, m2_angle, m3_dist, m3_angle] and the target
 marker: the one custom message, registered in every bag that carries it."""
 
+CHECKSUMS_TOPIC = "/gapperc/checksums"
+CHECKSUMS_TYPE = "gapperc_msgs/msg/Checksums"
+CHECKSUMS_MSG = """string[] topics
+uint16[] topic
+int64[] stamp_ns
+uint32[] crc32
+"""
+"""The CRC-32 of every message of a bag whose storage carries none of its own (sqlite3, ROS 1):
+message i was written on ``topics[topic[i]]`` at ``stamp_ns[i]``. One message, written last."""
+
 EXTRA_TYPES = {
     "tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",  # absent from the noetic store
 }
@@ -42,6 +52,7 @@ def typestore(distro: str = "humble") -> Typestore:
     ts = get_typestore(DISTROS[distro])
     add = {}
     add.update(get_types_from_msg(LABELS_MSG, LABELS_TYPE))
+    add.update(get_types_from_msg(CHECKSUMS_MSG, CHECKSUMS_TYPE))
     for name, text in {**EXTRA_TYPES, **VELODYNE_TYPES}.items():
         if name not in ts.types:
             add.update(get_types_from_msg(text, name))

@@ -12,7 +12,6 @@ import hashlib
 import json
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ import numpy as np
 from gapperc.dataset.episode import FIELDS, episode_seed, rollout
 from gapperc.dataset.spec import DatasetSpec
 from gapperc.errors import ConfigError
+from gapperc.files import atomic_output, sweep_stale, write_json
 
 FORMAT = "gapperc-dataset-1"
 CHUNK = 256
@@ -33,42 +33,85 @@ def _worlds(spec: DatasetSpec):
 
 def _episode_job(args):
     spec_dict, index, out = args
-    spec = DatasetSpec(**spec_dict)
+    spec = DatasetSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})
     path = Path(out) / "episodes" / f"ep_{index:05d}.npz"
     if path.exists():
-        return index, int(np.load(path)["step"].shape[0])
+        n = _finished_length(path)
+        if n is not None:
+            return index, n
+        path.unlink()  # damaged (a disk error, a hand edit): roll the episode out again
     ep = rollout(spec, index, _worlds(spec))
-    tmp = path.with_name(f".{path.name}.tmp.npz")
-    np.savez(tmp, **ep)
-    os.replace(tmp, path)
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **ep)
     return index, len(ep["step"])
+
+
+def _finished_length(path: Path) -> int | None:
+    """Steps of a finished episode file, None if it is damaged or incomplete."""
+    try:
+        with np.load(path) as ep:
+            n = int(ep["step"].shape[0])
+            for k, (shape, dtype) in FIELDS.items():
+                a = ep[k]
+                if a.shape != (n, *shape) or a.dtype != np.dtype(dtype):
+                    return None
+        return n
+    except Exception:  # noqa: BLE001  numpy and zipfile raise many types for a damaged file
+        return None
+
+
+def _die_with_parent() -> None:
+    """Worker initializer: the kernel kills this worker when the build's main process dies, however
+    it dies (``kill -9`` included), so no worker outlives its build."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
 
 
 def _check_out(out: Path, spec: DatasetSpec) -> None:
     """An output folder is new, or a build of this very spec (to resume or redo)."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: is a file; a dataset is a folder")
     if not out.exists() or not any(out.iterdir()):
         return
     meta = out / "spec.json"
     if not meta.is_file():
         raise ConfigError(f"{out}: exists and holds something else than a gapperc dataset; choose a new --out")
-    if json.loads(meta.read_text()) != json.loads(json.dumps(spec.to_dict())):
+    try:
+        same = json.loads(meta.read_text()) == json.loads(json.dumps(spec.to_dict()))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ConfigError(f"{meta}: unreadable ({err}); choose a new --out") from err
+    if not same:
         raise ConfigError(f"{out}: holds a dataset of another spec; choose a new --out (nothing was overwritten)")
 
 
 def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1, progress=None) -> dict:
     """Build (or finish) the dataset of ``spec`` in ``out``. Returns the manifest."""
+    import multiprocessing as mp
+
     import zarr
     from zarr.codecs import BloscCodec
 
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     _check_out(out, spec)
+    _worlds(spec)  # a world set that does not load fails before anything is written
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    (out / "spec.json").write_text(json.dumps(spec.to_dict(), indent=1))
+    for i in range(spec.episodes):  # what killed runs left: their temporaries
+        sweep_stale(out / "episodes" / f"ep_{i:05d}.npz")
+    write_json(out / "spec.json", spec.to_dict())
     jobs = [(spec.to_dict(), i, str(out)) for i in range(spec.episodes)]
     lengths = {}
     if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
-            for i, n in pool.map(_episode_job, jobs, chunksize=1):
+        # a Pool, not an executor: leaving the block (an error, Ctrl-C, SIGTERM) terminates the workers
+        with mp.get_context("fork").Pool(workers, initializer=_die_with_parent) as pool:
+            for i, n in pool.imap(_episode_job, jobs, chunksize=1):
                 lengths[i] = n
                 if progress is not None:
                     progress(1, n)
@@ -106,7 +149,7 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
         "fields": {k: {"shape": list(s), "dtype": np.dtype(d).name} for k, (s, d) in FIELDS.items()},
         "sha256": {k: d.hexdigest() for k, d in digests.items()},
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    write_json(out / "manifest.json", manifest)
     return manifest
 
 

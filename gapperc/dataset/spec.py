@@ -4,8 +4,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from gapperc.config import build_config
+from gapperc.config import build_config, check_fields
 from gapperc.errors import ConfigError
+from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESETS
 
 DRIVERS = ("scripted", "stack", "go_to_goal", "random")
 ENVS = ("selection", "gap")
@@ -38,6 +39,7 @@ class DatasetSpec:
     """Also write each episode as a bag (not yet supported: refused)."""
 
     def __post_init__(self):
+        check_fields(self)
         if self.episodes < 1 or self.max_steps < 1:
             raise ConfigError("episodes and max_steps must be >= 1")
         if self.driver not in DRIVERS:
@@ -47,6 +49,11 @@ class DatasetSpec:
         bad = set(self.grid_sources) - set(GRID_SOURCES)
         if bad:
             raise ConfigError(f"unknown grid source(s) {sorted(bad)}; known: {', '.join(GRID_SOURCES)}")
+        if self.noise not in PRESETS or self.odometry not in ODOMETRY_PRESETS:
+            raise ConfigError(f"noise must be one of {', '.join(PRESETS)} and odometry one of "
+                              f"{', '.join(ODOMETRY_PRESETS)}, got {self.noise!r} and {self.odometry!r}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.bags:
             raise ConfigError("bags = true is not supported by build-dataset yet; use `gapperc record`")
 

@@ -21,17 +21,27 @@ class GapDataset(Dataset):
         import zarr
 
         path = Path(path)
-        if not (path / "manifest.json").is_file():
-            raise ConfigError(f"{path}: not a finished gapperc dataset (no manifest.json)")
-        self.manifest = json.loads((path / "manifest.json").read_text())
+        if not (path / "manifest.json").is_file() or not (path / "data.zarr").is_dir():
+            raise ConfigError(f"{path}: not a finished gapperc dataset (no manifest.json and data.zarr)")
+        try:
+            self.manifest = json.loads((path / "manifest.json").read_text())
+            self.manifest["spec"]["grid_sources"]
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
+            raise ConfigError(f"{path}/manifest.json: unreadable ({type(err).__name__}: {err})") from err
         if grid_source not in GRID_FIELDS:
             raise ConfigError(f"grid source must be one of {', '.join(GRID_FIELDS)}")
         if grid_source != "gt" and grid_source not in self.manifest["spec"]["grid_sources"]:
             raise ConfigError(f"{path}: built without {grid_source} grids")
-        self.root = zarr.open_group(path / "data.zarr", mode="r")
-        self.grid = self.root[GRID_FIELDS[grid_source]]
-        self.n = self.manifest["samples"]
-        self._small = {k: np.asarray(self.root[k]) for k in ("state", "goal", "aux", "tau_label", "episode", "world", "step")}
+        try:
+            self.root = zarr.open_group(path / "data.zarr", mode="r")
+            self.grid = self.root[GRID_FIELDS[grid_source]]
+            self.n = int(self.manifest["samples"])
+            self._small = {k: np.asarray(self.root[k])
+                           for k in ("state", "goal", "aux", "tau_label", "episode", "world", "step")}
+        except Exception as err:  # zarr raises many types for a damaged store
+            raise ConfigError(f"{path}/data.zarr: unreadable ({type(err).__name__}: {err})") from err
+        if any(len(v) != self.n for v in self._small.values()) or self.grid.shape[0] != self.n:
+            raise ConfigError(f"{path}: data.zarr does not hold the {self.n} samples its manifest lists")
 
     def __len__(self) -> int:
         return self.n

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gapperc.evaluate.render import grid_image, strip
+from gapperc.evaluate.render import grid_image, strip, write_png
+from gapperc.files import atomic_output
 from gapperc.perception.mapper import UNKNOWN
 from gapperc.perception.run import FusedGrids
 
@@ -26,25 +27,28 @@ def write_preview(result: FusedGrids, stem: str | Path, *, every: int = 10, fps:
 
     stem = Path(stem)
     fr = frames(result)
-    png = stem.with_suffix(".png")
-    cv2.imwrite(str(png), np.concatenate(fr[::every] + ([fr[-1]] if (len(fr) - 1) % every else []), axis=0))
-    mp4 = stem.with_suffix(".mp4")
-    tmp = mp4.with_name(f".{mp4.name}.tmp.mp4")
+    png = write_png(preview_paths(stem)[0], np.concatenate(fr[::every] + ([fr[-1]] if (len(fr) - 1) % every else []),
+                                                       axis=0))
+    mp4 = preview_paths(stem)[1]
     h, w = fr[0].shape[:2]
-    vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    for f in fr:
-        vw.write(f)
-    vw.release()
-    tmp.replace(mp4)
+    with atomic_output(mp4) as tmp:
+        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        for f in fr:
+            vw.write(f)
+        vw.release()
+        if not tmp.is_file():
+            raise OSError(f"OpenCV could not write {mp4}")
     return [png, mp4]
+
+
+def preview_paths(stem: str | Path) -> tuple[Path, Path]:
+    """The PNG strip and MP4 :func:`write_preview` writes for ``stem``."""
+    stem = Path(stem)
+    return stem.with_suffix(".png"), stem.with_suffix(".mp4")
 
 
 def write_strip(states: np.ndarray, stem: str | Path, *, every: int = 10) -> list[Path]:
     """``STEM.png``: every ``every``-th three-state grid side by side (unknown grey)."""
-    import cv2
-
     stem = Path(stem)
     imgs = [grid_image(st != 0, unknown=st == UNKNOWN) for st in states[::every]]
-    png = stem.with_suffix(".png")
-    cv2.imwrite(str(png), strip(imgs))
-    return [png]
+    return [write_png(stem.with_suffix(".png"), strip(imgs))]

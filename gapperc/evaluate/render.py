@@ -52,3 +52,20 @@ def cloud_image(points_world: np.ndarray, pose: np.ndarray, *, scale: int = 4, z
     colours = cv2.applyColorMap((hue * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
     img[row[ok], col[ok]] = colours
     return img
+
+
+def png_bytes(img: np.ndarray) -> bytes:
+    """An image (H, W, 3) uint8 BGR encoded as PNG."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError("OpenCV could not encode the image as PNG")
+    return buf.tobytes()
+
+
+def write_png(path, img: np.ndarray):
+    """An image as a PNG file, written whole or not at all."""
+    from gapperc.files import write_bytes
+
+    return write_bytes(path, png_bytes(img))

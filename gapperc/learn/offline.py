@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from gapperc.errors import ConfigError
+from gapperc.files import atomic_output, write_json, write_text
 from gapperc.learn.networks import ARCH, SelectorNet
 
 ANGLES = [2, 4]
@@ -131,13 +132,20 @@ def evaluate(model, ds) -> dict:
     return out
 
 
-def save_checkpoint(model, out: str | Path, *, cfg: TrainConfig, metrics: dict, data: dict, command: str) -> Path:
-    """``OUT.pt`` (architecture tag, config, weights), ``OUT.metrics.json`` and ``OUT.md``."""
+def checkpoint_paths(out: str | Path) -> tuple[Path, Path, Path]:
+    """The three files :func:`save_checkpoint` writes for the stem ``out``: weights, metrics, card."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"arch": ARCH, "net": model.config, "train": asdict(cfg), "state_dict": model.state_dict()},
-               out.with_suffix(".pt"))
-    out.with_suffix(".metrics.json").write_text(json.dumps(metrics, indent=1))
+    return out.with_suffix(".pt"), out.with_suffix(".metrics.json"), out.with_suffix(".md")
+
+
+def save_checkpoint(model, out: str | Path, *, cfg: TrainConfig, metrics: dict, data: dict, command: str) -> Path:
+    """``OUT.pt`` (architecture tag, config, weights), ``OUT.metrics.json`` and ``OUT.md``, each
+    written whole through a temporary name."""
+    out = Path(out)
+    pt, js, md = checkpoint_paths(out)
+    with atomic_output(pt) as tmp:
+        torch.save({"arch": ARCH, "net": model.config, "train": asdict(cfg), "state_dict": model.state_dict()}, tmp)
+    write_json(js, metrics)
     n_par = sum(p.numel() for p in model.parameters())
     lines = [f"# {out.name}", "", f"Made by: `{command}`", "", "## Architecture", "", SelectorNet.__doc__.strip(),
              "", f"{n_par:,} parameters.", "", "## Data", "", json.dumps(data, indent=1), "", "## Training config", "",
@@ -146,8 +154,8 @@ def save_checkpoint(model, out: str | Path, *, cfg: TrainConfig, metrics: dict, 
         lines.append(f"- {src} grids: width {m['width_error_cm']:.2f} cm, marker distance {m['marker_distance_error_m']:.3f} m, "
                      f"angle {m['marker_angle_error_deg']:.1f}°, τ accuracy {m['tau_accuracy']:.3f}, "
                      f"aux MSE {m['aux_mse']:.4f} (train-mean predictor {m['aux_mse_predicting_train_mean']:.4f})")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    return out.with_suffix(".pt")
+    write_text(md, "\n".join(lines) + "\n")
+    return pt
 
 
 def load_checkpoint(path: str | Path) -> SelectorNet:

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gapperc import robot
+from gapperc.config import check_fields
 from gapperc.errors import PerceptionError
 from gapperc.perception.crop import CELL_X, CELL_Y, GRID_RES, GRID_SIZE, Raster
 from gapperc.perception.deskew import deskew
@@ -43,7 +44,7 @@ from gapperc.perception.kernels import crop_states, fuse_scan, may_clear
 from gapperc.sensors.kernels import boxes_min_slope2
 from gapperc.sensors.lidar import ROBOT_BOXES
 from gapperc.sensors.mount import SensorConfig
-from gapperc.sensors.scan import Scan
+from gapperc.sensors.scan import Scan, timed
 from gapperc.sensors.trajectory import Trajectory
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, 2
@@ -96,6 +97,7 @@ class PerceptionConfig:
     """Ray clearing reaches this far from the sensor (the grid's corners are 5.66 m away)."""
 
     def __post_init__(self):
+        check_fields(self)
         if not 0 < self.prob_miss < 0.5 < self.prob_hit < 1 or not 0 < self.clamp_min < self.clamp_max < 1:
             raise PerceptionError("need 0 < prob_miss < 0.5 < prob_hit < 1 and 0 < clamp_min < clamp_max < 1")
         if self.obstacle_min >= self.obstacle_max or self.map_cells < 100 or self.res <= 0:
@@ -183,7 +185,15 @@ class PerceptionStack:
 
     # -- fusion ---------------------------------------------------------------------------------
     def update(self, scan: Scan, poses: Trajectory) -> None:
-        """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times)."""
+        """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times). Points
+        and beams whose firing time is not finite are rejected (counted as non-finite) here, before
+        the kernels index anything with them."""
+        if not np.isfinite(scan.stamp):
+            raise PerceptionError(f"scan stamp {scan.stamp} is not finite")
+        t_ok, nr_ok = timed(scan.points["time"]), timed(scan.no_return["time"])
+        if not (t_ok.all() and nr_ok.all()):
+            self.stats.rejected_non_finite += int((~t_ok).sum() + (~nr_ok).sum())
+            scan = Scan(scan.stamp, scan.points[t_ok], scan.no_return[nr_ok], scan.world[t_ok] if len(scan.world) else scan.world)
         if len(scan.no_return):
             scan = Scan(scan.stamp, scan.points, np.compress(self._may_clear(scan.no_return, poses), scan.no_return),
                         scan.world)

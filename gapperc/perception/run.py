@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from gapperc.errors import PerceptionError
+from gapperc.files import atomic_output, write_json
 from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.perception.mapper import FREE, PerceptionConfig, PerceptionStack
 from gapperc.perception.metrics import compare, read_gap
@@ -79,17 +80,19 @@ def load_clouds(path: str | os.PathLike) -> tuple[list[Scan], Trajectory, Trajec
 
 
 def save_fused(result: FusedGrids, out: str | os.PathLike) -> Path:
-    """Write the grids (``.npz``, bit-packed grids) atomically; the metrics as JSON beside it."""
+    """Write the grids (``.npz``, bit-packed grids) atomically; the metrics as strict JSON beside it."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.npz")
     arrays = dict(times=result.times, believed=result.believed, true=result.true, states=result.states,
                   grids=np.packbits(result.grids, axis=-1))
     if result.gt is not None:
         arrays["gt"] = np.packbits(result.gt, axis=-1)
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, out)
+    with atomic_output(out) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
     if result.metrics is not None:
-        js = out.with_suffix(".metrics.json")
-        js.write_text(json.dumps({"stats": result.stats, "per_scan": result.metrics}, indent=1))
+        write_json(metrics_path(out), {"stats": result.stats, "per_scan": result.metrics})
     return out
+
+
+def metrics_path(out: str | os.PathLike) -> Path:
+    """Where :func:`save_fused` writes the metrics of the grids at ``out``."""
+    return Path(out).with_suffix(".metrics.json")

@@ -6,6 +6,7 @@ from functools import cached_property
 
 import numpy as np
 
+from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.sensors.vlp16 import RETURN_MODES, RPM_RANGE
 
@@ -32,6 +33,7 @@ class SensorConfig:
     """Puck azimuth at t = 0, rad."""
 
     def __post_init__(self):
+        check_fields(self)
         if self.return_mode == "single":
             object.__setattr__(self, "return_mode", "strongest")
         if self.return_mode not in RETURN_MODES:
@@ -42,6 +44,12 @@ class SensorConfig:
             raise ConfigError(f"need 0 <= range_min < range_max, got {self.range_min}, {self.range_max}")
         if not -90 <= self.tilt_deg <= 90:
             raise ConfigError(f"tilt_deg must be in [-90, 90], got {self.tilt_deg}")
+        if not abs(self.gimbal_rev_s) <= 20:
+            raise ConfigError(f"gimbal_rev_s must be within ±20 rev/s, got {self.gimbal_rev_s}")
+        if not max(map(abs, self.mount_xyz)) <= 10:
+            raise ConfigError(f"mount_xyz must lie within 10 m of base_link, got {self.mount_xyz}")
+        if self.range_max > 1000:
+            raise ConfigError(f"range_max must be <= 1000 m, got {self.range_max}")
 
     @property
     def revolution_s(self) -> float:

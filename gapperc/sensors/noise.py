@@ -5,6 +5,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.sensors.trajectory import Trajectory
 
@@ -43,6 +44,7 @@ class NoiseConfig:
     """Grazing drop: P(keep) x= 1 - exp(-cos(incidence) / drop_grazing)."""
 
     def __post_init__(self):
+        check_fields(self)
         vals = [self.range_sigma, self.range_bias_sigma, self.angle_sigma, *self.divergence, self.drop_grazing,
                 self.merge_distance, self.edge_threshold]
         if any((not np.isfinite(v)) or v < 0 for v in vals) or self.subrays < 1 or not 0 <= self.drop_rate <= 1:

@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -12,14 +10,35 @@ from pathlib import Path
 import numpy as np
 
 from gapperc.errors import SensorError
+from gapperc.files import atomic_output, claim_output
 from gapperc.sensors.lidar import LidarSimulator
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig, OdometryNoise, believed_trajectory
-from gapperc.sensors.scan import Scan, save_scans_npz, write_cloud
+from gapperc.sensors.scan import POINT_DTYPE, Scan, save_scans_npz, write_cloud
+from gapperc.sensors.vlp16 import CYCLE_S
 from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.world import World
 
 FORMATS = ("npz", "npz-per-rev", "pcd", "ply", "bag")
+FRAMES = ("map", "sensor")
+MEMORY_SHARE = 0.8
+"""The share of the machine's available memory a simulation may fill with clouds."""
+
+
+def clouds_bytes(duration: float, sensor: SensorConfig) -> int:
+    """Memory the clouds of ``duration`` seconds take (every beam a return, both in dual mode)."""
+    beams = duration / CYCLE_S * 16
+    per_beam = (POINT_DTYPE.itemsize + 12) * (2 if sensor.return_mode == "dual" else 1)
+    return int(beams * per_beam)
+
+
+def _available_bytes() -> int:
+    try:
+        with open("/proc/meminfo") as f:
+            info = dict(line.split(":", 1) for line in f)
+        return int(info["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
 
 
 def default_trajectory(world: World, speed: float = 0.5) -> Trajectory:
@@ -58,6 +77,10 @@ def raycast_world(world: World, trajectory: Trajectory | None = None, *, duratio
         duration = float(traj.times[-1] - traj.times[0]) or sensor.revolution_s
     if not np.isfinite(duration) or duration <= 0:
         raise SensorError(f"duration must be > 0 s, got {duration}")
+    need, have = clouds_bytes(duration, sensor), _available_bytes()
+    if need > MEMORY_SHARE * have:
+        raise SensorError(f"{duration:g} s of lidar needs about {need / 1e9:.3g} GB of clouds in memory, and this "
+                          f"machine has {have / 1e9:.3g} GB available; simulate a shorter --duration")
     sim = LidarSimulator(world, sensor, noise, seed=seed)
     t = time.perf_counter()
     scans = sim.simulate(traj, duration, t_start=float(traj.times[0]), progress=progress)
@@ -66,34 +89,28 @@ def raycast_world(world: World, trajectory: Trajectory | None = None, *, duratio
     return RaycastResult(scans, traj, believed, sensor, noise, wall)
 
 
-def write_raycast(result: RaycastResult, out: str | os.PathLike, fmt: str = "npz", *, frame: str = "map") -> Path:
+def write_raycast(result: RaycastResult, out: str | os.PathLike, fmt: str = "npz", *, frame: str = "map",
+                  overwrite: bool = False) -> Path:
     """Write the clouds: ``npz`` (one file), ``npz-per-rev``, ``pcd`` or ``ply`` (a folder, one file per
-    revolution, in ``frame`` map (undistorted) or sensor). Nothing partial is left on failure."""
-    if fmt not in FORMATS:
-        raise SensorError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
-    if frame not in ("map", "sensor"):
+    revolution, in ``frame`` map (undistorted) or sensor). An existing output is replaced only with
+    ``overwrite`` (a folder only if gapperc wrote it); nothing partial is left on failure."""
+    if fmt not in FORMATS or fmt == "bag":
+        raise SensorError(f"unknown format {fmt!r}; known: {', '.join(f for f in FORMATS if f != 'bag')}")
+    if frame not in FRAMES:
         raise SensorError(f"frame must be map or sensor, got {frame!r}")
-    out = Path(out)
+    out = claim_output(out, overwrite=overwrite, folder=fmt != "npz", what="clouds")
     meta = {"sensor": asdict(result.sensor), "noise": asdict(result.noise)}
     extra = dict(trajectory_times=result.trajectory.times, trajectory_poses=result.trajectory.poses,
                  believed_times=result.believed.times, believed_poses=result.believed.poses,
                  meta_json=np.array(json.dumps(meta)))
-    out.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "npz":
         save_scans_npz(result.scans, out, **extra)
         return out
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_output(out, folder=True) as tmp:
         for i, s in enumerate(result.scans):
             if fmt == "npz-per-rev":
                 save_scans_npz([s], tmp / f"scan_{i:05d}.npz", **extra)
             else:
                 xyz = s.world if frame == "map" else s.xyz
                 write_cloud(xyz, s.points["intensity"], tmp / f"scan_{i:05d}.{fmt}")
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out

@@ -7,6 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from gapperc.files import atomic_output
+from gapperc.limits import MAX_SCAN_S
+
 POINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"), ("time", "<f4")])
 """XYZIRT, as ``velodyne_pointcloud`` publishes. ``time`` is seconds from the revolution start."""
 
@@ -32,14 +35,23 @@ class Scan:
 
     @property
     def end(self) -> float:
-        """Time of the revolution's last firing (return or not), s: grids are cropped then."""
-        last = max(float(self.points["time"].max()) if len(self.points) else 0.0,
-                   float(self.no_return["time"].max()) if len(self.no_return) else 0.0)
+        """Time of the revolution's last firing (return or not), s: grids are cropped then. Firing
+        times that are not :func:`timed` do not count."""
+        last = 0.0
+        for t in (self.points["time"], self.no_return["time"]):
+            if len(t):
+                t = t if timed(t).all() else t[timed(t)]
+                last = max(last, float(t.max()) if len(t) else 0.0)
         return self.stamp + last
 
     @property
     def xyz(self) -> np.ndarray:
         return np.column_stack([self.points["x"], self.points["y"], self.points["z"]])
+
+
+def timed(time: np.ndarray) -> np.ndarray:
+    """(n,) bool: firing times (s from the scan's stamp) that are finite and within ±MAX_SCAN_S."""
+    return np.abs(time) <= MAX_SCAN_S
 
 
 def save_scans_npz(scans: list[Scan], path: str | os.PathLike, **extra: np.ndarray) -> None:
@@ -48,12 +60,11 @@ def save_scans_npz(scans: list[Scan], path: str | os.PathLike, **extra: np.ndarr
     pts = np.concatenate([s.points for s in scans]) if scans else np.empty(0, POINT_DTYPE)
     nr = np.concatenate([s.no_return for s in scans]) if scans else np.empty(0, POINT_DTYPE)
     world = np.concatenate([s.world for s in scans]) if scans else np.empty((0, 3), np.float32)
-    tmp = path.with_name(f".{path.name}.tmp.npz")
-    np.savez_compressed(tmp, points=pts, no_return=nr, world=world,
-                        stamps=np.array([s.stamp for s in scans]),
-                        point_offsets=np.cumsum([0] + [len(s.points) for s in scans]),
-                        no_return_offsets=np.cumsum([0] + [len(s.no_return) for s in scans]), **extra)
-    os.replace(tmp, path)
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, points=pts, no_return=nr, world=world,
+                            stamps=np.array([s.stamp for s in scans]),
+                            point_offsets=np.cumsum([0] + [len(s.points) for s in scans]),
+                            no_return_offsets=np.cumsum([0] + [len(s.no_return) for s in scans]), **extra)
 
 
 def load_scans_npz(path: str | os.PathLike) -> tuple[list[Scan], dict[str, np.ndarray]]:

@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
 
 from gapperc.errors import SensorError
+from gapperc.limits import MAX_COORD_M, MAX_TIME_S
 
 
 def quat_to_rpy(w: float, x: float, y: float, z: float) -> np.ndarray:
@@ -51,6 +53,9 @@ class Trajectory:
             raise SensorError(f"trajectory needs times (M,) and poses (M, 6), got {t.shape} and {p.shape}")
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
             raise SensorError("trajectory contains non-finite times or poses")
+        if np.abs(p[:, :3]).max() > MAX_COORD_M or np.abs(t).max() > MAX_TIME_S or np.abs(p[:, 3:]).max() > 1e6:
+            raise SensorError(f"trajectory leaves the bounds gapperc handles (|x|, |y|, |z| <= {MAX_COORD_M:.0e} m, "
+                              f"|t| <= {MAX_TIME_S:.0e} s)")
         if np.any(np.diff(t) <= 0):
             raise SensorError("trajectory times must increase strictly")
         p = p.copy()
@@ -86,15 +91,29 @@ class Trajectory:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Trajectory":
-        """A CSV (``t,x,y,yaw`` or ``t,x,y,z,roll,pitch,yaw`` per line, '#' comments) or an ``.npz``
-        with ``times`` and ``poses``."""
+        """A CSV (``t,x,y,yaw`` or ``t,x,y,z,roll,pitch,yaw`` per line, '#' comments, optionally a
+        header line naming those columns) or an ``.npz`` with ``times`` and ``poses``."""
         try:
             if str(path).endswith(".npz"):
                 with np.load(path) as f:
                     return cls(f["times"], f["poses"])
-            a = np.loadtxt(path, delimiter=",", ndmin=2, comments="#")
-        except (OSError, ValueError, KeyError) as err:
+            lines = open(path, encoding="utf-8").read().splitlines()
+        except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError, zipfile.BadZipFile) as err:
             raise SensorError(f"{path}: not a readable trajectory ({err})") from err
+        rows = [(i, ln.split("#")[0].strip()) for i, ln in enumerate(lines)]
+        rows = [(i, ln) for i, ln in rows if ln]
+        skip = 0
+        if rows and any(ch.isalpha() for ch in rows[0][1]):
+            names = tuple(c.strip() for c in rows[0][1].split(","))
+            if names not in (("t", "x", "y", "yaw"), ("t", "x", "y", "z", "roll", "pitch", "yaw")):
+                raise SensorError(f"{path}: header {rows[0][1]!r} names neither t,x,y,yaw nor t,x,y,z,roll,pitch,yaw")
+            skip = rows[0][0] + 1
+        try:
+            a = np.loadtxt(lines[skip:], delimiter=",", ndmin=2, comments="#")
+        except ValueError as err:
+            raise SensorError(f"{path}: not a readable trajectory ({err})") from err
+        if a.size == 0:
+            raise SensorError(f"{path}: trajectory has no poses")
         if a.shape[1] == 4:
             z = np.zeros(len(a))
             return cls(a[:, 0], np.column_stack([a[:, 1], a[:, 2], z, z, z, a[:, 3]]))

@@ -12,6 +12,7 @@ import numpy as np
 import trimesh
 
 from gapperc import robot
+from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.world.world import DOOR_TYPES, DoorwayMeta, Part, World
 
@@ -51,6 +52,7 @@ class DoorwayConfig:
     """m1 lies this far before m2, m4 this far after m3 (PAPER.md)."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for f in fields(self):
             v = getattr(self, f.name)
             if isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v):
@@ -58,6 +60,10 @@ class DoorwayConfig:
                     raise ConfigError(f"{f.name}: min {v[0]} > max {v[1]}")
         if self.width[0] <= 0:
             raise ConfigError(f"width must be > 0, got {self.width[0]}")
+        if self.clutter[0] < 0 or self.clutter[1] > 50:
+            raise ConfigError(f"clutter must be a count in 0-50, got {self.clutter}")
+        if min(self.clutter_size[0], self.leaf_thickness, self.frame_depth, self.threshold_depth) <= 0:
+            raise ConfigError("clutter_size, leaf_thickness, frame_depth and threshold_depth must be > 0")
         unknown = set(self.door_types) - set(DOOR_TYPES)
         if unknown or not self.door_types:
             raise ConfigError(f"door_types: unknown {sorted(unknown)}; known: {', '.join(DOOR_TYPES)}")

@@ -12,8 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -22,6 +20,8 @@ import trimesh
 
 from gapperc import robot
 from gapperc.errors import WorldError
+from gapperc.files import MARK, OutputError, atomic_output, claim_output, safe_name, write_text
+from gapperc.limits import MAX_COORD_M
 from gapperc.world.measure import measure_width
 from gapperc.world.world import DoorwayMeta, Part, World
 
@@ -96,6 +96,7 @@ def load_world(path: str | os.PathLike) -> World:
         raise WorldError(f"{side}: not a readable JSON sidecar ({err})") from err
     if not isinstance(doc, dict) or "mesh" not in doc or "gap" not in doc:
         raise WorldError(f"{side}: sidecar needs 'mesh' and 'gap' keys")
+    _check_types(doc, side)
     mesh_path = side.parent / doc["mesh"]
     try:
         mesh = trimesh.load(mesh_path, force="mesh", process=False)
@@ -103,6 +104,10 @@ def load_world(path: str | os.PathLike) -> World:
         raise WorldError(f"{mesh_path}: mesh does not load ({type(err).__name__}: {err})") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise WorldError(f"{mesh_path}: mesh does not load (no triangles)")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise WorldError(f"{mesh_path}: mesh has non-finite vertex coordinates")
+    if np.abs(mesh.vertices).max() > MAX_COORD_M:
+        raise WorldError(f"{mesh_path}: mesh has vertices more than {MAX_COORD_M:.0e} m from the origin")
     if "faces" in doc and doc["faces"] != len(mesh.faces):
         raise WorldError(f"{side}: sidecar says {doc['faces']} faces, mesh has {len(mesh.faces)}")
     if "mesh_sha256" in doc and doc["mesh_sha256"] != mesh_digest(mesh):
@@ -115,16 +120,23 @@ def load_world(path: str | os.PathLike) -> World:
     if np.linalg.norm(normal) < 1e-9:
         raise WorldError(f"{side}: gap normal must be horizontal and non-zero")
     normal /= np.linalg.norm(normal)
-    width = float(gap.get("width", 0))
-    if not np.isfinite(width) or width <= 0:
+    width = gap.get("width", 0)
+    if isinstance(width, bool) or not isinstance(width, (int, float)) or not np.isfinite(width) or width <= 0:
         raise WorldError(f"{side}: gap width must be > 0, got {gap.get('width')!r}")
+    width = float(width)
     lo, hi = mesh.bounds
-    bounds = np.asarray(doc.get("bounds", [lo[:2], hi[:2]]), float)
+    try:
+        bounds = np.asarray(doc.get("bounds", [lo[:2], hi[:2]]), float).reshape(2, 2)
+    except (TypeError, ValueError) as err:
+        raise WorldError(f"{side}: bounds must be 2x2 numbers") from err
     if not (np.all(centre[:2] >= lo[:2]) and np.all(centre[:2] <= hi[:2])):
         raise WorldError(f"{side}: gap centre {centre.tolist()} lies outside the mesh")
     t = float(doc.get("wall_thickness", 0.2))
     if "markers" in doc:
-        markers = np.asarray(doc["markers"], float)
+        try:
+            markers = np.asarray(doc["markers"], float)
+        except (TypeError, ValueError) as err:
+            raise WorldError(f"{side}: markers must be 4x3 finite numbers") from err
         if markers.shape != (4, 3) or not np.all(np.isfinite(markers)):
             raise WorldError(f"{side}: markers must be 4x3 finite numbers")
     else:
@@ -148,6 +160,27 @@ def load_world(path: str | os.PathLike) -> World:
     return world
 
 
+_SIDECAR_TYPES = {"mesh": str, "gap": dict, "name": str, "door_type": str, "passable": bool, "params": dict,
+                  "parts": list, "markers": list, "bounds": list, "wall_thickness": (int, float), "faces": int,
+                  "mesh_sha256": str}
+
+
+def _check_types(doc: dict, side: Path) -> None:
+    """Refuse sidecar values of the wrong JSON type, and names that are not plain file names
+    (a world's name becomes a file name: ``render-grid SET --out DIR`` writes ``DIR/NAME.png``)."""
+    for key, kind in _SIDECAR_TYPES.items():
+        if key in doc and (not isinstance(doc[key], kind) or (kind is not bool and isinstance(doc[key], bool))):
+            raise WorldError(f"{side}: sidecar key {key!r} has the wrong type ({type(doc[key]).__name__})")
+    try:
+        safe_name(doc.get("name", side.stem), "world name")
+        safe_name(Path(doc["mesh"]).name, "mesh file")
+    except OutputError as err:
+        raise WorldError(f"{side}: {err}") from err
+    wt = doc.get("wall_thickness", 0.2)
+    if not (np.isfinite(wt) and 0 < wt < 10):
+        raise WorldError(f"{side}: wall_thickness must be in (0, 10) m, got {wt!r}")
+
+
 def _part(p: dict, side: Path) -> Part:
     try:
         hinge = p.get("hinge")
@@ -160,23 +193,17 @@ def _part(p: dict, side: Path) -> Part:
 
 
 def save_world_set(worlds: list[World], out: str | os.PathLike, *, info: dict, overwrite: bool = False) -> Path:
-    """Write a world set folder atomically: a temporary sibling folder renamed at the end."""
+    """Write a world set folder atomically (a temporary sibling renamed at the end). An existing
+    folder is replaced only with ``overwrite`` and only if gapperc wrote it."""
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise WorldError(f"{out}: exists and is not empty (pass --overwrite to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    if (out / "set.json").is_file() and not (out / MARK).exists() and overwrite:
+        write_text(out / MARK, "")  # a world set of an earlier version: set.json says gapperc wrote it
+    claim_output(out, overwrite=overwrite, folder=True, what="world set")
+    with atomic_output(out, folder=True) as tmp:
         for w in worlds:
             save_world(w, tmp)
         index = {**info, "worlds": [w.name for w in worlds]}
         (tmp / "set.json").write_text(json.dumps(index, indent=1, sort_keys=True))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
