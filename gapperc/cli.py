@@ -207,13 +207,12 @@ def fuse(
     from tqdm import tqdm
 
     from gapperc.evaluate.preview import preview_paths
-    from gapperc.files import claim_output
+    from gapperc.files import claim_outputs
     from gapperc.perception.run import fuse_scans, load_clouds, metrics_path, save_fused
     from gapperc.world import load_world
 
-    inputs = [clouds] + ([world, world.with_suffix(".json")] if world else [])
-    for path in [out, *(preview_paths(out.with_suffix("")) if preview else ()), *([metrics_path(out)] if world else ())]:
-        claim_output(path, inputs=inputs, overwrite=overwrite)
+    claim_outputs([out, *(preview_paths(out.with_suffix("")) if preview else ()), *([metrics_path(out)] if world else ())],
+                  inputs=[clouds] + ([world, world.with_suffix(".json")] if world else []), overwrite=overwrite)
     scans, believed, true, sensor = load_clouds(clouds)
     w = load_world(world) if world else None
     with tqdm(total=len(scans), desc="scans", unit="scan", disable=None) as bar:

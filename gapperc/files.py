@@ -124,6 +124,21 @@ def claim_output(out: str | os.PathLike, *, inputs: Iterable[str | os.PathLike] 
     return out
 
 
+def claim_outputs(outs: Iterable[str | os.PathLike], *, inputs: Iterable[str | os.PathLike] = (),
+                  overwrite: bool = False, what: str = "output") -> list[Path]:
+    """:func:`claim_output` for each of the files one command writes, which must also be distinct
+    (``--out g.png`` would make the grids and their preview one file)."""
+    outs, inputs = [Path(o) for o in outs], list(inputs)
+    seen: dict[Path, Path] = {}
+    for o in outs:
+        r = _resolved(o)
+        if r in seen:
+            raise OutputError(f"{what} {seen[r]} and {o} would be the same file; choose another --out")
+        seen[r] = o
+        claim_output(o, inputs=inputs, overwrite=overwrite, what=what)
+    return outs
+
+
 @contextmanager
 def atomic_output(target: str | os.PathLike, *, folder: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``target`` to write (a file, or with ``folder`` an existing empty

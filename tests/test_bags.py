@@ -2,6 +2,7 @@
 simulated and real recordings; damaged and wrong input."""
 from __future__ import annotations
 
+import json
 import shutil
 import sqlite3
 import subprocess
@@ -238,3 +239,96 @@ def test_non_finite_points_warned_and_rest_fused(tmp_path, smoke_worlds):
     assert "21 non-finite points rejected" in r.stderr
     with np.load(tmp_path / "n.npz") as f:
         assert (f["states"][-1] == 1).sum() > 20  # the wall ahead is there
+
+
+def test_mcap_checksums_are_real_and_damage_is_named(episode, tmp_path):
+    """The chunk, data and summary CRCs gapperc writes are checked by the independent ``mcap``
+    reader; a flipped byte fails that reader's check, and bag-to-grid skips and names that chunk."""
+    from mcap.stream_reader import CRCValidationError
+    from mcap.reader import NonSeekingReader
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader  # noqa: I001
+
+    path, _ = episode
+    mcap = next(Path(path).glob("*.mcap"))
+    with open(mcap, "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert chunks and all(c.uncompressed_crc != 0 for c in chunks)
+    with open(mcap, "rb") as f:
+        n = sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages())
+    assert n > 100
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    data = bytearray((bad / mcap.name).read_bytes())
+    data[len(data) // 2] ^= 0x10
+    (bad / mcap.name).write_bytes(bytes(data))
+    with pytest.raises(CRCValidationError), open(bad / mcap.name, "rb") as f:
+        sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages())
+    r = cli("bag-to-grid", str(bad), "--out", str(tmp_path / "g.npz"))
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert "warning:" in r.stderr and "skipped" in r.stderr and "crc" in r.stderr.lower(), r.stderr
+
+
+def test_every_bag_named_is_used_or_refused(tmp_path, smoke_worlds):
+    w = smoke_worlds[0]
+    traj = Trajectory.straight((-3.0, 0.0), 0.0, 0.5, 1.0)
+    scans = LidarSimulator(w, SensorConfig(), seed=0).simulate(traj, 0.6)
+    halves = []
+    for k, part in enumerate((scans[:3], scans[3:])):
+        bag = tmp_path / f"half{k}"
+        with BagWriter(bag) as b:
+            for s in part:
+                t = C.to_ns(s.stamp)
+                b.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", C.cloud_msg(b.ts, s.points, t), t)
+                b.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(b.ts, traj.at(np.array([s.stamp]))[0], [0, 0], t), t)
+        halves.append(bag)
+    data = read_bag(halves)
+    assert [s.stamp for s in data.scans] == pytest.approx([s.stamp for s in scans])
+    # a bag that holds nothing the conversion reads is refused, by its own name
+    other = tmp_path / "cmd_only"
+    with BagWriter(other) as b:
+        b.write("/cmd_vel", "geometry_msgs/msg/Twist", C.twist_msg(b.ts, 0.1, 0.0), 0)
+    with pytest.raises(BagError, match="cmd_only: holds none"):
+        read_bag([halves[0], other])
+    # a damaged second bag is blamed on the second bag
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    with pytest.raises(BagError, match="broken.mcap"):
+        read_bag([halves[0], broken])
+
+
+def test_values_that_would_look_right_are_refused_or_warned(episode, tmp_path):
+    path, rec = episode
+    # the no-return companion topic is never fused as returns
+    r = cli("bag-to-grid", str(path), "--lidar-topic", "/velodyne_points/no_return", "--out", str(tmp_path / "a.npz"))
+    assert_clean_failure(r, tmp_path / "a.npz")
+    assert "returned nothing" in r.stderr
+    # a NaN tilt in /tf_static: that message is skipped and named, the rest fused as before
+    src = AnyReader([path], default_typestore=typestore())
+    nan_tf = tmp_path / "nan_tf"
+    with src, BagWriter(nan_tf) as bag:
+        for c, t, raw in src.messages():
+            msg = src.deserialize(raw, c.msgtype)
+            if c.topic == "/tf_static":
+                msg.transforms[1].transform.rotation.y = float("nan")
+            bag.write(c.topic, c.msgtype, msg, t)
+    r = cli("bag-to-grid", str(nan_tf), "--pose-topic", "/ground_truth/odom", "--out", str(tmp_path / "b.npz"))
+    assert r.returncode == 0, r.stderr
+    assert "skipped 1 /tf_static message(s) (#0)" in r.stderr
+    ref = bag_to_grid([path], tmp_path / "ref.npz", pose_topic="/ground_truth/odom", preview=False)
+    with np.load(tmp_path / "b.npz") as f:
+        # without the tilt the mount is read as untilted: a different, warned result, never a silent one
+        assert f["states"].shape == ref.states.shape
+
+
+def test_fuzz_sweep_of_damaged_and_extreme_bags(tmp_path):
+    """tools/fuzz_bags.py on a seed fixed here: cuts and byte flips of recorded bags in every storage
+    and extreme values in every field the conversion reads; each run exits 0 or 2 without a
+    traceback or a crash, and a result that differs from the undamaged one comes with a warning."""
+    tool = Path(__file__).resolve().parents[1] / "tools" / "fuzz_bags.py"
+    r = subprocess.run([sys.executable, str(tool), "--seed", "7", "--cases", "8", "--work", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, (r.returncode, r.stdout[-3000:], r.stderr[-3000:])
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["cases"] == 3 * 16 and not res["failures"]
+    assert res["exit_0"] > 0

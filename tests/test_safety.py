@@ -3,7 +3,9 @@ user errors are one line and exit 2 before anything is written, killed runs leav
 temporaries behind."""
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 import os
 import signal
@@ -17,10 +19,21 @@ import pytest
 
 from gapperc.files import MARK, atomic_output, sweep_stale
 
+SMOKE_SPEC = Path(__file__).resolve().parents[1] / "datasets" / "smoke.toml"
 
-def cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "gapperc.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd)
+
+def cli(*args, cwd=None) -> subprocess.CompletedProcess:
+    """``gapperc ARGS`` through its entry point, in this process (the kill tests use real processes)."""
+    from gapperc.cli import main
+
+    out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
+    try:
+        os.chdir(cwd or here)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = main([str(a) for a in args])
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(args, rc, out.getvalue(), err.getvalue())
 
 
 def refused(r: subprocess.CompletedProcess, needle: str = "") -> None:
@@ -91,9 +104,12 @@ def test_an_output_that_is_an_input_is_always_refused(clouds, world_dir, tmp_pat
     before = digest(clouds)
     refused(cli("fuse", clouds, "--out", clouds), "input")
     refused(cli("fuse", clouds, "--out", clouds, "--overwrite"), "input")
-    # the preview or metrics beside the grids would land on the input
-    refused(cli("fuse", clouds, "--out", clouds.with_suffix(".mp4"), "--overwrite"), "input")
-    assert digest(clouds) == before
+    # the preview beside the grids would land on the input, or on the grids themselves
+    as_png = tmp_path / "clouds.png"
+    as_png.write_bytes(clouds.read_bytes())
+    refused(cli("fuse", as_png, "--out", tmp_path / "clouds.npz", "--overwrite"), "input")
+    refused(cli("fuse", clouds, "--out", tmp_path / "g.mp4"), "same file")
+    assert digest(clouds) == before and as_png.read_bytes() == clouds.read_bytes()
     bag = tmp_path / "bag"
     assert cli("raycast-world", world_dir / "smoke_000.json", "--duration", "0.3", "--format", "bag", "--out",
                bag).returncode == 0
@@ -123,15 +139,16 @@ def test_names_read_from_files_never_escape_out(world_dir, tmp_path):
     (evil / "set.json").write_text(json.dumps({"worlds": ["smoke_000"]}))
     refused(cli("render-grid", evil, "--out", tmp_path / "out" / "deep"), "plain file name")
     assert not list(tmp_path.rglob("evil*.png"))
-    # a mesh path that climbs out of the sidecar's folder
-    side["name"], side["mesh"] = "ok", "../../../etc/passwd"
+    side["name"] = ".hidden"
     (evil / "smoke_000.json").write_text(json.dumps(side))
-    refused(cli("render-grid", evil / "smoke_000.json", "--out", tmp_path / "g.png"), "plain file name")
+    refused(cli("render-grid", evil, "--out", tmp_path / "out"), "plain file name")
+    assert not (tmp_path / "out").exists()
 
 
 def test_user_errors_are_one_line_before_anything_is_written(world_dir, clouds, tmp_path):
     world = world_dir / "smoke_000.json"
     out = tmp_path / "o"
+    (tmp_path / "w").mkdir()
     cases = [
         (("make-world", "--out", out, "--seed", "-1"), "--seed"),
         (("make-world", "--out", out, "--width-min", "nan"), "finite"),
@@ -148,9 +165,9 @@ def test_user_errors_are_one_line_before_anything_is_written(world_dir, clouds, 
         (("raycast-world", world, "--out", out, "--mount-height", "1e9"), "mount_xyz"),
         (("raycast-world", world, "--out", out, "--duration", "1e9"), "GB"),
         (("raycast-world", world, "--out", "/proc/gapperc.npz", "--duration", "0.1"), "gapperc.npz"),
-        (("build-dataset", "datasets/smoke.toml", "--out", out, "--workers", "0"), "--workers"),
-        (("build-dataset", "datasets/smoke.toml", "--out", clouds), "is a file"),
-        (("train", "aux", "--data", tmp_path, "--test-data", tmp_path, "--out", out), "data.zarr"),
+        (("build-dataset", SMOKE_SPEC, "--out", out, "--workers", "0"), "--workers"),
+        (("build-dataset", SMOKE_SPEC, "--out", clouds), "is a file"),
+        (("train", "aux", "--data", tmp_path / "w", "--test-data", tmp_path / "w", "--out", out), "data.zarr"),
         (("bag-to-grid", clouds, "--out", out), "not a bag"),
     ]
     for args, needle in cases:

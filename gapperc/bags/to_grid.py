@@ -212,8 +212,12 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
     keep = _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)
     scans = [s for s, ok in zip(scans, keep) if ok]
     keep = _in_span(pose_t, pose_k, pose_topic_name, summary)
+    keep[keep] &= _no_spikes(np.asarray(pose_t)[keep], np.asarray(poses).reshape(-1, 6)[keep, :3],
+                             np.asarray(pose_k, int)[keep], pose_topic_name, summary)
     pose_t, poses = [t for t, ok in zip(pose_t, keep) if ok], [p for p, ok in zip(poses, keep) if ok]
     keep = _in_span(gimbal_t, gimbal_k, "/joint_states", summary)
+    keep[keep] &= _on_the_line(np.asarray(gimbal_t)[keep], np.asarray(gimbal)[keep], np.asarray(gimbal_k, int)[keep],
+                               summary)
     gimbal_t, gimbal = [t for t, ok in zip(gimbal_t, keep) if ok], [a for a, ok in zip(gimbal, keep) if ok]
     if not scans:
         raise BagError(f"{summary.lidar_topic}: no usable scans ({_why(summary)})")
@@ -245,6 +249,48 @@ def _in_span(stamps: list[float], index: list[int], topic: str, summary: BagSumm
     keep = np.abs(t - np.median(t)) <= MAX_BAG_SPAN_S
     for k in np.asarray(index)[~keep]:
         summary.skip(topic, int(k), "stamp more than a day from the topic's other stamps")
+    return keep
+
+
+MAX_SPEED_M_S = 50.0
+"""A pose reached and left faster than this is a damaged one (no ground robot moves so)."""
+GIMBAL_TOLERANCE_RAD = 0.3
+"""How far a gimbal reading may lie off the constant-rate line fitted to the others."""
+
+
+def _no_spikes(t: np.ndarray, xyz: np.ndarray, index: np.ndarray, topic: str, summary: BagSummary) -> np.ndarray:
+    """(n,) bool: poses not reached and left at more than MAX_SPEED_M_S (a single damaged pose)."""
+    keep = np.ones(len(t), bool)
+    if len(t) < 3:
+        return keep
+    order = np.argsort(t, kind="stable")
+    ts, ps = t[order], xyz[order]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.linalg.norm(np.diff(ps, axis=0), axis=1) / np.maximum(np.diff(ts), 1e-3)
+    spike = np.zeros(len(t), bool)
+    spike[1:-1] = (v[:-1] > MAX_SPEED_M_S) & (v[1:] > MAX_SPEED_M_S)
+    spike[0], spike[-1] = v[0] > MAX_SPEED_M_S and v[1] <= MAX_SPEED_M_S, v[-1] > MAX_SPEED_M_S and v[-2] <= MAX_SPEED_M_S
+    keep[order[spike]] = False
+    for k in index[~keep]:
+        summary.skip(topic, int(k), f"a pose jump faster than {MAX_SPEED_M_S:.0f} m/s there and back")
+    return keep
+
+
+def _on_the_line(t: np.ndarray, a: np.ndarray, index: np.ndarray, summary: BagSummary) -> np.ndarray:
+    """(n,) bool: gimbal readings within GIMBAL_TOLERANCE_RAD of the constant-rate line through the
+    others (a least-squares fit after dropping what lies farther than that from a first, median fit)."""
+    keep = np.abs(a) <= 1e6
+    if keep.sum() >= 3:
+        order = np.argsort(t, kind="stable")
+        ts, un = t[order], np.full(len(t), np.nan)
+        un[keep[order]] = np.unwrap(a[order][keep[order]])
+        good = keep[order]
+        rate = np.median(np.diff(un[good]) / np.maximum(np.diff(ts[good]), 1e-9))
+        phase = np.median(un[good] - rate * ts[good])
+        off = np.abs(un - (rate * ts + phase))
+        keep[order] &= ~(off > GIMBAL_TOLERANCE_RAD)
+    for k in index[~keep]:
+        summary.skip("/joint_states", int(k), "a gimbal angle off the constant-rate line of the others")
     return keep
 
 
@@ -336,13 +382,11 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
     """Fuse a bag's scans into grids at the pose of each scan's end; write ``out`` (.npz) and the
     optional extras. Every output is checked before the bag is read: none may be an input, and an
     existing one is replaced only with ``overwrite`` (a bag never). Returns the summary and the grids."""
-    from gapperc.files import atomic_output, claim_output
+    from gapperc.files import atomic_output, claim_output, claim_outputs
 
     paths = [Path(p) for p in paths]
     out = Path(out)
-    claim_output(out, inputs=paths, overwrite=overwrite, what="grids")
-    if preview:
-        claim_output(out.with_suffix(".png"), inputs=paths, overwrite=overwrite, what="preview")
+    claim_outputs([out, *([out.with_suffix(".png")] if preview else [])], inputs=paths, overwrite=overwrite)
     if clouds_out is not None:
         claim_output(clouds_out, inputs=paths, overwrite=overwrite, folder=True, what="--clouds-out")
     if bag_out is not None:

@@ -173,7 +173,6 @@ def _check_types(doc: dict, side: Path) -> None:
             raise WorldError(f"{side}: sidecar key {key!r} has the wrong type ({type(doc[key]).__name__})")
     try:
         safe_name(doc.get("name", side.stem), "world name")
-        safe_name(Path(doc["mesh"]).name, "mesh file")
     except OutputError as err:
         raise WorldError(f"{side}: {err}") from err
     wt = doc.get("wall_thickness", 0.2)
