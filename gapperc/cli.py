@@ -224,7 +224,8 @@ def fuse(
         from gapperc.evaluate.preview import write_preview
 
         written += write_preview(res, out.with_suffix(""))
-    line = f"{len(scans)} scans fused, {res.stats['points']:,} points, {res.stats['rejected_non_finite']} non-finite rejected"
+    line = (f"{len(scans)} scans fused, {res.stats['points']:,} points, {res.stats['rejected_non_finite']} non-finite and "
+            f"{res.stats['rejected_out_of_range']} out-of-range rejected")
     if res.metrics:
         m = res.metrics[-1]
         line += (f"; last grid: occupied IoU {m['occupied']['iou']:.3f}, unknown {m['unknown_fraction']:.1%}, "

@@ -12,3 +12,6 @@ timed outside it is rejected like a non-finite one."""
 MAX_BAG_SPAN_S = 86400.0
 """How far a message's stamp may lie from the median stamp of its topic, s: one further off is a
 damaged stamp, skipped."""
+MAX_POINT_RANGE_M = 1000.0
+"""Farthest |x|, |y|, |z| of a lidar return in its sensor frame, m (a VLP-16 reaches 100 m, the
+longest-ranged lidars some 500 m): a point farther off is damaged, rejected like a non-finite one."""

@@ -78,6 +78,10 @@ class McapStorage:
         self._stream, self._breakup = StreamReader, breakup_chunk
         self.connections, self._by_channel = [], {}
         self._schemas: dict[tuple[int, int], object] = {}
+        self._last_chunks: dict[int, list[int]] = {}  # file → offsets of its latest chunks (from the summary)
+        self.verify_each = False
+        """Set by :class:`BagSet` when the bag lists every message's CRC: a chunk that fails its own
+        CRC then gives up its messages, each checked against that list, instead of being dropped."""
         self._next_id = first_id
         for k, f in enumerate(files):
             if not self._summary(f, k):
@@ -108,6 +112,12 @@ class McapStorage:
                 recs.append(rec)
         except Exception:  # noqa: BLE001  no summary, or a damaged one: the first pass finds the channels
             return False
+        from mcap.records import ChunkIndex
+
+        chunks = [r for r in recs if isinstance(r, ChunkIndex)]
+        if chunks:
+            end = max(c.message_end_time for c in chunks)
+            self._last_chunks[k] = [c.chunk_start_offset for c in chunks if c.message_end_time == end]
         for rec in recs:
             self._add(k, rec)
         return True
@@ -125,13 +135,15 @@ class McapStorage:
             self._by_channel[k, rec.id] = conn
             self.connections.append(conn)
 
-    def _records(self, f: Path, k: int, *, decode: bool, ids: set[int] = frozenset()):
+    def _records(self, f: Path, k: int, *, decode: bool, ids: set[int] = frozenset(), start: int = 8,
+                 chunks: int | None = None):
         """Schemas and channels (registered), and with ``decode`` the wanted messages, in file order,
-        sorted by time within each chunk."""
+        sorted by time within each chunk; from byte ``start`` (past the magic: a damaged magic costs
+        nothing), at most ``chunks`` chunks."""
         size = f.stat().st_size
         seen = 0
         with open(f, "rb") as fh:
-            fh.seek(8)  # past the magic: a damaged magic costs nothing
+            fh.seek(start)
             stream = self._stream(fh, skip_magic=True, emit_chunks=True, record_size_limit=size).records
             while True:
                 try:
@@ -147,12 +159,17 @@ class McapStorage:
                 if not isinstance(rec, self._Chunk):
                     self._add(k, rec)
                     continue
+                if chunks is not None and seen >= chunks:
+                    return
                 seen += 1
                 try:
                     inner, ok = self._breakup(rec, validate_crc=True), True
                 except Exception as err:  # noqa: BLE001  a CRC mismatch or a garbled chunk
-                    inner, ok = self._lenient(rec), False
-                    if decode:
+                    inner, ok = self._lenient(rec), self.verify_each
+                    if decode and ok:
+                        self.warn(f"{f.name}: chunk {seen} failed its check ({type(err).__name__}); its messages "
+                                  "are checked one by one against the bag's checksums")
+                    elif decode:
                         self.warn(f"{f.name}: chunk {seen} skipped ({type(err).__name__}: {err}){self._lost(k, inner)}")
                 msgs = []
                 for r in inner:
@@ -184,6 +201,16 @@ class McapStorage:
     def messages(self, ids: set[int]) -> Iterator[tuple[Connection, int, bytes]]:
         for k, f in enumerate(self.files):
             yield from self._records(f, k, decode=True, ids=ids)
+
+    def last_messages(self, ids: set[int]) -> Iterator[tuple[Connection, int, bytes]]:
+        """The wanted messages of the latest chunks the summary lists (where the checksums are),
+        without reading the rest; every chunk where there is no summary."""
+        for k, f in enumerate(self.files):
+            if k in self._last_chunks:
+                for offset in self._last_chunks[k]:
+                    yield from self._records(f, k, decode=True, ids=ids, start=offset, chunks=1)
+            else:
+                yield from self._records(f, k, decode=True, ids=ids)
 
     def close(self) -> None:
         pass
@@ -451,6 +478,8 @@ class BagSet:
             if expected:
                 self._expected.update(expected)
                 self._checked |= {c.id for c in s.connections}
+                if isinstance(s, McapStorage):
+                    s.verify_each = True
 
     def _checksums(self, storage) -> dict[tuple[int, int], set[int]]:
         """(connection id, t_ns) → CRC-32s that ``storage``'s checksum message lists; empty when it
@@ -460,7 +489,7 @@ class BagSet:
             return {}
         ts = typestore("noetic" if conn.encoding == "ros1" else "humble")
         try:
-            _, _, raw = next(iter(storage.messages({conn.id})))
+            _, _, raw = next(iter(getattr(storage, "last_messages", storage.messages)({conn.id})))
             msg = ts.deserialize_ros1(raw, CHECKSUMS_TYPE) if conn.encoding == "ros1" else ts.deserialize_cdr(
                 raw, CHECKSUMS_TYPE)
             ids = {c.topic: c.id for c in storage.connections}

@@ -19,7 +19,7 @@ from gapperc.bags import convert as C
 from gapperc.bags.reader import BagSet
 from gapperc.bags.sources import LIDAR_SOURCES
 from gapperc.bags.types import BagError
-from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_TIME_S
+from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_POINT_RANGE_M, MAX_TIME_S
 from gapperc.perception import PerceptionStack
 from gapperc.perception.mapper import FREE
 from gapperc.sensors.mount import SensorConfig
@@ -404,6 +404,9 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
     states = np.array(states)
     if stack.stats.rejected_non_finite:
         summary.warn(f"{stack.stats.rejected_non_finite} non-finite points rejected")
+    if stack.stats.rejected_out_of_range:
+        summary.warn(f"{stack.stats.rejected_out_of_range} points rejected: farther than {MAX_POINT_RANGE_M:.0f} m, "
+                     "or timed outside their scan")
     written = []
     with atomic_output(out) as tmp:
         with open(tmp, "wb") as f:

@@ -31,8 +31,9 @@ uint16[] topic
 int64[] stamp_ns
 uint32[] crc32
 """
-"""The CRC-32 of every message of a bag whose storage carries none of its own (sqlite3, ROS 1):
-message i was written on ``topics[topic[i]]`` at ``stamp_ns[i]``. One message, written last."""
+"""The CRC-32 of every message of a bag gapperc writes (sqlite3 and ROS 1 carry no checksums of
+their own; an mcap's chunk CRC covers a whole chunk): message i was written on
+``topics[topic[i]]`` at ``stamp_ns[i]``. One message, written last."""
 
 EXTRA_TYPES = {
     "tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",  # absent from the noetic store

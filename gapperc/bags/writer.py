@@ -68,8 +68,9 @@ class BagWriter:
         self._t_last = max(self._t_last, int(t_ns))
 
     def _write_checksums(self) -> None:
-        """The CRC-32 of every message so far, as one :data:`CHECKSUMS_TOPIC` message stamped last
-        (sqlite3 and ROS 1 bags carry no checksums of their own; mcap chunks do)."""
+        """The CRC-32 of every message so far, as one :data:`CHECKSUMS_TOPIC` message stamped last:
+        sqlite3 and ROS 1 bags carry no checksums of their own, and in an mcap a chunk that fails its
+        CRC still gives up the messages that match theirs."""
         import numpy as np
 
         a = np.array(self._crcs, np.int64).reshape(-1, 3)
@@ -81,7 +82,7 @@ class BagWriter:
         """Finish the bag (an mcap gets its checksums); rename it to its final name if ``ok``, else
         remove it."""
         try:
-            if ok and self.storage != "mcap":
+            if ok:
                 self._write_checksums()
             self._w.close()
             if ok and self.storage == "mcap":

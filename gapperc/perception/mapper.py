@@ -38,6 +38,7 @@ import numpy as np
 from gapperc import robot
 from gapperc.config import check_fields
 from gapperc.errors import PerceptionError
+from gapperc.limits import MAX_POINT_RANGE_M
 from gapperc.perception.crop import CELL_X, CELL_Y, GRID_RES, GRID_SIZE, Raster
 from gapperc.perception.deskew import deskew
 from gapperc.perception.kernels import crop_states, fuse_scan, may_clear
@@ -116,6 +117,8 @@ class FusionStats:
     scans: int = 0
     points: int = 0
     rejected_non_finite: int = 0
+    rejected_out_of_range: int = 0
+    """Returns farther than MAX_POINT_RANGE_M, or timed outside ±MAX_SCAN_S of their scan."""
     self_points: int = 0
     obstacle_points: int = 0
     extra: dict = field(default_factory=dict)
@@ -190,9 +193,15 @@ class PerceptionStack:
         the kernels index anything with them."""
         if not np.isfinite(scan.stamp):
             raise PerceptionError(f"scan stamp {scan.stamp} is not finite")
-        t_ok, nr_ok = timed(scan.points["time"]), timed(scan.no_return["time"])
+        p = scan.points
+        t_ok, nr_ok = timed(p["time"]), timed(scan.no_return["time"])
+        with np.errstate(invalid="ignore"):
+            far = (np.abs(p["x"]) > MAX_POINT_RANGE_M) | (np.abs(p["y"]) > MAX_POINT_RANGE_M) | \
+                  (np.abs(p["z"]) > MAX_POINT_RANGE_M)
+        far &= np.isfinite(p["x"]) & np.isfinite(p["y"]) & np.isfinite(p["z"])  # non-finite ones are counted below
+        t_ok &= ~far
         if not (t_ok.all() and nr_ok.all()):
-            self.stats.rejected_non_finite += int((~t_ok).sum() + (~nr_ok).sum())
+            self.stats.rejected_out_of_range += int((~t_ok).sum() + (~nr_ok).sum())
             scan = Scan(scan.stamp, scan.points[t_ok], scan.no_return[nr_ok], scan.world[t_ok] if len(scan.world) else scan.world)
         if len(scan.no_return):
             scan = Scan(scan.stamp, scan.points, np.compress(self._may_clear(scan.no_return, poses), scan.no_return),

@@ -1,4 +1,5 @@
-"""Measure a world's opening from its mesh alone, by casting rays across it."""
+"""Measure a world's opening from its mesh alone, by casting rays across it (open3d, a runtime
+dependency: the world stage needs no dev-only ray backend)."""
 from __future__ import annotations
 
 import numpy as np
@@ -19,11 +20,15 @@ def opening_rays(world: World, *, n_depth: int = 9, heights=(0.15, 0.4, 0.7, 1.0
 def measure_width(world: World, **kw) -> float:
     """Narrowest clear width of the opening, m: over heights and depths through the wall, the
     distance from the left side to the right side along the wall's tangent. ``inf`` if open."""
+    import open3d as o3d
+
     origins, tangent = opening_rays(world, **kw)
     o = np.concatenate([origins, origins])
     d = np.concatenate([np.tile(tangent, (len(origins), 1)), np.tile(-tangent, (len(origins), 1))])
-    locs, ray_idx, _ = world.mesh.ray.intersects_location(o, d, multiple_hits=False)
-    dist = np.full(len(o), np.inf)
-    np.minimum.at(dist, ray_idx, np.linalg.norm(locs - o[ray_idx], axis=1))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
+    rays = o3d.core.Tensor(np.hstack([o, d]).astype(np.float32))
+    dist = scene.cast_rays(rays)["t_hit"].numpy().astype(np.float64)  # inf where a ray misses
     k = len(origins)
     return float(np.min(dist[:k] + dist[k:]))

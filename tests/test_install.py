@@ -1,0 +1,60 @@
+"""A plain ``pip install .`` runs every command: the dev extras (test and benchmark tools) are
+never needed at run time."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import textwrap
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def dev_only_modules() -> list[str]:
+    """Import names of the ``[dev]`` extra's packages that the runtime dependencies do not bring."""
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    names = {"pytest": "pytest", "embreex": "embreex", "mcap-ros2-support": "mcap_ros2", "pyoctomap": "pyoctomap",
+             "rtree": "rtree", "ruff": "ruff"}
+    dev = [re.split(r"[<>=\[ ]", d)[0] for d in meta["optional-dependencies"]["dev"]]
+    missing = [d for d in dev if d not in names]
+    assert not missing, f"name the import of the new dev packages {missing} here"
+    return [names[d] for d in dev]
+
+
+def test_every_command_runs_without_the_dev_extras(tmp_path):
+    blocked = dev_only_modules()
+    script = textwrap.dedent(f"""
+        import importlib.abc, sys
+        BLOCKED = {blocked!r}
+
+        class Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in BLOCKED:
+                    raise ModuleNotFoundError(f"dev-only module {{name}} imported at run time")
+
+        sys.meta_path.insert(0, Block())
+        for m in list(sys.modules):
+            if m.split(".")[0] in BLOCKED:
+                del sys.modules[m]
+        from gapperc.cli import main
+
+        t = {str(tmp_path)!r}
+        spec = t + "/spec.toml"
+        open(spec, "w").write('[dataset]\\nepisodes = 1\\nmax_steps = 5\\ngrid_sources = ["gt", "lidar"]\\n')
+        for argv in (["make-world", "--set", "smoke", "--out", t + "/W"],
+                     ["raycast-world", t + "/W/smoke_000.json", "--duration", "0.3", "--out", t + "/c.npz"],
+                     ["fuse", t + "/c.npz", "--world", t + "/W/smoke_000.json", "--out", t + "/g.npz"],
+                     ["record", t + "/W/smoke_000.json", "--seconds", "0.3", "--out", t + "/bag"],
+                     ["bag-to-grid", t + "/bag", "--out", t + "/b.npz"],
+                     ["render-grid", t + "/W", "--out", t + "/png"],
+                     ["build-dataset", spec, "--out", t + "/ds"]):
+            rc = main(argv)
+            if rc:
+                sys.exit(f"{{argv[0]}} exited {{rc}}")
+    """)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for f in ("c.npz", "g.npz", "g.metrics.json", "b.npz", "png/smoke_002.png", "ds/manifest.json"):
+        assert (tmp_path / f).is_file(), f
