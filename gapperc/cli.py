@@ -275,8 +275,9 @@ def bag_to_grid(
     lidar_topic: Optional[str] = typer.Option(None, help="Lidar topic (default: the first PointCloud2 or VelodyneScan)."),
     pose_topic: Optional[str] = typer.Option(None, help="Odometry (or /tf) topic of the poses (default: auto)."),
     pose_source: str = typer.Option("auto", help="auto, odom, tf or none (a static sensor)."),
-    sensor_height: Optional[float] = typer.Option(None, callback=finite, help="Sensor's height above the ground, m "
-                                                             "(default: fitted to the ground plane)."),
+    sensor_height: Optional[float] = typer.Option(None, callback=finite, help="Height above the ground of a static "
+                                                  "sensor (default: fitted to the ground plane) or of the gimbal "
+                                                  "(default 0.85), m."),
     clouds_out: Optional[Path] = typer.Option(None, help="Also write each revolution as PCD (sensor frame) here."),
     bag_out: Optional[Path] = typer.Option(None, help="Also write a copy of the bag with /grid/bag_to_grid added."),
     storage: str = typer.Option("mcap", help="Storage of --bag-out: mcap, sqlite3 or ros1."),

@@ -36,6 +36,11 @@ from gapperc.bags.types import CHECKSUMS_TOPIC, CHECKSUMS_TYPE, BagError, typest
 Warn = Callable[[str], None]
 
 
+class Suspect(bytes):
+    """A message's bytes from an mcap chunk that failed its CRC: used only if they match the
+    bag's own checksum of that message."""
+
+
 @dataclass(frozen=True)
 class Connection:
     """One topic of one bag file. ``msgdef`` is the bag's definition of ``msgtype`` ('' when it has
@@ -163,9 +168,9 @@ class McapStorage:
                     return
                 seen += 1
                 try:
-                    inner, ok = self._breakup(rec, validate_crc=True), True
+                    inner, ok, intact = self._breakup(rec, validate_crc=True), True, True
                 except Exception as err:  # noqa: BLE001  a CRC mismatch or a garbled chunk
-                    inner, ok = self._lenient(rec), self.verify_each
+                    inner, ok, intact = self._lenient(rec), self.verify_each, False
                     if decode and ok:
                         self.warn(f"{f.name}: chunk {seen} failed its check ({type(err).__name__}); its messages "
                                   "are checked one by one against the bag's checksums")
@@ -178,7 +183,7 @@ class McapStorage:
                     elif ok and decode:
                         conn = self._by_channel.get((k, r.channel_id))
                         if conn is not None and conn.id in ids:
-                            msgs.append((r.log_time, conn.id, conn, r.data))
+                            msgs.append((r.log_time, conn.id, conn, r.data if intact else Suspect(r.data)))
                 msgs.sort(key=lambda m: (m[0], m[1]))
                 yield from ((conn, t, data) for t, _, conn, data in msgs)
 
@@ -326,7 +331,7 @@ class Sqlite3Storage:
         if bad:
             self.warn(f"{f.name}: {bad} message rows unreadable, skipped")
         if tail:
-            self.warn(f"{f.name}: the message table is unreadable past its last row read (id {lo - self.WINDOW - tail})")
+            self.warn(f"{f.name}: the message table is unreadable past the last row read")
         rows.sort(key=lambda r: (r[2], r[0]))
         for _, tid, t, data in rows[skip:]:
             yield self._by_topic[f, tid], int(t), bytes(data)
@@ -392,9 +397,12 @@ class Ros1Storage:
         data = self.path.read_bytes()
         if not data.startswith(b"#ROSBAG V2.0\n"):
             raise BagError(f"{self.path}: not a ROS 1 bag (no #ROSBAG V2.0 magic)")
-        yield from self._records(memoryview(data)[13:], first_id, ids, top=True)
+        yield from self._records(memoryview(data)[13:], first_id, ids)
 
-    def _records(self, buf, first_id, ids, top):
+    def _records(self, buf, first_id, ids):
+        """The records of ``buf`` (the bag after its magic, or a chunk's content); a record that does
+        not parse ends the walk (its length cannot be trusted), a garbled connection or message
+        record is skipped."""
         pos = 0
         while pos + 8 <= len(buf):
             try:
@@ -409,27 +417,33 @@ class Ros1Storage:
                     self.warn(f"{self.path.name}: unreadable from byte {pos} ({err}); the rest is skipped")
                 return
             pos += 8 + hlen + dlen
-            op = header.get("op", b"\0")[0]
-            if op == 0x05:  # chunk
-                comp = header.get("compression", b"none").decode()
+            op = header.get("op", b"\0")[:1]
+            if op == b"\x05":  # chunk
                 try:
-                    inner = {"none": bytes, "bz2": bz2.decompress}.get(comp) or _lz4
-                    yield from self._records(memoryview(inner(bytes(body))), first_id, ids, top=False)
+                    unpack = {b"none": bytes, b"bz2": bz2.decompress, b"lz4": _lz4}[header.get("compression", b"none")]
+                    content = memoryview(unpack(bytes(body)))
                 except Exception as err:  # noqa: BLE001  a damaged chunk: skip it
                     if ids:
                         self.warn(f"{self.path.name}: chunk at byte {pos} skipped ({type(err).__name__})")
-            elif op == 0x07:  # connection
-                cid = struct.unpack("<I", header["conn"])[0]
-                if first_id + cid not in self._walk_conns:
-                    fields = _ros1_header(body)
-                    self._walk_conns[first_id + cid] = Connection(
-                        first_id + cid, header["topic"].decode(), _ros1_type(fields.get("type", b"").decode()),
-                        fields.get("message_definition", b"").decode("utf-8", "replace"), "msg", "ros1", self.path)
-            elif op == 0x02 and ids:  # message data
-                cid = first_id + struct.unpack("<I", header["conn"])[0]
-                if cid in ids and cid in self._walk_conns:
-                    sec, nsec = struct.unpack("<II", header["time"])
-                    yield self._walk_conns[cid], sec * 1_000_000_000 + nsec, bytes(body)
+                    continue
+                yield from self._records(content, first_id, ids)
+                continue
+            try:
+                if op == b"\x07":  # connection
+                    cid = first_id + struct.unpack("<I", header["conn"])[0]
+                    if cid not in self._walk_conns:
+                        fields = _ros1_header(body)
+                        self._walk_conns[cid] = Connection(
+                            cid, header["topic"].decode(), _ros1_type(fields["type"].decode()),
+                            fields.get("message_definition", b"").decode("utf-8", "replace"), "msg", "ros1", self.path)
+                elif op == b"\x02" and ids:  # message data
+                    cid = first_id + struct.unpack("<I", header["conn"])[0]
+                    if cid in ids and cid in self._walk_conns:
+                        sec, nsec = struct.unpack("<II", header["time"])
+                        yield self._walk_conns[cid], sec * 1_000_000_000 + nsec, bytes(body)
+            except (KeyError, struct.error, ValueError) as err:  # a garbled record: skip it
+                if ids:
+                    self.warn(f"{self.path.name}: record at byte {pos} skipped ({type(err).__name__})")
 
 
 def _lz4(data: bytes) -> bytes:
@@ -470,16 +484,18 @@ class BagSet:
             self.storages.append(open_storage(p, next_id, warn))
             next_id = max((c.id for c in self.storages[-1].connections), default=next_id) + 1
         self.connections = [c for s in self.storages for c in s.connections if c.topic != CHECKSUMS_TOPIC]
-        self._types: dict[int, object] = {}
+        self._types: dict[int, object] = {}  # connection id → its store (or why it has none)
+        self._base: dict[str, object] = {}  # gapperc's store per distro, for bags without definitions
+        self._shared: dict[str, object] = {}  # every definition the bags carry, per encoding
         self._expected: dict[tuple[int, int], set[int]] = {}
-        self._checked: set[int] = set()  # connections of bags that list checksums
+        self._checked: set[int] = set()  # connections whose every message is checked (sqlite3, ROS 1)
         for s in self.storages:
             expected = self._checksums(s)
-            if expected:
-                self._expected.update(expected)
+            self._expected.update(expected)
+            if expected and isinstance(s, McapStorage):
+                s.verify_each = True  # its chunks are checked whole; a failed chunk's messages one by one
+            elif expected:
                 self._checked |= {c.id for c in s.connections}
-                if isinstance(s, McapStorage):
-                    s.verify_each = True
 
     def _checksums(self, storage) -> dict[tuple[int, int], set[int]]:
         """(connection id, t_ns) → CRC-32s that ``storage``'s checksum message lists; empty when it
@@ -487,8 +503,8 @@ class BagSet:
         conn = next((c for c in storage.connections if c.topic == CHECKSUMS_TOPIC), None)
         if conn is None:
             return {}
-        ts = typestore("noetic" if conn.encoding == "ros1" else "humble")
         try:
+            ts = self._store_for(conn)
             _, _, raw = next(iter(getattr(storage, "last_messages", storage.messages)({conn.id})))
             msg = ts.deserialize_ros1(raw, CHECKSUMS_TYPE) if conn.encoding == "ros1" else ts.deserialize_cdr(
                 raw, CHECKSUMS_TYPE)
@@ -503,8 +519,11 @@ class BagSet:
             return {}
 
     def intact(self, conn: Connection, t_ns: int, raw: bytes) -> bool:
-        """False when the bag lists checksums for ``conn`` and ``raw`` at ``t_ns`` matches none."""
-        return conn.id not in self._checked or zlib.crc32(raw) in self._expected.get((conn.id, t_ns), ())
+        """False when ``raw`` at ``t_ns`` must match one of the bag's checksums (every message of a
+        sqlite3 or ROS 1 bag that lists them, a :class:`Suspect` of an mcap) and matches none."""
+        if isinstance(raw, Suspect) or conn.id in self._checked:
+            return zlib.crc32(raw) in self._expected.get((conn.id, t_ns), ())
+        return True
 
     def messages(self, conns: Iterable[Connection]) -> Iterator[tuple[Connection, int, bytes]]:
         ids = {c.id for c in conns}
@@ -523,7 +542,7 @@ class BagSet:
         bag has none). Raises BagError for a type that cannot be built or bytes that do not decode."""
         ts = self._types.get(conn.id)
         if ts is None:
-            ts = self._types[conn.id] = _store_for(conn)
+            ts = self._types[conn.id] = self._store_for(conn)
         if isinstance(ts, BagError):
             raise ts
         try:
@@ -531,37 +550,42 @@ class BagSet:
         except Exception as err:  # noqa: BLE001  rosbags raises many types for damaged bytes
             raise BagError(f"undecodable {conn.msgtype} ({type(err).__name__})") from err
 
+    def _store_for(self, conn: Connection):
+        """A type store that decodes ``conn``, or the BagError that says why none can: the set's
+        shared store with the bag's definition registered (a store of its own when it conflicts with
+        another bag's), or gapperc's store where the bag defines nothing."""
+        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
-def _store_for(conn: Connection):
-    """A type store that decodes ``conn``: gapperc's (with the bag's definition registered over it
-    when the bag has one), or the BagError that says why none can."""
-    from rosbags.typesys import get_types_from_idl, get_types_from_msg
-
-    if conn.encoding not in ("cdr", "ros1"):
-        return BagError(f"{conn.topic}: unknown message encoding {conn.encoding!r}")
-    ts = typestore("noetic" if conn.encoding == "ros1" else "humble")
-    if not conn.msgdef.strip():
-        if conn.msgtype not in ts.types:
-            return BagError(f"{conn.topic}: type {conn.msgtype} is neither defined in the bag nor known")
-        return ts
-    try:
-        if conn.msgdef_format == "idl":
-            sep = "=" * 80 + "\n"
-            parts = conn.msgdef.split(sep)[1:] if conn.msgdef.startswith(f"{sep}IDL: ") else [f"x\n{conn.msgdef}"]
-            typs = {}
-            for part in parts:
-                typs.update(get_types_from_idl(part.split("\n", 1)[1]))
-        else:
-            typs = get_types_from_msg(conn.msgdef, conn.msgtype)
-        from rosbags.typesys import Stores, get_typestore
-
-        own = get_typestore(Stores.EMPTY)
-        own.register(typs)
-        return own
-    except Exception as err:  # noqa: BLE001  a damaged or foreign definition
-        if conn.msgtype in ts.types:
-            return ts
-        return BagError(f"{conn.topic}: the bag's definition of {conn.msgtype} does not parse ({type(err).__name__})")
+        if conn.encoding not in ("cdr", "ros1"):
+            return BagError(f"{conn.topic}: unknown message encoding {conn.encoding!r}")
+        distro = "noetic" if conn.encoding == "ros1" else "humble"
+        if distro not in self._base:
+            self._base[distro] = typestore(distro)
+        if not conn.msgdef.strip():
+            if conn.msgtype not in self._base[distro].types:
+                return BagError(f"{conn.topic}: type {conn.msgtype} is neither defined in the bag nor known")
+            return self._base[distro]
+        try:
+            if conn.msgdef_format == "idl":
+                sep = "=" * 80 + "\n"
+                parts = conn.msgdef.split(sep)[1:] if conn.msgdef.startswith(f"{sep}IDL: ") else [f"x\n{conn.msgdef}"]
+                typs = {}
+                for part in parts:
+                    typs.update(get_types_from_idl(part.split("\n", 1)[1]))
+            else:
+                typs = get_types_from_msg(conn.msgdef, conn.msgtype)
+        except Exception as err:  # noqa: BLE001  a damaged or foreign definition
+            if conn.msgtype in self._base[distro].types:
+                return self._base[distro]
+            return BagError(f"{conn.topic}: the bag's definition of {conn.msgtype} does not parse ({type(err).__name__})")
+        shared = self._shared.setdefault(distro, get_typestore(Stores.EMPTY))
+        try:
+            shared.register(typs)
+            return shared
+        except Exception:  # noqa: BLE001  another bag defines the same type otherwise
+            own = get_typestore(Stores.EMPTY)
+            own.register(typs)
+            return own
 
 
 def open_storage(path: Path, first_id: int, warn: Warn) -> StorageReader:
