@@ -77,7 +77,12 @@ def make_world(
 ) -> None:
     """Generate doorway worlds: one PLY mesh and one JSON sidecar each, plus set.json."""
     from gapperc.config import build_config
-    from gapperc.world import DoorwayConfig, make_doorway, make_world_set, save_world_set
+    from gapperc.world import (
+        DoorwayConfig,
+        make_doorway,
+        make_world_set,
+        save_world_set,
+    )
 
     base = build_config(DoorwayConfig, config)
     over = {}
@@ -113,9 +118,9 @@ def render_grid(
     """Render the ground-truth 80x80 grid of a world at a pose as a PNG."""
     import numpy as np
 
+    from gapperc import robot
     from gapperc.errors import ConfigError
-    from gapperc.evaluate.demo import start_pose
-    from gapperc.evaluate.render import grid_image, write_png
+    from gapperc.render import grid_image, write_png
     from gapperc.files import atomic_output, claim_output
     from gapperc.perception import ground_truth_grids
     from gapperc.world import load_worlds
@@ -127,7 +132,7 @@ def render_grid(
     claim_output(out, inputs=[world], overwrite=overwrite, folder=several)
     with atomic_output(out, folder=several) as tmp:
         for w in worlds:
-            pose = start_pose(w)
+            pose = robot.start_pose(w.meta.markers, w.meta.normal)
             pose = np.array([pose[0] if x is None else x, pose[1] if y is None else y, pose[2] if yaw is None else yaw])
             write_png(tmp / f"{w.name}.png" if several else tmp, grid_image(ground_truth_grids(w, pose[None])[0]))
             typer.echo(f"{w.name}: pose ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.2f}) -> "
@@ -163,7 +168,8 @@ def raycast_world(
     from gapperc.bags.writer import STORAGES
     from gapperc.files import claim_output
     from gapperc.sensors import SensorConfig, Trajectory, odometry_preset, preset
-    from gapperc.sensors.run import FORMATS, FRAMES, raycast_world as run, write_raycast
+    from gapperc.sensors.run import FORMATS, FRAMES, write_raycast
+    from gapperc.sensors.run import raycast_world as run
     from gapperc.world import load_world
 
     choice(fmt, FORMATS, "--format")
@@ -315,7 +321,8 @@ def build_dataset(
 
     from tqdm import tqdm
 
-    from gapperc.dataset import build_dataset as run, load_spec
+    from gapperc.dataset import build_dataset as run
+    from gapperc.dataset import load_spec
 
     s = load_spec(spec)
     t0 = time.perf_counter()
@@ -338,7 +345,13 @@ app.add_typer(train_app, name="train")
 def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overwrite):
     from gapperc.dataset.torch_dataset import GapDataset
     from gapperc.files import claim_output
-    from gapperc.learn.offline import TrainConfig, checkpoint_paths, evaluate, save_checkpoint, train
+    from gapperc.learn.offline import (
+        TrainConfig,
+        checkpoint_paths,
+        evaluate,
+        save_checkpoint,
+        train,
+    )
 
     for path in checkpoint_paths(out):
         claim_output(path, inputs=[data, test_data], overwrite=overwrite, what="checkpoint")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from gapperc import robot
 from gapperc.sensors.trajectory import rpy_to_matrix
 from gapperc.world.doorway import _box, assemble
 from gapperc.world.world import DoorwayMeta
@@ -21,10 +22,8 @@ def embree_ranges(mesh, o, d):
 
 
 def body_mesh():
-    """The robot's body and payload boxes (``ROBOT_BOXES``) as one mesh, in base_link."""
-    from gapperc.sensors.lidar import ROBOT_BOXES
-
-    return trimesh.util.concatenate([trimesh.creation.box(bounds=bx) for bx in ROBOT_BOXES])
+    """The robot's body and payload boxes (``robot.BODY_BOXES``) as one mesh, in base_link."""
+    return trimesh.util.concatenate([trimesh.creation.box(bounds=bx) for bx in robot.BODY_BOXES])
 
 
 def box_world(boxes, half: float = 8.0, reflectivity: float = 0.5):

@@ -113,7 +113,7 @@ def test_sqlite3_bag_checked_with_python_sqlite3(tmp_path, smoke_worlds):
 
 def test_real_vlp16_packets_decode_to_what_the_sensor_saw(real_packets_bag, tmp_path):
     data = read_bag([real_packets_bag])
-    scans, sensor, summary = data.scans, data.sensor, data.summary
+    scans, summary = data.scans, data.summary
     assert summary.lidar_topic == "/velodyne_packets" and summary.pose_source == "none" and len(scans) == 4
     xyz = np.concatenate([s.xyz for s in scans]).astype(np.float64)
     ring = np.concatenate([s.points["ring"] for s in scans])
@@ -244,10 +244,9 @@ def test_non_finite_points_warned_and_rest_fused(tmp_path, smoke_worlds):
 def test_mcap_checksums_are_real_and_damage_is_named(episode, tmp_path):
     """The chunk, data and summary CRCs gapperc writes are checked by the independent ``mcap``
     reader; a flipped byte fails that reader's check, and bag-to-grid skips and names that chunk."""
-    from mcap.stream_reader import CRCValidationError
     from mcap.reader import NonSeekingReader
     from mcap.records import Chunk
-    from mcap.stream_reader import StreamReader  # noqa: I001
+    from mcap.stream_reader import CRCValidationError, StreamReader
 
     path, _ = episode
     mcap = next(Path(path).glob("*.mcap"))

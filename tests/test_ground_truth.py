@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gapperc.grid import CELL_X, CELL_Y
 from gapperc.perception import Raster, crop, ground_truth_grids, rasterize
-from gapperc.perception.crop import CELL_X, CELL_Y
 from gapperc.world.doorway import DoorwayConfig, make_doorway
 from helpers import box_world
 

@@ -58,3 +58,24 @@ def test_every_command_runs_without_the_dev_extras(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     for f in ("c.npz", "g.npz", "g.metrics.json", "b.npz", "png/smoke_002.png", "ds/manifest.json"):
         assert (tmp_path / f).is_file(), f
+
+
+def test_stages_import_only_upstream():
+    """ARCHITECTURE.md: nothing imports ``evaluate`` or the CLI, and the modules at the bottom of
+    the package (robot, grid, limits, files, render, errors, config) import no stage."""
+    import ast
+
+    bottom = {"robot", "grid", "limits", "files", "render", "errors", "config"}
+    for path in sorted((ROOT / "gapperc").rglob("*.py")):
+        rel = path.relative_to(ROOT / "gapperc")
+        stage = rel.parts[0].removesuffix(".py")
+        imported = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("gapperc."):
+                imported.add(node.module.split(".")[1])
+            elif isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[1] for a in node.names if a.name.startswith("gapperc.")}
+        if stage not in ("evaluate", "cli"):
+            assert not imported & {"evaluate", "cli"}, f"{rel} imports {imported & {'evaluate', 'cli'}}"
+        if stage in bottom:
+            assert imported <= bottom, f"{rel} (bottom of the package) imports the stage(s) {imported - bottom}"

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from gapperc.sensors import LidarSimulator, NoiseConfig, SensorConfig, Trajectory, preset
-from gapperc.sensors import vlp16
+from gapperc.sensors import LidarSimulator, NoiseConfig, SensorConfig, Trajectory, preset, vlp16
 from gapperc.sensors.noise import OdometryNoise, believed_trajectory
 from helpers import body_mesh, box_world, embree_ranges, sensor_frames
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from gapperc.perception.mapper import FREE, OCCUPIED, UNKNOWN
+from gapperc.grid import FREE, OCCUPIED, UNKNOWN
 from gapperc.perception.metrics import compare, read_gap, scores
 from gapperc.world.world import DoorwayMeta
 

@@ -10,7 +10,8 @@ import gapperc.perception
 import gapperc.sim  # noqa: F401  (registers the environments)
 from gapperc import robot
 from gapperc.sim import BehaviourSelectionEnv, GapBehaviourEnv, RobotSim
-from gapperc.sim.labels import polar, wrap
+from gapperc.grid import wrap_angle
+from gapperc.sim.labels import polar
 from gapperc.sim.passability import attempt_gap
 from gapperc.sim.rewards import COEFFS, gap_reward, gap_reward_terms
 from gapperc.sim.vector import make_vector_env
@@ -58,7 +59,7 @@ def test_pure_yaw_rate_turns_on_the_spot():
         sim.step(0.0, 1.0)
     p = sim.pose2d()
     assert np.hypot(p[0] - 1.0, p[1] + 1.0) < 0.03
-    assert wrap(p[2] - 0.3) > 1.5
+    assert wrap_angle(p[2] - 0.3) > 1.5
 
 
 def test_pushed_leaf_swings_and_springs_back():
@@ -110,7 +111,7 @@ def test_start_distribution_and_target_switch(smoke_worlds):
         c = np.asarray(w.meta.markers[0])[:2] - 1.5 * n[:2]
         p = info["pose"]
         assert np.hypot(*(p[:2] - c)) <= 1.5 + 1e-6
-        assert abs(wrap(p[2] - np.arctan2(n[1], n[0]))) <= 1.5 + 1e-6
+        assert abs(wrap_angle(p[2] - np.arctan2(n[1], n[0]))) <= 1.5 + 1e-6
     # put the robot on m1: the target becomes m2
     m1 = np.asarray(env.world.meta.markers[0])
     env.reset(seed=0, options={"pose": [m1[0] - 0.3, m1[1], 0.0]})
@@ -127,7 +128,7 @@ def test_selection_labels_match_geometry(smoke_worlds):
         m = np.asarray(w.meta.markers)
         np.testing.assert_allclose(info["aux"][0], w.meta.width)
         np.testing.assert_allclose(info["aux"][1], np.hypot(*(m[1, :2] - p[:2])), atol=1e-4)
-        np.testing.assert_allclose(info["aux"][4], wrap(np.arctan2(*(m[2, :2] - p[:2])[::-1]) - p[2]), atol=1e-4)
+        np.testing.assert_allclose(info["aux"][4], wrap_angle(np.arctan2(*(m[2, :2] - p[:2])[::-1]) - p[2]), atol=1e-4)
         assert r == pytest.approx(1.0)  # τ equal to its label scores 1
         goal = m[0] if info["target"] == "m1" else m[3]
         np.testing.assert_allclose(obs["goal"], polar(p, goal), atol=1e-4)

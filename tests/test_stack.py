@@ -7,8 +7,8 @@ import pytest
 import shapely
 
 from gapperc import robot
+from gapperc.grid import CELL_X, CELL_Y
 from gapperc.perception import ground_truth_grids
-from gapperc.perception.crop import CELL_X, CELL_Y
 from gapperc.sim.behaviours import (Arbiter, Decision, Decollide, GapBehaviourSlot, OrientationCorrection, PathFollow,
                                     Situation, Teleoperation, behaviour_stack)
 from gapperc.sim.physics import RobotSim

@@ -11,8 +11,7 @@ import trimesh
 
 from gapperc import robot
 from gapperc.errors import ConfigError, WorldError
-from gapperc.world import (DoorwayConfig, load_world, load_world_set, make_doorway, make_world_set,
-                           save_world_set)
+from gapperc.world import DoorwayConfig, load_world, load_world_set, make_doorway, make_world_set, save_world_set
 
 
 def independent_width(world) -> float:

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from gapperc import robot
 from gapperc.bags.types import LABELS_TYPE, BagError, make
+from gapperc.grid import GRID_HALF_M, GRID_RES, GRID_SIZE
 from gapperc.sensors.scan import POINT_DTYPE
 from gapperc.sensors.trajectory import quat_to_rpy, rpy_to_quat
 
@@ -75,18 +77,19 @@ def grid_msg(ts, grid_states: np.ndarray, t_ns: int, frame: str = "base_link", t
     g = np.asarray(grid_states)
     data = g[::-1, ::-1].T  # data[i, j]: x = -4 + (j + .5) 0.1, y = -4 + (i + .5) 0.1
     vals = np.where(data == 0, 0, np.where(data == 1, 100, -1)).astype(np.int8)
-    origin = make(ts, "geometry_msgs/msg/Pose", position=make(ts, "geometry_msgs/msg/Point", x=-4.0, y=-4.0, z=0.0),
-                  orientation=make(ts, "geometry_msgs/msg/Quaternion", w=1.0))
-    info = make(ts, "nav_msgs/msg/MapMetaData", map_load_time=stamp(ts, t_ns), resolution=0.1, width=80, height=80,
+    corner = make(ts, "geometry_msgs/msg/Point", x=-GRID_HALF_M, y=-GRID_HALF_M, z=0.0)
+    origin = make(ts, "geometry_msgs/msg/Pose", position=corner, orientation=make(ts, "geometry_msgs/msg/Quaternion", w=1.0))
+    info = make(ts, "nav_msgs/msg/MapMetaData", map_load_time=stamp(ts, t_ns), resolution=GRID_RES, width=GRID_SIZE,
+                height=GRID_SIZE,
                 origin=origin)
     return make(ts, "nav_msgs/msg/OccupancyGrid", header=header(ts, t_ns, frame), info=info, data=vals.reshape(-1))
 
 
 def grid_from_msg(msg) -> np.ndarray:
     """OccupancyGrid written by :func:`grid_msg` → three-state (80, 80) grid."""
-    if msg.info.width != 80 or msg.info.height != 80:
-        raise BagError(f"occupancy grid is {msg.info.width}x{msg.info.height}, expected 80x80")
-    d = np.asarray(msg.data, np.int8).reshape(80, 80)
+    if msg.info.width != GRID_SIZE or msg.info.height != GRID_SIZE:
+        raise BagError(f"occupancy grid is {msg.info.width}x{msg.info.height}, expected {GRID_SIZE}x{GRID_SIZE}")
+    d = np.asarray(msg.data, np.int8).reshape(GRID_SIZE, GRID_SIZE)
     st = np.where(d == 0, 0, np.where(d == 100, 1, 2)).astype(np.uint8)
     return st.T[::-1, ::-1].copy()
 
@@ -135,13 +138,14 @@ def joint_msg(ts, names, positions, t_ns: int):
 
 
 def markers_msg(ts, markers: np.ndarray, t_ns: int, frame: str = "map"):
-    """m1..m4 as spheres (0.5 m across: the reach radius is 0.5 m) with text labels."""
+    """m1..m4 as spheres as wide as the region that reaches them (radius ``MARKER_REACH_M``), labelled."""
     out = []
     colours = [(0.2, 0.6, 1.0), (0.1, 0.9, 0.2), (0.9, 0.6, 0.1), (0.9, 0.2, 0.2)]
+    reach = 2 * robot.MARKER_REACH_M  # a sphere's scale is its diameter
     for i, (m, c) in enumerate(zip(markers, colours)):
         out.append(make(ts, "visualization_msgs/msg/Marker", header=header(ts, t_ns, frame), ns="gap_markers", id=i,
                         type=2, action=0, pose=pose_msg(ts, [m[0], m[1], m[2], 0, 0, 0]),
-                        scale=make(ts, "geometry_msgs/msg/Vector3", x=0.5, y=0.5, z=0.5),
+                        scale=make(ts, "geometry_msgs/msg/Vector3", x=reach, y=reach, z=reach),
                         color=make(ts, "std_msgs/msg/ColorRGBA", r=c[0], g=c[1], b=c[2], a=0.6), text=f"m{i + 1}"))
     return make(ts, "visualization_msgs/msg/MarkerArray", markers=out)
 

@@ -554,7 +554,12 @@ class BagSet:
         """A type store that decodes ``conn``, or the BagError that says why none can: the set's
         shared store with the bag's definition registered (a store of its own when it conflicts with
         another bag's), or gapperc's store where the bag defines nothing."""
-        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+        from rosbags.typesys import (
+            Stores,
+            get_types_from_idl,
+            get_types_from_msg,
+            get_typestore,
+        )
 
         if conn.encoding not in ("cdr", "ros1"):
             return BagError(f"{conn.topic}: unknown message encoding {conn.encoding!r}")

@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from gapperc import robot
 from gapperc.bags import convert as C
 from gapperc.bags.types import BagError
 from gapperc.bags.writer import BagWriter
+from gapperc.grid import tau_label
 from gapperc.perception import PerceptionStack, ground_truth_grids
 from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, drifted, odometry_preset, preset
 from gapperc.sim.labels import aux_labels
@@ -61,10 +63,8 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
     sensor = SensorConfig()
     rng = np.random.default_rng(seed)
     sim = RobotSim(world, seed=seed)
-    n = np.asarray(world.meta.normal)
     if start is None:
-        p = np.asarray(world.meta.markers[0]) - 1.5 * n
-        start = np.array([p[0], p[1], np.arctan2(n[1], n[0])])
+        start = robot.start_pose(world.meta.markers, world.meta.normal)
     sim.reset(start)
     lidar = LidarSimulator(world, sensor, preset(noise), seed=seed, threads=1)
     stack = PerceptionStack(sensor=sensor)
@@ -108,9 +108,9 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
             truth.append(gt)
             times.append(t1)
             mk = np.asarray(world.meta.markers)
-            while target < 3 and np.hypot(*(pose[:2] - mk[target, :2])) < 0.5:
+            while target < 3 and np.hypot(*(pose[:2] - mk[target, :2])) < robot.MARKER_REACH_M:
                 target += 1
-            label = float(target in (1, 2))
+            label = tau_label(target)
             gimbal = float(sensor.gimbal_angle(np.array([t1]))[0])
             if k == 0:
                 _write(bag, "odom", C.odom_msg(ts, believed(pose_prev, 0.0), [0, 0], 0), t0)

@@ -19,9 +19,9 @@ from gapperc.bags import convert as C
 from gapperc.bags.reader import BagSet
 from gapperc.bags.sources import LIDAR_SOURCES
 from gapperc.bags.types import BagError
+from gapperc.grid import FREE
 from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_POINT_RANGE_M, MAX_TIME_S
 from gapperc.perception import PerceptionStack
-from gapperc.perception.mapper import FREE
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan
 from gapperc.sensors.trajectory import Trajectory, quat_to_rpy
@@ -423,7 +423,7 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
             written.append(_copy_with_grids(paths, bag_out, storage, np.array(times), states, summary))
     written.insert(0, out)
     if preview and len(states):
-        from gapperc.evaluate.preview import write_strip
+        from gapperc.render import write_strip
 
         written += write_strip(states, out.with_suffix(""))
     return BagGrids(states, np.array(times), sensor, summary, written)

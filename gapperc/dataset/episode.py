@@ -5,17 +5,20 @@ from __future__ import annotations
 import numpy as np
 
 from gapperc.dataset.spec import DatasetSpec
+from gapperc.grid import GRID_SIZE, tau_label
 from gapperc.perception import ground_truth_grids
 from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
 from gapperc.sim.grid_source import LidarSource, NoisyGroundTruthSource, corrupt
 from gapperc.sim.labels import aux_labels
 from gapperc.sim.scripted import Context, scripted_gap
 
+PACKED = (GRID_SIZE, GRID_SIZE // 8)
+"""A grid bit-packed along its rows."""
 FIELDS = {
-    "grid_gt": ((80, 10), np.uint8),  # bit-packed along the row
-    "grid_lidar": ((80, 10), np.uint8),
-    "grid_noise": ((80, 10), np.uint8),
-    "states3": ((80, 80), np.uint8),
+    "grid_gt": (PACKED, np.uint8),
+    "grid_lidar": (PACKED, np.uint8),
+    "grid_noise": (PACKED, np.uint8),
+    "states3": ((GRID_SIZE, GRID_SIZE), np.uint8),
     "state": ((5, 7), np.float32),
     "goal": ((2,), np.float32),
     "command": ((2,), np.float32),
@@ -53,7 +56,7 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
     for step in range(spec.max_steps):
         pose = env.sim.pose2d()
         gt = ground_truth_grids(env.world, pose[None])[0]
-        label = float(env.target in (1, 2))
+        label = tau_label(env.target)
         if spec.env == "selection":
             tau = float(rng.random()) if spec.driver == "random" else (0.0 if spec.driver == "go_to_goal" else label)
             action = np.array([tau], np.float32)
@@ -63,9 +66,9 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
             action = rng.uniform(-1, 1, 2) if spec.driver == "random" else scripted_gap(obs, ctx)
             tau, goal = 1.0, np.zeros(2, np.float32)
         rows["grid_gt"].append(np.packbits(gt, axis=-1))
-        rows["grid_lidar"].append(np.packbits(obs["grid"][0], axis=-1) if lidar else np.zeros((80, 10), np.uint8))
-        rows["grid_noise"].append(np.packbits(corrupt(gt, noisy, rng), axis=-1) if noisy else np.zeros((80, 10), np.uint8))
-        rows["states3"].append(env.source.stack.states(pose[None])[0] if spec.three_state else np.zeros((80, 80), np.uint8))
+        rows["grid_lidar"].append(np.packbits(obs["grid"][0], axis=-1) if lidar else np.zeros(PACKED, np.uint8))
+        rows["grid_noise"].append(np.packbits(corrupt(gt, noisy, rng), axis=-1) if noisy else np.zeros(PACKED, np.uint8))
+        rows["states3"].append(env.source.stack.states(pose[None])[0] if spec.three_state else np.zeros((GRID_SIZE, GRID_SIZE), np.uint8))
         rows["state"].append(obs["state"])
         rows["goal"].append(goal)
         rows["aux"].append(aux_labels(env.world, pose))

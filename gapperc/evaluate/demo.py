@@ -5,16 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
+from gapperc import robot
 from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.world import make_world_set, save_world_set
 from gapperc.world.world import World
-
-
-def start_pose(world: World, back_m: float = 1.5) -> np.ndarray:
-    """Centre of the gap behaviour's start distribution: ``back_m`` before m1, facing the gap. (3,)"""
-    n = np.asarray(world.meta.normal)
-    p = np.asarray(world.meta.markers[0]) - back_m * n
-    return np.array([p[0], p[1], np.arctan2(n[1], n[0])])
 
 
 def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 8.0, overwrite: bool = False) -> list[Path]:
@@ -36,7 +30,7 @@ def _run_demo(out: Path, *, world_set: str, lidar_s: float) -> list[Path]:
     PNG / MP4 preview of perceived next to ground truth; render the ground-truth grid at each start
     pose next to the lidar points. Returns the files written."""
     from gapperc.evaluate.preview import write_preview
-    from gapperc.evaluate.render import cloud_image, grid_image, strip, write_png
+    from gapperc.render import cloud_image, grid_image, strip, write_png
     from gapperc.perception.run import fuse_scans, save_fused
     from gapperc.sensors import ODOMETRY_PRESETS, preset
     from gapperc.sensors.run import default_trajectory, raycast_world, write_raycast
@@ -47,7 +41,7 @@ def _run_demo(out: Path, *, world_set: str, lidar_s: float) -> list[Path]:
     written = []
     images = []
     for w in worlds:
-        pose = start_pose(w)
+        pose = robot.start_pose(w.meta.markers, w.meta.normal)
         g = ground_truth_grids(w, pose[None])[0]
         img = grid_image(g)
         written.append(write_png(out / f"gt_{w.name}.png", img))

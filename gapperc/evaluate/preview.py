@@ -5,10 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gapperc.evaluate.render import grid_image, strip, write_png
 from gapperc.files import atomic_output
-from gapperc.perception.mapper import UNKNOWN
+from gapperc.grid import UNKNOWN
 from gapperc.perception.run import FusedGrids
+from gapperc.render import grid_image, strip, write_png
 
 
 def frames(result: FusedGrids, scale: int = 4) -> list[np.ndarray]:
@@ -45,10 +45,3 @@ def preview_paths(stem: str | Path) -> tuple[Path, Path]:
     """The PNG strip and MP4 :func:`write_preview` writes for ``stem``."""
     stem = Path(stem)
     return stem.with_suffix(".png"), stem.with_suffix(".mp4")
-
-
-def write_strip(states: np.ndarray, stem: str | Path, *, every: int = 10) -> list[Path]:
-    """``STEM.png``: every ``every``-th three-state grid side by side (unknown grey)."""
-    stem = Path(stem)
-    imgs = [grid_image(st != 0, unknown=st == UNKNOWN) for st in states[::every]]
-    return [write_png(stem.with_suffix(".png"), strip(imgs))]

@@ -9,40 +9,55 @@ and how many steps early (negative) or late the prediction switches to the gap b
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from gapperc.config import check_fields
+from gapperc.dataset.spec import GRID_SOURCES
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_json, write_text
+from gapperc.grid import AUX_ANGLES, AUX_DISTANCES, AUX_WIDTH, wrap_angle
 from gapperc.learn.networks import ARCH, SelectorNet
 
-ANGLES = [2, 4]
+
+MODES = ("aux", "selector")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """One offline training run of :class:`SelectorNet`; every default here."""
+
     mode: str = "aux"
     """``aux`` (the regressor alone) or ``selector`` (τ with MSE plus the auxiliary loss)."""
     grid_source: str = "gt"
     """Training grids: gt, lidar or gt+noise."""
     epochs: int = 8
+    """Passes over the training set."""
     batch: int = 128
+    """Samples per gradient step."""
     lr: float = 1e-3
+    """Adam's learning rate."""
     aux_weight: float = 1.0
+    """Weight of the auxiliary MSE next to τ's in ``selector`` mode."""
     seed: int = 0
+    """Seed of the weights' initialisation and of the batch order."""
 
-
-def wrap(a):
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+    def __post_init__(self):
+        check_fields(self)
+        if self.mode not in MODES:
+            raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.grid_source not in GRID_SOURCES:
+            raise ConfigError(f"grid_source must be one of {', '.join(GRID_SOURCES)}, got {self.grid_source!r}")
+        if self.epochs < 1 or self.batch < 1 or not self.lr > 0 or self.aux_weight < 0 or self.seed < 0:
+            raise ConfigError("need epochs >= 1, batch >= 1, lr > 0, aux_weight >= 0 and seed >= 0")
 
 
 def aux_loss(pred: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
     err = pred - label
-    err[:, ANGLES] = wrap(err[:, ANGLES])
+    err[:, AUX_ANGLES] = wrap_angle(err[:, AUX_ANGLES])
     return (err**2).mean()
 
 
@@ -53,8 +68,6 @@ def _tensors(ds):
 
 def train(train_ds, cfg: TrainConfig, *, progress=None):
     """Train a SelectorNet; returns the model and the per-epoch training losses."""
-    if cfg.mode not in ("aux", "selector"):
-        raise ConfigError(f"mode must be aux or selector, got {cfg.mode!r}")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     data = _tensors(train_ds)
@@ -113,16 +126,16 @@ def evaluate(model, ds) -> dict:
     tau, aux, data = predict(model, ds)
     lab = data["aux"].numpy()
     err = aux - lab
-    err[:, ANGLES] = (err[:, ANGLES] + np.pi) % (2 * np.pi) - np.pi
+    err[:, AUX_ANGLES] = wrap_angle(err[:, AUX_ANGLES])
     mean_pred = lab.mean(0)
     base = lab - mean_pred
-    base[:, ANGLES] = (base[:, ANGLES] + np.pi) % (2 * np.pi) - np.pi
+    base[:, AUX_ANGLES] = wrap_angle(base[:, AUX_ANGLES])
     label = data["tau_label"].numpy()
     out = {
         "samples": int(len(lab)),
-        "width_error_cm": float(np.abs(err[:, 0]).mean() * 100),
-        "marker_distance_error_m": float(np.abs(err[:, [1, 3]]).mean()),
-        "marker_angle_error_deg": float(np.degrees(np.abs(err[:, ANGLES])).mean()),
+        "width_error_cm": float(np.abs(err[:, AUX_WIDTH]).mean() * 100),
+        "marker_distance_error_m": float(np.abs(err[:, AUX_DISTANCES]).mean()),
+        "marker_angle_error_deg": float(np.degrees(np.abs(err[:, AUX_ANGLES])).mean()),
         "aux_mse": float((err**2).mean()),
         "aux_mse_predicting_train_mean": float((base**2).mean()),
         "tau_accuracy": float(((tau > 0.5) == (label > 0.5)).mean()),

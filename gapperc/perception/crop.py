@@ -1,7 +1,6 @@
 """Robot-centric crops of a world-aligned raster: the one function every grid source shares.
 
-Grid contract (ARCHITECTURE.md): ``(80, 80)`` cells of 0.1 m; ``grid[r, c]`` has its centre at
-x = (39.5 - r) * 0.1, y = (39.5 - c) * 0.1 in ``base_link``. A crop cell takes the value of the
+Grid contract (:mod:`gapperc.grid`, ARCHITECTURE.md). A crop cell takes the value of the
 raster cell that contains its centre (nearest neighbour, no blending), so a crop of an exact
 raster is exact at the crop cell centres.
 """
@@ -11,13 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GRID_SIZE = 80
-GRID_RES = 0.1
-_HALF = (GRID_SIZE - 1) / 2  # 39.5
-CELL_X = ((_HALF - np.arange(GRID_SIZE)) * GRID_RES).astype(np.float64)
-"""(80,) x of row centres in base_link, m."""
-CELL_Y = CELL_X.copy()
-"""(80,) y of column centres in base_link, m."""
+from gapperc.grid import CELL_X, CELL_Y, GRID_SIZE
+
 _REACH = np.hypot(CELL_X[0], CELL_Y[0])
 
 

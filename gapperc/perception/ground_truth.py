@@ -19,7 +19,8 @@ import shapely
 import trimesh
 
 from gapperc import robot
-from gapperc.perception.crop import GRID_RES, Raster, crop
+from gapperc.grid import GRID_RES
+from gapperc.perception.crop import Raster, crop
 from gapperc.world.world import World
 
 Z_MIN_M = 0.10

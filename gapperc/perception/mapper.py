@@ -38,17 +38,16 @@ import numpy as np
 from gapperc import robot
 from gapperc.config import check_fields
 from gapperc.errors import PerceptionError
+from gapperc.grid import CELL_X, CELL_Y, FREE, GRID_RES, GRID_SIZE, OCCUPIED, UNKNOWN
 from gapperc.limits import MAX_POINT_RANGE_M
-from gapperc.perception.crop import CELL_X, CELL_Y, GRID_RES, GRID_SIZE, Raster
+from gapperc.perception.crop import Raster
 from gapperc.perception.deskew import deskew
 from gapperc.perception.kernels import crop_states, fuse_scan, may_clear
 from gapperc.sensors.kernels import boxes_min_slope2
-from gapperc.sensors.lidar import ROBOT_BOXES
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan, timed
 from gapperc.sensors.trajectory import Trajectory
 
-FREE, OCCUPIED, UNKNOWN = 0, 1, 2
 
 
 def logit(p: float) -> float:
@@ -148,12 +147,12 @@ class PerceptionStack:
         self._layers = np.asarray(config.layers, np.float64)
         # from above the body, only beams descending more steeply than this can reach it
         mx, my, mz = sensor.mount_xyz
-        steep = 0.9 * np.sqrt(boxes_min_slope2(ROBOT_BOXES, sensor.frame_params[3], 0.0))
+        steep = 0.9 * np.sqrt(boxes_min_slope2(robot.BODY_BOXES, sensor.frame_params[3], 0.0))
         self._tilt_z = sensor.frame_params[0][2]  # climb of a velodyne vector in base_link
         self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for the robot's climb in a scan
         self._mount_r = float(np.linalg.norm(sensor.mount_xyz))  # how far a lean moves the sensor, per rad
         # a beam steeper than this lands inside the circle the sensor's xy inscribes in a box's top
-        self._body_slope = min([(mz - hi[2]) / r for lo, hi in ROBOT_BOXES
+        self._body_slope = min([(mz - hi[2]) / r for lo, hi in robot.BODY_BOXES
                                 if mz > hi[2] and (r := min(hi[0] - mx, mx - lo[0], hi[1] - my, my - lo[1])) > 0]
                                or [np.inf])
         self._params = np.array([
@@ -212,7 +211,7 @@ class PerceptionStack:
         self._recentre(base[:2])
         counts = self._counts
         fuse_scan(pts, org, nr_d, nr_o, base, self._logodds_flat, self._ground_flat, self._stamp,
-                  self.stats.scans + 1, self.origin, self._diff, self._params, self._layers, ROBOT_BOXES, counts)
+                  self.stats.scans + 1, self.origin, self._diff, self._params, self._layers, robot.BODY_BOXES, counts)
         self.stats.rejected_non_finite += int(counts[0])
         self.stats.self_points += int(counts[1])
         self.stats.obstacle_points += int(counts[2])

@@ -9,8 +9,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from gapperc import robot
-from gapperc.perception.crop import CELL_X, CELL_Y, GRID_RES
-from gapperc.perception.mapper import FREE, OCCUPIED, UNKNOWN
+from gapperc.grid import CELL_X, CELL_Y, FREE, GRID_RES, OCCUPIED, UNKNOWN
 from gapperc.world.world import DoorwayMeta
 
 BANDS_M = (0.0, 1.0, 2.0, 3.0, 4.0, math.inf)

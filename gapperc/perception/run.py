@@ -10,8 +10,9 @@ import numpy as np
 
 from gapperc.errors import PerceptionError
 from gapperc.files import atomic_output, write_json
+from gapperc.grid import FREE, GRID_SIZE
 from gapperc.perception.ground_truth import ground_truth_grids
-from gapperc.perception.mapper import FREE, PerceptionConfig, PerceptionStack
+from gapperc.perception.mapper import PerceptionConfig, PerceptionStack
 from gapperc.perception.metrics import compare, read_gap
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan, load_scans_npz
@@ -45,7 +46,7 @@ def fuse_scans(scans: list[Scan], believed: Trajectory, *, true: Trajectory | No
     true = true or believed
     stack = PerceptionStack(config, sensor)
     times = np.array([s.end for s in scans])
-    states = np.empty((len(scans), 80, 80), np.uint8)
+    states = np.empty((len(scans), GRID_SIZE, GRID_SIZE), np.uint8)
     for i, s in enumerate(scans):
         stack.update(s, believed)
         states[i] = stack.states(believed.pose2d(times[i:i + 1]))[0]

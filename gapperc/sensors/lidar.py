@@ -27,11 +27,6 @@ from gapperc.sensors.scan import POINT_DTYPE, Scan
 from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.world import World
 
-ROBOT_BOXES = np.array([
-    [[-robot.LENGTH_M / 2, -robot.WIDTH_M / 2, 0.0], [robot.LENGTH_M / 2, robot.WIDTH_M / 2, robot.HEIGHT_M]],
-    [[-0.35, -0.30, robot.HEIGHT_M], [0.35, 0.30, 0.75]],
-])
-"""(2, 2, 3) body and payload boxes (lo, hi) in base_link, m."""
 ROBOT_REFLECTIVITY = 0.3
 _AT_REST = (np.zeros(1), np.zeros((1, 6)))
 """A trajectory that stays at the origin: frames in base_link."""
@@ -120,7 +115,7 @@ class LidarSimulator:
         frame, poses = self.sensor.frame_params, (trajectory.times, trajectory.poses)
         rays = np.empty((len(t), 6), np.float32)
         t_body = np.full(len(t), np.inf, np.float32)
-        fire(dm, ov_z, rel, t0, *poses, *frame, ROBOT_BOXES, rays,
+        fire(dm, ov_z, rel, t0, *poses, *frame, robot.BODY_BOXES, rays,
              t_body if self.self_occlusion else t_body[:0])
 
         def rotate(idx, vecs):

@@ -9,14 +9,15 @@ from pathlib import Path
 
 import numpy as np
 
+from gapperc import robot
 from gapperc.errors import SensorError
 from gapperc.files import atomic_output, claim_output
 from gapperc.sensors.lidar import LidarSimulator
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig, OdometryNoise, believed_trajectory
 from gapperc.sensors.scan import POINT_DTYPE, Scan, save_scans_npz, write_cloud
-from gapperc.sensors.vlp16 import CYCLE_S
 from gapperc.sensors.trajectory import Trajectory
+from gapperc.sensors.vlp16 import CYCLE_S
 from gapperc.world.world import World
 
 FORMATS = ("npz", "npz-per-rev", "pcd", "ply", "bag")
@@ -42,12 +43,11 @@ def _available_bytes() -> int:
 
 
 def default_trajectory(world: World, speed: float = 0.5) -> Trajectory:
-    """A straight drive along the gap's axis from 1.5 m before m1 to m4."""
-    m = np.asarray(world.meta.markers)
-    n = np.asarray(world.meta.normal)
-    start, end = m[0] - 1.5 * n, m[3]
-    dist = float(np.linalg.norm(end - start))
-    return Trajectory.straight(start[:2], float(np.arctan2(n[1], n[0])), speed, dist / speed)
+    """A straight drive along the gap's axis from the start pose (1.5 m before m1) to m4."""
+    start = robot.start_pose(world.meta.markers, world.meta.normal)
+    end = np.asarray(world.meta.markers)[3]
+    dist = float(np.linalg.norm(end[:2] - start[:2]))
+    return Trajectory.straight(start[:2], float(start[2]), speed, dist / speed)
 
 
 @dataclass(frozen=True, eq=False)

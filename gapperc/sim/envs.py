@@ -28,6 +28,7 @@ from gymnasium import spaces
 
 from gapperc import robot
 from gapperc.errors import ConfigError
+from gapperc.grid import GRID_SIZE, tau_label
 from gapperc.sim.grid_source import GridSource, make_grid_source
 from gapperc.sim.labels import aux_labels, polar, sample_start
 from gapperc.sim.physics import DriveParams, RobotSim
@@ -64,7 +65,7 @@ class _Base(gym.Env):
         self.render_mode = render_mode
         self._sims: dict[int, RobotSim] = {}
         self.observation_space = spaces.Dict({
-            "grid": spaces.Box(0, 1, (1, 80, 80), np.uint8),
+            "grid": spaces.Box(0, 1, (1, GRID_SIZE, GRID_SIZE), np.uint8),
             "state": spaces.Box(-np.inf, np.inf, (5, 7), np.float32),
         })
 
@@ -112,7 +113,7 @@ class _Base(gym.Env):
         return bool(abs(p[3]) > TIP_OVER_RAD or abs(p[4]) > TIP_OVER_RAD)
 
     def render(self):
-        from gapperc.evaluate.render import grid_image
+        from gapperc.render import grid_image
 
         return grid_image(self.grid)[..., ::-1].copy()
 
@@ -125,11 +126,9 @@ class GapBehaviourEnv(_Base):
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def _start_pose(self):
-        m = self.world.meta
-        n = np.asarray(m.normal)
-        centre = np.asarray(m.markers[0]) - 1.5 * n
-        return sample_start(self.world, self.np_random, centre=centre, radius=1.5,
-                            heading=float(np.arctan2(n[1], n[0])), heading_spread=1.5)
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal)
+        return sample_start(self.world, self.np_random, centre=centre[:2], radius=1.5, heading=float(centre[2]),
+                            heading_spread=1.5)
 
     def reset(self, *, seed=None, options=None):
         self._start(seed, options)
@@ -180,10 +179,8 @@ class BehaviourSelectionEnv(_Base):
         self.action_space = spaces.Box(0.0, 1.0, (1,), np.float32)
 
     def _start_pose(self):
-        m = self.world.meta
-        n = np.asarray(m.normal)
-        centre = np.asarray(m.markers[1]) - 4.5 * n
-        return sample_start(self.world, self.np_random, centre=centre, radius=1.5, heading=0.0,
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=1, back_m=4.5)
+        return sample_start(self.world, self.np_random, centre=centre[:2], radius=1.5, heading=0.0,
                             heading_spread=np.pi)
 
     def _goal_xy(self):
@@ -194,7 +191,7 @@ class BehaviourSelectionEnv(_Base):
 
     def _info(self, extra=None):
         pose = self.sim.pose2d()
-        info = {"aux": aux_labels(self.world, pose), "tau_label": float(self.target in (1, 2)),
+        info = {"aux": aux_labels(self.world, pose), "tau_label": tau_label(self.target),
                 "target": f"m{self.target + 1}", "world": self.world.name, "pose": pose.astype(np.float32),
                 "success": False}
         info.update(extra or {})
@@ -206,7 +203,7 @@ class BehaviourSelectionEnv(_Base):
 
     def step(self, action):
         tau = float(np.clip(np.asarray(action, np.float64).reshape(-1)[0], 0, 1))
-        label = float(self.target in (1, 2))
+        label = tau_label(self.target)
         obs = self._obs()
         ctx = Context(self.world, self.sim.pose2d(), self._goal_xy())
         use_gap = tau > 0.5

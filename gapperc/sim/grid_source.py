@@ -8,7 +8,7 @@ from typing import Protocol
 import numpy as np
 
 from gapperc.errors import ConfigError
-from gapperc.perception.crop import CELL_X, CELL_Y
+from gapperc.grid import CELL_X, CELL_Y, GRID_CENTRE, GRID_SIZE
 from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.sim.physics import CONTROL_DT, RobotSim
 from gapperc.world.doorway import swing_leaves
@@ -113,8 +113,10 @@ class NoisyGroundTruthSource(GroundTruthSource):
         self.shift_cells, self.view_m = shift_cells, view_m
         # sample points along the line from the robot to every cell, for the shadow test
         s = np.linspace(0.05, 0.95, 12)
-        self._ri = np.clip(np.round(39.5 - s[:, None, None] * (39.5 - np.arange(80))[None, :, None]), 0, 79).astype(int)
-        self._ci = np.clip(np.round(39.5 - s[:, None, None] * (39.5 - np.arange(80))[None, None, :]), 0, 79).astype(int)
+        k = GRID_CENTRE - np.arange(GRID_SIZE)
+        c, last = GRID_CENTRE, GRID_SIZE - 1
+        self._ri = np.clip(np.round(c - s[:, None, None] * k[None, :, None]), 0, last).astype(int)
+        self._ci = np.clip(np.round(c - s[:, None, None] * k[None, None, :]), 0, last).astype(int)
         self._dist = np.hypot(CELL_X[:, None], CELL_Y[None, :])
 
     def reset(self, world, sim, rng):

@@ -15,10 +15,9 @@ def attempt_gap(world: World, *, seed: int = 0, max_steps: int = 300, start=None
     distribution, drawn from ``seed``) until the robot reaches m3, the exit marker (its rear is then
     clear of the wall), or ``max_steps`` of 0.1 s pass. Returns success, steps, final pose, contacts."""
     rng = np.random.default_rng(seed)
-    n = np.asarray(world.meta.normal)
     if start is None:
-        start = sample_start(world, rng, centre=np.asarray(world.meta.markers[0]) - 1.5 * n, radius=1.5,
-                             heading=float(np.arctan2(n[1], n[0])), heading_spread=1.5)
+        centre = robot.start_pose(world.meta.markers, world.meta.normal)
+        start = sample_start(world, rng, centre=centre[:2], radius=1.5, heading=float(centre[2]), heading_spread=1.5)
     sim = RobotSim(world, seed=seed)
     sim.reset(start)
     m3 = np.asarray(world.meta.markers[2])[:2]

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from gapperc import robot
-from gapperc.perception.crop import GRID_RES, GRID_SIZE
+from gapperc.grid import GRID_CENTRE, GRID_RES, GRID_SIZE, cell_of
 
 HEADING_BINS = 36
 """Heading resolution of the closed set (10°)."""
@@ -43,11 +43,6 @@ class PlannerConfig:
     max_expansions: int = 20000
 
 
-def _cells(x, y):
-    """base_link (x, y) → continuous (row, col): cell (r, c) has its centre at integers r, c."""
-    return 39.5 - np.asarray(x) / GRID_RES, 39.5 - np.asarray(y) / GRID_RES
-
-
 class Footprint:
     """The robot rectangle (grown by ``margin``) against grid cells taken as full 0.1 m squares:
     exact by the separating-axis test on the two rectangles' four edge normals."""
@@ -64,10 +59,10 @@ class Footprint:
         ``clearance`` (80, 80): :func:`clearance` of ``occ``, to settle most poses without the exact test."""
         x, y, th = np.atleast_1d(x).astype(float), np.atleast_1d(y).astype(float), np.atleast_1d(th).astype(float)
         if clearance is not None:
-            rr, cc = _cells(x, y)
+            rr, cc = cell_of(x, y)
             ri, ci = np.round(rr).astype(int), np.round(cc).astype(int)
             inside = (ri >= 0) & (ri < GRID_SIZE) & (ci >= 0) & (ci < GRID_SIZE)
-            d = np.where(inside, clearance[np.clip(ri, 0, 79), np.clip(ci, 0, 79)], -1.0) - GRID_RES * 0.71
+            d = np.where(inside, clearance[np.clip(ri, 0, GRID_SIZE - 1), np.clip(ci, 0, GRID_SIZE - 1)], -1.0) - GRID_RES * 0.71
             sure_free = d > math.hypot(self.hl, self.hw)
             sure_hit = (d + 2 * GRID_RES * 0.71 < self.hw) | ~inside
             out = sure_hit.copy()
@@ -75,11 +70,11 @@ class Footprint:
             if todo.any():
                 out[todo] = self.collides(occ, x[todo], y[todo], th[todo])
             return out
-        rr, cc = _cells(x, y)
+        rr, cc = cell_of(x, y)
         ri = np.round(rr).astype(int)[:, None] + self.dr[None]
         ci = np.round(cc).astype(int)[:, None] + self.dc[None]
-        dx = (39.5 - ri) * GRID_RES - x[:, None]
-        dy = (39.5 - ci) * GRID_RES - y[:, None]
+        dx = (GRID_CENTRE - ri) * GRID_RES - x[:, None]
+        dy = (GRID_CENTRE - ci) * GRID_RES - y[:, None]
         c, s = np.abs(np.cos(th))[:, None], np.abs(np.sin(th))[:, None]
         cs, sn = np.cos(th)[:, None], np.sin(th)[:, None]
         u, v = cs * dx + sn * dy, -sn * dx + cs * dy
@@ -125,7 +120,7 @@ def distance_heuristic(occ: np.ndarray, goal_xy, erode: float) -> np.ndarray:
     from scipy.sparse.csgraph import dijkstra
 
     ok = clearance(occ) >= erode
-    gr, gc = (int(round(float(v))) for v in _cells(*goal_xy))
+    gr, gc = (int(round(float(v))) for v in cell_of(*goal_xy))
     out = np.full(occ.shape, np.inf)
     if not (0 <= gr < GRID_SIZE and 0 <= gc < GRID_SIZE):
         return out
@@ -141,7 +136,7 @@ def distance_heuristic(occ: np.ndarray, goal_xy, erode: float) -> np.ndarray:
 
 def grid_astar(occ: np.ndarray, start_xy, goal_xy, erode: float) -> float:
     """Length (m) of the plain 8-connected grid A* path on the eroded grid (the baseline planner)."""
-    return float(distance_heuristic(occ, goal_xy, erode)[tuple(int(round(float(v))) for v in _cells(*start_xy))])
+    return float(distance_heuristic(occ, goal_xy, erode)[tuple(int(round(float(v))) for v in cell_of(*start_xy))])
 
 
 @dataclass(frozen=True)
@@ -197,7 +192,7 @@ class HybridAStar:
         clear = clearance(occ)
 
         def heur(x, y):
-            r, c = _cells(x, y)
+            r, c = cell_of(x, y)
             r, c = np.clip(np.round(r).astype(int), 0, 79), np.clip(np.round(c).astype(int), 0, 79)
             slack = cfg.goal_tolerance + GRID_RES * 0.71  # h is from cell centres to the goal cell
             return np.maximum(h[r, c] - slack, np.hypot(np.asarray(x) - goal_xy[0], np.asarray(y) - goal_xy[1]) - cfg.goal_tolerance)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gapperc.sim.labels import wrap
+from gapperc.grid import wrap_angle as wrap
 from gapperc.world.world import World
 
 

@@ -1,10 +1,11 @@
-"""Pictures of grids: robot facing up, free white, occupied/unknown black, the footprint in red."""
+"""Pictures of grids, for every stage: robot facing up, free white, occupied black, unknown grey,
+the footprint in red; PNG files written whole."""
 from __future__ import annotations
 
 import numpy as np
 
 from gapperc import robot
-from gapperc.perception.crop import GRID_RES, GRID_SIZE
+from gapperc.grid import GRID_RES, GRID_SIZE, UNKNOWN
 
 
 def grid_image(grid: np.ndarray, *, scale: int = 4, footprint: bool = True, unknown: np.ndarray | None = None) -> np.ndarray:
@@ -69,3 +70,11 @@ def write_png(path, img: np.ndarray):
     from gapperc.files import write_bytes
 
     return write_bytes(path, png_bytes(img))
+
+
+def write_strip(states: np.ndarray, stem, *, every: int = 10):
+    """``STEM.png``: every ``every``-th three-state grid (T, 80, 80) side by side (unknown grey)."""
+    from pathlib import Path
+
+    imgs = [grid_image(st != 0, unknown=st == UNKNOWN) for st in states[::every]]
+    return [write_png(Path(stem).with_suffix(".png"), strip(imgs))]
