@@ -21,6 +21,7 @@ demo: setup
 	$(VENV)/bin/gapperc demo --out $(DEMO_OUT) --overwrite
 
 test: setup
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 
 clean:

@@ -110,7 +110,8 @@ def make_world(
 def render_grid(
     world: Path = typer.Argument(..., help="World sidecar, mesh or world-set folder."),
     out: Path = typer.Option(..., "--out", help="Output PNG (one world) or folder (several)."),
-    x: Optional[float] = typer.Option(None, callback=finite, help="Pose x, m (default the gap behaviour's start pose)."),
+    x: Optional[float] = typer.Option(None, callback=finite,
+                                      help="Pose x, m (default the gap behaviour's start pose)."),
     y: Optional[float] = typer.Option(None, callback=finite, help="Pose y, m (default the start pose)."),
     yaw: Optional[float] = typer.Option(None, callback=finite, help="Pose yaw, rad (default facing the gap)."),
     overwrite: bool = typer.Option(False, help="Replace an existing PNG, or a folder gapperc wrote."),
@@ -144,9 +145,11 @@ def render_grid(
 def raycast_world(
     world: Path = typer.Argument(..., help="World sidecar or mesh (with its sidecar beside it)."),
     out: Path = typer.Option(..., "--out", help="Output .npz file (--format npz) or folder (other formats)."),
-    trajectory: Optional[Path] = typer.Option(None, help="Timed poses: CSV t,x,y,yaw (or t,x,y,z,roll,pitch,yaw) or .npz "
+    trajectory: Optional[Path] = typer.Option(None,
+                                              help="Timed poses: CSV t,x,y,yaw (or t,x,y,z,roll,pitch,yaw) or .npz "
                                                          "(default: straight through the gap at 0.5 m/s)."),
-    duration: Optional[float] = typer.Option(None, callback=positive, help="Seconds to simulate (default: the whole trajectory)."),
+    duration: Optional[float] = typer.Option(None, callback=positive,
+                                             help="Seconds to simulate (default: the whole trajectory)."),
     noise: str = typer.Option("default", help="Noise preset: none, default or harsh."),
     odometry: str = typer.Option("none", help="Odometry error preset of the believed poses: none, default or harsh."),
     rpm: float = typer.Option(600.0, callback=finite, help="Puck spin, 300-1200 RPM."),
@@ -155,12 +158,14 @@ def raycast_world(
     gimbal_rev_s: float = typer.Option(0.5, callback=finite, help="Gimbal spin, rev/s (0: fixed puck)."),
     mount_height: float = typer.Option(0.85, callback=finite, help="Gimbal height above base_link, m."),
     range_max: float = typer.Option(100.0, callback=positive, help="Maximum range, m."),
-    fmt: str = typer.Option("npz", "--format", help="npz (one file), npz-per-rev, pcd or ply (one file per revolution), "
+    fmt: str = typer.Option("npz", "--format",
+                            help="npz (one file), npz-per-rev, pcd or ply (one file per revolution), "
                                                     "or bag (PointCloud2 and poses; see --storage)."),
     storage: str = typer.Option("mcap", help="Bag storage for --format bag: mcap, sqlite3 or ros1."),
     frame: str = typer.Option("map", help="Frame of PCD/PLY clouds: map (undistorted) or sensor."),
     seed: int = typer.Option(0, **SEED),
-    overwrite: bool = typer.Option(False, help="Replace an existing output file, or a folder gapperc wrote (never a bag)."),
+    overwrite: bool = typer.Option(False,
+                                   help="Replace an existing output file, or a folder gapperc wrote (never a bag)."),
 ) -> None:
     """Simulate the tilted spinning VLP-16 driving through a world; write its clouds."""
     from tqdm import tqdm
@@ -217,7 +222,8 @@ def fuse(
     from gapperc.perception.run import fuse_scans, load_clouds, metrics_path, save_fused
     from gapperc.world import load_world
 
-    claim_outputs([out, *(preview_paths(out.with_suffix("")) if preview else ()), *([metrics_path(out)] if world else ())],
+    claim_outputs([out, *(preview_paths(out.with_suffix("")) if preview else ()),
+                   *([metrics_path(out)] if world else ())],
                   inputs=[clouds] + ([world, world.with_suffix(".json")] if world else []), overwrite=overwrite)
     scans, believed, true, sensor = load_clouds(clouds)
     w = load_world(world) if world else None
@@ -230,8 +236,9 @@ def fuse(
         from gapperc.evaluate.preview import write_preview
 
         written += write_preview(res, out.with_suffix(""))
-    line = (f"{len(scans)} scans fused, {res.stats['points']:,} points, {res.stats['rejected_non_finite']} non-finite and "
-            f"{res.stats['rejected_out_of_range']} out-of-range rejected")
+    st = res.stats
+    line = (f"{len(scans)} scans fused, {st['points']:,} points, {st['rejected_non_finite']} non-finite and "
+            f"{st['rejected_out_of_range']} out-of-range rejected")
     if res.metrics:
         m = res.metrics[-1]
         line += (f"; last grid: occupied IoU {m['occupied']['iou']:.3f}, unknown {m['unknown_fraction']:.1%}, "
@@ -245,7 +252,8 @@ def fuse(
 @guarded
 def record(
     world: Path = typer.Argument(..., help="World sidecar or mesh."),
-    out: Path = typer.Option(..., "--out", help="Output bag (a folder for ROS 2, a .bag file for ROS 1); never overwritten."),
+    out: Path = typer.Option(..., "--out",
+                             help="Output bag (a folder for ROS 2, a .bag file for ROS 1); never overwritten."),
     storage: str = typer.Option("mcap", help="mcap (ROS 2), sqlite3 (ROS 2) or ros1."),
     distro: str = typer.Option("humble", help="ROS 2 distribution of the type store: humble, iron, jazzy, foxy."),
     seconds: float = typer.Option(15.0, callback=positive, help="Episode length after 0.5 s of standing still, s."),
@@ -276,9 +284,11 @@ def record(
 @app.command("bag-to-grid")
 @guarded
 def bag_to_grid(
-    bags: list[Path] = typer.Argument(..., help="Bags: ROS 2 folders (sqlite3 or mcap), bare .mcap files or ROS 1 .bag."),
+    bags: list[Path] = typer.Argument(...,
+                                      help="Bags: ROS 2 folders (sqlite3 or mcap), bare .mcap files or ROS 1 .bag."),
     out: Path = typer.Option(..., "--out", help="Output grid shard (.npz); a preview STEM.png beside it."),
-    lidar_topic: Optional[str] = typer.Option(None, help="Lidar topic (default: the first PointCloud2 or VelodyneScan)."),
+    lidar_topic: Optional[str] = typer.Option(None,
+                                              help="Lidar topic (default: the first PointCloud2 or VelodyneScan)."),
     pose_topic: Optional[str] = typer.Option(None, help="Odometry (or /tf) topic of the poses (default: auto)."),
     pose_source: str = typer.Option("auto", help="auto, odom, tf or none (a static sensor)."),
     sensor_height: Optional[float] = typer.Option(None, callback=finite, help="Height above the ground of a static "
@@ -358,7 +368,7 @@ def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overw
     cfg = TrainConfig(mode=mode, grid_source=grid_source, epochs=epochs, seed=seed)
     ds = GapDataset(data, grid_source)
     GapDataset(test_data, "gt")
-    model, losses = train(ds, cfg, progress=lambda e, l: typer.echo(f"epoch {e + 1}/{epochs}: loss {l:.4f}"))
+    model, losses = train(ds, cfg, progress=lambda e, loss: typer.echo(f"epoch {e + 1}/{epochs}: loss {loss:.4f}"))
     test = {src: evaluate(model, GapDataset(test_data, src)) for src in ("gt", "lidar")}
     metrics = {"train_losses": losses, "train": evaluate(model, ds), "test": test}
     path = save_checkpoint(model, out, cfg=cfg, metrics=metrics, command=command,
@@ -408,7 +418,8 @@ def train_selector(
 @guarded
 def demo(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder."),
-    overwrite: bool = typer.Option(False, help="Replace the folder of an earlier demo (never a folder gapperc did not write)."),
+    overwrite: bool = typer.Option(False,
+                                   help="Replace the folder of an earlier demo (never one gapperc did not write)."),
 ) -> None:
     """The main job on the embedded default (the smoke world set), end to end."""
     from gapperc.evaluate.demo import run_demo

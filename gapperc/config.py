@@ -31,7 +31,8 @@ def build_config(cls: type[T], path: str | Path | None = None, section: str | No
     unknown = sorted(set(values) - known)
     if unknown:
         where = f"{path}: " if path is not None else ""
-        raise ConfigError(f"{where}unknown {cls.__name__} key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        raise ConfigError(f"{where}unknown {cls.__name__} key(s) {', '.join(unknown)}; "
+                          f"known: {', '.join(sorted(known))}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     try:
         return cls(**values)

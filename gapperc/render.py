@@ -8,7 +8,8 @@ from gapperc import robot
 from gapperc.grid import GRID_RES, GRID_SIZE, UNKNOWN
 
 
-def grid_image(grid: np.ndarray, *, scale: int = 4, footprint: bool = True, unknown: np.ndarray | None = None) -> np.ndarray:
+def grid_image(grid: np.ndarray, *, scale: int = 4, footprint: bool = True,
+               unknown: np.ndarray | None = None) -> np.ndarray:
     """(80, 80) grid → (80*scale, 80*scale, 3) uint8 BGR image. Cells in ``unknown`` are grey."""
     import cv2
 

@@ -46,9 +46,11 @@ def test_round_trip_clouds_poses_grids(tmp_path, smoke_worlds):
         with BagWriter(tmp_path / f"b_{storage}", storage=storage) as bag:
             out = bag.final
             for s in scans:
-                bag.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", C.cloud_msg(bag.ts, s.points, C.to_ns(s.stamp)),
+                bag.write("/velodyne_points", "sensor_msgs/msg/PointCloud2",
+                          C.cloud_msg(bag.ts, s.points, C.to_ns(s.stamp)),
                           C.to_ns(s.stamp))
-                bag.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(bag.ts, traj.at(np.array([s.stamp]))[0], [0.5, 0],
+                bag.write("/odom", "nav_msgs/msg/Odometry",
+                          C.odom_msg(bag.ts, traj.at(np.array([s.stamp]))[0], [0.5, 0],
                                                                        C.to_ns(s.stamp)), C.to_ns(s.stamp))
             grid = np.random.default_rng(0).integers(0, 3, (80, 80)).astype(np.uint8)
             bag.write("/grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, grid, 0), 0)
@@ -102,11 +104,13 @@ def test_sqlite3_bag_checked_with_python_sqlite3(tmp_path, smoke_worlds):
     db = next(out.glob("*.db3"))
     con = sqlite3.connect(db)
     topics = dict(con.execute("select name, type from topics"))
-    assert topics["/velodyne_points"] == "sensor_msgs/msg/PointCloud2" and topics["/labels"] == "gapperc_msgs/msg/Labels"
-    n = con.execute("select count(*) from messages m join topics t on m.topic_id = t.id where t.name = '/grid/perceived'").fetchone()[0]
+    assert topics["/velodyne_points"] == "sensor_msgs/msg/PointCloud2"
+    assert topics["/labels"] == "gapperc_msgs/msg/Labels"
+    n = con.execute("select count(*) from messages m join topics t on m.topic_id = t.id "
+                    "where t.name = '/grid/perceived'").fetchone()[0]
     assert n == rec["steps"]
-    blob = con.execute("select data from messages m join topics t on m.topic_id = t.id where t.name = '/grid/ground_truth' "
-                       "order by timestamp limit 1").fetchone()[0]
+    blob = con.execute("select data from messages m join topics t on m.topic_id = t.id "
+                       "where t.name = '/grid/ground_truth' order by timestamp limit 1").fetchone()[0]
     msg = typestore().deserialize_cdr(blob, "nav_msgs/msg/OccupancyGrid")
     np.testing.assert_array_equal(C.grid_from_msg(msg), rec["ground_truth"][0])
 
@@ -218,7 +222,8 @@ def test_bad_input_clear_errors(tmp_path, episode):
         bag._w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=bag.ts)
     with pytest.raises(BagError, match="never arrives"):
         read_bag([silent], pose_topic="/odom")
-    assert_clean_failure(cli("bag-to-grid", str(tmp_path / "missing"), "--out", str(tmp_path / "d.npz")), tmp_path / "d.npz")
+    assert_clean_failure(cli("bag-to-grid", str(tmp_path / "missing"), "--out", str(tmp_path / "d.npz")),
+                         tmp_path / "d.npz")
     del ts
 
 
@@ -231,8 +236,10 @@ def test_non_finite_points_warned_and_rest_fused(tmp_path, smoke_worlds):
         for s in scans:
             p = s.points.copy()
             p["x"][:7] = np.nan
-            bag.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", C.cloud_msg(bag.ts, p, C.to_ns(s.stamp)), C.to_ns(s.stamp))
-            bag.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(bag.ts, [-2, 0, 0, 0, 0, 0], [0, 0], C.to_ns(s.stamp)),
+            bag.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", C.cloud_msg(bag.ts, p, C.to_ns(s.stamp)),
+                      C.to_ns(s.stamp))
+            bag.write("/odom", "nav_msgs/msg/Odometry",
+                      C.odom_msg(bag.ts, [-2, 0, 0, 0, 0, 0], [0, 0], C.to_ns(s.stamp)),
                       C.to_ns(s.stamp))
     r = cli("bag-to-grid", str(out), "--out", str(tmp_path / "n.npz"))
     assert r.returncode == 0, r.stderr
@@ -279,7 +286,8 @@ def test_every_bag_named_is_used_or_refused(tmp_path, smoke_worlds):
             for s in part:
                 t = C.to_ns(s.stamp)
                 b.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", C.cloud_msg(b.ts, s.points, t), t)
-                b.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(b.ts, traj.at(np.array([s.stamp]))[0], [0, 0], t), t)
+                b.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(b.ts, traj.at(np.array([s.stamp]))[0], [0, 0], t),
+                        t)
         halves.append(bag)
     data = read_bag(halves)
     assert [s.stamp for s in data.scans] == pytest.approx([s.stamp for s in scans])

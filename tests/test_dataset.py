@@ -21,7 +21,8 @@ SPEC = DatasetSpec(world_set="smoke", episodes=3, grid_sources=("gt", "gt+noise"
 
 
 def tree_bytes(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted((folder / "data.zarr").rglob("*")) if p.is_file()}
+    files = sorted((folder / "data.zarr").rglob("*"))
+    return {str(p.relative_to(folder)): p.read_bytes() for p in files if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +98,8 @@ def test_short_training_lowers_loss_and_beats_the_mean(built):
 def test_bad_specs_outputs_and_checkpoints(built, tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "gapperc.cli", *a], capture_output=True, text=True)  # noqa: E731
     bad = tmp_path / "bad.toml"
-    for text in ('[dataset]\nepisodes = 2\ncolour = "red"\n', "[dataset]\nepisodes = 0\n", '[dataset]\ndriver = "autopilot"\n',
+    for text in ('[dataset]\nepisodes = 2\ncolour = "red"\n', "[dataset]\nepisodes = 0\n",
+                 '[dataset]\ndriver = "autopilot"\n',
                  "[dataset\n"):
         bad.write_text(text)
         r = run("build-dataset", str(bad), "--out", str(tmp_path / "x"))
@@ -128,7 +130,8 @@ def test_committed_checkpoints_load_and_predict(name, built):
     model = load_checkpoint(path)
     a = GapDataset(built).arrays()
     with torch.no_grad():
-        tau, aux = model(torch.from_numpy(a["grid"][:16]), torch.from_numpy(a["state"][:16]), torch.from_numpy(a["goal"][:16]))
+        tau, aux = model(torch.from_numpy(a["grid"][:16]), torch.from_numpy(a["state"][:16]),
+                         torch.from_numpy(a["goal"][:16]))
     assert tau.shape == (16,) and aux.shape == (16, 5) and torch.isfinite(aux).all()
     assert ((tau >= 0) & (tau <= 1)).all()
     card = path.with_suffix(".md").read_text()

@@ -129,7 +129,8 @@ def test_per_laser_bias_is_constant_per_laser(wall):
         m = noisy.points["ring"] == ring
         if m.sum() > 10:
             assert np.ptp(dr[m]) < 1e-5
-    assert np.std([dr[noisy.points["ring"] == k].mean() for k in range(16) if (noisy.points["ring"] == k).sum() > 10]) > 1e-3
+    ring = noisy.points["ring"]
+    assert np.std([dr[ring == k].mean() for k in range(16) if (ring == k).sum() > 10]) > 1e-3
 
 
 def test_angular_jitter_rms(wall):
@@ -156,11 +157,14 @@ def test_divergence_makes_mixed_pixels_at_an_edge():
     face = (wn[:, 1] < -0.5) & (wn[:, 1] > -6) & (wn[:, 2] > 0.05) & (wn[:, 2] < 2.4) & (wn[:, 0] > 3.2)
     assert face.sum() > 1000 and np.abs(wn[face, 0] - 3.5).max() < 1e-3
     # at the vertical edge (below the tops) the adaptive footprint finds the same mixed pixels
-    vertical_edge = lambda s: between(s) - ((s.world[:, 0] > 3.06) & (s.world[:, 0] < 3.49) & (s.world[:, 2] > 2.3)).sum()  # noqa: E731
+    def vertical_edge(s):
+        return between(s) - ((s.world[:, 0] > 3.06) & (s.world[:, 0] < 3.49) & (s.world[:, 2] > 2.3)).sum()
+
     _, adaptive = paired(w, div.replace(divergence_adaptive=True))
     assert vertical_edge(noisy) > 3 and vertical_edge(adaptive) == vertical_edge(noisy)
     # dual mode reports both surfaces where the edge splits a footprint more than merge_distance apart
-    _, dual = paired(w, div.replace(merge_distance=0.2), sensor=SensorConfig(tilt_deg=0, gimbal_rev_s=0, return_mode="dual"))
+    _, dual = paired(w, div.replace(merge_distance=0.2),
+                     sensor=SensorConfig(tilt_deg=0, gimbal_rev_s=0, return_mode="dual"))
     _, strongest = paired(w, div.replace(merge_distance=0.2))
     assert len(dual) > len(strongest)
 
@@ -205,7 +209,10 @@ def test_body_occludes_beams(wall):
     cfg = SensorConfig(tilt_deg=45.0, gimbal_rev_s=0.5)
     with_body = LidarSimulator(wall, cfg, self_occlusion=True).simulate(Trajectory.static((0, 0, 0)), 0.5)
     without = LidarSimulator(wall, cfg, self_occlusion=False).simulate(Trajectory.static((0, 0, 0)), 0.5)
-    on_floor = lambda scans: sum(((np.abs(s.world[:, 2]) < 1e-3) & (np.hypot(s.world[:, 0], s.world[:, 1]) < 1.0)).sum() for s in scans)  # noqa: E731
+    def on_floor(scans):
+        return sum(((np.abs(s.world[:, 2]) < 1e-3) & (np.hypot(s.world[:, 0], s.world[:, 1]) < 1.0)).sum()
+                   for s in scans)
+
     assert on_floor(without) > 100 and on_floor(with_body) == 0
 
 

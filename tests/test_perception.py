@@ -63,7 +63,8 @@ def test_no_return_beams_clear_free_space():
     ring = (np.hypot(*np.meshgrid(np.arange(80) - 39.5, np.arange(80) - 39.5, indexing="ij")) * 0.1)
     band = (ring > 2.5) & (ring < 4.0)
     on = fuse_static(w, pose, 20, sensor=sensor).states(np.array([pose]))[0]
-    off = fuse_static(w, pose, 20, sensor=sensor, cfg=PerceptionConfig(no_return_clear_m=0.0)).states(np.array([pose]))[0]
+    off = fuse_static(w, pose, 20, sensor=sensor,
+                      cfg=PerceptionConfig(no_return_clear_m=0.0)).states(np.array([pose]))[0]
     assert (on[band] == FREE).mean() > 0.5
     assert (off[band] == FREE).mean() < 0.05
 
@@ -138,7 +139,8 @@ def test_cli_fuse(tmp_path, smoke_worlds):
 def _turning(lean: float = 0.0) -> Trajectory:
     """A drive that turns, rolling and pitching by up to ``lean`` rad."""
     t = np.linspace(0.0, 2.0, 9)
-    poses = np.column_stack([-3 + t, 0.3 * np.sin(t), np.zeros_like(t), lean * np.cos(3 * t), lean * np.sin(t), 0.4 * t])
+    poses = np.column_stack([-3 + t, 0.3 * np.sin(t), np.zeros_like(t), lean * np.cos(3 * t), lean * np.sin(t),
+                             0.4 * t])
     return Trajectory(t, poses)
 
 
@@ -189,4 +191,5 @@ def test_bearing_bins_match_arctan2():
     assert edge.sum() < 1000
     np.testing.assert_array_equal(got[~edge], np.floor(bins[~edge]).astype(int) % 720)
     assert (np.abs(got[edge] - bins[edge]) < 1.01).all()
-    assert bearing_bin(1.0, 0.0, 720) == 360 and bearing_bin(-1.0, -1e-12, 720) == 0 and bearing_bin(0.0, 0.0, 720) == 360
+    assert bearing_bin(1.0, 0.0, 720) == 360 and bearing_bin(-1.0, -1e-12, 720) == 0
+    assert bearing_bin(0.0, 0.0, 720) == 360

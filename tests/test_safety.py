@@ -183,7 +183,8 @@ def test_user_errors_are_one_line_before_anything_is_written(world_dir, clouds, 
     # sidecar type errors and NaN vertices are named as such
     bad = tmp_path / "bad"
     bad.mkdir()
-    (bad / "w.json").write_text(json.dumps({"mesh": 5, "gap": {"centre": [0, 0, 0], "normal": [1, 0, 0], "width": 0.8}}))
+    (bad / "w.json").write_text(json.dumps({"mesh": 5,
+                                            "gap": {"centre": [0, 0, 0], "normal": [1, 0, 0], "width": 0.8}}))
     refused(cli("render-grid", bad / "w.json", "--out", tmp_path / "g.png"), "'mesh'")
     ply = (world_dir / "smoke_000.ply").read_bytes()
     side = json.loads(world.read_text())

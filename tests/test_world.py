@@ -133,13 +133,15 @@ def run_cli(*args):
 
 
 def test_cli_bad_input_one_line_exit_2_no_files(tmp_path):
-    for args in (["--set", "nope"], ["--width-min", "0.9", "--width-max", "0.8"], ["--width-min", "0", "--width-max", "0"]):
+    for args in (["--set", "nope"], ["--width-min", "0.9", "--width-max", "0.8"],
+                 ["--width-min", "0", "--width-max", "0"]):
         r = run_cli("make-world", "--out", str(tmp_path / "o"), *args)
         assert r.returncode == 2, r
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
         assert not (tmp_path / "o").exists()
     (tmp_path / "bad.ply").write_bytes(b"garbage")
-    (tmp_path / "bad.json").write_text(json.dumps({"mesh": "bad.ply", "gap": {"centre": [0, 0, 0], "normal": [1, 0, 0], "width": 1}}))
+    (tmp_path / "bad.json").write_text(json.dumps({"mesh": "bad.ply",
+                                                   "gap": {"centre": [0, 0, 0], "normal": [1, 0, 0], "width": 1}}))
     r = run_cli("render-grid", str(tmp_path / "bad.json"), "--out", str(tmp_path / "g.png"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "g.png").exists()

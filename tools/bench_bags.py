@@ -62,7 +62,8 @@ def main() -> None:
     out = {"bench": "bags", "scans": n, "bag_to_grid_scans_per_s": round(n / total, 1),
            "x_realtime": round(n / total / 10.0, 2), "plain_read_deserialize_scans_per_s": round(n / plain, 1),
            "read_s": round(t_read, 3), "deserialize_s": round(t_deser, 3), "read_decode_s": round(t_decode, 3),
-           "fuse_s": round(t_fuse, 3), "kernel_load_s": round(t_warm, 3), "ratio_vs_plain_read": round(plain / total, 3)}
+           "fuse_s": round(t_fuse, 3), "kernel_load_s": round(t_warm, 3),
+           "ratio_vs_plain_read": round(plain / total, 3)}
     print(f"bag-to-grid {n / total:7.1f} scans/s ({n / total / 10:.1f} x real time)   plain rosbags read + deserialise "
           f"{n / plain:7.1f} scans/s   split: read+decode {t_decode:.2f} s, fuse {t_fuse:.2f} s "
           f"(+ {t_warm:.2f} s once per process to load the compiled kernels)")

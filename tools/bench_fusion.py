@@ -53,8 +53,9 @@ def main() -> None:
 
     t_oct = min(_time(octomap) for _ in range(args.repeats))  # best of as many, as for gapperc
     rate, rate_oct = n_pts / best, n_pts / t_oct
-    print(f"gapperc: {len(scans) / best:7.1f} scans/s {rate / 1e6:6.2f} M points/s ({n_beams / best / 1e6:.2f} M beams/s "
-          f"incl. no-returns)   OctoMap: {rate_oct / 1e6:6.3f} M points/s   ratio {rate / rate_oct:.1f}x")
+    print(f"gapperc: {len(scans) / best:7.1f} scans/s {rate / 1e6:6.2f} M points/s "
+          f"({n_beams / best / 1e6:.2f} M beams/s incl. no-returns)   OctoMap: {rate_oct / 1e6:6.3f} M points/s   "
+          f"ratio {rate / rate_oct:.1f}x")
     print(json.dumps({"bench": "fusion", "scans_per_s": round(len(scans) / best, 1), "points_per_s": round(rate),
                       "beams_per_s": round(n_beams / best), "octomap_points_per_s": round(rate_oct),
                       "ratio_vs_octomap": round(rate / rate_oct, 2), "points_per_scan": round(n_pts / len(scans))}))

@@ -35,7 +35,8 @@ def main() -> None:
     world = make_world_set("smoke")[1]
     raster = world_raster(world)
     rng = np.random.default_rng(0)
-    poses = np.column_stack([rng.uniform(-8, 6, args.poses), rng.uniform(-5, 5, args.poses), rng.uniform(-np.pi, np.pi, args.poses)])
+    poses = np.column_stack([rng.uniform(-8, 6, args.poses), rng.uniform(-5, 5, args.poses),
+                             rng.uniform(-np.pi, np.pi, args.poses)])
     ground_truth_grids(world, poses[:100])
     best = np.inf
     for _ in range(3):
@@ -48,7 +49,8 @@ def main() -> None:
     t_ref = time.perf_counter() - t
     mismatch = float(np.mean(ref != fast[:n_ref]))
     rate, rate_ref = args.poses / best, n_ref / t_ref
-    print(f"batched: {rate:,.0f} crops/s   naive per-pose: {rate_ref:,.0f} crops/s   ratio {rate / rate_ref:.1f}x   cells differing {mismatch:.2e}")
+    print(f"batched: {rate:,.0f} crops/s   naive per-pose: {rate_ref:,.0f} crops/s   ratio {rate / rate_ref:.1f}x   "
+          f"cells differing {mismatch:.2e}")
     print(json.dumps({"bench": "grid", "crops_per_s": round(rate), "naive_crops_per_s": round(rate_ref),
                       "ratio_vs_naive": round(rate / rate_ref, 2), "poses": args.poses,
                       "cells_differing_float32_vs_float64": mismatch}))

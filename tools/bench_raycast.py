@@ -64,8 +64,10 @@ def main() -> None:
     print(f"raw open3d cast_rays     {raw_rate / 1e6:6.2f} M rays/s   trimesh+embreex {emb_rate / 1e6:6.2f} M rays/s")
     out["rays_per_s"] = out["noise_off_beams_per_s"]
     out["ratio_vs_open3d"] = out["noise_off_ratio_vs_open3d"]
-    print(json.dumps({k: (round(v, 3) if isinstance(v, float) and v < 1000 else (round(v) if isinstance(v, float) else v))
-                      for k, v in out.items()}))
+    def rounded(v):
+        return (round(v, 3) if v < 1000 else round(v)) if isinstance(v, float) else v
+
+    print(json.dumps({k: rounded(v) for k, v in out.items()}))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,8 @@ from gapperc.grid import GRID_HALF_M, GRID_RES, GRID_SIZE
 from gapperc.sensors.scan import POINT_DTYPE
 from gapperc.sensors.trajectory import quat_to_rpy, rpy_to_quat
 
-PC2_TYPES = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16, 5: np.int32, 6: np.uint32, 7: np.float32, 8: np.float64}
+PC2_TYPES = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16, 5: np.int32, 6: np.uint32, 7: np.float32,
+             8: np.float64}
 """sensor_msgs/PointField datatype codes."""
 _PC2_CODES = {np.dtype(v).str: k for k, v in PC2_TYPES.items()}
 
@@ -78,7 +79,8 @@ def grid_msg(ts, grid_states: np.ndarray, t_ns: int, frame: str = "base_link", t
     data = g[::-1, ::-1].T  # data[i, j]: x = -4 + (j + .5) 0.1, y = -4 + (i + .5) 0.1
     vals = np.where(data == 0, 0, np.where(data == 1, 100, -1)).astype(np.int8)
     corner = make(ts, "geometry_msgs/msg/Point", x=-GRID_HALF_M, y=-GRID_HALF_M, z=0.0)
-    origin = make(ts, "geometry_msgs/msg/Pose", position=corner, orientation=make(ts, "geometry_msgs/msg/Quaternion", w=1.0))
+    origin = make(ts, "geometry_msgs/msg/Pose", position=corner,
+                  orientation=make(ts, "geometry_msgs/msg/Quaternion", w=1.0))
     info = make(ts, "nav_msgs/msg/MapMetaData", map_load_time=stamp(ts, t_ns), resolution=GRID_RES, width=GRID_SIZE,
                 height=GRID_SIZE,
                 origin=origin)

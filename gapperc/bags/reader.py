@@ -157,7 +157,8 @@ class McapStorage:
                     return
                 except Exception as err:  # noqa: BLE001  a cut or garbled record: the rest is unreachable
                     if decode:
-                        self.warn(f"{f.name}: unreadable after chunk {seen} ({type(err).__name__}); the rest is skipped")
+                        self.warn(f"{f.name}: unreadable after chunk {seen} ({type(err).__name__}); "
+                                  "the rest is skipped")
                     return
                 if isinstance(rec, self._Footer):
                     return
@@ -276,7 +277,8 @@ class Sqlite3Storage:
     @staticmethod
     def _definitions(db) -> dict[str, tuple[str, str]]:
         try:
-            rows = db.execute("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions").fetchall()
+            rows = db.execute("SELECT topic_type, encoding, encoded_message_definition "
+                              "FROM message_definitions").fetchall()
         except sqlite3.Error:  # schema version < 4: no definitions in the bag
             return {}
         return {t: (d, {"ros2msg": "msg", "ros2idl": "idl"}.get(e, "")) for t, e, d in rows if d}
@@ -289,8 +291,9 @@ class Sqlite3Storage:
             marks = ",".join("?" * len(tids))
             done = 0
             try:
-                for tid, t, data in db.execute(f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) "
-                                               "ORDER BY timestamp, id", tids):
+                query = (f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) "
+                         "ORDER BY timestamp, id")
+                for tid, t, data in db.execute(query, tids):
                     yield self._by_topic[f, tid], int(t), bytes(data)
                     done += 1
                 continue
@@ -546,7 +549,9 @@ class BagSet:
         if isinstance(ts, BagError):
             raise ts
         try:
-            return ts.deserialize_ros1(raw, conn.msgtype) if conn.encoding == "ros1" else ts.deserialize_cdr(raw, conn.msgtype)
+            if conn.encoding == "ros1":
+                return ts.deserialize_ros1(raw, conn.msgtype)
+            return ts.deserialize_cdr(raw, conn.msgtype)
         except Exception as err:  # noqa: BLE001  rosbags raises many types for damaged bytes
             raise BagError(f"undecodable {conn.msgtype} ({type(err).__name__})") from err
 
@@ -582,7 +587,8 @@ class BagSet:
         except Exception as err:  # noqa: BLE001  a damaged or foreign definition
             if conn.msgtype in self._base[distro].types:
                 return self._base[distro]
-            return BagError(f"{conn.topic}: the bag's definition of {conn.msgtype} does not parse ({type(err).__name__})")
+            return BagError(f"{conn.topic}: the bag's definition of {conn.msgtype} does not parse "
+                            f"({type(err).__name__})")
         shared = self._shared.setdefault(distro, get_typestore(Stores.EMPTY))
         try:
             shared.register(typs)

@@ -4,8 +4,8 @@ the simulated lidar and perception stack running, every topic written with its s
 Topics: ``/velodyne_points`` (PointCloud2, XYZIRT per revolution, frame ``velodyne``, stamped at
 the revolution start), ``/velodyne_points/no_return`` (the same revolution's beams that returned
 nothing: x, y, z their unit direction, intensity 0; a separate topic so viewers never draw them
-as points, and mappers can clear along them), ``/tf`` (``odom`` → ``base_link`` believed, ``base_link`` → ``lidar_mount``
-with the gimbal angle), ``/tf_static`` (``map`` → ``odom`` identity, ``lidar_mount`` →
+as points, and mappers can clear along them), ``/tf`` (``odom`` → ``base_link`` believed,
+``base_link`` → ``lidar_mount`` with the gimbal angle), ``/tf_static`` (``map`` → ``odom`` identity, ``lidar_mount`` →
 ``velodyne`` tilt), ``/joint_states`` (``gimbal``), ``/odom`` (believed) and
 ``/ground_truth/odom`` (true) as Odometry, ``/cmd_vel`` (Twist), ``/grid/perceived`` and
 ``/grid/ground_truth`` (OccupancyGrid, robot-centric in ``base_link``), ``/markers``
@@ -80,7 +80,8 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
         ts = bag.ts
         tilt = np.deg2rad(sensor.tilt_deg)
         _write(bag, "tf_static", C.tf_msg(ts, [C.transform_msg(ts, "map", "odom", [0, 0, 0], [0, 0, 0], 0),
-                                               C.transform_msg(ts, "lidar_mount", "velodyne", [0, 0, 0], [0, tilt, 0], 0)]), 0.0)
+                                               C.transform_msg(ts, "lidar_mount", "velodyne", [0, 0, 0],
+                                                               [0, tilt, 0], 0)]), 0.0)
         _write(bag, "markers", C.markers_msg(ts, np.asarray(world.meta.markers), 0), 0.0)
         pose_prev = sim.pose6()
         target = 0

@@ -197,7 +197,8 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
             elif conn.topic == "/tf_static":
                 for tr in msg.transforms:
                     if _pose6(tr.transform.translation, tr.transform.rotation, 0.0) is None:
-                        raise BagError(f"non-finite or out-of-range transform {tr.header.frame_id} -> {tr.child_frame_id}")
+                        raise BagError(f"non-finite or out-of-range transform {tr.header.frame_id} -> "
+                                       f"{tr.child_frame_id}")
                     statics[(tr.header.frame_id, tr.child_frame_id)] = tr.transform
             elif conn.topic == "/joint_states" and "gimbal" in list(msg.name):
                 t, a = _stamp(msg.header), float(np.asarray(msg.position)[list(msg.name).index("gimbal")])
@@ -269,7 +270,8 @@ def _no_spikes(t: np.ndarray, xyz: np.ndarray, index: np.ndarray, topic: str, su
         v = np.linalg.norm(np.diff(ps, axis=0), axis=1) / np.maximum(np.diff(ts), 1e-3)
     spike = np.zeros(len(t), bool)
     spike[1:-1] = (v[:-1] > MAX_SPEED_M_S) & (v[1:] > MAX_SPEED_M_S)
-    spike[0], spike[-1] = v[0] > MAX_SPEED_M_S and v[1] <= MAX_SPEED_M_S, v[-1] > MAX_SPEED_M_S and v[-2] <= MAX_SPEED_M_S
+    spike[0] = v[0] > MAX_SPEED_M_S and v[1] <= MAX_SPEED_M_S
+    spike[-1] = v[-1] > MAX_SPEED_M_S and v[-2] <= MAX_SPEED_M_S
     keep[order[spike]] = False
     for k in index[~keep]:
         summary.skip(topic, int(k), f"a pose jump faster than {MAX_SPEED_M_S:.0f} m/s there and back")
@@ -444,7 +446,8 @@ def _copy_with_grids(paths, bag_out, storage, times, states, summary: BagSummary
                 except Exception:  # noqa: BLE001  undecodable, or a type the target store lacks
                     left_out[conn.topic] = left_out.get(conn.topic, 0) + 1
             for t, st in zip(times, states):
-                bag.write("/grid/bag_to_grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, st, C.to_ns(t)), C.to_ns(t))
+                bag.write("/grid/bag_to_grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, st, C.to_ns(t)),
+                          C.to_ns(t))
     finally:
         bags.close()
     if left_out:

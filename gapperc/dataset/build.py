@@ -145,7 +145,8 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
         "format": FORMAT, "spec": spec.to_dict(), "versions": _versions(), "episodes": spec.episodes,
         "samples": total, "episode_lengths": [lengths[i] for i in range(spec.episodes)],
         "episode_seeds": [episode_seed(spec, i) for i in range(spec.episodes)],
-        "split": {"world_set": spec.world_set, "worlds": sorted({int(v) for v in np.asarray(zarr.open_array(final / 'world'))})},
+        "split": {"world_set": spec.world_set,
+                  "worlds": sorted({int(v) for v in np.asarray(zarr.open_array(final / 'world'))})},
         "fields": {k: {"shape": list(s), "dtype": np.dtype(d).name} for k, (s, d) in FIELDS.items()},
         "sha256": {k: d.hexdigest() for k, d in digests.items()},
     }

@@ -67,8 +67,10 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
             tau, goal = 1.0, np.zeros(2, np.float32)
         rows["grid_gt"].append(np.packbits(gt, axis=-1))
         rows["grid_lidar"].append(np.packbits(obs["grid"][0], axis=-1) if lidar else np.zeros(PACKED, np.uint8))
-        rows["grid_noise"].append(np.packbits(corrupt(gt, noisy, rng), axis=-1) if noisy else np.zeros(PACKED, np.uint8))
-        rows["states3"].append(env.source.stack.states(pose[None])[0] if spec.three_state else np.zeros((GRID_SIZE, GRID_SIZE), np.uint8))
+        rows["grid_noise"].append(np.packbits(corrupt(gt, noisy, rng), axis=-1) if noisy
+                                  else np.zeros(PACKED, np.uint8))
+        rows["states3"].append(env.source.stack.states(pose[None])[0] if spec.three_state
+                               else np.zeros((GRID_SIZE, GRID_SIZE), np.uint8))
         rows["state"].append(obs["state"])
         rows["goal"].append(goal)
         rows["aux"].append(aux_labels(env.world, pose))

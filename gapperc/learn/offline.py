@@ -164,7 +164,8 @@ def save_checkpoint(model, out: str | Path, *, cfg: TrainConfig, metrics: dict, 
              "", f"{n_par:,} parameters.", "", "## Data", "", json.dumps(data, indent=1), "", "## Training config", "",
              json.dumps(asdict(cfg), indent=1), "", "## Metrics (test worlds)", ""]
     for src, m in metrics["test"].items():
-        lines.append(f"- {src} grids: width {m['width_error_cm']:.2f} cm, marker distance {m['marker_distance_error_m']:.3f} m, "
+        lines.append(f"- {src} grids: width {m['width_error_cm']:.2f} cm, "
+                     f"marker distance {m['marker_distance_error_m']:.3f} m, "
                      f"angle {m['marker_angle_error_deg']:.1f}°, τ accuracy {m['tau_accuracy']:.3f}, "
                      f"aux MSE {m['aux_mse']:.4f} (train-mean predictor {m['aux_mse_predicting_train_mean']:.4f})")
     write_text(md, "\n".join(lines) + "\n")
@@ -177,8 +178,8 @@ def load_checkpoint(path: str | Path) -> SelectorNet:
     except Exception as err:  # torch raises many types for a bad file
         raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
     if not isinstance(ck, dict) or ck.get("arch") != ARCH:
-        raise ConfigError(f"{path}: a checkpoint of another architecture ({ck.get('arch') if isinstance(ck, dict) else '?'}), "
-                          f"expected {ARCH}")
+        arch = ck.get("arch") if isinstance(ck, dict) else "?"
+        raise ConfigError(f"{path}: a checkpoint of another architecture ({arch}), expected {ARCH}")
     model = SelectorNet(**ck["net"])
     model.load_state_dict(ck["state_dict"])
     return model.eval()

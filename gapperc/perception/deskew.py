@@ -16,7 +16,8 @@ def _to_map(cloud: np.ndarray, stamp: float, trajectory: Trajectory, sensor: Sen
                   np.empty((len(cloud), 3)))
 
 
-def deskew(scan: Scan, trajectory: Trajectory, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def deskew(scan: Scan, trajectory: Trajectory,
+           sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Points and no-return beams of ``scan`` in ``map``.
 
     Returns ``(points (n, 3), origins (n, 3), nr_dirs (m, 3), nr_origins (m, 3))``: each return and

@@ -201,7 +201,8 @@ class PerceptionStack:
         t_ok &= ~far
         if not (t_ok.all() and nr_ok.all()):
             self.stats.rejected_out_of_range += int((~t_ok).sum() + (~nr_ok).sum())
-            scan = Scan(scan.stamp, scan.points[t_ok], scan.no_return[nr_ok], scan.world[t_ok] if len(scan.world) else scan.world)
+            scan = Scan(scan.stamp, scan.points[t_ok], scan.no_return[nr_ok],
+                        scan.world[t_ok] if len(scan.world) else scan.world)
         if len(scan.no_return):
             scan = Scan(scan.stamp, scan.points, np.compress(self._may_clear(scan.no_return, poses), scan.no_return),
                         scan.world)

@@ -7,5 +7,5 @@ from gapperc.sensors.scan import POINT_DTYPE, Scan, load_scans_npz, save_scans_n
 from gapperc.sensors.trajectory import Trajectory
 
 __all__ = ["LidarSimulator", "NoiseConfig", "ODOMETRY_PRESETS", "OdometryNoise", "POINT_DTYPE", "PRESETS", "Scan",
-           "SensorConfig", "Trajectory", "believed_trajectory", "drifted", "odometry_preset", "load_scans_npz", "preset", "save_scans_npz",
-           "write_cloud"]
+           "SensorConfig", "Trajectory", "believed_trajectory", "drifted", "odometry_preset", "load_scans_npz",
+           "preset", "save_scans_npz", "write_cloud"]

@@ -37,7 +37,8 @@ class SensorConfig:
         if self.return_mode == "single":
             object.__setattr__(self, "return_mode", "strongest")
         if self.return_mode not in RETURN_MODES:
-            raise ConfigError(f"return_mode must be one of {', '.join(RETURN_MODES)} or single, got {self.return_mode!r}")
+            raise ConfigError(f"return_mode must be one of {', '.join(RETURN_MODES)} or single, "
+                              f"got {self.return_mode!r}")
         if not RPM_RANGE[0] <= self.rpm <= RPM_RANGE[1]:
             raise ConfigError(f"rpm must be in {RPM_RANGE[0]:.0f}-{RPM_RANGE[1]:.0f}, got {self.rpm}")
         if not 0 <= self.range_min < self.range_max:

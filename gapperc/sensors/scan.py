@@ -10,7 +10,8 @@ import numpy as np
 from gapperc.files import atomic_output
 from gapperc.limits import MAX_SCAN_S
 
-POINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"), ("time", "<f4")])
+POINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"),
+                        ("time", "<f4")])
 """XYZIRT, as ``velodyne_pointcloud`` publishes. ``time`` is seconds from the revolution start."""
 
 

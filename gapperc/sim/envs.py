@@ -12,8 +12,8 @@ pitch beyond 1.2 rad); truncated after 180 steps of 0.1 s. Reward as PAPER.md, e
 goal marker (m1, then m4 once m1 is reached) in base_link; action τ in [0, 1]: τ > 0.5 runs the
 gap behaviour (a callable ``f(obs, ctx) -> [v, w]``; the scripted one by default), otherwise the
 behaviour stack (``gapperc.sim.behaviours.StackController``: Hybrid A* path follow, decollide,
-orientation correction, over the same grid; ``"go_to_goal"`` for a plain controller). Targets m1 → m2 → m3 → m4, each reached
-within 0.5 m; reward 1 - τ² while the target is m1 or m4, 1 - (τ - 1)² while m2 or m3. Start
+orientation correction, over the same grid; ``"go_to_goal"`` for a plain controller). Targets m1 → m2 → m3 → m4,
+each reached within 0.5 m; reward 1 - τ² while the target is m1 or m4, 1 - (τ - 1)² while m2 or m3. Start
 uniform in a 1.5 m disc centred 4.5 m before m2, heading uniform. Success (terminated) on
 reaching m4; truncated after 300 steps (30 s). ``info`` carries ``aux`` [w, m2_dist, m2_angle,
 m3_dist, m3_angle] and ``tau_label``.
@@ -106,7 +106,8 @@ class _Base(gym.Env):
         return {"grid": self.grid[None].astype(np.uint8), "state": self.states.copy()}
 
     def _reached(self, marker: int) -> bool:
-        return float(np.hypot(*(self.sim.pose2d()[:2] - np.asarray(self.world.meta.markers[marker])[:2]))) < robot.MARKER_REACH_M
+        d = self.sim.pose2d()[:2] - np.asarray(self.world.meta.markers[marker])[:2]
+        return float(np.hypot(*d)) < robot.MARKER_REACH_M
 
     def _tipped(self) -> bool:
         p = self.sim.pose6()

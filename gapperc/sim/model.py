@@ -111,14 +111,17 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     {''.join(leaves)}
     <body name="base_link" pos="0 0 0">
       <freejoint name="root"/>
-      <geom name="hull" type="box" contype="3" conaffinity="3" size="{L / 2:.4f} {W / 2:.4f} {(H - r) / 2:.4f}" pos="0 0 {r + (H - r) / 2:.4f}"
+      <geom name="hull" type="box" contype="3" conaffinity="3" size="{L / 2:.4f} {W / 2:.4f} {(H - r) / 2:.4f}"
+            pos="0 0 {r + (H - r) / 2:.4f}"
             mass="{hull_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001" rgba="0.2 0.3 0.2 1"/>
-      <geom name="sprocket_front" type="capsule" contype="3" conaffinity="3" fromto="{L / 2 - r:.4f} {-W / 2 + r:.4f} {r} {L / 2 - r:.4f} {W / 2 - r:.4f} {r}"
+      <geom name="sprocket_front" type="capsule" contype="3" conaffinity="3"
+            fromto="{L / 2 - r:.4f} {-W / 2 + r:.4f} {r} {L / 2 - r:.4f} {W / 2 - r:.4f} {r}"
             size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
-      <geom name="sprocket_rear" type="capsule" contype="3" conaffinity="3" fromto="{-L / 2 + r:.4f} {-W / 2 + r:.4f} {r} {-L / 2 + r:.4f} {W / 2 - r:.4f} {r}"
+      <geom name="sprocket_rear" type="capsule" contype="3" conaffinity="3"
+            fromto="{-L / 2 + r:.4f} {-W / 2 + r:.4f} {r} {-L / 2 + r:.4f} {W / 2 - r:.4f} {r}"
             size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
-      <geom name="payload" type="box" size="0.35 0.30 0.125" pos="0 0 {H + 0.125}" mass="0.5" contype="0" conaffinity="0"
-            rgba="0.3 0.3 0.3 1"/>
+      <geom name="payload" type="box" size="0.35 0.30 0.125" pos="0 0 {H + 0.125}" mass="0.5" contype="0"
+            conaffinity="0" rgba="0.3 0.3 0.3 1"/>
       <site name="track_left" pos="0 {W / 2:.4f} {r}"/>
       <site name="track_right" pos="0 {-W / 2:.4f} {r}"/>
       <site name="centre" pos="0 0 {r}"/>

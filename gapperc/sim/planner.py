@@ -62,7 +62,8 @@ class Footprint:
             rr, cc = cell_of(x, y)
             ri, ci = np.round(rr).astype(int), np.round(cc).astype(int)
             inside = (ri >= 0) & (ri < GRID_SIZE) & (ci >= 0) & (ci < GRID_SIZE)
-            d = np.where(inside, clearance[np.clip(ri, 0, GRID_SIZE - 1), np.clip(ci, 0, GRID_SIZE - 1)], -1.0) - GRID_RES * 0.71
+            last = GRID_SIZE - 1
+            d = np.where(inside, clearance[np.clip(ri, 0, last), np.clip(ci, 0, last)], -1.0) - GRID_RES * 0.71
             sure_free = d > math.hypot(self.hl, self.hw)
             sure_hit = (d + 2 * GRID_RES * 0.71 < self.hw) | ~inside
             out = sure_hit.copy()
@@ -195,7 +196,8 @@ class HybridAStar:
             r, c = cell_of(x, y)
             r, c = np.clip(np.round(r).astype(int), 0, 79), np.clip(np.round(c).astype(int), 0, 79)
             slack = cfg.goal_tolerance + GRID_RES * 0.71  # h is from cell centres to the goal cell
-            return np.maximum(h[r, c] - slack, np.hypot(np.asarray(x) - goal_xy[0], np.asarray(y) - goal_xy[1]) - cfg.goal_tolerance)
+            return np.maximum(h[r, c] - slack,
+                              np.hypot(np.asarray(x) - goal_xy[0], np.asarray(y) - goal_xy[1]) - cfg.goal_tolerance)
 
         sx, sy, sth = start
         if self.footprint.collides(occ, sx, sy, sth)[0] or not np.isfinite(heur(sx, sy)):

@@ -38,7 +38,8 @@ class GapVectorEnv(gym.vector.VectorEnv):
         worlds = _worlds(worlds)
         self.envs = [env_cls(worlds=worlds, **env_kwargs) for _ in range(num_envs)]
         self.num_envs = num_envs
-        self._batched = [isinstance(e.source, GroundTruthSource) and type(e.source) is GroundTruthSource for e in self.envs]
+        self._batched = [isinstance(e.source, GroundTruthSource) and type(e.source) is GroundTruthSource
+                         for e in self.envs]
         for e, b in zip(self.envs, self._batched):
             e.defer_grid = b
         self.single_observation_space = self.envs[0].observation_space

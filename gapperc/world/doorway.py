@@ -135,7 +135,8 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
     elif dtype == "threshold":
         h = float(rng.uniform(*c.threshold_height))
         params["threshold_height"] = h
-        boxes.append(_box("threshold", "threshold", (-c.threshold_depth / 2, yr, 0), (c.threshold_depth / 2, yl, h), 0.4))
+        boxes.append(_box("threshold", "threshold", (-c.threshold_depth / 2, yr, 0), (c.threshold_depth / 2, yl, h),
+                          0.4))
     elif dtype in ("single", "double"):
         lt = c.leaf_thickness
         if dtype == "single":
@@ -161,7 +162,8 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
         cy = rng.uniform(y0 + sy / 2 + 0.1, y1 - sy / 2 - 0.1)
         if abs(cy - yc) - sy / 2 < c.clutter_clearance or abs(cx) - sx / 2 < max(t, 0.5):
             continue
-        boxes.append(_box(f"clutter_{placed}", "clutter", (cx - sx / 2, cy - sy / 2, 0), (cx + sx / 2, cy + sy / 2, sz), 0.8))
+        boxes.append(_box(f"clutter_{placed}", "clutter", (cx - sx / 2, cy - sy / 2, 0), (cx + sx / 2, cy + sy / 2, sz),
+                          0.8))
         placed += 1
 
     centre = np.array([0.0, yc, 0.0])
