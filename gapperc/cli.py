@@ -183,9 +183,8 @@ def raycast_world(
     inputs = [world, world.with_suffix(".json")] + ([trajectory] if trajectory else [])
     if fmt != "bag":
         claim_output(out, inputs=inputs, overwrite=overwrite, folder=fmt != "npz")
+    odo, noise_cfg = odometry_preset(odometry), preset(noise)
     w = load_world(world)
-    odo = odometry_preset(odometry)
-    noise_cfg = preset(noise)
     sensor = SensorConfig(rpm=rpm, return_mode=return_mode, tilt_deg=tilt_deg, gimbal_rev_s=gimbal_rev_s,
                           mount_xyz=(0.0, 0.0, mount_height), range_max=range_max)
     traj = Trajectory.load(trajectory) if trajectory else None
@@ -278,7 +277,7 @@ def record(
     with tqdm(total=int(round(seconds / 0.1)) + 5, desc="steps", unit="step", disable=None) as bar:
         r = record_episode(w, out, storage=storage, distro=distro, seconds=seconds, noise=noise, odometry=odometry,
                            seed=seed, progress=bar.update)
-    typer.echo(f"{r['steps']} steps, reached {r['reached']} -> {r['path']}")
+    typer.echo(f"{r.steps} steps, reached {r.reached} -> {r.path}")
 
 
 @app.command("bag-to-grid")
@@ -307,6 +306,7 @@ def bag_to_grid(
     from gapperc.bags.writer import STORAGES
 
     choice(storage, STORAGES, "--storage")
+    choice(pose_source, ("auto", "odom", "tf", "none"), "--pose-source")
     with tqdm(desc="scans", unit="scan", disable=None) as bar:
         r = run(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
                 sensor_height=sensor_height, clouds_out=clouds_out, bag_out=bag_out, storage=storage, preview=preview,
@@ -345,7 +345,7 @@ def build_dataset(
             bar.set_postfix(samples_per_s=f"{samples[0] / max(time.perf_counter() - t0, 1e-9):.0f}")
 
         m = run(s, out, workers=workers, progress=progress)
-    typer.echo(f"{m['episodes']} episodes, {m['samples']} samples -> {out}")
+    typer.echo(f"{m.episodes} episodes, {m.samples} samples -> {out}")
 
 
 train_app = typer.Typer(help="Offline training of the selector network.", no_args_is_help=True)

@@ -33,9 +33,9 @@ def episode(tmp_path_factory, smoke_worlds):
 def test_bag_to_grid_reproduces_simulation_grids_exactly(episode, tmp_path):
     path, rec = episode
     r = bag_to_grid([path], tmp_path / "g.npz", pose_topic="/ground_truth/odom", preview=False)
-    np.testing.assert_array_equal(r.states, rec["perceived"])
+    np.testing.assert_array_equal(r.states, rec.perceived)
     with np.load(tmp_path / "g.npz") as f:
-        np.testing.assert_array_equal(np.unpackbits(f["grids"], axis=-1), (rec["perceived"] != 0).astype(np.uint8))
+        np.testing.assert_array_equal(np.unpackbits(f["grids"], axis=-1), (rec.perceived != 0).astype(np.uint8))
 
 
 def test_round_trip_clouds_poses_grids(tmp_path, smoke_worlds):
@@ -91,7 +91,7 @@ def test_mcap_bag_decoded_by_independent_reader(episode):
                 labels.append((list(m.aux), m.target))
             if channel.topic == "/velodyne_points":
                 clouds.append((m.width, m.point_step, {f.name: f.offset for f in m.fields}))
-    n = rec["steps"]
+    n = rec.steps
     assert counts["/velodyne_points"] == n and counts["/labels"] == n and counts["/grid/perceived"] == n
     assert counts["/tf_static"] == 1 and counts["/markers"] == 1
     assert clouds[0][1] == POINT_DTYPE.itemsize and clouds[0][2] == {k: v[1] for k, v in POINT_DTYPE.fields.items()}
@@ -108,11 +108,11 @@ def test_sqlite3_bag_checked_with_python_sqlite3(tmp_path, smoke_worlds):
     assert topics["/labels"] == "gapperc_msgs/msg/Labels"
     n = con.execute("select count(*) from messages m join topics t on m.topic_id = t.id "
                     "where t.name = '/grid/perceived'").fetchone()[0]
-    assert n == rec["steps"]
+    assert n == rec.steps
     blob = con.execute("select data from messages m join topics t on m.topic_id = t.id "
                        "where t.name = '/grid/ground_truth' order by timestamp limit 1").fetchone()[0]
     msg = typestore().deserialize_cdr(blob, "nav_msgs/msg/OccupancyGrid")
-    np.testing.assert_array_equal(C.grid_from_msg(msg), rec["ground_truth"][0])
+    np.testing.assert_array_equal(C.grid_from_msg(msg), rec.ground_truth[0])
 
 
 def test_real_vlp16_packets_decode_to_what_the_sensor_saw(real_packets_bag, tmp_path):

@@ -303,4 +303,4 @@ def test_damaged_episode_is_rolled_out_again(tmp_path):
     whole = ep.read_bytes()
     ep.write_bytes(whole[: len(whole) // 2])
     m = build_dataset(spec, tmp_path / "a")
-    assert ep.read_bytes() == whole and m["episodes"] == 2
+    assert ep.read_bytes() == whole and m.episodes == 2

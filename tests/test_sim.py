@@ -84,9 +84,9 @@ def test_pushed_leaf_swings_and_springs_back():
 def test_narrow_gap_blocked_wide_gap_passed():
     narrow = make_doorway(DoorwayConfig(width=(0.72, 0.74)), seed=5, door_type="plain")
     wide = make_doorway(DoorwayConfig(width=(0.85, 0.85)), seed=5, door_type="plain")
-    assert not attempt_gap(narrow)["success"]
+    assert not attempt_gap(narrow).success
     r = attempt_gap(wide)
-    assert r["success"] and r["pose"][0] > 0
+    assert r.success and r.pose[0] > 0
 
 
 def test_reward_terms_known_transition():

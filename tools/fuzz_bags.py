@@ -40,7 +40,7 @@ def record(work: Path, storage: str) -> Path:
     from gapperc.world import make_world_set
 
     return record_episode(make_world_set("smoke")[0], work / f"ref_{storage}", storage=storage, seconds=1.0,
-                          odometry="default", seed=0)["path"]
+                          odometry="default", seed=0).path
 
 
 def data_file(bag: Path) -> Path:

@@ -13,6 +13,7 @@ as points, and mappers can clear along them), ``/tf`` (``odom`` → ``base_link`
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,20 @@ TOPICS = {
 }
 
 
+@dataclass(frozen=True, eq=False)
+class RecordedEpisode:
+    """What :func:`record_episode` wrote: the bag's ``path``, its ``steps`` of 0.1 s, the grids the
+    simulation saw at each step's end ``times`` (T,): ``perceived`` (T, 80, 80) three-state and
+    ``ground_truth`` (T, 80, 80), and the marker the robot was heading for at the end."""
+
+    path: Path
+    steps: int
+    times: np.ndarray
+    perceived: np.ndarray
+    ground_truth: np.ndarray
+    reached: str
+
+
 def _write(bag, key, msg, t):
     topic, msgtype = TOPICS[key]
     bag.write(topic, msgtype, msg, C.to_ns(t))
@@ -55,7 +70,7 @@ def _write(bag, key, msg, t):
 
 def record_episode(world: World, out: str | Path, *, storage: str = "mcap", distro: str = "humble",
                    seconds: float = 15.0, noise: str = "default", odometry: str = "none", seed: int = 0,
-                   start=None, warmup: int = 5, progress=None) -> dict:
+                   start=None, warmup: int = 5, progress=None) -> RecordedEpisode:
     """Roll out one episode of the scripted gap behaviour and write it as a bag at ``out``.
     Returns a summary with the in-simulation grids (``perceived`` three-state, ``ground_truth``)."""
     if not (np.isfinite(seconds) and 0 < seconds <= MAX_EPISODE_S):
@@ -132,5 +147,4 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
             pose_prev = pose
             if progress is not None:
                 progress(1)
-    return {"path": bag.final, "steps": n_steps, "times": np.array(times), "perceived": np.array(perceived),
-            "ground_truth": np.array(truth), "reached": f"m{target + 1}"}
+    return RecordedEpisode(bag.final, n_steps, np.array(times), np.array(perceived), np.array(truth), f"m{target + 1}")

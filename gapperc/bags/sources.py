@@ -15,7 +15,9 @@ from gapperc.bags.types import BagError
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 
 
-class LidarSource(Protocol):
+class LidarMessageSource(Protocol):
+    """Turns one lidar message of type ``msgtype`` into a Scan."""
+
     msgtype: str
 
     def scan(self, msg, t_ns: int) -> Scan: ...
@@ -68,6 +70,6 @@ class VelodyneScanSource:
         return Scan(float(stamp.host) + t0, pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
 
 
-LIDAR_SOURCES: dict[str, type] = {PointCloud2Source.msgtype: PointCloud2Source,
+LIDAR_SOURCES: dict[str, type[LidarMessageSource]] = {PointCloud2Source.msgtype: PointCloud2Source,
                                   VelodyneScanSource.msgtype: VelodyneScanSource}
 """The explicit registry of lidar message types bag-to-grid reads."""

@@ -12,6 +12,7 @@ import hashlib
 import json
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -90,8 +91,18 @@ def _check_out(out: Path, spec: DatasetSpec) -> None:
         raise ConfigError(f"{out}: holds a dataset of another spec; choose a new --out (nothing was overwritten)")
 
 
-def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1, progress=None) -> dict:
-    """Build (or finish) the dataset of ``spec`` in ``out``. Returns the manifest."""
+@dataclass(frozen=True, eq=False)
+class BuiltDataset:
+    """A finished dataset: its folder, counts and ``manifest`` (the parsed ``manifest.json``)."""
+
+    path: Path
+    episodes: int
+    samples: int
+    manifest: dict
+
+
+def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1, progress=None) -> BuiltDataset:
+    """Build (or finish) the dataset of ``spec`` in ``out``."""
     import multiprocessing as mp
 
     import zarr
@@ -151,7 +162,7 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
         "sha256": {k: d.hexdigest() for k, d in digests.items()},
     }
     write_json(out / "manifest.json", manifest)
-    return manifest
+    return BuiltDataset(out, spec.episodes, total, manifest)
 
 
 def _versions() -> dict:

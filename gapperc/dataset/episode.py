@@ -8,7 +8,7 @@ from gapperc.dataset.spec import DatasetSpec
 from gapperc.grid import GRID_SIZE, tau_label
 from gapperc.perception import ground_truth_grids
 from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
-from gapperc.sim.grid_source import LidarSource, NoisyGroundTruthSource, corrupt
+from gapperc.sim.grid_source import LidarGridSource, NoisyGroundTruthSource, corrupt
 from gapperc.sim.labels import aux_labels
 from gapperc.sim.scripted import Context, scripted_gap
 
@@ -44,7 +44,7 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     wi = index % len(worlds)
     lidar = "lidar" in spec.grid_sources or spec.three_state
-    source = LidarSource(noise=spec.noise, odometry=spec.odometry, seed=seed) if lidar else "gt"
+    source = LidarGridSource(noise=spec.noise, odometry=spec.odometry, seed=seed) if lidar else "gt"
     stack = "stack" if spec.driver == "stack" else "go_to_goal"
     if spec.env == "selection":
         env = BehaviourSelectionEnv(worlds=worlds, grid_source=source, behaviour_stack=stack, max_steps=spec.max_steps)

@@ -80,5 +80,5 @@ def _bag_round_trip(world: World, out: Path) -> list[Path]:
 
     bag = out / f"episode_{world.name}"
     rec = record_episode(world, bag, seconds=12.0, odometry="default", seed=0)
-    res = bag_to_grid([rec["path"]], out / f"bag_grids_{world.name}.npz")
-    return [rec["path"], *res.written]
+    res = bag_to_grid([rec.path], out / f"bag_grids_{world.name}.npz")
+    return [rec.path, *res.written]

@@ -189,14 +189,14 @@ class LidarSimulator:
         hit = t_hit <= r_max
         # returns: list of (beam index, range, energy share) tuples as arrays
         if nz.n_subrays > 1:
-            beam_idx, rng_, inten = self._divergent_returns(b, dw, t_hit, prim, refl, cos_inc, hit)
+            beam_idx, ranges, inten = self._divergent_returns(b, dw, t_hit, prim, refl, cos_inc, hit)
         else:
-            beam_idx, rng_, inten = central_returns(t_hit, refl, cos_inc, r_max)
+            beam_idx, ranges, inten = central_returns(t_hit, refl, cos_inc, r_max)
         # range noise: along the ray, per laser bias plus Gaussian
         if nz.range_sigma > 0 or nz.range_bias_sigma > 0:
-            rng_ = rng_ + self.bias[b.laser[beam_idx]] + rng.normal(0.0, nz.range_sigma, len(rng_))
+            ranges = ranges + self.bias[b.laser[beam_idx]] + rng.normal(0.0, nz.range_sigma, len(ranges))
         # drop: random, with range and grazing incidence (per beam: all its returns go together)
-        ok = (rng_ >= r_min) & (rng_ <= r_max)
+        ok = (ranges >= r_min) & (ranges <= r_max)
         if nz.drop_rate > 0 or np.isfinite(nz.drop_range) or nz.drop_grazing > 0:
             keep_p = np.full(len(b.t), 1.0 - nz.drop_rate)
             if np.isfinite(nz.drop_range):
@@ -204,7 +204,7 @@ class LidarSimulator:
             if nz.drop_grazing > 0:
                 keep_p *= np.where(hit, 1.0 - np.exp(-cos_inc / nz.drop_grazing), 1.0)
             ok &= (rng.random(len(b.t)) < keep_p)[beam_idx]
-        beam_idx, rng_, inten = beam_idx[ok], rng_[ok], inten[ok]
+        beam_idx, ranges, inten = beam_idx[ok], ranges[ok], inten[ok]
         n_returned = np.count_nonzero(np.bincount(beam_idx, minlength=len(b.t))) if len(beam_idx) else 0
         n_ret, n_no = len(beam_idx), len(b.t) - n_returned
         if out is None:
@@ -212,65 +212,67 @@ class LidarSimulator:
         slab, w_slab = out
         pts, no, world = slab[:n_ret], slab[n_ret:n_ret + n_no], w_slab[:n_ret]
         rel, _, _, _, _, ring = self._table(t1 - t0)
-        fill_clouds(beam_idx, rng_, inten, b.dv, b.ov_z, ring, rel, b.rays, pts, world, no)
+        fill_clouds(beam_idx, ranges, inten, b.dv, b.ov_z, ring, rel, b.rays, pts, world, no)
         return Scan(float(t0), pts, no, world)
 
     def _divergent_returns(self, b: Beams, dw, t_hit, prim, refl, cos_inc, hit):
         """Sub-rays across each beam's footprint → (beam index, range, intensity) of its returns."""
         nz = self.noise
-        n_b, n_s = len(b.t), len(self._sub_w)
+        n_beams, n_subs = len(b.t), len(self._sub_w)
         if nz.divergence_adaptive:
             # the footprint (3 mrad) is about one azimuth step wide and far narrower than the 2° between
             # lasers, so an edge inside it shows as a range jump to the same laser's next firing
             r = np.where(hit, t_hit, np.float32(1e6))
             a, c = r[:-16], r[16:]
             jump = np.abs(a - c) > nz.edge_threshold * np.minimum(a, c)
-            edge = np.zeros(n_b, bool)
+            edge = np.zeros(n_beams, bool)
             edge[:-16] |= jump
             edge[16:] |= jump
-            if n_b >= 32:  # a revolution's first and last cycles are neighbours in azimuth
+            if n_beams >= 32:  # a revolution's first and last cycles are neighbours in azimuth
                 a, c = r[:16], r[-16:]
                 wrap = np.abs(a - c) > nz.edge_threshold * np.minimum(a, c)
                 edge[:16] |= wrap
                 edge[-16:] |= wrap
             sel = np.flatnonzero(edge)
         else:
-            sel = np.arange(n_b)
+            sel = np.arange(n_beams)
         # sub-ray directions: offsets along the puck's azimuth and elevation directions, in map
-        dv = b.dv[sel]
-        u = np.column_stack([-dv[:, 1], dv[:, 0], np.zeros(len(dv))])
-        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
-        v = np.cross(dv, u)
-        d_sub = dv[:, None, :] + self._sub_u[None, :, None] * u[:, None, :] + self._sub_v[None, :, None] * v[:, None, :]
+        d_centre = b.dv[sel]
+        across = np.column_stack([-d_centre[:, 1], d_centre[:, 0], np.zeros(len(d_centre))])
+        across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
+        up = np.cross(d_centre, across)
+        d_sub = (d_centre[:, None, :] + self._sub_u[None, :, None] * across[:, None, :]
+                 + self._sub_v[None, :, None] * up[:, None, :])
         d_sub_w = b.rotate(sel, d_sub)
         o_sub = np.broadcast_to(b.ow[sel][:, None, :], d_sub_w.shape)
-        th, pr, nm = self._cast(np.concatenate([o_sub, d_sub_w], axis=-1))
-        th, pr = th.reshape(len(sel), n_s), pr.reshape(len(sel), n_s)
-        nm = nm.reshape(len(sel), n_s, 3)
+        t_sub, prim_sub, normal_sub = self._cast(np.concatenate([o_sub, d_sub_w], axis=-1))
+        t_sub, prim_sub = t_sub.reshape(len(sel), n_subs), prim_sub.reshape(len(sel), n_subs)
+        normal_sub = normal_sub.reshape(len(sel), n_subs, 3)
         if self.self_occlusion:  # the body is centimetres away: the central ray decides for the footprint
             body = prim[sel] == len(self.face_reflectivity) - 1
-            th[body], pr[body] = t_hit[sel][body, None], prim[sel][body, None]
-            nm[body] = -dw[sel][body, None, :]
-        h = np.isfinite(th) & (th <= self.sensor.range_max)
-        ci = np.abs(np.einsum("ksi,ksi->ks", nm, d_sub_w))
-        e = self._sub_w * self.face_reflectivity[pr] * ci / np.maximum(np.where(h, th, 1.0), 1.0) ** 2
-        e = np.where(h, e, 0.0)
-        w = np.where(h, self._sub_w, 0.0)
+            t_sub[body], prim_sub[body] = t_hit[sel][body, None], prim[sel][body, None]
+            normal_sub[body] = -dw[sel][body, None, :]
+        hit_sub = np.isfinite(t_sub) & (t_sub <= self.sensor.range_max)
+        cos_sub = np.abs(np.einsum("ksi,ksi->ks", normal_sub, d_sub_w))
+        energy = (self._sub_w * self.face_reflectivity[prim_sub] * cos_sub
+                  / np.maximum(np.where(hit_sub, t_sub, 1.0), 1.0) ** 2)
+        energy = np.where(hit_sub, energy, 0.0)
+        weight = np.where(hit_sub, self._sub_w, 0.0)
         with np.errstate(all="ignore"):
-            rn = np.where(h, th, np.inf).min(axis=1)
-            rf = np.where(h, th, -np.inf).max(axis=1)
-            split = (rf - rn) > nz.merge_distance
-            mid = (rn + rf) / 2
-            near = h & (~split[:, None] | (th <= mid[:, None]))
-            far = h & split[:, None] & (th > mid[:, None])
+            r_first = np.where(hit_sub, t_sub, np.inf).min(axis=1)
+            r_last = np.where(hit_sub, t_sub, -np.inf).max(axis=1)
+            split = (r_last - r_first) > nz.merge_distance
+            mid = (r_first + r_last) / 2
+            near = hit_sub & (~split[:, None] | (t_sub <= mid[:, None]))
+            far = hit_sub & split[:, None] & (t_sub > mid[:, None])
             out = []
-            for m in (near, far):
-                en = (e * m).sum(1)
-                wn = (w * m).sum(1)
-                rng_ = (e * m * np.where(m, th, 0)).sum(1) / en
-                inten = (w * m * self.face_reflectivity[pr] * ci).sum(1) / wn
-                out.append((en, wn >= nz.min_return_fraction, rng_, inten))
-        (en_n, ok_n, r_n, i_n), (en_f, ok_f, r_f, i_f) = out
+            for surface in (near, far):
+                energy_in = (energy * surface).sum(1)
+                weight_in = (weight * surface).sum(1)
+                ranges = (energy * surface * np.where(surface, t_sub, 0)).sum(1) / energy_in
+                inten = (weight * surface * self.face_reflectivity[prim_sub] * cos_sub).sum(1) / weight_in
+                out.append((energy_in, weight_in >= nz.min_return_fraction, ranges, inten))
+        (en_n, ok_n, r_n, i_n), (en_f, ok_f, r_f, i_f) = out  # the near and the far surface
         mode = self.sensor.return_mode
         if mode == "strongest":
             pick_far = ok_f & (~ok_n | (en_f > en_n))
@@ -286,14 +288,14 @@ class LidarSimulator:
             r_s = np.concatenate([r_n[ok_n], r_f[ok_f]])
             i_s = np.concatenate([i_n[ok_n], i_f[ok_f]])
         # beams outside the adaptive selection: the central ray for the whole footprint
-        rest = np.ones(n_b, bool)
+        rest = np.ones(n_beams, bool)
         rest[sel] = False
         rest &= hit
         idx = np.concatenate([idx_s, np.flatnonzero(rest)])
-        rng_ = np.concatenate([r_s, t_hit[rest]]).astype(np.float64)
+        ranges = np.concatenate([r_s, t_hit[rest]]).astype(np.float64)
         inten = np.concatenate([i_s, (refl * cos_inc)[rest]])
         order = np.argsort(idx, kind="stable")
-        return idx[order], rng_[order], inten[order]
+        return idx[order], ranges[order], inten[order]
 
     def simulate(self, trajectory: Trajectory, duration: float, *, t_start: float = 0.0, progress=None) -> list[Scan]:
         """Consecutive revolutions covering [t_start, t_start + duration). Their clouds are views of

@@ -157,7 +157,8 @@ class GapBehaviourEnv(_Base):
         return self._obs(), gap_reward(terms), terminated, truncated, self._info(terms, success)
 
 
-Behaviour = Callable[[dict, Context], np.ndarray]
+Controller = Callable[[dict, Context], np.ndarray]
+"""A policy as the selection env runs it: ``f(obs, ctx) -> [v, w]`` (the gap behaviour, a plain controller)."""
 
 
 class BehaviourSelectionEnv(_Base):
@@ -165,8 +166,8 @@ class BehaviourSelectionEnv(_Base):
 
     max_steps = 300
 
-    def __init__(self, worlds=None, grid_source="gt", gap_behaviour: Behaviour = scripted_gap,
-                 behaviour_stack: Behaviour | str = "stack", **kw):
+    def __init__(self, worlds=None, grid_source="gt", gap_behaviour: Controller = scripted_gap,
+                 behaviour_stack: Controller | str = "stack", **kw):
         super().__init__(worlds, grid_source, **kw)
         if behaviour_stack == "stack":
             from gapperc.sim.behaviours import StackController

@@ -50,7 +50,7 @@ class GroundTruthSource(_LeafTracking):
         return ground_truth_grids(self.world, sim.pose2d()[None])[0]
 
 
-class LidarSource(_LeafTracking):
+class LidarGridSource(_LeafTracking):
     """Simulates the revolution of the last control step and fuses it (0.1 s = one revolution at
     600 RPM); ``warmup`` revolutions at the start pose before the first observation."""
 
@@ -146,7 +146,7 @@ def corrupt(g: np.ndarray, p: NoisyGroundTruthSource, rng: np.random.Generator) 
 
 
 def make_grid_source(name: str, **kw) -> GridSource:
-    sources = {"gt": GroundTruthSource, "lidar": LidarSource, "gt+noise": NoisyGroundTruthSource}
+    sources = {"gt": GroundTruthSource, "lidar": LidarGridSource, "gt+noise": NoisyGroundTruthSource}
     if name not in sources:
         raise ConfigError(f"unknown grid source {name!r}; known: {', '.join(sources)}")
     return sources[name](**kw)
