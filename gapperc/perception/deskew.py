@@ -11,9 +11,8 @@ from gapperc.sensors.trajectory import Trajectory
 
 def _to_map(cloud: np.ndarray, stamp: float, trajectory: Trajectory, sensor: SensorConfig, to_points: bool):
     """A POINT_DTYPE cloud's vectors and sensor origins in map (:func:`~gapperc.sensors.kernels.frames`)."""
-    return frames(cloud["x"], cloud["y"], cloud["z"], NO_OFFSET, cloud["time"], float(stamp), trajectory.times,
-                  trajectory.poses, *sensor.frame_params, to_points, np.empty((len(cloud), 3)),
-                  np.empty((len(cloud), 3)))
+    return frames(cloud["x"], cloud["y"], cloud["z"], NO_OFFSET, cloud["time"], float(stamp), trajectory.knots,
+                  sensor.kernel_params, to_points, np.empty((len(cloud), 3)), np.empty((len(cloud), 3)))
 
 
 def deskew(scan: Scan, trajectory: Trajectory,

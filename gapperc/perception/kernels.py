@@ -7,6 +7,7 @@ All lengths in m, angles in rad, world cells of ``res`` with ring index ``(ix % 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -63,6 +64,35 @@ def may_clear(x, y, z, tilt_z, rise, half_w, body_slope, tilt):
     return out
 
 
+class FusionParams(NamedTuple):
+    """The scalar parameters of :func:`fuse_scan`, built by ``PerceptionConfig.kernel_params``
+    (every field is documented on :class:`~.mapper.PerceptionConfig`)."""
+
+    res: float
+    map_cells: int
+    margin: float
+    half_l: float
+    half_w: float
+    top: float
+    max_range: float
+    obstacle_min: float
+    obstacle_max: float
+    ground_window: float
+    ground_rise: float
+    clear_m: float
+    polar_m: float
+    n_bearings: int
+    n_ranges: int
+    radius_cells: int
+    footprint_free: bool
+    steep: float
+    """Slope (descent per horizontal metre) beyond which a no-return beam may land on the body."""
+    l_hit: float
+    l_miss: float
+    l_min: float
+    l_max: float
+
+
 @njit(**_JIT)
 def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origin, diff, P, layers, boxes, out_stats):
     """Fuse one de-skewed scan into the ring-buffer map, in place.
@@ -71,23 +101,30 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
     beams (unit directions, origins), ``base`` (6,) the believed pose at mid-scan, ``logodds``
     (K, n*n) float32, ``ground`` (n*n,) float32 lowest return per cell (NaN: none), ``stamp``
     (K, n*n) the last scan id that hit each cell, ``origin`` (2,) world cell of the window's low
-    corner, ``diff`` (n_t, n_r + 1, K) int32 scratch, all zero (and left so), ``boxes`` (2, 2, 3) the
-    robot's body boxes.
-    ``P`` holds the scalar parameters in the order :class:`~.mapper.PerceptionStack` builds them.
+    corner, ``diff`` (n_t, n_r + 1, K) int32 scratch, all zero (and left so), ``P`` the
+    :class:`FusionParams`, ``layers`` (K + 1,) band heights, ``boxes`` (2, 2, 3) the robot's body.
     ``out_stats`` (3,) receives rejected non-finite, self and obstacle point counts.
     """
-    (res, n_f, margin, half_l, half_w, top, max_range, obstacle_min, obstacle_max, ground_window, ground_rise,
-     clear_m, polar_m, n_t_f, n_r_f, radius_cells_f, footprint_free, steep, l_hit, l_miss, l_min, l_max) = (
-        P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8], P[9], P[10], P[11], P[12], P[13], P[14], P[15],
-        P[16], P[17], P[18], P[19], P[20], P[21])
-    n, n_t, n_r, R = int(n_f), int(n_t_f), int(n_r_f), int(radius_cells_f)
-    l_hit, l_miss, l_min, l_max = np.float32(l_hit), np.float32(l_miss), np.float32(l_min), np.float32(l_max)
-    K = len(layers) - 1
+    rx_of, ry_of = _ring_rows(origin[0], P.map_cells), _ring_rows(origin[1], P.map_cells)
+    keep, flat, inside, cx_of, cy_of, centre_x, centre_y, n_bad, n_self = _select_returns(
+        pts, org, base, ground, origin, rx_of, ry_of, P)
+    gz, extend, near, n_obs = _hit_returns(pts, keep, flat, inside, cx_of, cy_of, base, ground, logodds, stamp,
+                                           scan_id, rx_of, ry_of, layers, centre_x, centre_y, P)
+    reach = _lay_rays(pts, org, keep, gz, extend, nr_d, nr_o, base, near, centre_x, centre_y, layers, boxes, diff, P)
+    free = _free_bits(diff, reach, len(layers) - 1)
+    _miss_window(free, reach, base, logodds, stamp, scan_id, origin, rx_of, ry_of, centre_x, centre_y,
+                 len(layers) - 1, P)
+    out_stats[0], out_stats[1], out_stats[2] = n_bad, n_self, n_obs
+
+
+@njit(**_JIT)
+def _select_returns(pts, org, base, ground, origin, rx_of, ry_of, P):
+    """Reject non-finite returns, the robot itself and far points; lower the ground layer under the
+    rest. Returns the kept mask, each return's ring cell and window cell, the mean sensor position
+    of the kept returns (the polar raster's centre) and the non-finite and self counts."""
+    res, n = P.res, P.map_cells
     c, s = math.cos(base[5]), math.sin(base[5])
     m = len(pts)
-    rx_of, ry_of = _ring_rows(origin[0], n), _ring_rows(origin[1], n)
-
-    # returns: reject non-finite, the robot itself and far points; update the ground layer
     keep = np.zeros(m, np.bool_)
     flat = np.empty(m, np.int64)
     inside = np.zeros(m, np.bool_)
@@ -102,10 +139,10 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             continue
         dx, dy = px - base[0], py - base[1]
         bx, by = c * dx + s * dy, -s * dx + c * dy
-        if abs(bx) < half_l + margin and abs(by) < half_w + margin and pz - base[2] < top:
+        if abs(bx) < P.half_l + P.margin and abs(by) < P.half_w + P.margin and pz - base[2] < P.top:
             n_self += 1
             continue
-        if (px - ox) ** 2 + (py - oy) ** 2 + (pz - oz) ** 2 > max_range * max_range:
+        if (px - ox) ** 2 + (py - oy) ** 2 + (pz - oz) ** 2 > P.max_range * P.max_range:
             continue
         keep[i] = True
         n_kept += 1
@@ -121,8 +158,18 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             if not g <= z32:
                 ground[flat[i]] = z32
     centre_x, centre_y = (sx / n_kept, sy / n_kept) if n_kept else (base[0], base[1])
+    return keep, flat, inside, cx_of, cy_of, centre_x, centre_y, n_bad, n_self
 
-    # local ground, layer and obstacle flag of each kept return; hits into the map
+
+@njit(**_JIT)
+def _hit_returns(pts, keep, flat, inside, cx_of, cy_of, base, ground, logodds, stamp, scan_id, rx_of, ry_of, layers,
+                 centre_x, centre_y, P):
+    """The local ground, layer and obstacle flag of each kept return; its hit into the map (once a
+    cell per scan). Returns the ground height per return, whether it extends its ray into its own
+    cell (a ground hit), the nearest obstacle per bearing and the obstacle count."""
+    n, n_t, K = P.map_cells, P.n_bearings, len(layers) - 1
+    l_hit, l_min, l_max = np.float32(P.l_hit), np.float32(P.l_min), np.float32(P.l_max)
+    m = len(pts)
     gz = np.empty(m)
     extend = np.zeros(m, np.bool_)
     near = np.full(n_t, np.inf)
@@ -140,10 +187,10 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
                         low = v
         if not np.isfinite(low):
             low = base[2]
-        g = min(max(low, base[2] - ground_window), base[2] + ground_rise)
+        g = min(max(low, base[2] - P.ground_window), base[2] + P.ground_rise)
         gz[i] = g
         h = pts[i, 2] - g
-        extend[i] = h <= obstacle_min
+        extend[i] = h <= P.obstacle_min
         k = -1
         while k < K and h > layers[k + 1]:
             k += 1
@@ -155,21 +202,29 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
                 logodds[k, f] = min(max(logodds[k, f] + l_hit, l_min), l_max)
             b = bearing_bin(pts[i, 0] - centre_x, pts[i, 1] - centre_y, n_t)
             near[b] = min(near[b], math.sqrt((pts[i, 0] - centre_x) ** 2 + (pts[i, 1] - centre_y) ** 2))
+    return gz, extend, near, n_obs
 
-    # ray clearing: difference array along range on the polar raster, per layer (``diff`` is all
-    # zero between calls; ``reach`` bounds what this scan touches), summed into per-layer bits
+
+@njit(**_JIT)
+def _lay_rays(pts, org, keep, gz, extend, nr_d, nr_o, base, near, centre_x, centre_y, layers, boxes, diff, P):
+    """Ray clearing: every kept return's ray, and every no-return beam that may clear (not rising
+    out of the band above the footprint, not into the body) up to ``clear_m`` or the nearest
+    obstacle on its bearing, into the difference array ``diff`` along range on the polar raster.
+    Returns ``reach`` (n_t,), the farthest bin marked per bearing."""
+    res, n_t, n_r, steep = P.res, P.n_bearings, P.n_ranges, P.steep
+    c, s = math.cos(base[5]), math.sin(base[5])
     reach = np.zeros(n_t, np.int64)
-    for i in range(m):
+    for i in range(len(pts)):
         if keep[i]:
             _lay_ray(org[i, 0], org[i, 1], org[i, 2], pts[i, 0], pts[i, 1], pts[i, 2], gz[i], extend[i],
-                     layers, polar_m, n_t, n_r, diff, reach)
+                     layers, P.polar_m, n_t, n_r, diff, reach)
     pitch_min = -steep / math.sqrt(1.0 + steep * steep)
     for j in range(len(nr_d)):
         dx, dy, dz, ox, oy, oz = nr_d[j, 0], nr_d[j, 1], nr_d[j, 2], nr_o[j, 0], nr_o[j, 1], nr_o[j, 2]
         if not (np.isfinite(dx) and np.isfinite(dy) and np.isfinite(dz)
                 and np.isfinite(ox) and np.isfinite(oy) and np.isfinite(oz)):
             continue
-        if dz > 0 and (base[2] + obstacle_max - oz) / dz * math.sqrt(dx * dx + dy * dy) < half_w:
+        if dz > 0 and (base[2] + P.obstacle_max - oz) / dz * math.sqrt(dx * dx + dy * dy) < P.half_w:
             continue  # rises out of the band above the robot's own footprint
         if dz < pitch_min:
             rx, ry = ox - base[0], oy - base[1]
@@ -178,13 +233,22 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             if (ray_box(o0, o1, o2, d0, d1, dz, boxes, 0, 0.01) < np.inf
                     or ray_box(o0, o1, o2, d0, d1, dz, boxes, 1, 0.01) < np.inf):
                 continue  # points into the robot's own body
+        clear_m = P.clear_m
         ex, ey, ez = ox + dx * clear_m, oy + dy * clear_m, oz + dz * clear_m
         r_e = math.sqrt((ex - centre_x) ** 2 + (ey - centre_y) ** 2)
         b = bearing_bin(ex - centre_x, ey - centre_y, n_t)
         scale = min(1.0, max(near[b] - res, 0.0) / max(r_e, 1e-9))
         _lay_ray(ox, oy, oz, ox + (ex - ox) * scale, oy + (ey - oy) * scale, oz + (ez - oz) * scale, base[2],
-                 False, layers, polar_m, n_t, n_r, diff, reach)
-    free = np.empty((n_t, n_r + 1), np.uint8)  # bit k: layer k seen free; valid up to reach
+                 False, layers, P.polar_m, n_t, n_r, diff, reach)
+    return reach
+
+
+@njit(**_JIT)
+def _free_bits(diff, reach, K):
+    """The difference array summed along range into per-layer bits (bit k: layer k seen free),
+    valid up to ``reach``; ``diff`` is zeroed on the way (all zero between calls)."""
+    n_t, n_r1 = diff.shape[0], diff.shape[1]
+    free = np.empty((n_t, n_r1), np.uint8)
     run = np.zeros(K, np.int64)
     for t in range(n_t):
         run[:] = 0
@@ -196,8 +260,17 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
                 if run[k] > 0:
                     bits |= 1 << k
             free[t, r] = bits
+    return free
 
-    # misses on the window's cells not hit this scan
+
+@njit(**_JIT)
+def _miss_window(free, reach, base, logodds, stamp, scan_id, origin, rx_of, ry_of, centre_x, centre_y, K, P):
+    """Misses on the window's cells in the clearing disc (and under the robot's footprint, when
+    ``footprint_free``) in the layers seen free, where this scan did not hit them."""
+    res, n, n_t, n_r, R, polar_m = P.res, P.map_cells, P.n_bearings, P.n_ranges, P.radius_cells, P.polar_m
+    half_l, half_w = P.half_l, P.half_w
+    l_miss, l_min, l_max = np.float32(P.l_miss), np.float32(P.l_min), np.float32(P.l_max)
+    c, s = math.cos(base[5]), math.sin(base[5])
     ccx, ccy = int(math.floor(centre_x / res)), int(math.floor(centre_y / res))
     r_clear, foot_r2 = n_r * polar_m, half_l * half_l + half_w * half_w
     for a in range(-R, R + 1):
@@ -214,7 +287,7 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
                 continue
             qx, qy = (wx + 0.5) * res, (wy + 0.5) * res
             fx, fy = qx - base[0], qy - base[1]
-            foot = (footprint_free and fx * fx + fy * fy < foot_r2
+            foot = (P.footprint_free and fx * fx + fy * fy < foot_r2
                     and abs(c * fx + s * fy) < half_l and abs(-s * fx + c * fy) < half_w)
             pr = int(math.sqrt((qx - centre_x) ** 2 + (qy - centre_y) ** 2) / polar_m)
             if pr >= n_r and not foot:
@@ -232,7 +305,6 @@ def fuse_scan(pts, org, nr_d, nr_o, base, logodds, ground, stamp, scan_id, origi
             for k in range(K):
                 if bits >> k & 1 and stamp[k, f] != scan_id:
                     logodds[k, f] = min(max(logodds[k, f] + l_miss, l_min), l_max)
-    out_stats[0], out_stats[1], out_stats[2] = n_bad, n_self, n_obs
 
 
 @njit(inline="always", **_JIT)

@@ -42,7 +42,7 @@ from gapperc.grid import CELL_X, CELL_Y, FREE, GRID_RES, GRID_SIZE, OCCUPIED, UN
 from gapperc.limits import MAX_POINT_RANGE_M
 from gapperc.perception.crop import Raster
 from gapperc.perception.deskew import deskew
-from gapperc.perception.kernels import crop_states, fuse_scan, may_clear
+from gapperc.perception.kernels import FusionParams, crop_states, fuse_scan, may_clear
 from gapperc.sensors.kernels import boxes_min_slope2
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.scan import Scan, timed
@@ -110,6 +110,19 @@ class PerceptionConfig:
         if not 2 * self.clear_radius_m < self.map_cells * self.res:
             raise PerceptionError("clear_radius_m must be under half the map's side")
 
+    def kernel_params(self, steep: float) -> FusionParams:
+        """The scalars :func:`~.kernels.fuse_scan` takes; ``steep`` is the slope beyond which a
+        no-return beam may land on the robot's body (it depends on the mount)."""
+        return FusionParams(
+            res=self.res, map_cells=self.map_cells, margin=self.self_filter_margin, half_l=robot.LENGTH_M / 2,
+            half_w=robot.WIDTH_M / 2, top=robot.TOP_M, max_range=self.max_range, obstacle_min=self.obstacle_min,
+            obstacle_max=self.obstacle_max, ground_window=self.ground_window, ground_rise=self.ground_rise,
+            clear_m=self.no_return_clear_m, polar_m=self.polar_m, n_bearings=int(round(360.0 / self.polar_deg)),
+            n_ranges=int(np.ceil(self.clear_radius_m / self.polar_m)) + 1,
+            radius_cells=int(np.ceil(self.clear_radius_m / self.res)), footprint_free=bool(self.footprint_free),
+            steep=float(steep), l_hit=logit(self.prob_hit), l_miss=logit(self.prob_miss), l_min=logit(self.clamp_min),
+            l_max=logit(self.clamp_max))
+
 
 @dataclass
 class FusionStats:
@@ -142,25 +155,20 @@ class PerceptionStack:
         self._logodds_flat, self._ground_flat = self.logodds.reshape(K, -1), self.ground.reshape(-1)  # views
         self._counts = np.zeros(3, np.int64)
         self._stamp = np.zeros((K, n * n), np.int64)  # last scan that hit each cell of each layer
-        n_t, n_r = int(round(360.0 / config.polar_deg)), int(np.ceil(config.clear_radius_m / config.polar_m)) + 1
-        self._diff = np.zeros((n_t, n_r + 1, K), np.int32)
+        P = config.kernel_params(0.0)
+        self._diff = np.zeros((P.n_bearings, P.n_ranges + 1, K), np.int32)
         self._layers = np.asarray(config.layers, np.float64)
         # from above the body, only beams descending more steeply than this can reach it
         mx, my, mz = sensor.mount_xyz
-        steep = 0.9 * np.sqrt(boxes_min_slope2(robot.BODY_BOXES, sensor.frame_params[3], 0.0))
-        self._tilt_z = sensor.frame_params[0][2]  # climb of a velodyne vector in base_link
+        steep = 0.9 * np.sqrt(boxes_min_slope2(robot.BODY_BOXES, sensor.kernel_params.xyz, 0.0))
+        self._tilt_z = sensor.kernel_params.tilt[2]  # climb of a velodyne vector in base_link
         self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for the robot's climb in a scan
         self._mount_r = float(np.linalg.norm(sensor.mount_xyz))  # how far a lean moves the sensor, per rad
         # a beam steeper than this lands inside the circle the sensor's xy inscribes in a box's top
         self._body_slope = min([(mz - hi[2]) / r for lo, hi in robot.BODY_BOXES
                                 if mz > hi[2] and (r := min(hi[0] - mx, mx - lo[0], hi[1] - my, my - lo[1])) > 0]
                                or [np.inf])
-        self._params = np.array([
-            config.res, n, config.self_filter_margin, robot.LENGTH_M / 2, robot.WIDTH_M / 2, robot.TOP_M,
-            config.max_range, config.obstacle_min, config.obstacle_max, config.ground_window, config.ground_rise,
-            config.no_return_clear_m, config.polar_m, n_t, n_r, np.ceil(config.clear_radius_m / config.res),
-            float(config.footprint_free), steep, logit(config.prob_hit), logit(config.prob_miss),
-            logit(config.clamp_min), logit(config.clamp_max)], np.float64)
+        self._params = config.kernel_params(steep)
 
     # -- the rolling window ---------------------------------------------------------------------
     def _recentre(self, xy: np.ndarray) -> None:

@@ -10,6 +10,7 @@ pitch exactly 0) this is Rz(yaw + gimbal) · tilt.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -17,6 +18,25 @@ from numba import njit
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 NO_OFFSET = np.empty(0)
 """``off_z`` for vectors without a per-beam origin offset."""
+
+
+class Mount(NamedTuple):
+    """The spinning mount as the kernels take it (built by ``SensorConfig.kernel_params``): ``tilt``
+    (3, 3) lidar_mount ← velodyne, the gimbal angle at t = 0 ``phase`` (rad) and its ``rate``
+    (rad/s), the gimbal's position ``xyz`` (3,) in base_link, m."""
+
+    tilt: np.ndarray
+    phase: float
+    rate: float
+    xyz: np.ndarray
+
+
+class Knots(NamedTuple):
+    """A trajectory as the kernels take it (``Trajectory.knots``): ``times`` (K,) s, increasing, and
+    ``poses`` (K, 6) x, y, z, roll, pitch, yaw, m and rad."""
+
+    times: np.ndarray
+    poses: np.ndarray
 
 
 @njit(inline="always", **_JIT)
@@ -97,15 +117,17 @@ def _map_from_mount(ti, seg, tt, poses, phase, rate, mount, refs):
 
 
 @njit(**_JIT)
-def frames(x, y, z, off_z, time, stamp, tt, poses, tilt, phase, rate, mount, to_points, vec, org):
+def frames(x, y, z, off_z, time, stamp, knots, mnt, to_points, vec, org):
     """Velodyne vectors (x, y, z) (n,), fired at ``stamp + time`` (n,), into ``map`` along the
-    trajectory of knot times ``tt`` (K,) and ``poses`` (K, 6) (see the module docstring).
+    trajectory ``knots`` (:class:`Knots`) on the mount ``mnt`` (:class:`Mount`; see the module
+    docstring).
 
     Fills and returns ``vec`` (n, 3), the rotated vectors, and ``org`` (n, 3), the origins: the sensor
     plus, when ``off_z`` is (n,), each laser's offset along velodyne z (any float arrays, views of a
     ray buffer included). With ``to_points`` the origin is added to the vectors (returns become
     points).
     """
+    tt, poses, tilt, phase, rate, mount = knots.times, knots.poses, mnt.tilt, mnt.phase, mnt.rate, mnt.xyz
     n = len(time)
     seg, refs = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH)
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
@@ -186,14 +208,15 @@ def _body_hit(mx, my, mz, h, c, s, tilt, mount, boxes, slope2):
 
 
 @njit(**_JIT)
-def fire(dm, ov_z, rel, stamp, tt, poses, tilt, phase, rate, mount, boxes, rays, t_body):
-    """The rays of a revolution's firings along a trajectory, and their range to the robot's body,
-    in one pass: directions ``dm`` (B, 3) in lidar_mount, laser offsets ``ov_z`` (B,), fired at
-    ``stamp + rel`` (B,). Fills ``rays`` (B, 6) float32 (origin, direction in map; as
-    :func:`frames`) and ``t_body`` (B,) float32, the range to the nearest of ``boxes`` (B, 2, 3) in
-    base_link, ``inf`` where missed (pass an empty array to skip the body). A flat trajectory (no
-    roll or pitch at any knot) with the mount on the z axis takes a loop of one sine and cosine per
-    firing, with the same bytes as the general one."""
+def fire(dm, ov_z, rel, stamp, knots, mnt, boxes, rays, t_body):
+    """The rays of a revolution's firings along a trajectory (:class:`Knots`) on the mount ``mnt`` (:class:`Mount`),
+    and their range to the robot's body, in one pass: directions ``dm`` (B, 3) in lidar_mount, laser offsets
+    ``ov_z`` (B,), fired at ``stamp + rel`` (B,). Fills ``rays`` (B, 6) float32 (origin, direction in map; as
+    :func:`frames`) and ``t_body`` (B,) float32, the range to the nearest of ``boxes`` (B, 2, 3) in base_link,
+    ``inf`` where missed (pass an empty array to skip the body). A flat trajectory (no roll or pitch at any knot)
+    with the mount on the z axis takes a loop of one sine and cosine per firing, with the same bytes as the general
+    one."""
+    tt, poses, tilt, phase, rate, mount = knots.times, knots.poses, mnt.tilt, mnt.phase, mnt.rate, mnt.xyz
     seg, refs, r_body, r_psi = NO_SEGMENT, (FRESH, FRESH, FRESH, FRESH, FRESH), FRESH, FRESH
     tzx, tzy, tzz = tilt[0, 2], tilt[1, 2], tilt[2, 2]
     occlude = len(t_body) == len(rel)

@@ -19,8 +19,8 @@ import open3d as o3d
 from gapperc import robot
 from gapperc.errors import SensorError
 from gapperc.sensors import vlp16
-from gapperc.sensors.kernels import (NO_OFFSET, body_hits, central_returns, fill_clouds, fire, frames, merge_hits,
-                                     split_at_body)
+from gapperc.sensors.kernels import (NO_OFFSET, Knots, body_hits, central_returns, fill_clouds, fire, frames,
+                                     merge_hits, split_at_body)
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig
 from gapperc.sensors.scan import POINT_DTYPE, Scan
@@ -28,7 +28,7 @@ from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.world import World
 
 ROBOT_REFLECTIVITY = 0.3
-_AT_REST = (np.zeros(1), np.zeros((1, 6)))
+_AT_REST = Knots(np.zeros(1), np.zeros((1, 6)))
 """A trajectory that stays at the origin: frames in base_link."""
 
 
@@ -70,7 +70,7 @@ class LidarSimulator:
         self.scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
                                  o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
         self.face_reflectivity = np.append(world.face_reflectivity, ROBOT_REFLECTIVITY).astype(np.float32)
-        self._tilt = sensor.frame_params[0]
+        self._tilt = sensor.kernel_params.tilt
         self._tables: dict = {}
         self._elev = np.deg2rad(vlp16.ELEVATION_DEG)
         h, v = noise.divergence
@@ -112,22 +112,21 @@ class LidarSimulator:
             dv = dv + rng.normal(0.0, self.noise.angle_sigma, dv.shape)
             dv /= np.linalg.norm(dv, axis=1, keepdims=True)
             dm = dv @ self._tilt.T
-        frame, poses = self.sensor.frame_params, (trajectory.times, trajectory.poses)
+        mount, knots = self.sensor.kernel_params, trajectory.knots
         rays = np.empty((len(t), 6), np.float32)
         t_body = np.full(len(t), np.inf, np.float32)
-        fire(dm, ov_z, rel, t0, *poses, *frame, robot.BODY_BOXES, rays,
-             t_body if self.self_occlusion else t_body[:0])
+        fire(dm, ov_z, rel, t0, knots, mount, robot.BODY_BOXES, rays, t_body if self.self_occlusion else t_body[:0])
 
         def rotate(idx, vecs):
             flat = vecs.reshape(-1, 3)
             times = np.repeat(rel[idx], len(flat) // max(len(idx), 1))
             out, org = np.empty_like(flat), np.empty_like(flat)
-            frames(*flat.T, NO_OFFSET, times, t0, *poses, *frame, False, out, org)
+            frames(*flat.T, NO_OFFSET, times, t0, knots, mount, False, out, org)
             return out.reshape(vecs.shape)
 
         def base_ray(idx):
             o, d = np.empty((len(idx), 3)), np.empty((len(idx), 3))
-            frames(*dv[idx].T, ov_z[idx], rel[idx], t0, *_AT_REST, *frame, False, d, o)
+            frames(*dv[idx].T, ov_z[idx], rel[idx], t0, _AT_REST, mount, False, d, o)
             return o, d
 
         return Beams(t, laser, dv, ov_z, rays, t_body, rotate, base_ray)

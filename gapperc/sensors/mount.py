@@ -8,6 +8,7 @@ import numpy as np
 
 from gapperc.config import check_fields
 from gapperc.errors import ConfigError
+from gapperc.sensors.kernels import Mount
 from gapperc.sensors.vlp16 import RETURN_MODES, RPM_RANGE
 
 
@@ -70,11 +71,10 @@ class SensorConfig:
         return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
 
     @cached_property
-    def frame_params(self) -> tuple[np.ndarray, float, float, np.ndarray]:
-        """The mount as the compiled kernels (:mod:`gapperc.sensors.kernels`) take it: tilt (3, 3),
-        gimbal angle at t = 0 (rad), gimbal rate (rad/s), mount position in base_link (3,)."""
-        return (self.tilt_matrix(), float(self.gimbal_phase), 2 * np.pi * float(self.gimbal_rev_s),
-                np.asarray(self.mount_xyz, np.float64))
+    def kernel_params(self) -> Mount:
+        """The mount as the compiled kernels (:mod:`gapperc.sensors.kernels`) take it."""
+        return Mount(self.tilt_matrix(), float(self.gimbal_phase), 2 * np.pi * float(self.gimbal_rev_s),
+                     np.asarray(self.mount_xyz, np.float64))
 
     def base_from_velodyne(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rotations (K, 3, 3) and origins (K, 3) of the velodyne frame in base_link at times ``t``."""

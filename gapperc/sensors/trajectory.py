@@ -10,6 +10,7 @@ import numpy as np
 
 from gapperc.errors import SensorError
 from gapperc.limits import MAX_COORD_M, MAX_TIME_S
+from gapperc.sensors.kernels import Knots
 
 
 def quat_to_rpy(w: float, x: float, y: float, z: float) -> np.ndarray:
@@ -65,6 +66,11 @@ class Trajectory:
         # the most the base's z axis leans from vertical, rad: hypot(roll, pitch) at the knots bounds it
         # (cos r cos p >= cos hypot(r, p), and hypot is convex between knots)
         object.__setattr__(self, "lean", float(np.hypot(p[:, 3], p[:, 4]).max()))
+
+    @property
+    def knots(self) -> Knots:
+        """The trajectory as the compiled kernels take it."""
+        return Knots(self.times, self.poses)
 
     def at(self, t: np.ndarray) -> np.ndarray:
         """Poses at times ``t`` (K,) → (K, 6), clamped to the ends."""
