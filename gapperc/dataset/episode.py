@@ -8,7 +8,7 @@ from gapperc.dataset.spec import DatasetSpec
 from gapperc.grid import GRID_SIZE, tau_label
 from gapperc.perception import ground_truth_grids
 from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
-from gapperc.sim.grid_source import LidarGridSource, NoisyGroundTruthSource, corrupt
+from gapperc.sim.grid_source import LidarGridSource, NoisyGroundTruthSource
 from gapperc.sim.labels import aux_labels
 from gapperc.sim.scripted import Context, scripted_gap
 
@@ -67,9 +67,9 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
             tau, goal = 1.0, np.zeros(2, np.float32)
         rows["grid_gt"].append(np.packbits(gt, axis=-1))
         rows["grid_lidar"].append(np.packbits(obs["grid"][0], axis=-1) if lidar else np.zeros(PACKED, np.uint8))
-        rows["grid_noise"].append(np.packbits(corrupt(gt, noisy, rng), axis=-1) if noisy
+        rows["grid_noise"].append(np.packbits(noisy.corrupt(gt, rng), axis=-1) if noisy
                                   else np.zeros(PACKED, np.uint8))
-        rows["states3"].append(env.source.stack.states(pose[None])[0] if spec.three_state
+        rows["states3"].append(env.source.states(pose) if spec.three_state
                                else np.zeros((GRID_SIZE, GRID_SIZE), np.uint8))
         rows["state"].append(obs["state"])
         rows["goal"].append(goal)

@@ -53,11 +53,12 @@ def _worlds(worlds) -> list[World]:
 class _Base(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     max_steps = 180
-    defer_grid = False
-    """Set by a vector env that computes the ground-truth grids of all its envs in one batch."""
 
     def __init__(self, worlds=None, grid_source: str | GridSource = "gt", drive: DriveParams = DriveParams(),
-                 max_steps: int | None = None, render_mode: str | None = None):
+                 max_steps: int | None = None, render_mode: str | None = None, grid_provided: bool = False):
+        """``grid_provided``: a step leaves the grid to :meth:`provide_grid` (a vector env that
+        crops its members' ground-truth grids in one batch), the reset still observes it."""
+        self.grid_provided = grid_provided
         self.worlds = _worlds(worlds)
         self.source = make_grid_source(grid_source) if isinstance(grid_source, str) else grid_source
         self.drive = drive
@@ -98,9 +99,14 @@ class _Base(gym.Env):
         self.steps += 1
         self.states[1:] = self.states[:-1].copy()
         self.states[0] = self.sim.robot_state()
-        if not self.defer_grid:
+        if not self.grid_provided:
             self.grid = self.source.observe(self.sim)
         return a, prev_xy
+
+    def provide_grid(self, grid: np.ndarray) -> dict:
+        """The grid (80, 80) of the step just taken, when ``grid_provided``; the observation with it."""
+        self.grid = grid
+        return self._obs()
 
     def _obs(self) -> dict:
         return {"grid": self.grid[None].astype(np.uint8), "state": self.states.copy()}

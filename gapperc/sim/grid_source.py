@@ -29,7 +29,9 @@ class GridSource(Protocol):
 class _LeafTracking:
     """Keeps a copy of the world whose leaves follow the physics."""
 
-    def _track_world(self, sim: RobotSim) -> bool:
+    def sync(self, sim: RobotSim) -> bool:
+        """Move the leaves of this source's ``world`` to where the physics has them (when one swung
+        further than LEAF_RESYNC_RAD); whether the world changed."""
         if not sim.leaf_joints:
             return False
         angles = sim.leaf_angles()
@@ -46,8 +48,23 @@ class GroundTruthSource(_LeafTracking):
         self._angles = np.zeros(len(sim.leaf_joints))
 
     def observe(self, sim):
-        self._track_world(sim)
+        self.sync(sim)
         return ground_truth_grids(self.world, sim.pose2d()[None])[0]
+
+    @staticmethod
+    def observe_many(sources: list[GroundTruthSource], sims: list[RobotSim]) -> list[np.ndarray]:
+        """:meth:`observe` of many (source, sim) pairs, one vectorised crop per world they share:
+        the same grids, for a vector env's ground-truth members at once."""
+        groups: dict[int, list[int]] = {}
+        for i, (src, sim) in enumerate(zip(sources, sims)):
+            src.sync(sim)
+            groups.setdefault(id(src.world), []).append(i)
+        out: list[np.ndarray] = [np.empty(0)] * len(sources)
+        for idx in groups.values():
+            grids = ground_truth_grids(sources[idx[0]].world, np.stack([sims[i].pose2d() for i in idx]))
+            for i, g in zip(idx, grids):
+                out[i] = g
+        return out
 
 
 class LidarGridSource(_LeafTracking):
@@ -88,7 +105,7 @@ class LidarGridSource(_LeafTracking):
     def observe(self, sim):
         from gapperc.sensors import LidarSimulator, Trajectory
 
-        if self._track_world(sim):
+        if self.sync(sim):
             self.lidar = LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, threads=1)
         now = sim.pose6()
         t0, t1 = self._t0 + sim.time - CONTROL_DT, self._t0 + sim.time
@@ -99,6 +116,11 @@ class LidarGridSource(_LeafTracking):
         self.stack.update(self.lidar.scan(true, t0, t1), believed)
         self._last = now
         return self.stack.grid(self._believed(now)[[0, 1, 5]])
+
+    def states(self, pose: np.ndarray) -> np.ndarray:
+        """The perception stack's three-state grid (80, 80) at ``pose`` (3,) (FREE / OCCUPIED /
+        UNKNOWN), from everything fused so far."""
+        return self.stack.states(np.asarray(pose, float)[None])[0]
 
 
 class NoisyGroundTruthSource(GroundTruthSource):
@@ -124,25 +146,25 @@ class NoisyGroundTruthSource(GroundTruthSource):
         self.rng = rng
 
     def observe(self, sim):
-        return corrupt(super().observe(sim), self, self.rng)
+        return self.corrupt(super().observe(sim), self.rng)
 
-
-def corrupt(g: np.ndarray, p: NoisyGroundTruthSource, rng: np.random.Generator) -> np.ndarray:
-    occ = g.astype(bool)
-    k = int(rng.integers(-p.shift_cells, p.shift_cells + 1)) if p.shift_cells else 0
-    j = int(rng.integers(-p.shift_cells, p.shift_cells + 1)) if p.shift_cells else 0
-    occ = np.roll(occ, (k, j), axis=(0, 1))
-    edge = np.zeros_like(occ)
-    edge[1:] |= occ[:-1]
-    edge[:-1] |= occ[1:]
-    edge[:, 1:] |= occ[:, :-1]
-    edge[:, :-1] |= occ[:, 1:]
-    grow = edge & ~occ & (rng.random(occ.shape) < p.p_dilate)
-    holes = occ & (rng.random(occ.shape) < p.p_hole)
-    out = (occ | grow | (rng.random(occ.shape) < p.p_speckle)) & ~holes
-    shadow = occ[p._ri, p._ci].any(axis=0) & ~occ  # an obstacle between the robot and the cell
-    out |= shadow | (p._dist > p.view_m)
-    return out.astype(np.uint8)
+    def corrupt(self, g: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A ground-truth grid (80, 80) with this source's lidar-like errors, drawn from ``rng``."""
+        occ = g.astype(bool)
+        k = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
+        j = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
+        occ = np.roll(occ, (k, j), axis=(0, 1))
+        edge = np.zeros_like(occ)
+        edge[1:] |= occ[:-1]
+        edge[:-1] |= occ[1:]
+        edge[:, 1:] |= occ[:, :-1]
+        edge[:, :-1] |= occ[:, 1:]
+        grow = edge & ~occ & (rng.random(occ.shape) < self.p_dilate)
+        holes = occ & (rng.random(occ.shape) < self.p_hole)
+        out = (occ | grow | (rng.random(occ.shape) < self.p_speckle)) & ~holes
+        shadow = occ[self._ri, self._ci].any(axis=0) & ~occ  # an obstacle between the robot and the cell
+        out |= shadow | (self._dist > self.view_m)
+        return out.astype(np.uint8)
 
 
 def make_grid_source(name: str, **kw) -> GridSource:

@@ -12,7 +12,6 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.sim.envs import GapBehaviourEnv, _worlds
 from gapperc.sim.grid_source import GroundTruthSource
 
@@ -36,12 +35,10 @@ class GapVectorEnv(gym.vector.VectorEnv):
 
     def __init__(self, num_envs: int, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
         worlds = _worlds(worlds)
-        self.envs = [env_cls(worlds=worlds, **env_kwargs) for _ in range(num_envs)]
+        batched = env_kwargs.get("grid_source", "gt") == "gt"  # plain ground truth: cropped for all at once
+        self.envs = [env_cls(worlds=worlds, grid_provided=batched, **env_kwargs) for _ in range(num_envs)]
         self.num_envs = num_envs
-        self._batched = [isinstance(e.source, GroundTruthSource) and type(e.source) is GroundTruthSource
-                         for e in self.envs]
-        for e, b in zip(self.envs, self._batched):
-            e.defer_grid = b
+        self._batched = [batched] * num_envs
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
@@ -76,18 +73,13 @@ class GapVectorEnv(gym.vector.VectorEnv):
         return _stack(obs), rew, term, trunc, out
 
     def _batch_grids(self, stepped) -> None:
-        """Ground-truth grids of every deferred env, one crop call per world (vectorised over envs)."""
-        groups: dict[int, list[int]] = {}
-        for i, (e, b) in enumerate(zip(self.envs, self._batched)):
-            if b:
-                e.source._track_world(e.sim)
-                groups.setdefault(id(e.source.world), []).append(i)
-        for idx in groups.values():
-            world = self.envs[idx[0]].source.world
-            grids = ground_truth_grids(world, np.stack([self.envs[i].sim.pose2d() for i in idx]))
-            for i, g in zip(idx, grids):
-                self.envs[i].grid = g
-                stepped[i][0]["grid"] = g[None].astype(np.uint8)
+        """Ground-truth grids of the envs whose grids are provided, one crop per world they share."""
+        idx = [i for i, b in enumerate(self._batched) if b]
+        if not idx:
+            return
+        grids = GroundTruthSource.observe_many([self.envs[i].source for i in idx], [self.envs[i].sim for i in idx])
+        for i, g in zip(idx, grids):
+            stepped[i][0].update(self.envs[i].provide_grid(g))
 
     @staticmethod
     def _infos(infos: list[dict]) -> dict:

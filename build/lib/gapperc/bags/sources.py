@@ -1,0 +1,75 @@
+"""Where bag-to-grid gets scans and poses from: one small class per source kind, one contract.
+
+A lidar source turns one message into a :class:`Scan` (points in the sensor frame, absolute stamp).
+Registered: ``sensor_msgs/msg/PointCloud2`` (fields read by name and offset) and
+``velodyne_msgs/msg/VelodyneScan`` (raw packets, decoded with velodyne-decoder).
+"""
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from gapperc.bags.convert import cloud_points
+from gapperc.bags.types import BagError
+from gapperc.sensors.scan import POINT_DTYPE, Scan
+
+
+class LidarMessageSource(Protocol):
+    """Turns one lidar message of type ``msgtype`` into a Scan."""
+
+    msgtype: str
+
+    def scan(self, msg, t_ns: int) -> Scan: ...
+
+
+def _stamp_s(h) -> float:
+    return h.stamp.sec + h.stamp.nanosec * 1e-9
+
+
+class PointCloud2Source:
+    msgtype = "sensor_msgs/msg/PointCloud2"
+
+    def scan(self, msg, t_ns: int) -> Scan:
+        pts = cloud_points(msg)
+        return Scan(_stamp_s(msg.header), pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
+
+
+
+class VelodyneScanSource:
+    """Raw VLP-16 packets. ``time`` of each point is made relative to the scan's first firing."""
+
+    msgtype = "velodyne_msgs/msg/VelodyneScan"
+
+    def __init__(self, model: str = "VLP16"):
+        import velodyne_decoder as vd
+
+        self.vd = vd
+        self.decoder = vd.ScanDecoder(vd.Config(model=getattr(vd.Model, model)))
+
+    def scan(self, msg, t_ns: int) -> Scan:
+        vd = self.vd
+        pv = vd.PacketVector()
+        for p in msg.packets:
+            data = np.asarray(p.data, np.uint8)
+            if data.size != vd.PACKET_SIZE:
+                raise BagError(f"Velodyne packet of {data.size} bytes, expected {vd.PACKET_SIZE}")
+            pv.append(vd.VelodynePacket(p.stamp.sec + p.stamp.nanosec * 1e-9, data.tobytes()))
+        if not len(pv):
+            raise BagError("VelodyneScan without packets")
+        try:
+            stamp, raw = self.decoder.decode(pv, as_pcl_structs=True)
+        except (RuntimeError, ValueError) as err:
+            raise BagError(f"velodyne-decoder could not decode the packets ({err})") from err
+        pts = np.zeros(len(raw), POINT_DTYPE)
+        for f in ("x", "y", "z", "intensity", "ring"):
+            pts[f] = raw[f]
+        t = raw["time"].astype(np.float64)
+        t0 = float(t.min()) if len(t) else 0.0
+        pts["time"] = t - t0
+        return Scan(float(stamp.host) + t0, pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
+
+
+LIDAR_SOURCES: dict[str, type[LidarMessageSource]] = {PointCloud2Source.msgtype: PointCloud2Source,
+                                  VelodyneScanSource.msgtype: VelodyneScanSource}
+"""The explicit registry of lidar message types bag-to-grid reads."""

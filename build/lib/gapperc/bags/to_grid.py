@@ -1,0 +1,459 @@
+"""``gapperc bag-to-grid``: any bag (ROS 1, ROS 2 sqlite3 or mcap, a bare .mcap) into grids.
+
+Finds the lidar topic (PointCloud2 or raw VelodyneScan), the pose source (an Odometry topic, the
+``/tf`` transforms to ``base_link``, or none: a static sensor), and the sensor's mount (from
+``/tf_static`` and the gimbal's ``/joint_states`` when the bag has them; a static puck at the
+height of the ground plane fitted to the first scan otherwise); runs the perception stack; writes
+a grid shard (``.npz``), optionally a copy of the bag with ``/grid/bag_to_grid`` added, PCD
+clouds and a preview.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gapperc.bags import convert as C
+from gapperc.bags.reader import BagSet
+from gapperc.bags.sources import LIDAR_SOURCES
+from gapperc.bags.types import BagError
+from gapperc.grid import FREE
+from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_POINT_RANGE_M, MAX_TIME_S
+from gapperc.perception import PerceptionStack
+from gapperc.sensors.mount import SensorConfig
+from gapperc.sensors.scan import Scan
+from gapperc.sensors.trajectory import Trajectory, quat_to_rpy
+
+PREFERRED_LIDAR = ("/velodyne_points", "/points", "/velodyne_packets", "/ouster/points")
+PREFERRED_POSE = ("/odom", "/odometry", "/ground_truth/odom")
+
+
+@dataclass
+class BagSummary:
+    """What a read used and what it skipped: ``skipped`` maps (topic, why) to the indices (per topic,
+    from 0) of the messages left out; ``notes`` are damage of the storage itself, one line each."""
+
+    messages: int = 0
+    scans: int = 0
+    skipped: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+    lidar_topic: str = ""
+    pose_source: str = ""
+
+    def skip(self, topic: str, index: int, why: str) -> None:
+        self.skipped.setdefault((topic, why), []).append(index)
+
+    def warn(self, text: str) -> None:
+        self.notes.append(text)
+
+    def lines(self) -> list[str]:
+        """One warning line per kind of damage, naming the topic and the first message indices."""
+        out = list(self.notes)
+        for (topic, why), idx in self.skipped.items():
+            shown = ", ".join(f"#{i}" for i in idx[:5]) + (", ..." if len(idx) > 5 else "")
+            out.append(f"skipped {len(idx)} {topic} message(s) ({shown}): {why}")
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class BagData:
+    """What :func:`read_bag` gets from a bag: the scans in time order, the poses, the sensor and
+    the summary of what was read and skipped."""
+
+    scans: list[Scan]
+    trajectory: Trajectory
+    sensor: SensorConfig
+    summary: BagSummary
+
+
+@dataclass(frozen=True, eq=False)
+class BagGrids:
+    """What :func:`bag_to_grid` made: the three-state grids (T, 80, 80) at the scans' end ``times``
+    (T,), the sensor it fused with, the summary and the files written."""
+
+    states: np.ndarray
+    times: np.ndarray
+    sensor: SensorConfig
+    summary: BagSummary
+    written: list[Path]
+
+
+MAX_QUAT_NORM_ERROR = 0.1
+"""How far a quaternion's norm may be from 1 before its message is skipped (it is normalised)."""
+
+
+def _stamp(h) -> float:
+    return h.stamp.sec + h.stamp.nanosec * 1e-9
+
+
+def _pose6(p, q, stamp: float) -> np.ndarray | None:
+    """x, y, z, roll, pitch, yaw of a position and quaternion, or None when any value is
+    non-finite, out of range, or the quaternion is not a rotation."""
+    v = np.array([p.x, p.y, p.z, q.w, q.x, q.y, q.z, stamp], np.float64)
+    if not np.all(np.isfinite(v)) or np.abs(v[:3]).max() > MAX_COORD_M or abs(stamp) > MAX_TIME_S \
+            or np.abs(v[3:7]).max() > 2:
+        return None
+    n = float(np.linalg.norm(v[3:7]))
+    if abs(n - 1.0) > MAX_QUAT_NORM_ERROR:
+        return None
+    w, x, y, z = v[3:7] / n
+    return np.concatenate([v[:3], quat_to_rpy(w, x, y, z)])
+
+
+def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.0, iters: int = 300,
+              tol: float = 0.03, seed: int = 0) -> tuple[np.ndarray, float, float]:
+    """RANSAC plane n·p + d = 0 with its normal within ``max_tilt_deg`` of vertical, through the
+    points of a sensor-frame cloud (n, 3) ``below`` (z < -0.1 m) or ``above`` (z > 0.1 m) the sensor.
+    Returns the unit normal (up), d (the sensor's height above the plane, negative above it) and the
+    fraction of candidate points within ``tol``."""
+    rng = np.random.default_rng(seed)
+    pts = xyz[np.isfinite(xyz).all(1)]
+    cand = pts[pts[:, 2] < -0.1] if side == "below" else pts[pts[:, 2] > 0.1]
+    if len(cand) < 3:
+        raise BagError(f"too few points {side} the sensor to fit a plane")
+    cos_max = np.cos(np.deg2rad(max_tilt_deg))
+    best, best_n = None, 0
+    for _ in range(iters):
+        a, b, c = cand[rng.choice(len(cand), 3, replace=False)]
+        nrm = np.cross(b - a, c - a)
+        norm = np.linalg.norm(nrm)
+        if norm < 1e-9:
+            continue
+        nrm = nrm / norm * np.sign(nrm[2] or 1.0)
+        if nrm[2] < cos_max:
+            continue
+        d = -nrm @ a
+        k = int((np.abs(cand @ nrm + d) < tol).sum())
+        if k > best_n:
+            best_n, best = k, (nrm, d)
+    if best is None:
+        raise BagError(f"no plane {side} the sensor")
+    inl = cand[np.abs(cand @ best[0] + best[1]) < tol]
+    centroid = inl.mean(0)
+    nrm = np.linalg.svd(inl - centroid)[2][2]
+    nrm = nrm * np.sign(nrm[2])
+    return nrm, float(-nrm @ centroid), best_n / len(cand)
+
+
+def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = None, pose_source: str = "auto",
+             sensor_height: float | None = None, progress=None) -> BagData:
+    """Scans, poses and sensor of one or more bags (all of them used, or refused). A message that is
+    damaged, undecodable, non-finite or out of range is skipped and counted by topic and index."""
+    summary = BagSummary()
+    bags = BagSet(paths, warn=summary.warn)
+    conns = bags.connections
+    lidar = _pick_lidar(conns, lidar_topic)
+    summary.lidar_topic = lidar.topic
+    source = LIDAR_SOURCES[lidar.msgtype]()
+    pose_topic_name, kind = _pick_pose(conns, pose_topic, pose_source)
+    summary.pose_source = kind if pose_topic_name is None else f"{kind}:{pose_topic_name}"
+    used = {lidar.topic, f"{lidar.topic}/no_return", "/tf_static", "/joint_states"} | {pose_topic_name}
+    wanted = [c for c in conns if c.topic in used]
+    for s in bags.storages:  # every bag named is used, or refused
+        if not any(c.topic in used for c in s.connections):
+            raise BagError(f"{s.path}: holds none of the topics this conversion reads "
+                           f"({', '.join(sorted(t for t in used if t))}); leave it out or convert it on its own")
+    scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns = [], [], [], [], [], {}, {}
+    index: dict[str, int] = {}
+    scan_k, pose_k, gimbal_k = [], [], []  # the message index of each, for warnings
+    for conn, t_ns, raw in bags.messages(wanted):
+        summary.messages += 1
+        k = index[conn.topic] = index.get(conn.topic, -1) + 1
+        try:
+            if not bags.intact(conn, t_ns, raw):
+                raise BagError("checksum mismatch (damaged in the file)")
+            msg = bags.deserialize(raw, conn)
+            if conn.topic == lidar.topic:
+                if conn.msgtype != lidar.msgtype:
+                    raise BagError(f"of type {conn.msgtype}, not {lidar.msgtype} as in the first bag")
+                scan = source.scan(msg, t_ns)
+                if not (np.isfinite(scan.stamp) and abs(scan.stamp) <= MAX_TIME_S):
+                    raise BagError(f"stamp {scan.stamp} is not a time")
+                scans.append(scan)
+                scan_k.append(k)
+                if progress is not None:
+                    progress(1)
+            elif conn.topic == f"{lidar.topic}/no_return":
+                t = _stamp(msg.header)
+                no_returns[_key(t) if np.isfinite(t) and abs(t) <= MAX_TIME_S else None] = C.cloud_points(msg)
+            elif conn.topic == pose_topic_name and kind == "odom":
+                p6 = _pose6(msg.pose.pose.position, msg.pose.pose.orientation, _stamp(msg.header))
+                if p6 is None:
+                    raise BagError("non-finite or out-of-range pose or stamp, or a quaternion that is no rotation")
+                pose_t.append(_stamp(msg.header))
+                poses.append(p6)
+                pose_k.append(k)
+            elif conn.topic == pose_topic_name and kind == "tf":
+                for tr in msg.transforms:
+                    if tr.child_frame_id == "base_link":
+                        p6 = _pose6(tr.transform.translation, tr.transform.rotation, _stamp(tr.header))
+                        if p6 is None:
+                            raise BagError("non-finite or out-of-range transform to base_link")
+                        pose_t.append(_stamp(tr.header))
+                        poses.append(p6)
+                        pose_k.append(k)
+            elif conn.topic == "/tf_static":
+                for tr in msg.transforms:
+                    if _pose6(tr.transform.translation, tr.transform.rotation, 0.0) is None:
+                        raise BagError(f"non-finite or out-of-range transform {tr.header.frame_id} -> "
+                                       f"{tr.child_frame_id}")
+                    statics[(tr.header.frame_id, tr.child_frame_id)] = tr.transform
+            elif conn.topic == "/joint_states" and "gimbal" in list(msg.name):
+                t, a = _stamp(msg.header), float(np.asarray(msg.position)[list(msg.name).index("gimbal")])
+                if not (np.isfinite(t) and np.isfinite(a) and abs(t) <= MAX_TIME_S):
+                    raise BagError("non-finite gimbal angle or stamp")
+                gimbal_t.append(t)
+                gimbal.append(a)
+                gimbal_k.append(k)
+        except (BagError, ValueError, TypeError, IndexError, KeyError, AttributeError, OverflowError) as err:
+            summary.skip(conn.topic, k, str(err) if isinstance(err, BagError) else f"malformed ({type(err).__name__})")
+    bags.close()
+    keep = _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)
+    scans = [s for s, ok in zip(scans, keep) if ok]
+    keep = _in_span(pose_t, pose_k, pose_topic_name, summary)
+    keep[keep] &= _no_spikes(np.asarray(pose_t)[keep], np.asarray(poses).reshape(-1, 6)[keep, :3],
+                             np.asarray(pose_k, int)[keep], pose_topic_name, summary)
+    pose_t, poses = [t for t, ok in zip(pose_t, keep) if ok], [p for p, ok in zip(poses, keep) if ok]
+    keep = _in_span(gimbal_t, gimbal_k, "/joint_states", summary)
+    keep[keep] &= _on_the_line(np.asarray(gimbal_t)[keep], np.asarray(gimbal)[keep], np.asarray(gimbal_k, int)[keep],
+                               summary)
+    gimbal_t, gimbal = [t for t, ok in zip(gimbal_t, keep) if ok], [a for a, ok in zip(gimbal, keep) if ok]
+    if not scans:
+        raise BagError(f"{summary.lidar_topic}: no usable scans ({_why(summary)})")
+    scans.sort(key=lambda s: s.stamp)
+    if no_returns:  # the companion topic's beams, matched to their revolution by stamp
+        scans = [Scan(s.stamp, s.points, no_returns.get(_key(s.stamp), s.no_return), s.world) for s in scans]
+    if pose_topic_name is not None and not poses:
+        raise BagError(f"pose source {summary.pose_source} never arrives in the bag ({_why(summary)})")
+    if sensor_height is not None and len(gimbal) >= 2:
+        summary.warn(f"--sensor-height {sensor_height} m is the gimbal's height above base_link here")
+    sensor = _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static=pose_topic_name is None)
+    if pose_topic_name is None:
+        traj = Trajectory.static((0.0, 0.0, 0.0))
+    else:
+        order = np.argsort(pose_t, kind="stable")
+        t, p = np.asarray(pose_t)[order], np.asarray(poses)[order]
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        traj = Trajectory(t[keep], p[keep])
+    summary.scans = len(scans)
+    return BagData(scans, traj, sensor, summary)
+
+
+def _in_span(stamps: list[float], index: list[int], topic: str, summary: BagSummary) -> np.ndarray:
+    """(n,) bool: the stamps within MAX_BAG_SPAN_S of their topic's median; the others are counted
+    as skipped (a damaged stamp, decades off, would stretch the trajectory or add a stray grid)."""
+    t = np.asarray(stamps, np.float64)
+    if not len(t):
+        return np.ones(0, bool)
+    keep = np.abs(t - np.median(t)) <= MAX_BAG_SPAN_S
+    for k in np.asarray(index)[~keep]:
+        summary.skip(topic, int(k), "stamp more than a day from the topic's other stamps")
+    return keep
+
+
+MAX_SPEED_M_S = 50.0
+"""A pose reached and left faster than this is a damaged one (no ground robot moves so)."""
+GIMBAL_TOLERANCE_RAD = 0.3
+"""How far a gimbal reading may lie off the constant-rate line fitted to the others."""
+
+
+def _no_spikes(t: np.ndarray, xyz: np.ndarray, index: np.ndarray, topic: str, summary: BagSummary) -> np.ndarray:
+    """(n,) bool: poses not reached and left at more than MAX_SPEED_M_S (a single damaged pose)."""
+    keep = np.ones(len(t), bool)
+    if len(t) < 3:
+        return keep
+    order = np.argsort(t, kind="stable")
+    ts, ps = t[order], xyz[order]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.linalg.norm(np.diff(ps, axis=0), axis=1) / np.maximum(np.diff(ts), 1e-3)
+    spike = np.zeros(len(t), bool)
+    spike[1:-1] = (v[:-1] > MAX_SPEED_M_S) & (v[1:] > MAX_SPEED_M_S)
+    spike[0] = v[0] > MAX_SPEED_M_S and v[1] <= MAX_SPEED_M_S
+    spike[-1] = v[-1] > MAX_SPEED_M_S and v[-2] <= MAX_SPEED_M_S
+    keep[order[spike]] = False
+    for k in index[~keep]:
+        summary.skip(topic, int(k), f"a pose jump faster than {MAX_SPEED_M_S:.0f} m/s there and back")
+    return keep
+
+
+def _on_the_line(t: np.ndarray, a: np.ndarray, index: np.ndarray, summary: BagSummary) -> np.ndarray:
+    """(n,) bool: gimbal readings within GIMBAL_TOLERANCE_RAD of the constant-rate line through the
+    others (a least-squares fit after dropping what lies farther than that from a first, median fit)."""
+    keep = np.abs(a) <= 1e6
+    if keep.sum() >= 3:
+        order = np.argsort(t, kind="stable")
+        ts, un = t[order], np.full(len(t), np.nan)
+        un[keep[order]] = np.unwrap(a[order][keep[order]])
+        good = keep[order]
+        rate = np.median(np.diff(un[good]) / np.maximum(np.diff(ts[good]), 1e-9))
+        phase = np.median(un[good] - rate * ts[good])
+        off = np.abs(un - (rate * ts + phase))
+        keep[order] &= ~(off > GIMBAL_TOLERANCE_RAD)
+    for k in index[~keep]:
+        summary.skip("/joint_states", int(k), "a gimbal angle off the constant-rate line of the others")
+    return keep
+
+
+def _key(t: float) -> tuple[int, int]:
+    ns = int(round(t * 1e9))
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def _why(summary: BagSummary) -> str:
+    return "; ".join(summary.lines()) or "none in the bag"
+
+
+NO_RETURN_SUFFIX = "/no_return"
+"""The companion topic of a lidar topic that holds the beams that returned nothing (unit
+directions, intensity 0): never fused as returns."""
+
+
+def _pick_lidar(conns, topic):
+    if topic is not None:
+        c = next((c for c in conns if c.topic == topic), None)
+        if c is None:
+            raise BagError(f"no topic {topic!r} in the bag (topics: {', '.join(sorted({c.topic for c in conns}))})")
+        if topic.endswith(NO_RETURN_SUFFIX):
+            raise BagError(f"{topic} holds the directions of beams that returned nothing, not returns; "
+                           f"use {topic[:-len(NO_RETURN_SUFFIX)] or '/'} (its no-return beams are read with it)")
+        if c.msgtype not in LIDAR_SOURCES:
+            raise BagError(f"{topic}: unknown lidar message type {c.msgtype} (known: {', '.join(LIDAR_SOURCES)})")
+        return c
+    cands = [c for c in conns if c.msgtype in LIDAR_SOURCES and not c.topic.endswith(NO_RETURN_SUFFIX)]
+    if not cands:
+        raise BagError("the bag has no lidar topic (PointCloud2 or VelodyneScan); topics: "
+                       + ", ".join(f"{c.topic} [{c.msgtype}]" for c in conns))
+    cands.sort(key=lambda c: PREFERRED_LIDAR.index(c.topic) if c.topic in PREFERRED_LIDAR else 99)
+    return cands[0]
+
+
+POSE_TYPES = {"nav_msgs/msg/Odometry": "odom", "tf2_msgs/msg/TFMessage": "tf"}
+
+
+def _pick_pose(conns, topic, kind) -> tuple[str | None, str]:
+    """The pose topic and its kind (odom, tf), or (None, "none") for a static sensor."""
+    if kind not in ("auto", "odom", "tf", "none"):
+        raise BagError(f"pose source must be auto, odom, tf or none, got {kind!r}")
+    if kind == "none":
+        return None, "none"
+    if topic is not None:
+        c = next((c for c in conns if c.topic == topic), None)
+        if c is None:
+            raise BagError(f"no pose topic {topic!r} in the bag")
+        if c.msgtype not in POSE_TYPES:
+            raise BagError(f"pose topic {topic} is {c.msgtype}; poses come from {' or '.join(POSE_TYPES)}")
+        return c.topic, POSE_TYPES[c.msgtype]
+    odoms = sorted({c.topic for c in conns if c.msgtype == "nav_msgs/msg/Odometry"},
+                   key=lambda t: PREFERRED_POSE.index(t) if t in PREFERRED_POSE else 99)
+    if kind in ("auto", "odom") and odoms:
+        return odoms[0], "odom"
+    if kind in ("auto", "tf") and any(c.topic == "/tf" for c in conns):
+        return "/tf", "tf"
+    if kind != "auto":
+        raise BagError(f"the bag has no {kind} pose source")
+    return None, "none"
+
+
+def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static) -> SensorConfig:
+    tilt = 0.0
+    tr = statics.get(("lidar_mount", "velodyne"))
+    if tr is not None:
+        q = tr.rotation
+        tilt = float(np.rad2deg(quat_to_rpy(q.w, q.x, q.y, q.z)[1]))
+    if len(gimbal) >= 2:
+        t, a = np.asarray(gimbal_t), np.unwrap(np.asarray(gimbal))
+        rate, phase = np.polyfit(t, a, 1)
+        return SensorConfig(tilt_deg=tilt, gimbal_rev_s=float(rate / (2 * np.pi)), gimbal_phase=float(phase),
+                            mount_xyz=(0.0, 0.0, 0.85 if sensor_height is None else float(sensor_height)))
+    if static:
+        h = sensor_height
+        if h is None:  # put base_link on the ground plane under the sensor
+            try:
+                _, h, _ = fit_plane(np.concatenate([s.xyz for s in scans[:5]]).astype(np.float64), side="below")
+            except BagError:
+                h = 0.0
+        return SensorConfig(tilt_deg=tilt, gimbal_rev_s=0.0, mount_xyz=(0.0, 0.0, float(h)), range_min=0.0)
+    return SensorConfig(tilt_deg=tilt, mount_xyz=(0.0, 0.0, 0.85 if sensor_height is None else float(sensor_height)))
+
+
+def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=None, pose_source="auto",
+                sensor_height=None, clouds_out=None, bag_out=None, storage="mcap", preview=True, overwrite=False,
+                progress=None) -> BagGrids:
+    """Fuse a bag's scans into grids at the pose of each scan's end; write ``out`` (.npz) and the
+    optional extras. Every output is checked before the bag is read: none may be an input, and an
+    existing one is replaced only with ``overwrite`` (a bag never). Returns the summary and the grids."""
+    from gapperc.files import atomic_output, claim_output, claim_outputs
+
+    paths = [Path(p) for p in paths]
+    out = Path(out)
+    claim_outputs([out, *([out.with_suffix(".png")] if preview else [])], inputs=paths, overwrite=overwrite)
+    if clouds_out is not None:
+        claim_output(clouds_out, inputs=paths, overwrite=overwrite, folder=True, what="--clouds-out")
+    if bag_out is not None:
+        claim_output(bag_out, inputs=paths, overwrite=False, folder=True, what="--bag-out (a bag is never overwritten)")
+    data = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
+                    sensor_height=sensor_height, progress=progress)
+    scans, traj, sensor, summary = data.scans, data.trajectory, data.sensor, data.summary
+    stack = PerceptionStack(sensor=sensor)
+    states, times = [], []
+    for s in scans:
+        t_end = s.end
+        stack.update(s, traj)
+        states.append(stack.states(traj.pose2d(np.array([t_end])))[0])
+        times.append(t_end)
+    states = np.array(states)
+    if stack.stats.rejected_non_finite:
+        summary.warn(f"{stack.stats.rejected_non_finite} non-finite points rejected")
+    if stack.stats.rejected_out_of_range:
+        summary.warn(f"{stack.stats.rejected_out_of_range} points rejected: farther than {MAX_POINT_RANGE_M:.0f} m, "
+                     "or timed outside their scan")
+    written = []
+    with atomic_output(out) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, times=np.array(times), poses=traj.pose2d(np.array(times)), states=states,
+                                grids=np.packbits((states != FREE).astype(np.uint8), axis=-1))
+        if clouds_out is not None:
+            from gapperc.sensors.scan import write_cloud
+
+            with atomic_output(clouds_out, folder=True) as folder:
+                for i, s in enumerate(scans):
+                    write_cloud(s.xyz, s.points["intensity"], folder / f"scan_{i:05d}.pcd")
+            written += [Path(clouds_out) / f"scan_{i:05d}.pcd" for i in range(len(scans))]
+        if bag_out is not None:
+            written.append(_copy_with_grids(paths, bag_out, storage, np.array(times), states, summary))
+    written.insert(0, out)
+    if preview and len(states):
+        from gapperc.render import write_strip
+
+        written += write_strip(states, out.with_suffix(""))
+    return BagGrids(states, np.array(times), sensor, summary, written)
+
+
+def _copy_with_grids(paths, bag_out, storage, times, states, summary: BagSummary) -> Path:
+    """Every message of the bags that decodes and that the target store can hold, plus
+    ``/grid/bag_to_grid``; what is left out is counted in ``summary``."""
+    from gapperc.bags.writer import BagWriter
+
+    bags = BagSet(paths, warn=lambda text: None)  # damage was reported when the bag was read
+    left_out: dict[str, int] = {}
+    try:
+        with BagWriter(bag_out, storage=storage) as bag:
+            for conn, t_ns, raw in bags.messages(bags.connections):
+                try:
+                    bag.write(conn.topic, conn.msgtype, bags.deserialize(raw, conn), t_ns)
+                except Exception:  # noqa: BLE001  undecodable, or a type the target store lacks
+                    left_out[conn.topic] = left_out.get(conn.topic, 0) + 1
+            for t, st in zip(times, states):
+                bag.write("/grid/bag_to_grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, st, C.to_ns(t)),
+                          C.to_ns(t))
+    finally:
+        bags.close()
+    if left_out:
+        summary.warn("--bag-out left out " + ", ".join(f"{n} x {t}" for t, n in sorted(left_out.items()))
+                     + " (undecodable, or of a type the target storage cannot hold)")
+    return Path(bag_out)
+
+
+__all__ = ["bag_to_grid", "fit_plane", "read_bag"]

@@ -1,0 +1,466 @@
+"""The ``gapperc`` command: argument parsing only; each subcommand is one call into a stage."""
+from __future__ import annotations
+
+import functools
+import math
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robots that pass narrow gaps.",
+                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+
+
+def guarded(fn):
+    """Turn a user-caused :class:`GapperError`, or a file system's refusal (read-only, full, a file
+    where a folder is expected), into one line on stderr and exit status 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from gapperc.errors import GapperError
+
+        try:
+            return fn(*args, **kwargs)
+        except GapperError as err:
+            typer.echo(f"gapperc: error: {err}", err=True)
+            raise typer.Exit(2) from None
+        except OSError as err:
+            where = f"{err.filename}: " if err.filename else ""
+            typer.echo(f"gapperc: error: {where}{err.strerror or err}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def finite(value: Optional[float]) -> Optional[float]:
+    """Option callback: NaN and infinities are refused where they enter."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"must be a finite number, got {value}")
+    return value
+
+
+def positive(value: Optional[float]) -> Optional[float]:
+    if finite(value) is not None and value <= 0:
+        raise typer.BadParameter(f"must be > 0, got {value}")
+    return value
+
+
+def choice(value: str, known, what: str) -> str:
+    """Validate a choice before any work starts."""
+    from gapperc.errors import ConfigError
+
+    if value not in known:
+        raise ConfigError(f"unknown {what} {value!r}; known: {', '.join(known)}")
+    return value
+
+
+SEED = dict(min=0, help="Seed of every random draw (>= 0).")
+
+
+@app.command("make-world")
+@guarded
+def make_world(
+    out: Path = typer.Option(..., "--out", help="Output folder of the world set (written atomically)."),
+    set_name: Optional[str] = typer.Option(None, "--set", help="Named world set: train (98), test (30) or smoke (3)."),
+    seed: int = typer.Option(0, min=0, help="Seed of a custom world (or of the first of --count custom worlds)."),
+    count: int = typer.Option(1, min=1, help="Number of custom worlds, seeds seed..seed+count-1."),
+    door_type: Optional[str] = typer.Option(None, help="Force a door type: plain, single, double, frame, threshold."),
+    width_min: Optional[float] = typer.Option(None, callback=positive, help="Minimum gap width, m (default 0.80)."),
+    width_max: Optional[float] = typer.Option(None, callback=positive, help="Maximum gap width, m (default 0.85)."),
+    clutter_max: Optional[int] = typer.Option(None, min=0, help="Maximum number of clutter boxes (default 3)."),
+    config: Optional[Path] = typer.Option(None, help="TOML file of DoorwayConfig keys (gapperc/world/doorway.py)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing non-empty output folder."),
+) -> None:
+    """Generate doorway worlds: one PLY mesh and one JSON sidecar each, plus set.json."""
+    from gapperc.config import build_config
+    from gapperc.world import (
+        DoorwayConfig,
+        make_doorway,
+        make_world_set,
+        save_world_set,
+    )
+
+    base = build_config(DoorwayConfig, config)
+    over = {}
+    if width_min is not None or width_max is not None:
+        over["width"] = (width_min if width_min is not None else base.width[0],
+                         width_max if width_max is not None else base.width[1])
+    if clutter_max is not None:
+        over["clutter"] = (min(base.clutter[0], clutter_max), clutter_max)
+    cfg = build_config(DoorwayConfig, config, **over)
+    if set_name is not None:
+        worlds = make_world_set(set_name, cfg)
+        info = {"set": set_name}
+    else:
+        worlds = [make_doorway(cfg, seed=seed + i, door_type=door_type) for i in range(count)]
+        info = {"set": "custom", "seed": seed}
+    save_world_set(worlds, out, info=info, overwrite=overwrite)
+    n_imp = sum(not w.meta.passable for w in worlds)
+    widths = [w.meta.width for w in worlds]
+    typer.echo(f"wrote {len(worlds)} worlds to {out} (widths {min(widths):.3f}-{max(widths):.3f} m, "
+               f"{n_imp} impassable)")
+
+
+@app.command("render-grid")
+@guarded
+def render_grid(
+    world: Path = typer.Argument(..., help="World sidecar, mesh or world-set folder."),
+    out: Path = typer.Option(..., "--out", help="Output PNG (one world) or folder (several)."),
+    x: Optional[float] = typer.Option(None, callback=finite,
+                                      help="Pose x, m (default the gap behaviour's start pose)."),
+    y: Optional[float] = typer.Option(None, callback=finite, help="Pose y, m (default the start pose)."),
+    yaw: Optional[float] = typer.Option(None, callback=finite, help="Pose yaw, rad (default facing the gap)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing PNG, or a folder gapperc wrote."),
+) -> None:
+    """Render the ground-truth 80x80 grid of a world at a pose as a PNG."""
+    import numpy as np
+
+    from gapperc import robot
+    from gapperc.errors import ConfigError
+    from gapperc.render import grid_image, write_png
+    from gapperc.files import atomic_output, claim_output
+    from gapperc.perception import ground_truth_grids
+    from gapperc.world import load_worlds
+
+    worlds = load_worlds(world)
+    several = len(worlds) > 1
+    if not several and out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {out}: a grid is written as PNG; name the file NAME.png")
+    claim_output(out, inputs=[world], overwrite=overwrite, folder=several)
+    with atomic_output(out, folder=several) as tmp:
+        for w in worlds:
+            pose = robot.start_pose(w.meta.markers, w.meta.normal)
+            pose = np.array([pose[0] if x is None else x, pose[1] if y is None else y, pose[2] if yaw is None else yaw])
+            write_png(tmp / f"{w.name}.png" if several else tmp, grid_image(ground_truth_grids(w, pose[None])[0]))
+            typer.echo(f"{w.name}: pose ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.2f}) -> "
+                       f"{out / f'{w.name}.png' if several else out}")
+
+
+@app.command("raycast-world")
+@guarded
+def raycast_world(
+    world: Path = typer.Argument(..., help="World sidecar or mesh (with its sidecar beside it)."),
+    out: Path = typer.Option(..., "--out", help="Output .npz file (--format npz) or folder (other formats)."),
+    trajectory: Optional[Path] = typer.Option(None,
+                                              help="Timed poses: CSV t,x,y,yaw (or t,x,y,z,roll,pitch,yaw) or .npz "
+                                                         "(default: straight through the gap at 0.5 m/s)."),
+    duration: Optional[float] = typer.Option(None, callback=positive,
+                                             help="Seconds to simulate (default: the whole trajectory)."),
+    noise: str = typer.Option("default", help="Noise preset: none, default or harsh."),
+    odometry: str = typer.Option("none", help="Odometry error preset of the believed poses: none, default or harsh."),
+    rpm: float = typer.Option(600.0, callback=finite, help="Puck spin, 300-1200 RPM."),
+    return_mode: str = typer.Option("strongest", help="strongest (single), last or dual."),
+    tilt_deg: float = typer.Option(45.0, callback=finite, help="Puck tilt from vertical, degrees."),
+    gimbal_rev_s: float = typer.Option(0.5, callback=finite, help="Gimbal spin, rev/s (0: fixed puck)."),
+    mount_height: float = typer.Option(0.85, callback=finite, help="Gimbal height above base_link, m."),
+    range_max: float = typer.Option(100.0, callback=positive, help="Maximum range, m."),
+    fmt: str = typer.Option("npz", "--format",
+                            help="npz (one file), npz-per-rev, pcd or ply (one file per revolution), "
+                                                    "or bag (PointCloud2 and poses; see --storage)."),
+    storage: str = typer.Option("mcap", help="Bag storage for --format bag: mcap, sqlite3 or ros1."),
+    frame: str = typer.Option("map", help="Frame of PCD/PLY clouds: map (undistorted) or sensor."),
+    seed: int = typer.Option(0, **SEED),
+    overwrite: bool = typer.Option(False,
+                                   help="Replace an existing output file, or a folder gapperc wrote (never a bag)."),
+) -> None:
+    """Simulate the tilted spinning VLP-16 driving through a world; write its clouds."""
+    from tqdm import tqdm
+
+    from gapperc.bags.writer import STORAGES
+    from gapperc.files import claim_output
+    from gapperc.sensors import SensorConfig, Trajectory, odometry_preset, preset
+    from gapperc.sensors.run import FORMATS, FRAMES, write_raycast
+    from gapperc.sensors.run import raycast_world as run
+    from gapperc.world import load_world
+
+    choice(fmt, FORMATS, "--format")
+    choice(storage, STORAGES, "--storage")
+    choice(frame, FRAMES, "--frame")
+    inputs = [world, world.with_suffix(".json")] + ([trajectory] if trajectory else [])
+    if fmt != "bag":
+        claim_output(out, inputs=inputs, overwrite=overwrite, folder=fmt != "npz")
+    odo, noise_cfg = odometry_preset(odometry), preset(noise)
+    w = load_world(world)
+    sensor = SensorConfig(rpm=rpm, return_mode=return_mode, tilt_deg=tilt_deg, gimbal_rev_s=gimbal_rev_s,
+                          mount_xyz=(0.0, 0.0, mount_height), range_max=range_max)
+    traj = Trajectory.load(trajectory) if trajectory else None
+    with tqdm(desc="revolutions", unit="rev", disable=None) as bar:
+        res = run(w, traj, duration=duration, sensor=sensor, noise=noise_cfg, odometry=odo,
+                  seed=seed, progress=bar.update)
+    if fmt == "bag":
+        from gapperc.bags.episode_io import write_raycast_bag
+
+        path = write_raycast_bag(res, out, storage=storage)
+    else:
+        path = write_raycast(res, out, fmt, frame=frame, overwrite=overwrite)
+    s = res.summary()
+    typer.echo(f"{s['revolutions']} revolutions, {s['points']:,} points, no-return rate {s['no_return_rate']:.1%}, "
+               f"{s['wall_s']:.2f} s ({s['beams_per_s'] / 1e6:.2f} M beams/s) -> {path}")
+
+
+@app.command()
+@guarded
+def fuse(
+    clouds: Path = typer.Argument(..., help="Clouds .npz written by raycast-world (with its poses)."),
+    out: Path = typer.Option(..., "--out", help="Output grids .npz; STEM.png / STEM.mp4 previews and "
+                                                "STEM.metrics.json (with --world) beside it."),
+    world: Optional[Path] = typer.Option(None, help="The world the clouds came from: adds ground truth and metrics."),
+    use_true_poses: bool = typer.Option(False, help="Fuse with the true poses instead of the believed ones."),
+    preview: bool = typer.Option(True, help="Write the PNG strip and MP4 preview."),
+    overwrite: bool = typer.Option(False, help="Replace existing grids, previews and metrics."),
+) -> None:
+    """Fuse lidar clouds into robot-centric 80x80 grids (perception stack)."""
+    from tqdm import tqdm
+
+    from gapperc.evaluate.preview import preview_paths
+    from gapperc.files import claim_outputs
+    from gapperc.perception.run import fuse_scans, load_clouds, metrics_path, save_fused
+    from gapperc.world import load_world
+
+    claim_outputs([out, *(preview_paths(out.with_suffix("")) if preview else ()),
+                   *([metrics_path(out)] if world else ())],
+                  inputs=[clouds] + ([world, world.with_suffix(".json")] if world else []), overwrite=overwrite)
+    scans, believed, true, sensor = load_clouds(clouds)
+    w = load_world(world) if world else None
+    with tqdm(total=len(scans), desc="scans", unit="scan", disable=None) as bar:
+        res = fuse_scans(scans, true if use_true_poses else believed, true=true, sensor=sensor, world=w,
+                         progress=bar.update)
+    path = save_fused(res, out)
+    written = [path]
+    if preview:
+        from gapperc.evaluate.preview import write_preview
+
+        written += write_preview(res, out.with_suffix(""))
+    st = res.stats
+    line = (f"{len(scans)} scans fused, {st['points']:,} points, {st['rejected_non_finite']} non-finite and "
+            f"{st['rejected_out_of_range']} out-of-range rejected")
+    if res.metrics:
+        m = res.metrics[-1]
+        line += (f"; last grid: occupied IoU {m['occupied']['iou']:.3f}, unknown {m['unknown_fraction']:.1%}, "
+                 f"gap {m['gap']['width_m']:.2f} m ({'open' if m['gap']['open'] else 'closed'})")
+    typer.echo(line)
+    for p in written:
+        typer.echo(f"wrote {p}")
+
+
+@app.command()
+@guarded
+def record(
+    world: Path = typer.Argument(..., help="World sidecar or mesh."),
+    out: Path = typer.Option(..., "--out",
+                             help="Output bag (a folder for ROS 2, a .bag file for ROS 1); never overwritten."),
+    storage: str = typer.Option("mcap", help="mcap (ROS 2), sqlite3 (ROS 2) or ros1."),
+    distro: str = typer.Option("humble", help="ROS 2 distribution of the type store: humble, iron, jazzy, foxy."),
+    seconds: float = typer.Option(15.0, callback=positive, help="Episode length after 0.5 s of standing still, s."),
+    noise: str = typer.Option("default", help="Lidar noise preset: none, default or harsh."),
+    odometry: str = typer.Option("none", help="Odometry error preset of /odom: none, default or harsh."),
+    seed: int = typer.Option(0, **SEED),
+) -> None:
+    """Roll out one episode (scripted gap behaviour) with lidar and perception; write it as a bag."""
+    from tqdm import tqdm
+
+    from gapperc.bags.record import record_episode
+    from gapperc.bags.types import DISTROS
+    from gapperc.bags.writer import STORAGES
+    from gapperc.sensors import odometry_preset, preset
+    from gapperc.world import load_world
+
+    choice(storage, STORAGES, "--storage")
+    choice(distro, [d for d in DISTROS if d != "noetic"], "--distro")
+    odometry_preset(odometry)
+    preset(noise)
+    w = load_world(world)
+    with tqdm(total=int(round(seconds / 0.1)) + 5, desc="steps", unit="step", disable=None) as bar:
+        r = record_episode(w, out, storage=storage, distro=distro, seconds=seconds, noise=noise, odometry=odometry,
+                           seed=seed, progress=bar.update)
+    typer.echo(f"{r.steps} steps, reached {r.reached} -> {r.path}")
+
+
+@app.command("bag-to-grid")
+@guarded
+def bag_to_grid(
+    bags: list[Path] = typer.Argument(...,
+                                      help="Bags: ROS 2 folders (sqlite3 or mcap), bare .mcap files or ROS 1 .bag."),
+    out: Path = typer.Option(..., "--out", help="Output grid shard (.npz); a preview STEM.png beside it."),
+    lidar_topic: Optional[str] = typer.Option(None,
+                                              help="Lidar topic (default: the first PointCloud2 or VelodyneScan)."),
+    pose_topic: Optional[str] = typer.Option(None, help="Odometry (or /tf) topic of the poses (default: auto)."),
+    pose_source: str = typer.Option("auto", help="auto, odom, tf or none (a static sensor)."),
+    sensor_height: Optional[float] = typer.Option(None, callback=finite, help="Height above the ground of a static "
+                                                  "sensor (default: fitted to the ground plane) or of the gimbal "
+                                                  "(default 0.85), m."),
+    clouds_out: Optional[Path] = typer.Option(None, help="Also write each revolution as PCD (sensor frame) here."),
+    bag_out: Optional[Path] = typer.Option(None, help="Also write a copy of the bag with /grid/bag_to_grid added."),
+    storage: str = typer.Option("mcap", help="Storage of --bag-out: mcap, sqlite3 or ros1."),
+    preview: bool = typer.Option(True, help="Write the PNG strip."),
+    overwrite: bool = typer.Option(False, help="Replace existing grids, preview and --clouds-out (never a bag)."),
+) -> None:
+    """Turn any recorded bag, real ones included, into robot-centric grids (perception stack)."""
+    from tqdm import tqdm
+
+    from gapperc.bags.to_grid import bag_to_grid as run
+    from gapperc.bags.writer import STORAGES
+
+    choice(storage, STORAGES, "--storage")
+    choice(pose_source, ("auto", "odom", "tf", "none"), "--pose-source")
+    with tqdm(desc="scans", unit="scan", disable=None) as bar:
+        r = run(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
+                sensor_height=sensor_height, clouds_out=clouds_out, bag_out=bag_out, storage=storage, preview=preview,
+                overwrite=overwrite, progress=bar.update)
+    s = r.summary
+    typer.echo(f"read {s.messages} messages from {s.lidar_topic} (poses: {s.pose_source}), fused {s.scans} scans")
+    for line in s.lines():
+        typer.echo(f"warning: {line}", err=True)
+    for p in r.written[:3]:
+        typer.echo(f"wrote {p}")
+
+
+@app.command("build-dataset")
+@guarded
+def build_dataset(
+    spec: Path = typer.Argument(..., help="Dataset spec (TOML, see datasets/)."),
+    out: Path = typer.Option(..., "--out", help="Output folder; a killed build resumes when rerun with the same spec."),
+    workers: int = typer.Option(1, min=1, help="Worker processes rolling out episodes."),
+) -> None:
+    """Roll out a spec's episodes and write the dataset (zarr arrays, manifest)."""
+    import time
+
+    from tqdm import tqdm
+
+    from gapperc.dataset import build_dataset as run
+    from gapperc.dataset import load_spec
+
+    s = load_spec(spec)
+    t0 = time.perf_counter()
+    with tqdm(total=s.episodes, desc="episodes", unit="ep", disable=None) as bar:
+        samples = [0]
+
+        def progress(k, n):
+            samples[0] += n
+            bar.update(k)
+            bar.set_postfix(samples_per_s=f"{samples[0] / max(time.perf_counter() - t0, 1e-9):.0f}")
+
+        m = run(s, out, workers=workers, progress=progress)
+    typer.echo(f"{m.episodes} episodes, {m.samples} samples -> {out}")
+
+
+train_app = typer.Typer(help="Offline training of the selector network.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overwrite):
+    from gapperc.dataset.torch_dataset import GapDataset
+    from gapperc.files import claim_output
+    from gapperc.learn.offline import (
+        TrainConfig,
+        checkpoint_paths,
+        evaluate,
+        save_checkpoint,
+        train,
+    )
+
+    for path in checkpoint_paths(out):
+        claim_output(path, inputs=[data, test_data], overwrite=overwrite, what="checkpoint")
+    cfg = TrainConfig(mode=mode, grid_source=grid_source, epochs=epochs, seed=seed)
+    ds = GapDataset(data, grid_source)
+    GapDataset(test_data, "gt")
+    model, losses = train(ds, cfg, progress=lambda e, loss: typer.echo(f"epoch {e + 1}/{epochs}: loss {loss:.4f}"))
+    test = {src: evaluate(model, GapDataset(test_data, src)) for src in ("gt", "lidar")}
+    metrics = {"train_losses": losses, "train": evaluate(model, ds), "test": test}
+    path = save_checkpoint(model, out, cfg=cfg, metrics=metrics, command=command,
+                           data={"train": str(data), "test": str(test_data), "train_samples": len(ds)})
+    for src, m in test.items():
+        typer.echo(f"test {src}: width {m['width_error_cm']:.2f} cm, distance {m['marker_distance_error_m']:.3f} m, "
+                   f"angle {m['marker_angle_error_deg']:.1f} deg, tau accuracy {m['tau_accuracy']:.3f}")
+    typer.echo(f"wrote {path}")
+
+
+@train_app.command("aux")
+@guarded
+def train_aux(
+    data: Path = typer.Option(..., help="Training dataset folder (build-dataset output)."),
+    test_data: Path = typer.Option(..., help="Test dataset folder (unseen worlds)."),
+    out: Path = typer.Option(..., "--out", help="Checkpoint stem: STEM.pt, STEM.md (model card), STEM.metrics.json."),
+    grid_source: str = typer.Option("gt", help="Training grids: gt, lidar or gt+noise."),
+    epochs: int = typer.Option(8, min=1, help="Epochs."),
+    seed: int = typer.Option(0, **SEED),
+    overwrite: bool = typer.Option(False, help="Replace an existing checkpoint of that stem."),
+) -> None:
+    """Train the auxiliary regressor alone (w, m2_dist, m2_angle, m3_dist, m3_angle; MSE)."""
+    _train("aux", data, test_data, out, grid_source, epochs, seed, " ".join(["gapperc", *sys.argv[1:]]), overwrite)
+
+
+@train_app.command("selector")
+@guarded
+def train_selector(
+    data: Path = typer.Option(..., help="Training dataset folder."),
+    test_data: Path = typer.Option(..., help="Test dataset folder (unseen worlds)."),
+    out: Path = typer.Option(..., "--out", help="Checkpoint stem."),
+    supervised: bool = typer.Option(True, "--supervised/--rl", help="The paper's supervised baseline (RL: not yet)."),
+    grid_source: str = typer.Option("gt", help="Training grids: gt, lidar or gt+noise."),
+    epochs: int = typer.Option(8, min=1, help="Epochs."),
+    seed: int = typer.Option(0, **SEED),
+    overwrite: bool = typer.Option(False, help="Replace an existing checkpoint of that stem."),
+) -> None:
+    """Train the selector on the τ label (MSE) with the auxiliary loss."""
+    from gapperc.errors import ConfigError
+
+    if not supervised:
+        raise ConfigError("only --supervised training is available; RL training of the selector is not implemented")
+    _train("selector", data, test_data, out, grid_source, epochs, seed, " ".join(["gapperc", *sys.argv[1:]]), overwrite)
+
+
+@app.command()
+@guarded
+def demo(
+    out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder."),
+    overwrite: bool = typer.Option(False,
+                                   help="Replace the folder of an earlier demo (never one gapperc did not write)."),
+) -> None:
+    """The main job on the embedded default (the smoke world set), end to end."""
+    from gapperc.evaluate.demo import run_demo
+
+    for p in run_demo(out, overwrite=overwrite):
+        typer.echo(f"wrote {p}")
+
+
+def _usage_errors() -> tuple[type, ...]:
+    """Click's usage-error base: typer's own fork of click (typer >= 0.26) or click itself."""
+    errors = [e for e in (getattr(typer, "TyperException", None),) if e is not None]
+    try:
+        import click
+
+        errors.append(click.exceptions.ClickException)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The entry point (``argv`` defaults to the command line): usage errors as one line and exit
+    status 2; SIGTERM and Ctrl-C end the run through the same clean-up as an error (temporaries
+    removed, workers stopped)."""
+    def terminate(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, terminate)
+    try:
+        code = app(args=argv, standalone_mode=False, prog_name="gapperc")
+    except _usage_errors() as err:
+        if type(err).__name__ == "NoArgsIsHelpError":  # bare `gapperc`: its help was printed
+            return 2
+        typer.echo(f"gapperc: error: {err.format_message()}", err=True)
+        return getattr(err, "exit_code", 2) or 2
+    except (KeyboardInterrupt, typer.Abort):
+        typer.echo("gapperc: interrupted", err=True)
+        return 130
+    return code if isinstance(code, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Evaluation: tables, reports, pictures and the demo."""

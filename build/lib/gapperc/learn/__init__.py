@@ -1,0 +1,1 @@
+"""Learning: the selector network, offline training and checkpoints."""

@@ -1,0 +1,99 @@
+"""``fuse`` as a library call: clouds from ``raycast-world`` (with their poses) into grids."""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gapperc.errors import PerceptionError
+from gapperc.files import atomic_output, write_json
+from gapperc.grid import FREE, GRID_SIZE
+from gapperc.perception.ground_truth import ground_truth_grids
+from gapperc.perception.mapper import PerceptionConfig, PerceptionStack
+from gapperc.perception.metrics import compare, read_gap
+from gapperc.sensors.mount import SensorConfig
+from gapperc.sensors.scan import Scan, load_scans_npz
+from gapperc.sensors.trajectory import Trajectory
+from gapperc.world.world import World
+
+
+@dataclass(frozen=True, eq=False)
+class FusedGrids:
+    """Per scan: ``times`` (T,) end of the scan, s; ``believed`` / ``true`` poses (T, 3);
+    ``states`` (T, 80, 80) three-state and ``grids`` (T, 80, 80) policy encoding at the believed
+    pose; ``gt`` (T, 80, 80) ground truth at the true pose (None without a world)."""
+
+    times: np.ndarray
+    believed: np.ndarray
+    true: np.ndarray
+    states: np.ndarray
+    grids: np.ndarray
+    gt: np.ndarray | None
+    metrics: list[dict] | None
+    stats: dict
+
+
+def fuse_scans(scans: list[Scan], believed: Trajectory, *, true: Trajectory | None = None,
+               sensor: SensorConfig = SensorConfig(), config: PerceptionConfig = PerceptionConfig(),
+               world: World | None = None, progress=None) -> FusedGrids:
+    """Run the perception stack over ``scans``; crop after each at the believed pose. With a
+    ``world``, also the ground truth at the true pose and the metrics of each grid against it."""
+    if not scans:
+        raise PerceptionError("no scans to fuse")
+    true = true or believed
+    stack = PerceptionStack(config, sensor)
+    times = np.array([s.end for s in scans])
+    states = np.empty((len(scans), GRID_SIZE, GRID_SIZE), np.uint8)
+    for i, s in enumerate(scans):
+        stack.update(s, believed)
+        states[i] = stack.states(believed.pose2d(times[i:i + 1]))[0]
+        if progress is not None:
+            progress(1)
+    pb, pt = believed.pose2d(times), true.pose2d(times)
+    gt = metrics = None
+    if world is not None:
+        gt = ground_truth_grids(world, pt)
+        metrics = []
+        for st, g, p in zip(states, gt, pt):
+            m = compare(st, g)
+            m["gap"] = asdict(read_gap(st == FREE, p, world.meta))
+            m["gap_truth"] = asdict(read_gap(g == 0, p, world.meta))
+            metrics.append(m)
+    grids = (states != FREE).astype(np.uint8)
+    return FusedGrids(times, pb, pt, states, grids, gt, metrics, asdict(stack.stats))
+
+
+def load_clouds(path: str | os.PathLike) -> tuple[list[Scan], Trajectory, Trajectory, SensorConfig]:
+    """Scans, believed and true trajectories and the sensor of a ``raycast-world`` .npz."""
+    try:
+        scans, extra = load_scans_npz(path)
+        true = Trajectory(extra["trajectory_times"], extra["trajectory_poses"])
+        believed = Trajectory(extra["believed_times"], extra["believed_poses"])
+        meta = json.loads(str(extra["meta_json"]))
+        s = meta["sensor"]
+        sensor = SensorConfig(**{**s, "mount_xyz": tuple(s["mount_xyz"])})
+    except (OSError, ValueError, KeyError, TypeError, EOFError) as err:
+        raise PerceptionError(f"{path}: not a raycast-world clouds file ({type(err).__name__}: {err})") from err
+    return scans, believed, true, sensor
+
+
+def save_fused(result: FusedGrids, out: str | os.PathLike) -> Path:
+    """Write the grids (``.npz``, bit-packed grids) atomically; the metrics as strict JSON beside it."""
+    out = Path(out)
+    arrays = dict(times=result.times, believed=result.believed, true=result.true, states=result.states,
+                  grids=np.packbits(result.grids, axis=-1))
+    if result.gt is not None:
+        arrays["gt"] = np.packbits(result.gt, axis=-1)
+    with atomic_output(out) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    if result.metrics is not None:
+        write_json(metrics_path(out), {"stats": result.stats, "per_scan": result.metrics})
+    return out
+
+
+def metrics_path(out: str | os.PathLike) -> Path:
+    """Where :func:`save_fused` writes the metrics of the grids at ``out``."""
+    return Path(out).with_suffix(".metrics.json")

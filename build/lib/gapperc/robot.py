@@ -1,0 +1,34 @@
+"""The robot's fixed facts (BIA5 Titan ATR), shared by every stage. SI units."""
+from __future__ import annotations
+
+import numpy as np
+
+LENGTH_M = 1.40
+"""Body length along x."""
+WIDTH_M = 0.78
+"""Body width along y."""
+HEIGHT_M = 0.50
+"""Body (tracks and hull) height above ground."""
+TOP_M = 0.95
+"""Highest point of robot plus payload (the lidar gimbal); obstacles above this are ignored."""
+MASS_KG = 90.0
+MARKER_REACH_M = 0.5
+"""Reaching a marker means coming within this distance of it."""
+
+BODY_BOXES = np.array([
+    [[-LENGTH_M / 2, -WIDTH_M / 2, 0.0], [LENGTH_M / 2, WIDTH_M / 2, HEIGHT_M]],
+    [[-0.35, -0.30, HEIGHT_M], [0.35, 0.30, 0.75]],
+])
+"""(2, 2, 3) body and payload boxes (lo, hi) in base_link, m: what occludes the lidar."""
+BODY_BOXES.flags.writeable = False
+
+START_BACK_M = 1.5
+"""How far before its first marker an episode starts, m (PAPER.md)."""
+
+
+def start_pose(markers, normal, *, marker: int = 0, back_m: float = START_BACK_M) -> np.ndarray:
+    """(3,) x, y, yaw: ``back_m`` before marker ``marker`` (0..3 = m1..m4) of ``markers`` (4, 3),
+    facing along the gap's ``normal`` (3,): where the default drives and episodes start."""
+    n = np.asarray(normal, float)
+    p = np.asarray(markers, float)[marker] - back_m * n
+    return np.array([p[0], p[1], np.arctan2(n[1], n[0])])

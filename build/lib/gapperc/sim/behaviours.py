@@ -1,0 +1,206 @@
+"""The behaviour stack (the paper's baseline): priority-ordered behaviours, each deciding its own
+admissibility; an arbiter runs the highest-priority admissible one and logs every decision.
+
+Priority, highest first: teleoperation (an operator command), orientation correction (extreme roll
+or pitch), decollide (fatal cost in the footprint), the learned gap behaviour (plug-in slot,
+admissible while τ > 0.5), path follow (Hybrid A* to the goal over the current grid).
+Behaviours see the robot-centric grid and the goal in base_link, like the policies.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from gapperc.sim.planner import Footprint, HybridAStar, PlannerConfig
+
+
+@dataclass(frozen=True)
+class Situation:
+    """What the behaviours decide on: ``grid`` (80, 80) 0 free / 1 blocked, ``goal`` (x, y) in
+    base_link (None without a goal), ``roll``/``pitch`` (rad), ``operator`` a normalised [v, w]
+    command or None, ``tau`` the selection output (None without a selector), ``obs`` the policy
+    observation handed to the gap behaviour."""
+
+    grid: np.ndarray
+    goal: np.ndarray | None = None
+    roll: float = 0.0
+    pitch: float = 0.0
+    operator: np.ndarray | None = None
+    tau: float | None = None
+    obs: dict | None = None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What one behaviour decided this step, and why; ``action`` a normalised [v, w]."""
+
+    behaviour: str
+    admissible: bool
+    reason: str
+    action: np.ndarray | None = None
+
+
+class Behaviour(Protocol):
+    name: str
+
+    def decide(self, s: Situation) -> Decision: ...
+
+
+class Teleoperation:
+    """The operator's joystick: overrides everything while it gives a command."""
+
+    name = "teleop"
+
+    def decide(self, s):
+        if s.operator is None:
+            return Decision(self.name, False, "no operator command")
+        return Decision(self.name, True, "operator command", np.clip(np.asarray(s.operator, float), -1, 1))
+
+
+@dataclass
+class OrientationCorrection:
+    """Admissible beyond ``limit`` rad of roll or pitch: back down the slope slowly to level out."""
+
+    limit: float = 0.35
+    name: str = "orientation_correction"
+
+    def decide(self, s):
+        tilt = max(abs(s.roll), abs(s.pitch))
+        if tilt <= self.limit:
+            return Decision(self.name, False, f"tilt {tilt:.2f} rad within {self.limit}")
+        # nose up (negative pitch in REP-103 is nose up): reverse; nose down: drive on slowly
+        v = -0.3 if s.pitch < 0 else 0.3
+        return Decision(self.name, True, f"tilt {tilt:.2f} rad beyond {self.limit}", np.array([v, 0.0]))
+
+
+@dataclass
+class Decollide:
+    """Admissible when the footprint, grown by the planner's margin, holds fatal cost (blocked cells
+    under the robot); moves to the nearest free pose among short moves forward and backward with
+    small turns. Sharing the planner's margin means every pose it leaves is one path follow plans from."""
+
+    margin: float = PlannerConfig().margin
+    name: str = "decollide"
+
+    def __post_init__(self):
+        self.footprint = Footprint(self.margin)
+        dd, tt = np.meshgrid(np.linspace(-0.6, 0.6, 13), np.radians(np.arange(-30, 31, 10)), indexing="ij")
+        self.cand = np.column_stack([dd.ravel(), tt.ravel()])
+
+    def decide(self, s):
+        if not self.footprint.collides(s.grid, 0.0, 0.0, 0.0)[0]:
+            return Decision(self.name, False, "footprint free")
+        d, th = self.cand[:, 0], self.cand[:, 1]
+        x, y = d * np.cos(th / 2), d * np.sin(th / 2)
+        free = ~self.footprint.collides(s.grid, x, y, th)
+        if not free.any():
+            return Decision(self.name, True, "fatal cost in footprint, no free pose nearby", np.zeros(2))
+        k = int(np.argmin(np.where(free, np.abs(d) + 0.2 * np.abs(th), np.inf)))
+        return Decision(self.name, True, f"fatal cost in footprint, to ({x[k]:.2f}, {y[k]:.2f}, {th[k]:.2f})",
+                        np.array([np.sign(d[k]) * 0.3, np.clip((np.sign(d[k]) or 1.0) * 2.0 * th[k], -1, 1)]))
+
+
+@dataclass
+class GapBehaviourSlot:
+    """The learned (or scripted) gap behaviour ``policy(obs) -> [v, w]``, admissible while τ > 0.5."""
+
+    policy: Callable[[dict], np.ndarray] | None = None
+    name: str = "gap_behaviour"
+
+    def decide(self, s):
+        if self.policy is None:
+            return Decision(self.name, False, "no gap behaviour plugged in")
+        if s.tau is None or s.tau <= 0.5:
+            return Decision(self.name, False, f"tau {s.tau} not above 0.5")
+        return Decision(self.name, True, f"tau {s.tau:.2f} > 0.5", np.asarray(self.policy(s.obs), float))
+
+
+@dataclass
+class PathFollow:
+    """Hybrid A* to the goal over the current grid (replanned every step), followed by pure pursuit.
+    Plans only contact-free paths: with no path, the robot stands still."""
+
+    config: PlannerConfig = field(default_factory=PlannerConfig)
+    lookahead: float = 0.5
+    horizon: float = 2.9
+    """Goals farther than this are planned to on the way (the grid reaches 4 m; the robot must fit)."""
+    name: str = "path_follow"
+
+    def __post_init__(self):
+        self.planner = HybridAStar(self.config)
+        self.plan = None
+
+    def decide(self, s):
+        if s.goal is None:
+            return Decision(self.name, False, "no goal")
+        if math.hypot(*s.goal) < self.config.goal_tolerance:
+            return Decision(self.name, True, "at goal", np.zeros(2))
+        goal = np.asarray(s.goal, float)
+        dist = math.hypot(*goal)
+        if dist > self.horizon:
+            goal = goal * (self.horizon / dist)
+        self.plan = self.planner.plan(s.grid, (float(goal[0]), float(goal[1])))
+        if not self.plan.found:
+            return Decision(self.name, True, "no contact-free path", np.zeros(2))
+        p = self.plan.poses
+        if len(p) > 1 and np.hypot(*p[1, :2]) < 1e-6:  # the path starts with a turn on the spot
+            return Decision(self.name, True, "turn on the spot", np.array([0.0, math.copysign(0.8, p[1, 2])]))
+        s_along = np.cumsum(np.r_[0, np.hypot(*np.diff(p[:, :2], axis=0).T)])
+        tx, ty, _ = p[min(int(np.searchsorted(s_along, self.lookahead)), len(p) - 1)]
+        backward = len(p) > 1 and p[1, 0] < 0
+        ang = math.atan2(ty, tx) if not backward else math.atan2(-ty, -tx)
+        v = 0.0 if abs(ang) > 0.6 else (0.6 if not backward else -0.4) * math.cos(ang)
+        return Decision(self.name, True, f"following a {len(p)}-pose path", np.clip(np.array([v, 2.0 * ang]), -1, 1))
+
+
+class Arbiter:
+    """Runs the highest-priority admissible behaviour; ``log`` keeps every step's decisions."""
+
+    def __init__(self, behaviours: list):
+        self.behaviours = behaviours
+        self.log: list[list[Decision]] = []
+
+    def step(self, s: Situation) -> Decision:
+        decisions, chosen = [], None
+        for b in self.behaviours:
+            d = b.decide(s)
+            decisions.append(d)
+            if d.admissible:
+                chosen = d
+                break
+        self.log.append(decisions)
+        return chosen or Decision("idle", True, "nothing admissible", np.zeros(2))
+
+    def running(self) -> list[str]:
+        """The behaviour that ran at each step so far."""
+        return [next((d.behaviour for d in ds if d.admissible), "idle") for ds in self.log]
+
+    def switches(self) -> int:
+        """How often the running behaviour changed (the paper's oscillation count)."""
+        names = self.running()
+        return sum(a != b for a, b in zip(names, names[1:]))
+
+
+def behaviour_stack(gap_policy=None, planner: PlannerConfig | None = None) -> Arbiter:
+    """The paper's stack in priority order, with the gap behaviour's plug-in slot."""
+    planner = planner or PlannerConfig()
+    return Arbiter([Teleoperation(), OrientationCorrection(), Decollide(planner.margin), GapBehaviourSlot(gap_policy),
+                    PathFollow(planner)])
+
+
+class StackController:
+    """The stack as a ``(obs, ctx) -> [v, w]`` behaviour for :class:`BehaviourSelectionEnv` (its τ <= 0.5
+    branch): goal from ``obs["goal"]`` (distance, angle), grid from ``obs["grid"]``, tilt from the state."""
+
+    def __init__(self, planner: PlannerConfig | None = None):
+        planner = planner or PlannerConfig()
+        self.arbiter = Arbiter([OrientationCorrection(), Decollide(planner.margin), PathFollow(planner)])
+
+    def __call__(self, obs, ctx=None) -> np.ndarray:
+        dist, ang = (float(v) for v in obs["goal"])
+        goal = np.array([dist * math.cos(ang), dist * math.sin(ang)])
+        state = obs["state"][0]
+        return self.arbiter.step(Situation(obs["grid"][0], goal, float(state[1]), float(state[2]), obs=obs)).action

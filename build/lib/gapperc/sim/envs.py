@@ -1,0 +1,227 @@
+"""The paper's two environments (gymnasium API).
+
+``GapBehaviourEnv`` — observation ``{"grid": (1, 80, 80) uint8, "state": (5, 7) float32}`` (robot
+state rs_t of the last 5 steps, newest first); action ``[v, w]`` in [-1, 1] scaled by
+``DriveParams.v_max`` (1.0 m/s) and ``w_max`` (1.0 rad/s). Start uniform in a 1.5 m disc centred
+1.5 m before m1, heading within ±1.5 rad of the gap's normal. Target m1, then m2 once within
+0.5 m of m1; success (terminated) on reaching m2; also terminated if the robot tips over (roll or
+pitch beyond 1.2 rad); truncated after 180 steps of 0.1 s. Reward as PAPER.md, each term in
+``info["reward_terms"]``.
+
+``BehaviourSelectionEnv`` — observation adds ``"goal": (2,)`` [distance, angle] of the current
+goal marker (m1, then m4 once m1 is reached) in base_link; action τ in [0, 1]: τ > 0.5 runs the
+gap behaviour (a callable ``f(obs, ctx) -> [v, w]``; the scripted one by default), otherwise the
+behaviour stack (``gapperc.sim.behaviours.StackController``: Hybrid A* path follow, decollide,
+orientation correction, over the same grid; ``"go_to_goal"`` for a plain controller). Targets m1 → m2 → m3 → m4,
+each reached within 0.5 m; reward 1 - τ² while the target is m1 or m4, 1 - (τ - 1)² while m2 or m3. Start
+uniform in a 1.5 m disc centred 4.5 m before m2, heading uniform. Success (terminated) on
+reaching m4; truncated after 300 steps (30 s). ``info`` carries ``aux`` [w, m2_dist, m2_angle,
+m3_dist, m3_angle] and ``tau_label``.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from gapperc import robot
+from gapperc.errors import ConfigError
+from gapperc.grid import GRID_SIZE, tau_label
+from gapperc.sim.grid_source import GridSource, make_grid_source
+from gapperc.sim.labels import aux_labels, polar, sample_start
+from gapperc.sim.physics import DriveParams, RobotSim
+from gapperc.sim.rewards import gap_reward, gap_reward_terms
+from gapperc.sim.scripted import Context, go_to_goal, scripted_gap
+from gapperc.world.world import World
+
+TIP_OVER_RAD = 1.2
+
+
+def _worlds(worlds) -> list[World]:
+    if worlds is None or isinstance(worlds, str):
+        from gapperc.world import make_world_set
+
+        return make_world_set(worlds or "train")
+    worlds = list(worlds)
+    if not worlds:
+        raise ConfigError("no worlds given")
+    return worlds
+
+
+class _Base(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    max_steps = 180
+
+    def __init__(self, worlds=None, grid_source: str | GridSource = "gt", drive: DriveParams = DriveParams(),
+                 max_steps: int | None = None, render_mode: str | None = None, grid_provided: bool = False):
+        """``grid_provided``: a step leaves the grid to :meth:`provide_grid` (a vector env that
+        crops its members' ground-truth grids in one batch), the reset still observes it."""
+        self.grid_provided = grid_provided
+        self.worlds = _worlds(worlds)
+        self.source = make_grid_source(grid_source) if isinstance(grid_source, str) else grid_source
+        self.drive = drive
+        self.max_steps = max_steps or self.max_steps
+        self.render_mode = render_mode
+        self._sims: dict[int, RobotSim] = {}
+        self.observation_space = spaces.Dict({
+            "grid": spaces.Box(0, 1, (1, GRID_SIZE, GRID_SIZE), np.uint8),
+            "state": spaces.Box(-np.inf, np.inf, (5, 7), np.float32),
+        })
+
+    def _sim(self, i: int) -> RobotSim:
+        if i not in self._sims:
+            self._sims[i] = RobotSim(self.worlds[i], drive=self.drive)
+        return self._sims[i]
+
+    def _start(self, seed, options):
+        super().reset(seed=seed)
+        options = options or {}
+        self.world_index = int(options.get("world_index", self.np_random.integers(len(self.worlds))))
+        self.world = self.worlds[self.world_index]
+        self.sim = self._sim(self.world_index)
+        pose = options.get("pose")
+        self.sim.reset(self._start_pose() if pose is None else np.asarray(pose, float),
+                       seed=int(self.np_random.integers(2**31)))
+        self.source.reset(self.world, self.sim, self.np_random)
+        self.states = np.zeros((5, 7), np.float32)
+        self.states[0] = self.sim.robot_state()
+        self.steps = 0
+        self.target = 0
+        self.prev_action = np.zeros(2, np.float32)
+        self.grid = self.source.observe(self.sim)
+
+    def _drive(self, action):
+        a = np.clip(np.asarray(action, np.float64).reshape(2), -1, 1)
+        prev_xy = self.sim.pose2d()[:2]
+        self.sim.step(a[0] * self.drive.v_max, a[1] * self.drive.w_max)
+        self.steps += 1
+        self.states[1:] = self.states[:-1].copy()
+        self.states[0] = self.sim.robot_state()
+        if not self.grid_provided:
+            self.grid = self.source.observe(self.sim)
+        return a, prev_xy
+
+    def provide_grid(self, grid: np.ndarray) -> dict:
+        """The grid (80, 80) of the step just taken, when ``grid_provided``; the observation with it."""
+        self.grid = grid
+        return self._obs()
+
+    def _obs(self) -> dict:
+        return {"grid": self.grid[None].astype(np.uint8), "state": self.states.copy()}
+
+    def _reached(self, marker: int) -> bool:
+        d = self.sim.pose2d()[:2] - np.asarray(self.world.meta.markers[marker])[:2]
+        return float(np.hypot(*d)) < robot.MARKER_REACH_M
+
+    def _tipped(self) -> bool:
+        p = self.sim.pose6()
+        return bool(abs(p[3]) > TIP_OVER_RAD or abs(p[4]) > TIP_OVER_RAD)
+
+    def render(self):
+        from gapperc.render import grid_image
+
+        return grid_image(self.grid)[..., ::-1].copy()
+
+
+class GapBehaviourEnv(_Base):
+    """The gap behaviour (see the module docstring)."""
+
+    def __init__(self, worlds=None, grid_source="gt", **kw):
+        super().__init__(worlds, grid_source, **kw)
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def _start_pose(self):
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal)
+        return sample_start(self.world, self.np_random, centre=centre[:2], radius=1.5, heading=float(centre[2]),
+                            heading_spread=1.5)
+
+    def reset(self, *, seed=None, options=None):
+        self._start(seed, options)
+        return self._obs(), self._info()
+
+    def _info(self, terms=None, success=False):
+        info = {"target": "m1" if self.target == 0 else "m2", "success": success, "world": self.world.name,
+                "pose": self.sim.pose2d().astype(np.float32)}
+        if terms is not None:
+            info["reward_terms"] = terms
+        return info
+
+    def step(self, action):
+        a, prev_xy = self._drive(action)
+        p = self.sim.pose6()
+        if self.target == 0 and self._reached(0):
+            self.target = 1
+        tgt = np.asarray(self.world.meta.markers[1 if self.target else 0])[:2]
+        terms = gap_reward_terms(prev_xy, p[:2], p[5], tgt, self.states[0, 6], p[3], p[4], a, self.prev_action,
+                                 self.states[0, 0])
+        self.prev_action = a.astype(np.float32)
+        success = self.target == 1 and self._reached(1)
+        terminated = bool(success or self._tipped())
+        truncated = bool(not terminated and self.steps >= self.max_steps)
+        return self._obs(), gap_reward(terms), terminated, truncated, self._info(terms, success)
+
+
+Controller = Callable[[dict, Context], np.ndarray]
+"""A policy as the selection env runs it: ``f(obs, ctx) -> [v, w]`` (the gap behaviour, a plain controller)."""
+
+
+class BehaviourSelectionEnv(_Base):
+    """Behaviour selection (see the module docstring)."""
+
+    max_steps = 300
+
+    def __init__(self, worlds=None, grid_source="gt", gap_behaviour: Controller = scripted_gap,
+                 behaviour_stack: Controller | str = "stack", **kw):
+        super().__init__(worlds, grid_source, **kw)
+        if behaviour_stack == "stack":
+            from gapperc.sim.behaviours import StackController
+
+            behaviour_stack = StackController()
+        elif behaviour_stack == "go_to_goal":
+            behaviour_stack = go_to_goal
+        self.gap_behaviour, self.behaviour_stack = gap_behaviour, behaviour_stack
+        self.observation_space = spaces.Dict({**self.observation_space.spaces,
+                                              "goal": spaces.Box(-np.inf, np.inf, (2,), np.float32)})
+        self.action_space = spaces.Box(0.0, 1.0, (1,), np.float32)
+
+    def _start_pose(self):
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=1, back_m=4.5)
+        return sample_start(self.world, self.np_random, centre=centre[:2], radius=1.5, heading=0.0,
+                            heading_spread=np.pi)
+
+    def _goal_xy(self):
+        return np.asarray(self.world.meta.markers[0 if self.target == 0 else 3])[:2]
+
+    def _obs(self):
+        return {**super()._obs(), "goal": polar(self.sim.pose2d(), self._goal_xy())}
+
+    def _info(self, extra=None):
+        pose = self.sim.pose2d()
+        info = {"aux": aux_labels(self.world, pose), "tau_label": tau_label(self.target),
+                "target": f"m{self.target + 1}", "world": self.world.name, "pose": pose.astype(np.float32),
+                "success": False}
+        info.update(extra or {})
+        return info
+
+    def reset(self, *, seed=None, options=None):
+        self._start(seed, options)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        tau = float(np.clip(np.asarray(action, np.float64).reshape(-1)[0], 0, 1))
+        label = tau_label(self.target)
+        obs = self._obs()
+        ctx = Context(self.world, self.sim.pose2d(), self._goal_xy())
+        use_gap = tau > 0.5
+        a = np.clip(np.asarray((self.gap_behaviour if use_gap else self.behaviour_stack)(obs, ctx), np.float64), -1, 1)
+        self._drive(a)
+        while self.target < 3 and self._reached(self.target):
+            self.target += 1
+        success = self.target == 3 and self._reached(3)
+        reward = 1.0 - (tau - label) ** 2
+        terminated = bool(success or self._tipped())
+        truncated = bool(not terminated and self.steps >= self.max_steps)
+        return self._obs(), reward, terminated, truncated, self._info({"success": success, "gap_behaviour": use_gap,
+                                                                      "command": a.astype(np.float32)})

@@ -1,0 +1,174 @@
+"""Where an environment's grids come from: ``gt`` (the paper's training map), ``lidar`` (the full
+simulated VLP-16 and perception stack) or ``gt+noise`` (ground truth corrupted the way lidar
+grids are wrong). All follow one protocol, so an environment takes any of them."""
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from gapperc.errors import ConfigError
+from gapperc.grid import CELL_X, CELL_Y, GRID_CENTRE, GRID_SIZE
+from gapperc.perception.ground_truth import ground_truth_grids
+from gapperc.sim.physics import CONTROL_DT, RobotSim
+from gapperc.world.doorway import swing_leaves
+from gapperc.world.world import World
+
+LEAF_RESYNC_RAD = np.deg2rad(2.0)
+"""A leaf that swung further than this is moved in the lidar's and ground truth's world too."""
+
+
+class GridSource(Protocol):
+    def reset(self, world: World, sim: RobotSim, rng: np.random.Generator) -> None: ...
+
+    def observe(self, sim: RobotSim) -> np.ndarray:
+        """(80, 80) uint8 grid at the robot's current pose, after a step (or the reset)."""
+        ...
+
+
+class _LeafTracking:
+    """Keeps a copy of the world whose leaves follow the physics."""
+
+    def sync(self, sim: RobotSim) -> bool:
+        """Move the leaves of this source's ``world`` to where the physics has them (when one swung
+        further than LEAF_RESYNC_RAD); whether the world changed."""
+        if not sim.leaf_joints:
+            return False
+        angles = sim.leaf_angles()
+        if np.max(np.abs(angles - self._angles)) < LEAF_RESYNC_RAD:
+            return False
+        self._angles = angles
+        self.world = swing_leaves(self._base_world, angles)
+        return True
+
+
+class GroundTruthSource(_LeafTracking):
+    def reset(self, world, sim, rng):
+        self._base_world = self.world = world
+        self._angles = np.zeros(len(sim.leaf_joints))
+
+    def observe(self, sim):
+        self.sync(sim)
+        return ground_truth_grids(self.world, sim.pose2d()[None])[0]
+
+    @staticmethod
+    def observe_many(sources: list[GroundTruthSource], sims: list[RobotSim]) -> list[np.ndarray]:
+        """:meth:`observe` of many (source, sim) pairs, one vectorised crop per world they share:
+        the same grids, for a vector env's ground-truth members at once."""
+        groups: dict[int, list[int]] = {}
+        for i, (src, sim) in enumerate(zip(sources, sims)):
+            src.sync(sim)
+            groups.setdefault(id(src.world), []).append(i)
+        out: list[np.ndarray] = [np.empty(0)] * len(sources)
+        for idx in groups.values():
+            grids = ground_truth_grids(sources[idx[0]].world, np.stack([sims[i].pose2d() for i in idx]))
+            for i, g in zip(idx, grids):
+                out[i] = g
+        return out
+
+
+class LidarGridSource(_LeafTracking):
+    """Simulates the revolution of the last control step and fuses it (0.1 s = one revolution at
+    600 RPM); ``warmup`` revolutions at the start pose before the first observation."""
+
+    def __init__(self, noise: str = "default", odometry: str = "none", warmup: int = 5, seed: int = 0):
+        from gapperc.sensors import SensorConfig, odometry_preset, preset
+
+        self.sensor = SensorConfig()
+        self.noise = preset(noise)
+        self.odometry = odometry_preset(odometry)
+        self.warmup, self.seed = warmup, seed
+
+    def reset(self, world, sim, rng):
+        from gapperc.perception import PerceptionStack
+        from gapperc.sensors import LidarSimulator, Trajectory
+
+        self._base_world = self.world = world
+        self._angles = np.zeros(len(sim.leaf_joints))
+        self._seed = int(rng.integers(2**31))
+        self.lidar = LidarSimulator(world, self.sensor, self.noise, seed=self._seed, threads=1)
+        self.stack = PerceptionStack(sensor=self.sensor)
+        self._drift = np.zeros(3)
+        self._drift_dir = rng.uniform(-np.pi, np.pi)
+        self._last = sim.pose6()
+        self._odo = 0.0
+        self._t0 = self.warmup * CONTROL_DT  # lidar time = simulation time + warm-up
+        still = Trajectory.static(sim.pose2d())
+        for k in range(self.warmup):
+            self.stack.update(self.lidar.scan(still, k * CONTROL_DT, (k + 1) * CONTROL_DT), still)
+
+    def _believed(self, pose6):
+        from gapperc.sensors import drifted
+
+        return drifted(pose6, self.odometry, self._odo, self._drift_dir)
+
+    def observe(self, sim):
+        from gapperc.sensors import LidarSimulator, Trajectory
+
+        if self.sync(sim):
+            self.lidar = LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, threads=1)
+        now = sim.pose6()
+        t0, t1 = self._t0 + sim.time - CONTROL_DT, self._t0 + sim.time
+        true = Trajectory(np.array([t0, t1]), np.stack([self._last, now]))
+        before = self._believed(self._last)
+        self._odo += float(np.linalg.norm(now[:2] - self._last[:2]))
+        believed = Trajectory(np.array([t0, t1]), np.stack([before, self._believed(now)]))
+        self.stack.update(self.lidar.scan(true, t0, t1), believed)
+        self._last = now
+        return self.stack.grid(self._believed(now)[[0, 1, 5]])
+
+    def states(self, pose: np.ndarray) -> np.ndarray:
+        """The perception stack's three-state grid (80, 80) at ``pose`` (3,) (FREE / OCCUPIED /
+        UNKNOWN), from everything fused so far."""
+        return self.stack.states(np.asarray(pose, float)[None])[0]
+
+
+class NoisyGroundTruthSource(GroundTruthSource):
+    """Ground truth corrupted as lidar grids are (measured by ``perception.metrics`` on the smoke
+    worlds): cells the sensor cannot see from the robot are unknown (shadows behind obstacles,
+    beyond ``view_m``); mixed pixels grow obstacle edges into free space (``p_dilate`` per free
+    neighbour of an obstacle cell); scattered false obstacles (``p_speckle``) and holes in thin
+    obstacles (``p_hole``); the whole crop shifted by up to ``shift_cells`` (pose error)."""
+
+    def __init__(self, p_dilate=0.3, p_speckle=0.002, p_hole=0.03, shift_cells=1, view_m=5.5):
+        self.p_dilate, self.p_speckle, self.p_hole = p_dilate, p_speckle, p_hole
+        self.shift_cells, self.view_m = shift_cells, view_m
+        # sample points along the line from the robot to every cell, for the shadow test
+        s = np.linspace(0.05, 0.95, 12)
+        k = GRID_CENTRE - np.arange(GRID_SIZE)
+        c, last = GRID_CENTRE, GRID_SIZE - 1
+        self._ri = np.clip(np.round(c - s[:, None, None] * k[None, :, None]), 0, last).astype(int)
+        self._ci = np.clip(np.round(c - s[:, None, None] * k[None, None, :]), 0, last).astype(int)
+        self._dist = np.hypot(CELL_X[:, None], CELL_Y[None, :])
+
+    def reset(self, world, sim, rng):
+        super().reset(world, sim, rng)
+        self.rng = rng
+
+    def observe(self, sim):
+        return self.corrupt(super().observe(sim), self.rng)
+
+    def corrupt(self, g: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A ground-truth grid (80, 80) with this source's lidar-like errors, drawn from ``rng``."""
+        occ = g.astype(bool)
+        k = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
+        j = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
+        occ = np.roll(occ, (k, j), axis=(0, 1))
+        edge = np.zeros_like(occ)
+        edge[1:] |= occ[:-1]
+        edge[:-1] |= occ[1:]
+        edge[:, 1:] |= occ[:, :-1]
+        edge[:, :-1] |= occ[:, 1:]
+        grow = edge & ~occ & (rng.random(occ.shape) < self.p_dilate)
+        holes = occ & (rng.random(occ.shape) < self.p_hole)
+        out = (occ | grow | (rng.random(occ.shape) < self.p_speckle)) & ~holes
+        shadow = occ[self._ri, self._ci].any(axis=0) & ~occ  # an obstacle between the robot and the cell
+        out |= shadow | (self._dist > self.view_m)
+        return out.astype(np.uint8)
+
+
+def make_grid_source(name: str, **kw) -> GridSource:
+    sources = {"gt": GroundTruthSource, "lidar": LidarGridSource, "gt+noise": NoisyGroundTruthSource}
+    if name not in sources:
+        raise ConfigError(f"unknown grid source {name!r}; known: {', '.join(sources)}")
+    return sources[name](**kw)

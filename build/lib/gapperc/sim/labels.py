@@ -1,0 +1,42 @@
+"""Geometry the environments and datasets label with: marker polar coordinates, start poses."""
+from __future__ import annotations
+
+import numpy as np
+
+from gapperc import robot
+from gapperc.grid import GRID_RES, GRID_SIZE, wrap_angle
+from gapperc.perception.ground_truth import ground_truth_grids
+from gapperc.world.world import World
+
+
+def polar(pose: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """[distance, angle] of a map point (2+,) in base_link at ``pose`` (x, y, yaw)."""
+    d = np.asarray(point)[:2] - pose[:2]
+    return np.array([np.hypot(*d), wrap_angle(np.arctan2(d[1], d[0]) - pose[2])], np.float32)
+
+
+def aux_labels(world: World, pose: np.ndarray) -> np.ndarray:
+    """The auxiliary labels (5,) float32: [w, m2_dist, m2_angle, m3_dist, m3_angle]."""
+    m = np.asarray(world.meta.markers)
+    return np.concatenate([[world.meta.width], polar(pose, m[1]), polar(pose, m[2])]).astype(np.float32)
+
+
+def footprint_free(world: World, pose: np.ndarray) -> bool:
+    """Whether the robot's footprint at ``pose`` lies on free ground-truth cells."""
+    g = ground_truth_grids(world, np.asarray(pose, float)[None])[0]
+    half_l, half_w = int(np.ceil(robot.LENGTH_M / 2 / GRID_RES)) + 1, int(np.ceil(robot.WIDTH_M / 2 / GRID_RES)) + 1
+    mid = GRID_SIZE // 2
+    return not g[mid - half_l:mid + half_l, mid - half_w:mid + half_w].any()
+
+
+def sample_start(world: World, rng: np.random.Generator, *, centre: np.ndarray, radius: float,
+                 heading: float, heading_spread: float, tries: int = 200) -> np.ndarray:
+    """A pose uniform in the disc (``centre``, ``radius``) with yaw uniform in heading ± spread,
+    resampled until the footprint is free. (3,)"""
+    for _ in range(tries):
+        r, a = radius * np.sqrt(rng.random()), rng.uniform(-np.pi, np.pi)
+        p = np.array([centre[0] + r * np.cos(a), centre[1] + r * np.sin(a),
+                      wrap_angle(heading + rng.uniform(-heading_spread, heading_spread))])
+        if footprint_free(world, p):
+            return p
+    raise RuntimeError(f"{world.name}: no free start pose near {centre}")

@@ -1,0 +1,139 @@
+"""The MuJoCo model of the robot in a world, built from the world's own parts (no second copy).
+
+Robot (base_link at track height 0, x forward): a free body of 90 kg; collision hull box
+1.40 x 0.78 x 0.40 m from 0.10 m up, and under it two capsules across the full width at the
+front and rear sprockets (radius 0.10 m), so the tracks ride up a threshold and the body pitches.
+Payload box on top (visual and lidar only: it is in the raycaster's robot boxes too).
+
+Leaves collide with the robot only (not with the jamb they hang on); their hinge range keeps them
+on the exit side. Tracks, inside MuJoCo: two velocity servos (``track_left``, ``track_right``) push along body x at
+y = ±0.39 m, so a speed difference turns the robot on the spot; their force range is each track's
+traction. A third velocity servo along body y with control 0 (``lateral_grip``) is the tracks'
+lateral grip: it resists sliding up to its force range, beyond that the robot slips sideways. A
+dry friction torque on the body's yaw is the skid-steer turning resistance. The floor contact
+itself is nearly frictionless (the tracks' rolling is modelled by the servos).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gapperc import robot
+from gapperc.errors import ConfigError
+from gapperc.world.world import World
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Every physical parameter of the robot model, documented in one place."""
+
+    mass: float = robot.MASS_KG
+    track_gain: float = 2000.0
+    """Velocity servo gain of each track, N per m/s of speed error."""
+    track_force: float = 0.45 * robot.MASS_KG * 9.81
+    """Traction of each track (μ_long 0.9 of half the weight), N."""
+    lateral_gain: float = 2000.0
+    lateral_force: float = 0.7 * robot.MASS_KG * 9.81
+    """Lateral grip of the tracks (μ_lat 0.7 of the weight), N: more force and the robot slips."""
+    turn_friction: float = 40.0
+    """Dry friction torque against yaw (skid-steer turning resistance), N m."""
+    floor_friction: float = 0.02
+    """Sliding friction of the hull on the floor (the tracks' rolling)."""
+    wall_friction: float = 0.6
+    """Friction of walls, jambs, leaves and clutter against the robot."""
+    leaf_damping: float = 20.0
+    """Hinge damping of door leaves, N m s/rad."""
+    leaf_stiffness: float = 15.0
+    """Spring-back of door leaves towards their initial angle, N m/rad."""
+    leaf_mass: float = 15.0
+    timestep: float = 0.01
+    """Physics step, s (10 per 0.1 s control step; implicit integration keeps the servos stable)."""
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.6g}" for x in np.ravel(v))
+
+
+def _quat(rot: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation → (w, x, y, z)."""
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, float).ravel())
+    return q
+
+
+def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
+    """MJCF XML of ``world`` (its box parts: static geoms; leaves: hinged bodies) and the robot."""
+    p = params
+    static, leaves = [], []
+    for i, part in enumerate(world.parts):
+        if part.kind == "mesh" or part.size is None:
+            raise ConfigError(f"{world.name}: part {part.name!r} is a free-form mesh; the physics needs box parts")
+        tf = np.asarray(part.transform, float)
+        half = np.asarray(part.size) / 2
+        fr = p.floor_friction if part.kind in ("floor", "threshold") else p.wall_friction
+        if part.kind == "floor":  # the floor box's top face as a plane: the cheapest contact
+            top = tf[:3, 3] + tf[:3, :3] @ np.array([0, 0, half[2]])
+            static.append(f'<geom name="{part.name}" type="plane" size="{_fmt(half[:2])} 1" pos="{_fmt(top)}" '
+                          f'quat="{_fmt(_quat(tf[:3, :3]))}" friction="{fr} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
+            continue
+        geom = (f'<geom name="{part.name}" type="box" size="{_fmt(half)}" pos="{_fmt(tf[:3, 3])}" '
+                f'quat="{_fmt(_quat(tf[:3, :3]))}" friction="{fr} 0.005 0.0001" rgba="0.7 0.7 0.7 1"/>')
+        if part.kind == "leaf":
+            hp, axis, angle = part.hinge
+            hp = np.asarray(hp)
+            # body frame at the hinge with the leaf at its current angle: qpos 0 is the initial pose
+            rel = tf[:3, 3] - hp
+            sign = 1.0 if angle >= 0 else -1.0
+            lo, hi = sorted((-angle, sign * np.pi - angle))  # the leaf stays on the exit side
+            leaves.append(
+                f'<body name="{part.name}" pos="{_fmt(hp)}">'
+                f'<joint name="{part.name}_hinge" type="hinge" axis="{_fmt(axis)}" damping="{p.leaf_damping}" '
+                f'stiffness="{p.leaf_stiffness}" range="{lo:.4f} {hi:.4f}" limited="true"/>'
+                f'<geom name="{part.name}" type="box" size="{_fmt(half)}" pos="{_fmt(rel)}" '
+                f'quat="{_fmt(_quat(tf[:3, :3]))}" mass="{p.leaf_mass}" friction="{p.wall_friction} 0.005 0.0001" '
+                f'contype="2" conaffinity="2" '
+                f'rgba="0.6 0.4 0.2 1"/></body>')
+        else:
+            static.append(geom)
+    L, W, H = robot.LENGTH_M, robot.WIDTH_M, robot.HEIGHT_M
+    r = 0.10
+    hull_mass = p.mass * 0.8
+    caps_mass = p.mass * 0.1
+    return f"""<mujoco model="gapperc_{world.name}">
+  <compiler angle="radian"/>
+  <option timestep="{p.timestep}" integrator="implicitfast"/>
+  <default><geom condim="3" solref="0.01 1" solimp="0.95 0.99 0.001"/></default>
+  <worldbody>
+    {''.join(static)}
+    {''.join(leaves)}
+    <body name="base_link" pos="0 0 0">
+      <freejoint name="root"/>
+      <geom name="hull" type="box" contype="3" conaffinity="3" size="{L / 2:.4f} {W / 2:.4f} {(H - r) / 2:.4f}"
+            pos="0 0 {r + (H - r) / 2:.4f}"
+            mass="{hull_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001" rgba="0.2 0.3 0.2 1"/>
+      <geom name="sprocket_front" type="capsule" contype="3" conaffinity="3"
+            fromto="{L / 2 - r:.4f} {-W / 2 + r:.4f} {r} {L / 2 - r:.4f} {W / 2 - r:.4f} {r}"
+            size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
+      <geom name="sprocket_rear" type="capsule" contype="3" conaffinity="3"
+            fromto="{-L / 2 + r:.4f} {-W / 2 + r:.4f} {r} {-L / 2 + r:.4f} {W / 2 - r:.4f} {r}"
+            size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
+      <geom name="payload" type="box" size="0.35 0.30 0.125" pos="0 0 {H + 0.125}" mass="0.5" contype="0"
+            conaffinity="0" rgba="0.3 0.3 0.3 1"/>
+      <site name="track_left" pos="0 {W / 2:.4f} {r}"/>
+      <site name="track_right" pos="0 {-W / 2:.4f} {r}"/>
+      <site name="centre" pos="0 0 {r}"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <velocity name="track_left" site="track_left" gear="1 0 0 0 0 0" kv="{p.track_gain}"
+              forcelimited="true" forcerange="{-p.track_force:.2f} {p.track_force:.2f}" ctrllimited="false"/>
+    <velocity name="track_right" site="track_right" gear="1 0 0 0 0 0" kv="{p.track_gain}"
+              forcelimited="true" forcerange="{-p.track_force:.2f} {p.track_force:.2f}" ctrllimited="false"/>
+    <velocity name="lateral_grip" site="centre" gear="0 1 0 0 0 0" kv="{p.lateral_gain}"
+              forcelimited="true" forcerange="{-p.lateral_force:.2f} {p.lateral_force:.2f}" ctrllimited="false"/>
+  </actuator>
+</mujoco>
+"""

@@ -1,0 +1,211 @@
+"""Procedural doorway worlds: a room, one wall across the way with a gap, optional doors and clutter.
+
+Layout (``map`` frame): the dividing wall's mid-plane is x = 0 with the direction of travel +x;
+the opening is centred at y = ``gap_offset``. The floor spans ``room_x`` by ``room_y`` with a
+perimeter wall. Every piece is a box, so the physics can use the same boxes the lidar raycasts.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import trimesh
+
+from gapperc import robot
+from gapperc.config import check_fields
+from gapperc.errors import ConfigError
+from gapperc.world.world import DOOR_TYPES, DoorwayMeta, Part, World
+
+
+@dataclass(frozen=True)
+class DoorwayConfig:
+    """Every default of the generator, in one place. Ranges are ``(min, max)``, uniform."""
+
+    width: tuple[float, float] = (0.80, 0.85)
+    """Clear width of the opening, m (the paper's range). Below 0.78 m the world is impassable."""
+    door_types: tuple[str, ...] = DOOR_TYPES
+    """Door types drawn from, uniformly."""
+    wall_thickness: tuple[float, float] = (0.10, 0.20)
+    wall_height: float = 2.5
+    door_height: float = 2.0
+    """Top of the opening; a lintel fills the wall above it."""
+    gap_offset: tuple[float, float] = (-0.5, 0.5)
+    """Lateral position of the opening's centre, m."""
+    leaf_angle_deg: tuple[float, float] = (90.0, 150.0)
+    """Opening angle of hinged leaves from closed; >= 90° keeps the opening clear."""
+    leaf_thickness: float = 0.04
+    frame_protrusion: tuple[float, float] = (0.02, 0.05)
+    """How far the jambs of a ``frame`` door stick into the opening, m."""
+    frame_depth: float = 0.05
+    """Depth of the protruding frame along the travel direction, m (at the entrance face)."""
+    threshold_height: tuple[float, float] = (0.01, 0.03)
+    threshold_depth: float = 0.10
+    clutter: tuple[int, int] = (0, 3)
+    """Number of clutter boxes, kept at least ``clutter_clearance`` m to the side of the path."""
+    clutter_size: tuple[float, float] = (0.3, 0.8)
+    clutter_clearance: float = 2.0
+    room_x: tuple[float, float] = (-10.0, 8.0)
+    room_y: tuple[float, float] = (-6.0, 6.0)
+    marker_offset: float = robot.LENGTH_M / 2
+    """m2 (m3) lies this far before (after) the wall's entrance (exit) face, on the gap's axis."""
+    marker_spacing: float = 1.5
+    """m1 lies this far before m2, m4 this far after m3 (PAPER.md)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v):
+                if v[0] > v[1]:
+                    raise ConfigError(f"{f.name}: min {v[0]} > max {v[1]}")
+        if self.width[0] <= 0:
+            raise ConfigError(f"width must be > 0, got {self.width[0]}")
+        if self.clutter[0] < 0 or self.clutter[1] > 50:
+            raise ConfigError(f"clutter must be a count in 0-50, got {self.clutter}")
+        if min(self.clutter_size[0], self.leaf_thickness, self.frame_depth, self.threshold_depth) <= 0:
+            raise ConfigError("clutter_size, leaf_thickness, frame_depth and threshold_depth must be > 0")
+        unknown = set(self.door_types) - set(DOOR_TYPES)
+        if unknown or not self.door_types:
+            raise ConfigError(f"door_types: unknown {sorted(unknown)}; known: {', '.join(DOOR_TYPES)}")
+        if self.wall_thickness[0] <= 0 or self.door_height > self.wall_height:
+            raise ConfigError("wall_thickness must be > 0 and door_height <= wall_height")
+        if not (self.room_x[0] < -3 and self.room_x[1] > 3 and self.room_y[0] < -1 and self.room_y[1] > 1):
+            raise ConfigError("room must extend at least 3 m either side of the wall and 1 m sideways")
+        if self.width[1] + 2 * self.frame_protrusion[1] >= (self.room_y[1] - self.room_y[0]) - 1.0:
+            raise ConfigError("the opening does not fit in the room")
+
+    def replace(self, **kw) -> "DoorwayConfig":
+        return DoorwayConfig(**{**asdict(self), **kw})
+
+
+def _box(name, kind, lo, hi, reflectivity=0.5):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return name, kind, hi - lo, trimesh.transformations.translation_matrix((lo + hi) / 2), reflectivity, None
+
+
+def _leaf(name, hinge, length, thickness, height, closed_dir, angle, z0):
+    """A leaf hinged at ``hinge`` (x, y): closed it runs along ``closed_dir`` (±y) from the hinge with
+    its thickness towards +x; it opens by ``angle`` about +z towards the exit side (+x)."""
+    centre_closed = np.array([hinge[0] + thickness / 2, hinge[1] + closed_dir * length / 2, z0 + height / 2])
+    size = np.array([thickness, length, height])
+    # swinging from closed_dir towards +x: a positive rotation for the left leaf (closed_dir = -1)
+    sign = 1.0 if closed_dir < 0 else -1.0
+    rot = trimesh.transformations.rotation_matrix(sign * angle, [0, 0, 1], [hinge[0], hinge[1], 0])
+    tf = rot @ trimesh.transformations.translation_matrix(centre_closed)
+    return name, "leaf", size, tf, 0.6, ((hinge[0], hinge[1], z0), (0.0, 0.0, 1.0), float(sign * angle))
+
+
+def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_type: str | None = None,
+                 name: str | None = None) -> World:
+    """Generate one doorway world, a pure function of ``config`` and ``seed``.
+
+    ``door_type`` forces a type instead of drawing one from ``config.door_types``.
+    """
+    rng = np.random.default_rng(seed)
+    c = config
+    dtype = door_type if door_type is not None else c.door_types[rng.integers(len(c.door_types))]
+    if dtype not in DOOR_TYPES:
+        raise ConfigError(f"unknown door type {dtype!r}; known: {', '.join(DOOR_TYPES)}")
+    width = float(rng.uniform(*c.width))
+    t = float(rng.uniform(*c.wall_thickness))
+    yc = float(rng.uniform(*c.gap_offset))
+    prot = float(rng.uniform(*c.frame_protrusion)) if dtype == "frame" else 0.0
+    hole = width + 2 * prot
+    (x0, x1), (y0, y1) = c.room_x, c.room_y
+    H, hd, wt = c.wall_height, c.door_height, 0.15
+    yl, yr = yc + hole / 2, yc - hole / 2  # left (+y) and right (-y) edges of the wall's hole
+    params: dict = {"hole_width": hole}
+
+    boxes = [
+        _box("floor", "floor", (x0, y0, -0.05), (x1, y1, 0.0), 0.3),
+        _box("wall_north", "wall", (x0, y1, 0), (x1, y1 + wt, H)),
+        _box("wall_south", "wall", (x0, y0 - wt, 0), (x1, y0, H)),
+        _box("wall_back", "wall", (x0 - wt, y0 - wt, 0), (x0, y1 + wt, H)),
+        _box("wall_front", "wall", (x1, y0 - wt, 0), (x1 + wt, y1 + wt, H)),
+        _box("jamb_left", "jamb", (-t / 2, yl, 0), (t / 2, y1, H)),
+        _box("jamb_right", "jamb", (-t / 2, y0, 0), (t / 2, yr, H)),
+        _box("lintel", "lintel", (-t / 2, yr, hd), (t / 2, yl, H)),
+    ]
+    if dtype == "frame":
+        params["protrusion"] = prot
+        boxes += [
+            _box("frame_left", "jamb", (-t / 2, yl - prot, 0), (-t / 2 + c.frame_depth, yl, hd), 0.7),
+            _box("frame_right", "jamb", (-t / 2, yr, 0), (-t / 2 + c.frame_depth, yr + prot, hd), 0.7),
+        ]
+    elif dtype == "threshold":
+        h = float(rng.uniform(*c.threshold_height))
+        params["threshold_height"] = h
+        boxes.append(_box("threshold", "threshold", (-c.threshold_depth / 2, yr, 0), (c.threshold_depth / 2, yl, h),
+                          0.4))
+    elif dtype in ("single", "double"):
+        lt = c.leaf_thickness
+        if dtype == "single":
+            a = float(np.deg2rad(rng.uniform(*c.leaf_angle_deg)))
+            left = bool(rng.integers(2))
+            hinge_y, closed_dir = (yl, -1) if left else (yr, +1)
+            boxes.append(_leaf("leaf", (t / 2, hinge_y), hole, lt, hd - 0.01, closed_dir, a, 0.01))
+            params.update(leaf_angle=a, hinge_side="left" if left else "right")
+        else:
+            a1, a2 = (float(np.deg2rad(rng.uniform(*c.leaf_angle_deg))) for _ in range(2))
+            boxes.append(_leaf("leaf_left", (t / 2, yl), hole / 2, lt, hd - 0.01, -1, a1, 0.01))
+            boxes.append(_leaf("leaf_right", (t / 2, yr), hole / 2, lt, hd - 0.01, +1, a2, 0.01))
+            params.update(leaf_angles=[a1, a2])
+
+    n_clutter = int(rng.integers(c.clutter[0], c.clutter[1] + 1))
+    placed = 0
+    for _ in range(50 * n_clutter):
+        if placed == n_clutter:
+            break
+        sx, sy = rng.uniform(*c.clutter_size, size=2)
+        sz = rng.uniform(0.3, 1.2)
+        cx = rng.uniform(x0 + sx / 2 + 0.1, x1 - sx / 2 - 0.1)
+        cy = rng.uniform(y0 + sy / 2 + 0.1, y1 - sy / 2 - 0.1)
+        if abs(cy - yc) - sy / 2 < c.clutter_clearance or abs(cx) - sx / 2 < max(t, 0.5):
+            continue
+        boxes.append(_box(f"clutter_{placed}", "clutter", (cx - sx / 2, cy - sy / 2, 0), (cx + sx / 2, cy + sy / 2, sz),
+                          0.8))
+        placed += 1
+
+    centre = np.array([0.0, yc, 0.0])
+    normal = np.array([1.0, 0.0, 0.0])
+    m2 = centre - normal * (t / 2 + c.marker_offset)
+    m3 = centre + normal * (t / 2 + c.marker_offset)
+    markers = np.stack([m2 - normal * c.marker_spacing, m2, m3, m3 + normal * c.marker_spacing])
+    meta = DoorwayMeta(
+        gap_centre=tuple(centre), normal=tuple(normal), width=width,
+        markers=tuple(map(tuple, markers)), door_type=dtype, seed=int(seed),
+        passable=width > robot.WIDTH_M, wall_thickness=t, bounds=((x0, y0), (x1, y1)), params=params,
+    )
+    return assemble(name or f"doorway_{seed}", boxes, meta)
+
+
+def assemble(name: str, boxes, meta: DoorwayMeta) -> World:
+    """Concatenate box parts into one mesh; vertices are rounded to float32 so files round-trip."""
+    meshes, parts, start = [], [], 0
+    for pname, kind, size, tf, refl, hinge in boxes:
+        m = trimesh.creation.box(extents=size, transform=tf)
+        meshes.append(m)
+        parts.append(Part(pname, kind, tuple(map(float, size)), tuple(map(tuple, np.asarray(tf, float))),
+                          (start, len(m.faces)), refl, hinge))
+        start += len(m.faces)
+    mesh = trimesh.util.concatenate(meshes)
+    mesh = trimesh.Trimesh(mesh.vertices.astype(np.float32).astype(np.float64), mesh.faces, process=False)
+    return World(name, mesh, tuple(parts), meta)
+
+
+def swing_leaves(world: World, deltas) -> World:
+    """The same world with each leaf (in part order) turned by ``deltas`` (rad) about its hinge, as
+    the physics moves them; everything else keeps its triangles."""
+    deltas = list(np.atleast_1d(np.asarray(deltas, float)))
+    boxes, k = [], 0
+    for p in world.parts:
+        tf = np.asarray(p.transform, float)
+        hinge = p.hinge
+        if p.kind == "leaf":
+            hp, axis, angle = hinge
+            rot = trimesh.transformations.rotation_matrix(deltas[k], axis, hp)
+            tf = rot @ tf
+            hinge = (hp, axis, angle + deltas[k])
+            k += 1
+        boxes.append((p.name, p.kind, np.asarray(p.size), tf, p.reflectivity, hinge))
+    return assemble(world.name, boxes, world.meta)

@@ -1,0 +1,32 @@
+"""Named world sets: ``train`` (98, as in the paper), ``test`` (30 unseen), ``smoke`` (3)."""
+from __future__ import annotations
+
+import numpy as np
+
+from gapperc.errors import WorldError
+from gapperc.world.doorway import DoorwayConfig, make_doorway
+from gapperc.world.world import World
+
+SETS = {
+    # name: (count, seed stream, forced door types or None)
+    "train": (98, 20210001, None),
+    "test": (30, 20210002, None),
+    "smoke": (3, 20210003, ("plain", "single", "double")),
+}
+
+
+def world_seed(stream: int, index: int) -> int:
+    """Seed of world ``index`` of a stream: independent streams never share a world."""
+    return int(np.random.SeedSequence(stream, spawn_key=(index,)).generate_state(1)[0])
+
+
+def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[World]:
+    """The named set's worlds, a pure function of its name and ``config``."""
+    if name not in SETS:
+        raise WorldError(f"unknown world set {name!r}; known: {', '.join(SETS)}")
+    count, stream, types = SETS[name]
+    return [
+        make_doorway(config, seed=world_seed(stream, i), door_type=types[i] if types else None,
+                     name=f"{name}_{i:03d}")
+        for i in range(count)
+    ]
