@@ -457,8 +457,9 @@ def main(argv: list[str] | None = None) -> int:
         typer.echo(f"gapperc: error: {err.format_message()}", err=True)
         return getattr(err, "exit_code", 2) or 2
     except (KeyboardInterrupt, typer.Abort):
+        code = 130
+    if code == 130:  # typer turns Ctrl-C into exit status 130
         typer.echo("gapperc: interrupted", err=True)
-        return 130
     return code if isinstance(code, int) else 0
 
 

@@ -160,6 +160,9 @@ def atomic_output(target: str | os.PathLike, *, folder: bool = False) -> Iterato
             _remove(old)
         else:
             os.replace(tmp, target)
+    except OSError as err:  # a full or read-only disk: say which output could not be written
+        _remove(tmp)
+        raise OutputError(f"{target}: cannot write it ({err.strerror or err})") from err
     except BaseException:
         _remove(tmp)
         raise

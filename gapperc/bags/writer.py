@@ -63,7 +63,10 @@ class BagWriter:
         if conn is None:
             conn = self._conns[topic] = self._w.add_connection(topic, msgtype, typestore=self.ts)
         data = self.ts.serialize_ros1(msg, msgtype) if self.storage == "ros1" else self.ts.serialize_cdr(msg, msgtype)
-        self._w.write(conn, int(t_ns), data)
+        try:
+            self._w.write(conn, int(t_ns), data)
+        except OSError as err:  # a full disk: the bag is removed on close
+            raise BagError(f"{self.final}: cannot write it ({err.strerror or err})") from err
         self._crcs.append((self._topics.setdefault(topic, len(self._topics)), int(t_ns), zlib.crc32(data)))
         self._t_last = max(self._t_last, int(t_ns))
 
@@ -90,6 +93,9 @@ class BagWriter:
                     add_mcap_checksums(f)
             if ok:
                 os.replace(self.tmp, self.final)
+        except OSError as err:  # a full or read-only disk
+            if ok:
+                raise BagError(f"{self.final}: cannot write it ({err.strerror or err})") from err
         finally:
             shutil.rmtree(self.scratch, ignore_errors=True)
         return self.final if ok else None
