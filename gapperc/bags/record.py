@@ -23,11 +23,11 @@ from gapperc.bags import convert as C
 from gapperc.bags.types import BagError
 from gapperc.bags.writer import BagWriter
 from gapperc.grid import tau_label
-from gapperc.perception import PerceptionStack, ground_truth_grids
-from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, drifted, odometry_preset, preset
+from gapperc.perception import ground_truth_grids
+from gapperc.sim.envs import BehaviourSelectionEnv
+from gapperc.sim.grid_source import LidarGridSource, Revolution
 from gapperc.sim.labels import aux_labels
-from gapperc.sim.physics import CONTROL_DT, RobotSim
-from gapperc.sim.scripted import Context, scripted_gap
+from gapperc.sim.physics import CONTROL_DT
 from gapperc.world.world import World
 
 MAX_EPISODE_S = 3600.0
@@ -71,80 +71,79 @@ def _write(bag, key, msg, t):
 def record_episode(world: World, out: str | Path, *, storage: str = "mcap", distro: str = "humble",
                    seconds: float = 15.0, noise: str = "default", odometry: str = "none", seed: int = 0,
                    start=None, warmup: int = 5, progress=None) -> RecordedEpisode:
-    """Roll out one episode of the scripted gap behaviour and write it as a bag at ``out``.
-    Returns a summary with the in-simulation grids (``perceived`` three-state, ``ground_truth``)."""
+    """Roll out one episode and write it as a bag at ``out``: ``BehaviourSelectionEnv`` with the
+    lidar grid source, τ its own label (the scripted gap behaviour from m2 to m3, a plain controller
+    to m1 and m4), from ``start`` (default 1.5 m before m1, facing the gap) for ``seconds`` after
+    ``warmup`` revolutions standing still, or until m4. Every revolution the source simulates and
+    fuses is written with what the environment saw. Returns the in-simulation grids too."""
     if not (np.isfinite(seconds) and 0 < seconds <= MAX_EPISODE_S):
         raise BagError(f"an episode lasts 0-{MAX_EPISODE_S:.0f} s, got {seconds}")
-    sensor = SensorConfig()
-    rng = np.random.default_rng(seed)
-    sim = RobotSim(world, seed=seed)
-    if start is None:
-        start = robot.start_pose(world.meta.markers, world.meta.normal)
-    sim.reset(start)
-    lidar = LidarSimulator(world, sensor, preset(noise), seed=seed, threads=1)
-    stack = PerceptionStack(sensor=sensor)
-    odo = odometry_preset(odometry)
-    drift_dir = rng.uniform(-np.pi, np.pi)
-    travelled = 0.0
-
-    def believed(p6, dist):
-        return drifted(p6, odo, dist, drift_dir)
-
-    perceived, truth, times = [], [], []
+    revolutions: list[Revolution] = []
+    source = LidarGridSource(noise=noise, odometry=odometry, warmup=warmup, seed=seed, on_revolution=revolutions.append)
+    env = BehaviourSelectionEnv(worlds=[world], grid_source=source, behaviour_stack="go_to_goal",
+                                max_steps=int(round(seconds / CONTROL_DT)))
+    start = robot.start_pose(world.meta.markers, world.meta.normal) if start is None else np.asarray(start, float)
+    steps = []
     with BagWriter(out, storage=storage, distro=distro) as bag:
-        ts = bag.ts
-        tilt = np.deg2rad(sensor.tilt_deg)
-        _write(bag, "tf_static", C.tf_msg(ts, [C.transform_msg(ts, "map", "odom", [0, 0, 0], [0, 0, 0], 0),
-                                               C.transform_msg(ts, "lidar_mount", "velodyne", [0, 0, 0],
-                                                               [0, tilt, 0], 0)]), 0.0)
-        _write(bag, "markers", C.markers_msg(ts, np.asarray(world.meta.markers), 0), 0.0)
-        pose_prev = sim.pose6()
-        target = 0
-        n_steps = warmup + int(round(seconds / CONTROL_DT))
-        for k in range(n_steps):
-            t0, t1 = k * CONTROL_DT, (k + 1) * CONTROL_DT
-            if k >= warmup:
-                ctx = Context(world, sim.pose2d(), np.asarray(world.meta.markers[3])[:2])
-                a = scripted_gap(None, ctx)
-                v, w = a[0] * sim.drive.v_max, a[1] * sim.drive.w_max
-                sim.step(v, w)
-            else:
-                v = w = 0.0
-            pose = sim.pose6()
-            d_prev = travelled
-            travelled += float(np.linalg.norm(pose[:2] - pose_prev[:2]))
-            true_traj = Trajectory(np.array([t0, t1]), np.stack([pose_prev, pose]))
-            bel = Trajectory(np.array([t0, t1]), np.stack([believed(pose_prev, d_prev), believed(pose, travelled)]))
-            scan = lidar.scan(true_traj, t0, t1)
-            stack.update(scan, bel)
-            b_now = believed(pose, travelled)
-            states = stack.states(bel.pose2d(np.array([scan.end])))[0]
-            gt = ground_truth_grids(world, true_traj.pose2d(np.array([scan.end])))[0]
-            perceived.append(states)
-            truth.append(gt)
-            times.append(t1)
-            mk = np.asarray(world.meta.markers)
-            while target < 3 and np.hypot(*(pose[:2] - mk[target, :2])) < robot.MARKER_REACH_M:
-                target += 1
-            label = tau_label(target)
-            gimbal = float(sensor.gimbal_angle(np.array([t1]))[0])
-            if k == 0:
-                _write(bag, "odom", C.odom_msg(ts, believed(pose_prev, 0.0), [0, 0], 0), t0)
-                _write(bag, "gt_odom", C.odom_msg(ts, pose_prev, [0, 0], 0, frame="map"), t0)
-            _write(bag, "cloud", C.cloud_msg(ts, scan.points, C.to_ns(t0)), t0)
-            _write(bag, "no_return", C.cloud_msg(ts, scan.no_return, C.to_ns(t0)), t0)
-            _write(bag, "odom", C.odom_msg(ts, b_now, [v, w], C.to_ns(t1)), t1)
-            _write(bag, "gt_odom", C.odom_msg(ts, pose, [v, w], C.to_ns(t1), frame="map"), t1)
-            _write(bag, "tf", C.tf_msg(ts, [C.transform_msg(ts, "odom", "base_link", b_now[:3], b_now[3:], C.to_ns(t1)),
-                                            C.transform_msg(ts, "base_link", "lidar_mount", sensor.mount_xyz,
-                                                            [0, 0, gimbal], C.to_ns(t1))]), t1)
-            _write(bag, "joints", C.joint_msg(ts, ["gimbal"], [gimbal], C.to_ns(t1)), t1)
-            _write(bag, "cmd", C.twist_msg(ts, v, w), t1)
-            _write(bag, "grid", C.grid_msg(ts, states, C.to_ns(t1)), t1)
-            _write(bag, "gt_grid", C.grid_msg(ts, gt, C.to_ns(t1)), t1)
-            _write(bag, "labels", C.labels_msg(ts, label, label, aux_labels(world, pose[[0, 1, 5]]), f"m{target + 1}",
-                                               C.to_ns(t1)), t1)
-            pose_prev = pose
+        _write_statics(bag, world, source.sensor)
+        env.reset(seed=seed, options={"world_index": 0, "pose": start})
+        for rev in revolutions:  # the warm-up, standing still
+            steps.append(_write_revolution(bag, world, source.sensor, rev, np.zeros(2), env.target, first=not steps))
             if progress is not None:
                 progress(1)
-    return RecordedEpisode(bag.final, n_steps, np.array(times), np.array(perceived), np.array(truth), f"m{target + 1}")
+        done = False
+        while not done:
+            revolutions.clear()
+            tau = tau_label(env.target)
+            _, _, term, trunc, info = env.step(np.array([tau], np.float32))
+            done = term or trunc
+            command = info["command"] * np.array([env.drive.v_max, env.drive.w_max])
+            for rev in revolutions:
+                steps.append(_write_revolution(bag, world, source.sensor, rev, command, env.target, tau=tau,
+                                               first=not steps))
+            if progress is not None:
+                progress(1)
+    t, perceived, truth = (np.array(v) for v in zip(*steps))
+    return RecordedEpisode(bag.final, len(steps), t, perceived, truth, f"m{env.target + 1}")
+
+
+def _write_statics(bag, world: World, sensor) -> None:
+    """``/tf_static`` (map → odom, the puck's tilt) and ``/markers``, at t = 0."""
+    ts = bag.ts
+    tilt = np.deg2rad(sensor.tilt_deg)
+    _write(bag, "tf_static", C.tf_msg(ts, [C.transform_msg(ts, "map", "odom", [0, 0, 0], [0, 0, 0], 0),
+                                           C.transform_msg(ts, "lidar_mount", "velodyne", [0, 0, 0],
+                                                           [0, tilt, 0], 0)]), 0.0)
+    _write(bag, "markers", C.markers_msg(ts, np.asarray(world.meta.markers), 0), 0.0)
+
+
+def _write_revolution(bag, world: World, sensor, rev: Revolution, command, target: int, *, tau: float | None = None,
+                      first: bool = False):
+    """One revolution's topics: the clouds at its start; at its end the odometry (believed and
+    true), the transforms, the gimbal, the command, both grids and the labels. Returns (end time,
+    perceived three-state grid, ground-truth grid)."""
+    ts, scan = bag.ts, rev.scan
+    t0, t1 = scan.stamp, scan.stamp + CONTROL_DT
+    ends = np.array([t0, t1])
+    (b_prev, b_now), (p_prev, pose) = rev.believed.at(ends), rev.true.at(ends)
+    v, w = map(float, command)
+    gt = ground_truth_grids(world, rev.true.pose2d(np.array([scan.end])))[0]
+    label = tau_label(target)
+    gimbal = float(sensor.gimbal_angle(np.array([t1]))[0])
+    if first:
+        _write(bag, "odom", C.odom_msg(ts, b_prev, [0, 0], C.to_ns(t0)), t0)
+        _write(bag, "gt_odom", C.odom_msg(ts, p_prev, [0, 0], C.to_ns(t0), frame="map"), t0)
+    _write(bag, "cloud", C.cloud_msg(ts, scan.points, C.to_ns(t0)), t0)
+    _write(bag, "no_return", C.cloud_msg(ts, scan.no_return, C.to_ns(t0)), t0)
+    _write(bag, "odom", C.odom_msg(ts, b_now, [v, w], C.to_ns(t1)), t1)
+    _write(bag, "gt_odom", C.odom_msg(ts, pose, [v, w], C.to_ns(t1), frame="map"), t1)
+    _write(bag, "tf", C.tf_msg(ts, [C.transform_msg(ts, "odom", "base_link", b_now[:3], b_now[3:], C.to_ns(t1)),
+                                    C.transform_msg(ts, "base_link", "lidar_mount", sensor.mount_xyz, [0, 0, gimbal],
+                                                    C.to_ns(t1))]), t1)
+    _write(bag, "joints", C.joint_msg(ts, ["gimbal"], [gimbal], C.to_ns(t1)), t1)
+    _write(bag, "cmd", C.twist_msg(ts, v, w), t1)
+    _write(bag, "grid", C.grid_msg(ts, rev.states, C.to_ns(t1)), t1)
+    _write(bag, "gt_grid", C.grid_msg(ts, gt, C.to_ns(t1)), t1)
+    _write(bag, "labels", C.labels_msg(ts, label if tau is None else tau, label, aux_labels(world, pose[[0, 1, 5]]),
+                                       f"m{target + 1}", C.to_ns(t1)), t1)
+    return t1, rev.states, gt

@@ -3,7 +3,8 @@ simulated VLP-16 and perception stack) or ``gt+noise`` (ground truth corrupted t
 grids are wrong). All follow one protocol, so an environment takes any of them."""
 from __future__ import annotations
 
-from typing import Protocol
+from dataclasses import dataclass
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -67,17 +68,33 @@ class GroundTruthSource(_LeafTracking):
         return out
 
 
+@dataclass(frozen=True, eq=False)
+class Revolution:
+    """One revolution a :class:`LidarGridSource` simulated and fused: the ``scan``, the ``true`` and
+    ``believed`` trajectories (``Trajectory``) over it and ``states``, the three-state grid (80, 80)
+    at the believed pose of the scan's end, after fusing it."""
+
+    scan: object
+    true: object
+    believed: object
+    states: np.ndarray
+
+
 class LidarGridSource(_LeafTracking):
     """Simulates the revolution of the last control step and fuses it (0.1 s = one revolution at
-    600 RPM); ``warmup`` revolutions at the start pose before the first observation."""
+    600 RPM); ``warmup`` revolutions at the start pose before the first observation.
+    ``on_revolution`` (optional) gets every :class:`Revolution`, warm-up ones included: what a
+    recorder writes."""
 
-    def __init__(self, noise: str = "default", odometry: str = "none", warmup: int = 5, seed: int = 0):
+    def __init__(self, noise: str = "default", odometry: str = "none", warmup: int = 5, seed: int = 0,
+                 on_revolution: Callable[[Revolution], None] | None = None):
         from gapperc.sensors import SensorConfig, odometry_preset, preset
 
         self.sensor = SensorConfig()
         self.noise = preset(noise)
         self.odometry = odometry_preset(odometry)
         self.warmup, self.seed = warmup, seed
+        self.on_revolution = on_revolution
 
     def reset(self, world, sim, rng):
         from gapperc.perception import PerceptionStack
@@ -95,7 +112,12 @@ class LidarGridSource(_LeafTracking):
         self._t0 = self.warmup * CONTROL_DT  # lidar time = simulation time + warm-up
         still = Trajectory.static(sim.pose2d())
         for k in range(self.warmup):
-            self.stack.update(self.lidar.scan(still, k * CONTROL_DT, (k + 1) * CONTROL_DT), still)
+            self._fuse(self.lidar.scan(still, k * CONTROL_DT, (k + 1) * CONTROL_DT), still, still)
+
+    def _fuse(self, scan, true, believed) -> None:
+        self.stack.update(scan, believed)
+        if self.on_revolution is not None:
+            self.on_revolution(Revolution(scan, true, believed, self.states(believed.pose2d(np.array([scan.end]))[0])))
 
     def _believed(self, pose6):
         from gapperc.sensors import drifted
@@ -113,7 +135,7 @@ class LidarGridSource(_LeafTracking):
         before = self._believed(self._last)
         self._odo += float(np.linalg.norm(now[:2] - self._last[:2]))
         believed = Trajectory(np.array([t0, t1]), np.stack([before, self._believed(now)]))
-        self.stack.update(self.lidar.scan(true, t0, t1), believed)
+        self._fuse(self.lidar.scan(true, t0, t1), true, believed)
         self._last = now
         return self.stack.grid(self._believed(now)[[0, 1, 5]])
 
