@@ -11,6 +11,8 @@ from typing import Optional
 
 import typer
 
+from gapperc.choices import CloudFormat, CloudFrame, Distro, GridSource, PoseSource, Preset, ReturnMode, Storage
+
 app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robots that pass narrow gaps.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
 
@@ -46,15 +48,6 @@ def finite(value: Optional[float]) -> Optional[float]:
 def positive(value: Optional[float]) -> Optional[float]:
     if finite(value) is not None and value <= 0:
         raise typer.BadParameter(f"must be > 0, got {value}")
-    return value
-
-
-def choice(value: str, known, what: str) -> str:
-    """Validate a choice before any work starts."""
-    from gapperc.errors import ConfigError
-
-    if value not in known:
-        raise ConfigError(f"unknown {what} {value!r}; known: {', '.join(known)}")
     return value
 
 
@@ -150,19 +143,19 @@ def raycast_world(
                                                          "(default: straight through the gap at 0.5 m/s)."),
     duration: Optional[float] = typer.Option(None, callback=positive,
                                              help="Seconds to simulate (default: the whole trajectory)."),
-    noise: str = typer.Option("default", help="Noise preset: none, default or harsh."),
-    odometry: str = typer.Option("none", help="Odometry error preset of the believed poses: none, default or harsh."),
+    noise: Preset = typer.Option(Preset.default, help="Lidar noise preset."),
+    odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of the believed poses."),
     rpm: float = typer.Option(600.0, callback=finite, help="Puck spin, 300-1200 RPM."),
-    return_mode: str = typer.Option("strongest", help="strongest (single), last or dual."),
+    return_mode: ReturnMode = typer.Option(ReturnMode.strongest, help="Returns per beam (single = strongest)."),
     tilt_deg: float = typer.Option(45.0, callback=finite, help="Puck tilt from vertical, degrees."),
     gimbal_rev_s: float = typer.Option(0.5, callback=finite, help="Gimbal spin, rev/s (0: fixed puck)."),
     mount_height: float = typer.Option(0.85, callback=finite, help="Gimbal height above base_link, m."),
     range_max: float = typer.Option(100.0, callback=positive, help="Maximum range, m."),
-    fmt: str = typer.Option("npz", "--format",
+    fmt: CloudFormat = typer.Option(CloudFormat.npz, "--format",
                             help="npz (one file), npz-per-rev, pcd or ply (one file per revolution), "
                                                     "or bag (PointCloud2 and poses; see --storage)."),
-    storage: str = typer.Option("mcap", help="Bag storage for --format bag: mcap, sqlite3 or ros1."),
-    frame: str = typer.Option("map", help="Frame of PCD/PLY clouds: map (undistorted) or sensor."),
+    storage: Storage = typer.Option(Storage.mcap, help="Bag storage for --format bag."),
+    frame: CloudFrame = typer.Option(CloudFrame.map, help="Frame of PCD/PLY clouds: map (undistorted) or sensor."),
     seed: int = typer.Option(0, **SEED),
     overwrite: bool = typer.Option(False,
                                    help="Replace an existing output file, or a folder gapperc wrote (never a bag)."),
@@ -170,33 +163,29 @@ def raycast_world(
     """Simulate the tilted spinning VLP-16 driving through a world; write its clouds."""
     from tqdm import tqdm
 
-    from gapperc.bags.writer import STORAGES
     from gapperc.files import claim_output
     from gapperc.sensors import SensorConfig, Trajectory, odometry_preset, preset
-    from gapperc.sensors.run import FORMATS, FRAMES, write_raycast
+    from gapperc.sensors.run import write_raycast
     from gapperc.sensors.run import raycast_world as run
     from gapperc.world import load_world
 
-    choice(fmt, FORMATS, "--format")
-    choice(storage, STORAGES, "--storage")
-    choice(frame, FRAMES, "--frame")
     inputs = [world, world.with_suffix(".json")] + ([trajectory] if trajectory else [])
-    if fmt != "bag":
-        claim_output(out, inputs=inputs, overwrite=overwrite, folder=fmt != "npz")
-    odo, noise_cfg = odometry_preset(odometry), preset(noise)
+    if fmt != CloudFormat.bag:
+        claim_output(out, inputs=inputs, overwrite=overwrite, folder=fmt != CloudFormat.npz)
+    odo, noise_cfg = odometry_preset(odometry.value), preset(noise.value)
     w = load_world(world)
-    sensor = SensorConfig(rpm=rpm, return_mode=return_mode, tilt_deg=tilt_deg, gimbal_rev_s=gimbal_rev_s,
+    sensor = SensorConfig(rpm=rpm, return_mode=return_mode.value, tilt_deg=tilt_deg, gimbal_rev_s=gimbal_rev_s,
                           mount_xyz=(0.0, 0.0, mount_height), range_max=range_max)
     traj = Trajectory.load(trajectory) if trajectory else None
     with tqdm(desc="revolutions", unit="rev", disable=None) as bar:
         res = run(w, traj, duration=duration, sensor=sensor, noise=noise_cfg, odometry=odo,
                   seed=seed, progress=bar.update)
-    if fmt == "bag":
+    if fmt == CloudFormat.bag:
         from gapperc.bags.episode_io import write_raycast_bag
 
-        path = write_raycast_bag(res, out, storage=storage)
+        path = write_raycast_bag(res, out, storage=storage.value)
     else:
-        path = write_raycast(res, out, fmt, frame=frame, overwrite=overwrite)
+        path = write_raycast(res, out, fmt.value, frame=frame.value, overwrite=overwrite)
     s = res.summary()
     typer.echo(f"{s['revolutions']} revolutions, {s['points']:,} points, no-return rate {s['no_return_rate']:.1%}, "
                f"{s['wall_s']:.2f} s ({s['beams_per_s'] / 1e6:.2f} M beams/s) -> {path}")
@@ -253,29 +242,23 @@ def record(
     world: Path = typer.Argument(..., help="World sidecar or mesh."),
     out: Path = typer.Option(..., "--out",
                              help="Output bag (a folder for ROS 2, a .bag file for ROS 1); never overwritten."),
-    storage: str = typer.Option("mcap", help="mcap (ROS 2), sqlite3 (ROS 2) or ros1."),
-    distro: str = typer.Option("humble", help="ROS 2 distribution of the type store: humble, iron, jazzy, foxy."),
+    storage: Storage = typer.Option(Storage.mcap, help="Bag storage: mcap or sqlite3 (ROS 2), or ros1."),
+    distro: Distro = typer.Option(Distro.humble, help="ROS 2 distribution of the type store."),
     seconds: float = typer.Option(15.0, callback=positive, help="Episode length after 0.5 s of standing still, s."),
-    noise: str = typer.Option("default", help="Lidar noise preset: none, default or harsh."),
-    odometry: str = typer.Option("none", help="Odometry error preset of /odom: none, default or harsh."),
+    noise: Preset = typer.Option(Preset.default, help="Lidar noise preset."),
+    odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of /odom."),
     seed: int = typer.Option(0, **SEED),
 ) -> None:
     """Roll out one episode (scripted gap behaviour) with lidar and perception; write it as a bag."""
     from tqdm import tqdm
 
     from gapperc.bags.record import record_episode
-    from gapperc.bags.types import DISTROS
-    from gapperc.bags.writer import STORAGES
-    from gapperc.sensors import odometry_preset, preset
     from gapperc.world import load_world
 
-    choice(storage, STORAGES, "--storage")
-    choice(distro, [d for d in DISTROS if d != "noetic"], "--distro")
-    odometry_preset(odometry)
-    preset(noise)
     w = load_world(world)
     with tqdm(total=int(round(seconds / 0.1)) + 5, desc="steps", unit="step", disable=None) as bar:
-        r = record_episode(w, out, storage=storage, distro=distro, seconds=seconds, noise=noise, odometry=odometry,
+        r = record_episode(w, out, storage=storage.value, distro=distro.value, seconds=seconds, noise=noise.value,
+                           odometry=odometry.value,
                            seed=seed, progress=bar.update)
     typer.echo(f"{r.steps} steps, reached {r.reached} -> {r.path}")
 
@@ -289,13 +272,13 @@ def bag_to_grid(
     lidar_topic: Optional[str] = typer.Option(None,
                                               help="Lidar topic (default: the first PointCloud2 or VelodyneScan)."),
     pose_topic: Optional[str] = typer.Option(None, help="Odometry (or /tf) topic of the poses (default: auto)."),
-    pose_source: str = typer.Option("auto", help="auto, odom, tf or none (a static sensor)."),
+    pose_source: PoseSource = typer.Option(PoseSource.auto, help="Where the poses come from (none: a static sensor)."),
     sensor_height: Optional[float] = typer.Option(None, callback=finite, help="Height above the ground of a static "
                                                   "sensor (default: fitted to the ground plane) or of the gimbal "
                                                   "(default 0.85), m."),
     clouds_out: Optional[Path] = typer.Option(None, help="Also write each revolution as PCD (sensor frame) here."),
     bag_out: Optional[Path] = typer.Option(None, help="Also write a copy of the bag with /grid/bag_to_grid added."),
-    storage: str = typer.Option("mcap", help="Storage of --bag-out: mcap, sqlite3 or ros1."),
+    storage: Storage = typer.Option(Storage.mcap, help="Storage of --bag-out."),
     preview: bool = typer.Option(True, help="Write the PNG strip."),
     overwrite: bool = typer.Option(False, help="Replace existing grids, preview and --clouds-out (never a bag)."),
 ) -> None:
@@ -303,14 +286,11 @@ def bag_to_grid(
     from tqdm import tqdm
 
     from gapperc.bags.to_grid import bag_to_grid as run
-    from gapperc.bags.writer import STORAGES
 
-    choice(storage, STORAGES, "--storage")
-    choice(pose_source, ("auto", "odom", "tf", "none"), "--pose-source")
     with tqdm(desc="scans", unit="scan", disable=None) as bar:
-        r = run(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
-                sensor_height=sensor_height, clouds_out=clouds_out, bag_out=bag_out, storage=storage, preview=preview,
-                overwrite=overwrite, progress=bar.update)
+        r = run(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source.value,
+                sensor_height=sensor_height, clouds_out=clouds_out, bag_out=bag_out, storage=storage.value,
+                preview=preview, overwrite=overwrite, progress=bar.update)
     s = r.summary
     typer.echo(f"read {s.messages} messages from {s.lidar_topic} (poses: {s.pose_source}), fused {s.scans} scans")
     for line in s.lines():
@@ -352,6 +332,11 @@ train_app = typer.Typer(help="Offline training of the selector network.", no_arg
 app.add_typer(train_app, name="train")
 
 
+def _command() -> str:
+    """The command line as typed, for the model card."""
+    return " ".join(["gapperc", *sys.argv[1:]])
+
+
 def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overwrite):
     from gapperc.dataset.torch_dataset import GapDataset
     from gapperc.files import claim_output
@@ -385,13 +370,13 @@ def train_aux(
     data: Path = typer.Option(..., help="Training dataset folder (build-dataset output)."),
     test_data: Path = typer.Option(..., help="Test dataset folder (unseen worlds)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint stem: STEM.pt, STEM.md (model card), STEM.metrics.json."),
-    grid_source: str = typer.Option("gt", help="Training grids: gt, lidar or gt+noise."),
+    grid_source: GridSource = typer.Option(GridSource.gt, help="Training grids."),
     epochs: int = typer.Option(8, min=1, help="Epochs."),
     seed: int = typer.Option(0, **SEED),
     overwrite: bool = typer.Option(False, help="Replace an existing checkpoint of that stem."),
 ) -> None:
     """Train the auxiliary regressor alone (w, m2_dist, m2_angle, m3_dist, m3_angle; MSE)."""
-    _train("aux", data, test_data, out, grid_source, epochs, seed, " ".join(["gapperc", *sys.argv[1:]]), overwrite)
+    _train("aux", data, test_data, out, grid_source.value, epochs, seed, _command(), overwrite)
 
 
 @train_app.command("selector")
@@ -401,7 +386,7 @@ def train_selector(
     test_data: Path = typer.Option(..., help="Test dataset folder (unseen worlds)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint stem."),
     supervised: bool = typer.Option(True, "--supervised/--rl", help="The paper's supervised baseline (RL: not yet)."),
-    grid_source: str = typer.Option("gt", help="Training grids: gt, lidar or gt+noise."),
+    grid_source: GridSource = typer.Option(GridSource.gt, help="Training grids."),
     epochs: int = typer.Option(8, min=1, help="Epochs."),
     seed: int = typer.Option(0, **SEED),
     overwrite: bool = typer.Option(False, help="Replace an existing checkpoint of that stem."),
@@ -411,7 +396,7 @@ def train_selector(
 
     if not supervised:
         raise ConfigError("only --supervised training is available; RL training of the selector is not implemented")
-    _train("selector", data, test_data, out, grid_source, epochs, seed, " ".join(["gapperc", *sys.argv[1:]]), overwrite)
+    _train("selector", data, test_data, out, grid_source.value, epochs, seed, _command(), overwrite)
 
 
 @app.command()

@@ -79,3 +79,15 @@ def test_stages_import_only_upstream():
             assert not imported & {"evaluate", "cli"}, f"{rel} imports {imported & {'evaluate', 'cli'}}"
         if stage in bottom:
             assert imported <= bottom, f"{rel} (bottom of the package) imports the stage(s) {imported - bottom}"
+
+
+def test_choices_match_what_the_stages_accept():
+    """The command line's enums (gapperc/choices.py) name exactly what the stages accept."""
+    from gapperc.bags.types import DISTROS
+    from gapperc.choices import Distro, Preset, ReturnMode, values
+    from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESETS
+    from gapperc.sensors.vlp16 import RETURN_MODES
+
+    assert values(Preset) == tuple(PRESETS) == tuple(ODOMETRY_PRESETS)
+    assert set(values(Distro)) == set(DISTROS) - {"noetic"}
+    assert set(values(ReturnMode)) == set(RETURN_MODES) | {"single"}

@@ -16,9 +16,10 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
 from gapperc.bags.types import CHECKSUMS_TOPIC, CHECKSUMS_TYPE, BagError, make, typestore
+from gapperc.choices import Storage, values
 from gapperc.files import sweep_stale, temporary_sibling
 
-STORAGES = ("mcap", "sqlite3", "ros1")
+STORAGES = values(Storage)
 
 
 class BagWriter:

@@ -4,13 +4,14 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from gapperc.choices import GridSource, values
 from gapperc.config import build_config, check_fields
 from gapperc.errors import ConfigError
 from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESETS
 
 DRIVERS = ("scripted", "stack", "go_to_goal", "random")
 ENVS = ("selection", "gap")
-GRID_SOURCES = ("gt", "lidar", "gt+noise")
+GRID_SOURCES = values(GridSource)
 
 
 @dataclass(frozen=True)

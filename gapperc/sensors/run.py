@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from gapperc import robot
+from gapperc.choices import CloudFormat, CloudFrame, values
 from gapperc.errors import SensorError
 from gapperc.files import atomic_output, claim_output
 from gapperc.sensors.lidar import LidarSimulator
@@ -20,8 +21,8 @@ from gapperc.sensors.trajectory import Trajectory
 from gapperc.sensors.vlp16 import CYCLE_S
 from gapperc.world.world import World
 
-FORMATS = ("npz", "npz-per-rev", "pcd", "ply", "bag")
-FRAMES = ("map", "sensor")
+FORMATS = values(CloudFormat)
+FRAMES = values(CloudFrame)
 MEMORY_SHARE = 0.8
 """The share of the machine's available memory a simulation may fill with clouds."""
 

@@ -1,0 +1,78 @@
+"""The named choices a user makes (formats, storages, presets, sources), as enums: the one list
+of each, shared by the stages that act on them and by the command line, which shows them in
+``--help`` and refuses anything else before any work starts. Light to import, so ``--help`` stays
+instant."""
+from __future__ import annotations
+
+from enum import Enum
+
+
+class CloudFormat(str, Enum):
+    """How ``raycast-world`` writes its clouds."""
+
+    npz = "npz"
+    npz_per_rev = "npz-per-rev"
+    pcd = "pcd"
+    ply = "ply"
+    bag = "bag"
+
+
+class CloudFrame(str, Enum):
+    """The frame of PCD / PLY clouds: map (undistorted) or the sensor's."""
+
+    map = "map"
+    sensor = "sensor"
+
+
+class Storage(str, Enum):
+    """Bag storage: ROS 2 mcap or sqlite3, or a ROS 1 ``.bag``."""
+
+    mcap = "mcap"
+    sqlite3 = "sqlite3"
+    ros1 = "ros1"
+
+
+class Distro(str, Enum):
+    """The ROS 2 distribution whose type store writes a bag."""
+
+    humble = "humble"
+    iron = "iron"
+    jazzy = "jazzy"
+    foxy = "foxy"
+
+
+class Preset(str, Enum):
+    """Noise presets, of the lidar and of the odometry."""
+
+    none = "none"
+    default = "default"
+    harsh = "harsh"
+
+
+class ReturnMode(str, Enum):
+    strongest = "strongest"
+    single = "single"
+    last = "last"
+    dual = "dual"
+
+
+class PoseSource(str, Enum):
+    """Where bag-to-grid takes the poses from (none: a static sensor)."""
+
+    auto = "auto"
+    odom = "odom"
+    tf = "tf"
+    none = "none"
+
+
+class GridSource(str, Enum):
+    """Where grids come from: ground truth, the lidar stack, or ground truth with lidar-like errors."""
+
+    gt = "gt"
+    lidar = "lidar"
+    gt_noise = "gt+noise"
+
+
+def values(choice: type[Enum]) -> tuple[str, ...]:
+    """The values of a choice, in order."""
+    return tuple(c.value for c in choice)
