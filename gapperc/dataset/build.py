@@ -133,25 +133,23 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
             if progress is not None:
                 progress(1, n)
     # consolidate, in episode order, into a fresh store renamed into place
-    tmp = out / ".data.zarr.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    root = zarr.open_group(tmp, mode="w", zarr_format=3)
+    shutil.rmtree(out / ".data.zarr.tmp", ignore_errors=True)  # an earlier version's temporary
     total = sum(lengths.values())
-    arrays = {k: root.create_array(k, shape=(total, *shape), dtype=dtype, chunks=(CHUNK, *shape),
-                                   compressors=BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle"))
-              for k, (shape, dtype) in FIELDS.items()}
     digests = {k: hashlib.sha256() for k in FIELDS}
-    start = 0
-    for i in range(spec.episodes):
-        with np.load(out / "episodes" / f"ep_{i:05d}.npz") as ep:
-            n = ep["step"].shape[0]
-            for k in FIELDS:
-                arrays[k][start:start + n] = ep[k]
-                digests[k].update(np.ascontiguousarray(ep[k]).tobytes())
-        start += n
     final = out / "data.zarr"
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
+    with atomic_output(final, folder=True) as tmp:
+        root = zarr.open_group(tmp, mode="w", zarr_format=3)
+        arrays = {k: root.create_array(k, shape=(total, *shape), dtype=dtype, chunks=(CHUNK, *shape),
+                                       compressors=BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle"))
+                  for k, (shape, dtype) in FIELDS.items()}
+        start = 0
+        for i in range(spec.episodes):
+            with np.load(out / "episodes" / f"ep_{i:05d}.npz") as ep:
+                n = ep["step"].shape[0]
+                for k in FIELDS:
+                    arrays[k][start:start + n] = ep[k]
+                    digests[k].update(np.ascontiguousarray(ep[k]).tobytes())
+            start += n
     manifest = {
         "format": FORMAT, "spec": spec.to_dict(), "versions": _versions(), "episodes": spec.episodes,
         "samples": total, "episode_lengths": [lengths[i] for i in range(spec.episodes)],
