@@ -1,1 +1,0 @@
-"""Evaluation: tables, reports, pictures and the demo."""

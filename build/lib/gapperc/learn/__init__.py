@@ -1,1 +1,0 @@
-"""Learning: the selector network, offline training and checkpoints."""
