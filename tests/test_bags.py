@@ -339,3 +339,28 @@ def test_fuzz_sweep_of_damaged_and_extreme_bags(tmp_path):
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["cases"] == 3 * 16 and not res["failures"]
     assert res["exit_0"] > 0
+
+
+def test_bag_out_copies_the_bag_with_the_grids(episode, tmp_path):
+    """--bag-out: every message of the bag, plus one /grid/bag_to_grid per scan, read back by the
+    independent mcap reader (mcap-ros2-support decodes the grids)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path, rec = episode
+    r = bag_to_grid([path], tmp_path / "g.npz", pose_topic="/ground_truth/odom", bag_out=tmp_path / "copy",
+                    preview=False)
+    counts: dict[str, int] = {}
+    grids = []
+    with open(next((tmp_path / "copy").glob("*.mcap")), "rb") as f:
+        for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/grid/bag_to_grid":
+                grids.append(np.asarray(msg.data, np.int8))
+    with AnyReader([path], default_typestore=typestore()) as src:
+        original = {}
+        for c, _, _ in src.messages():
+            original[c.topic] = original.get(c.topic, 0) + 1
+    assert {t: n for t, n in counts.items() if t != "/grid/bag_to_grid"} == original
+    assert len(grids) == len(r.states) == rec.steps
+    np.testing.assert_array_equal(grids[-1], np.asarray(C.grid_msg(typestore(), r.states[-1], 0).data, np.int8))

@@ -483,9 +483,13 @@ class BagSet:
         self.warn = warn
         self.storages: list[StorageReader] = []
         next_id = 0
-        for p in map(Path, paths):
-            self.storages.append(open_storage(p, next_id, warn))
-            next_id = max((c.id for c in self.storages[-1].connections), default=next_id) + 1
+        try:
+            for p in map(Path, paths):
+                self.storages.append(open_storage(p, next_id, warn))
+                next_id = max((c.id for c in self.storages[-1].connections), default=next_id) + 1
+        except BaseException:  # a later bag does not open: close the ones that did
+            self.close()
+            raise
         self.connections = [c for s in self.storages for c in s.connections if c.topic != CHECKSUMS_TOPIC]
         self._types: dict[int, object] = {}  # connection id → its store (or why it has none)
         self._base: dict[str, object] = {}  # gapperc's store per distro, for bags without definitions
@@ -539,6 +543,12 @@ class BagSet:
     def close(self) -> None:
         for s in self.storages:
             s.close()
+
+    def __enter__(self) -> BagSet:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def deserialize(self, raw: bytes, conn: Connection):
         """The message, decoded with the bag's own definition of its type (gapperc's store where the

@@ -142,7 +142,15 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
     """Scans, poses and sensor of one or more bags (all of them used, or refused). A message that is
     damaged, undecodable, non-finite or out of range is skipped and counted by topic and index."""
     summary = BagSummary()
-    bags = BagSet(paths, warn=summary.warn)
+    with BagSet(paths, warn=summary.warn) as bags:
+        scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind = _decode(
+            bags, lidar_topic, pose_topic, pose_source, summary, progress)
+    return _assemble(scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind,
+                     sensor_height, summary)
+
+
+def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSummary, progress):
+    """Every message :func:`read_bag` uses, checked where it enters; the damaged ones counted."""
     conns = bags.connections
     lidar = _pick_lidar(conns, lidar_topic)
     summary.lidar_topic = lidar.topic
@@ -177,7 +185,9 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
                     progress(1)
             elif conn.topic == f"{lidar.topic}/no_return":
                 t = _stamp(msg.header)
-                no_returns[_key(t) if np.isfinite(t) and abs(t) <= MAX_TIME_S else None] = C.cloud_points(msg)
+                if not (np.isfinite(t) and abs(t) <= MAX_TIME_S):
+                    raise BagError(f"stamp {t} is not a time")
+                no_returns[_key(t)] = C.cloud_points(msg)
             elif conn.topic == pose_topic_name and kind == "odom":
                 p6 = _pose6(msg.pose.pose.position, msg.pose.pose.orientation, _stamp(msg.header))
                 if p6 is None:
@@ -209,9 +219,7 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
                 gimbal_k.append(k)
         except (BagError, ValueError, TypeError, IndexError, KeyError, AttributeError, OverflowError) as err:
             summary.skip(conn.topic, k, str(err) if isinstance(err, BagError) else f"malformed ({type(err).__name__})")
-    bags.close()
-    keep = _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)
-    scans = [s for s, ok in zip(scans, keep) if ok]
+    scans = [s for s, ok in zip(scans, _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)) if ok]
     keep = _in_span(pose_t, pose_k, pose_topic_name, summary)
     keep[keep] &= _no_spikes(np.asarray(pose_t)[keep], np.asarray(poses).reshape(-1, 6)[keep, :3],
                              np.asarray(pose_k, int)[keep], pose_topic_name, summary)
@@ -220,6 +228,12 @@ def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
     keep[keep] &= _on_the_line(np.asarray(gimbal_t)[keep], np.asarray(gimbal)[keep], np.asarray(gimbal_k, int)[keep],
                                summary)
     gimbal_t, gimbal = [t for t, ok in zip(gimbal_t, keep) if ok], [a for a, ok in zip(gimbal, keep) if ok]
+    return scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind
+
+
+def _assemble(scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind,
+              sensor_height, summary: BagSummary) -> BagData:
+    """The scans in time order with their no-return beams, the trajectory and the mount."""
     if not scans:
         raise BagError(f"{summary.lidar_topic}: no usable scans ({_why(summary)})")
     scans.sort(key=lambda s: s.stamp)
@@ -436,23 +450,28 @@ def _copy_with_grids(paths, bag_out, storage, times, states, summary: BagSummary
     ``/grid/bag_to_grid``; what is left out is counted in ``summary``."""
     from gapperc.bags.writer import BagWriter
 
-    bags = BagSet(paths, warn=lambda text: None)  # damage was reported when the bag was read
     left_out: dict[str, int] = {}
-    try:
-        with BagWriter(bag_out, storage=storage) as bag:
-            for conn, t_ns, raw in bags.messages(bags.connections):
-                try:
-                    bag.write(conn.topic, conn.msgtype, bags.deserialize(raw, conn), t_ns)
-                except Exception:  # noqa: BLE001  undecodable, or a type the target store lacks
-                    left_out[conn.topic] = left_out.get(conn.topic, 0) + 1
-            for t, st in zip(times, states):
-                bag.write("/grid/bag_to_grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, st, C.to_ns(t)),
-                          C.to_ns(t))
-    finally:
-        bags.close()
+    # damage was reported when the bags were read
+    with BagSet(paths, warn=lambda text: None) as bags, BagWriter(bag_out, storage=storage) as bag:
+        for conn, t_ns, raw in bags.messages(bags.connections):
+            try:
+                if not bags.intact(conn, t_ns, raw):
+                    raise BagError("checksum mismatch")
+                msg = bags.deserialize(raw, conn)
+            except BagError:
+                left_out[conn.topic] = left_out.get(conn.topic, 0) + 1
+                continue
+            try:
+                bag.write(conn.topic, conn.msgtype, msg, t_ns)
+            except BagError:  # the disk: the copy is removed
+                raise
+            except Exception:  # noqa: BLE001  a type the target store lacks
+                left_out[conn.topic] = left_out.get(conn.topic, 0) + 1
+        for t, st in zip(times, states):
+            bag.write("/grid/bag_to_grid", "nav_msgs/msg/OccupancyGrid", C.grid_msg(bag.ts, st, C.to_ns(t)), C.to_ns(t))
     if left_out:
         summary.warn("--bag-out left out " + ", ".join(f"{n} x {t}" for t, n in sorted(left_out.items()))
-                     + " (undecodable, or of a type the target storage cannot hold)")
+                     + " (damaged, undecodable, or of a type the target storage cannot hold)")
     return Path(bag_out)
 
 
