@@ -15,12 +15,23 @@ def run_demo(out: str | Path, *, world_set: str = "smoke", lidar_s: float = 8.0,
     """The demo into the folder ``out``, built under a temporary name and renamed when complete; an
     existing ``out`` is replaced only with ``overwrite`` and only if gapperc wrote it. Returns the
     files written (see :func:`_run_demo`)."""
-    from gapperc.files import atomic_output, claim_output
+    from gapperc.files import MARK, atomic_output, claim_output, write_text
 
+    out = Path(out)
+    if overwrite and out.is_dir() and not (out / MARK).exists() and _earlier_demo(out):
+        write_text(out / MARK, "")  # a demo folder of an earlier version, which wrote no mark
     out = claim_output(out, overwrite=overwrite, folder=True, what="demo folder")
     with atomic_output(out, folder=True) as tmp:
         written = _run_demo(tmp, world_set=world_set, lidar_s=lidar_s)
     return [out / Path(p).relative_to(tmp) for p in written]
+
+
+def _earlier_demo(out: Path) -> bool:
+    """Whether ``out`` holds what an earlier version's demo wrote, and nothing else."""
+    known = ("worlds", "gt_", "lidar_", "grids_", "preview_", "episode_", "bag_grids_", "dataset_smoke", ".")
+    names = [p.name for p in out.iterdir()]
+    return (out / "worlds" / "set.json").is_file() and (out / "gt_strip.png").is_file() and all(
+        n.startswith(known) for n in names)
 
 
 def _run_demo(out: Path, *, world_set: str, lidar_s: float) -> list[Path]:
