@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import bz2
 import heapq
+import io
 import re
 import sqlite3
 import struct
@@ -31,7 +32,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from gapperc.bags.types import CHECKSUMS_TOPIC, CHECKSUMS_TYPE, BagError, typestore
+from mcap.records import Channel, Chunk, ChunkIndex, Footer, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from gapperc.bags.types import CHECKSUMS_TOPIC, BagError, typestore
 
 Warn = Callable[[str], None]
 
@@ -61,7 +65,15 @@ class StorageReader(Protocol):
 
     def messages(self, ids: set[int]) -> Iterator[tuple[Connection, int, bytes]]: ...
 
+    def last_messages(self, ids: set[int]) -> Iterator[tuple[Connection, int, bytes]]:
+        """:meth:`messages`, where a storage can find the latest ones (the checksums) sooner."""
+        ...
+
     def close(self) -> None: ...
+
+
+DEFINITION_FORMATS = {"ros2msg": "msg", "ros2idl": "idl"}
+"""A bag's name for its message definitions' encoding → ``Connection.msgdef_format``."""
 
 
 def _natural(p: Path):
@@ -75,12 +87,7 @@ class McapStorage:
     channels it defines (its messages are dropped), so later chunks stay readable."""
 
     def __init__(self, path: Path, files: list[Path], first_id: int, warn: Warn):
-        from mcap.records import Channel, Chunk, Footer, Message, Schema
-        from mcap.stream_reader import StreamReader, breakup_chunk
-
         self.path, self.files, self.warn = path, files, warn
-        self._Channel, self._Chunk, self._Footer, self._Message, self._Schema = Channel, Chunk, Footer, Message, Schema
-        self._stream, self._breakup = StreamReader, breakup_chunk
         self.connections, self._by_channel = [], {}
         self._schemas: dict[tuple[int, int], object] = {}
         self._last_chunks: dict[int, list[int]] = {}  # file → offsets of its latest chunks (from the summary)
@@ -97,9 +104,6 @@ class McapStorage:
 
     def _summary(self, f: Path, k: int) -> bool:
         """Register the schemas and channels of ``f``'s summary section if its CRC holds."""
-        import io
-        import zlib
-
         try:
             with open(f, "rb") as fh:
                 fh.seek(0, 2)
@@ -112,13 +116,9 @@ class McapStorage:
                 blob = fh.read(size - start)
             if zlib.crc32(blob[:-8 - 4]) != crc:
                 return False
-            recs = []
-            for rec in self._stream(io.BytesIO(blob), skip_magic=True).records:
-                recs.append(rec)
+            recs = list(StreamReader(io.BytesIO(blob), skip_magic=True).records)
         except Exception:  # noqa: BLE001  no summary, or a damaged one: the first pass finds the channels
             return False
-        from mcap.records import ChunkIndex
-
         chunks = [r for r in recs if isinstance(r, ChunkIndex)]
         if chunks:
             end = max(c.message_end_time for c in chunks)
@@ -128,12 +128,12 @@ class McapStorage:
         return True
 
     def _add(self, k: int, rec) -> None:
-        if isinstance(rec, self._Schema):
+        if isinstance(rec, Schema):
             self._schemas.setdefault((k, rec.id), rec)
-        elif isinstance(rec, self._Channel) and (k, rec.id) not in self._by_channel:
+        elif isinstance(rec, Channel) and (k, rec.id) not in self._by_channel:
             schema = self._schemas.get((k, rec.schema_id))
             name = schema.name if schema is not None else ""
-            fmt = {"ros2msg": "msg", "ros2idl": "idl"}.get(schema.encoding, "") if schema is not None else ""
+            fmt = DEFINITION_FORMATS.get(schema.encoding, "") if schema is not None else ""
             text = schema.data.decode("utf-8", "replace") if schema is not None else ""
             conn = Connection(self._next_id, rec.topic, name, text, fmt, rec.message_encoding, self.files[k])
             self._next_id += 1
@@ -149,7 +149,7 @@ class McapStorage:
         seen = 0
         with open(f, "rb") as fh:
             fh.seek(start)
-            stream = self._stream(fh, skip_magic=True, emit_chunks=True, record_size_limit=size).records
+            stream = StreamReader(fh, skip_magic=True, emit_chunks=True, record_size_limit=size).records
             while True:
                 try:
                     rec = next(stream)
@@ -160,16 +160,16 @@ class McapStorage:
                         self.warn(f"{f.name}: unreadable after chunk {seen} ({type(err).__name__}); "
                                   "the rest is skipped")
                     return
-                if isinstance(rec, self._Footer):
+                if isinstance(rec, Footer):
                     return
-                if not isinstance(rec, self._Chunk):
+                if not isinstance(rec, Chunk):
                     self._add(k, rec)
                     continue
                 if chunks is not None and seen >= chunks:
                     return
                 seen += 1
                 try:
-                    inner, ok, intact = self._breakup(rec, validate_crc=True), True, True
+                    inner, ok, intact = breakup_chunk(rec, validate_crc=True), True, True
                 except Exception as err:  # noqa: BLE001  a CRC mismatch or a garbled chunk
                     inner, ok, intact = self._lenient(rec), self.verify_each, False
                     if decode and ok:
@@ -179,7 +179,7 @@ class McapStorage:
                         self.warn(f"{f.name}: chunk {seen} skipped ({type(err).__name__}: {err}){self._lost(k, inner)}")
                 msgs = []
                 for r in inner:
-                    if not isinstance(r, self._Message):
+                    if not isinstance(r, Message):
                         self._add(k, r)
                     elif ok and decode:
                         conn = self._by_channel.get((k, r.channel_id))
@@ -191,14 +191,14 @@ class McapStorage:
     def _lenient(self, chunk) -> list:
         """A damaged chunk's records as far as they parse (for its channels and the warning)."""
         try:
-            return self._breakup(chunk, validate_crc=False)
+            return breakup_chunk(chunk, validate_crc=False)
         except Exception:  # noqa: BLE001  too damaged to parse
             return []
 
     def _lost(self, k: int, inner) -> str:
         topics: dict[str, int] = {}
         for r in inner:
-            if isinstance(r, self._Message):
+            if isinstance(r, Message):
                 conn = self._by_channel.get((k, r.channel_id))
                 name = conn.topic if conn is not None else f"channel {r.channel_id}"
                 topics[name] = topics.get(name, 0) + 1
@@ -281,7 +281,7 @@ class Sqlite3Storage:
                               "FROM message_definitions").fetchall()
         except sqlite3.Error:  # schema version < 4: no definitions in the bag
             return {}
-        return {t: (d, {"ros2msg": "msg", "ros2idl": "idl"}.get(e, "")) for t, e, d in rows if d}
+        return {t: (d, DEFINITION_FORMATS.get(e, "")) for t, e, d in rows if d}
 
     def messages(self, ids: set[int]) -> Iterator[tuple[Connection, int, bytes]]:
         for f, db in zip(self.files, self._dbs):
@@ -315,8 +315,9 @@ class Sqlite3Storage:
         q_any = "SELECT count(*) FROM messages WHERE id >= ? AND id < ?"
         while (lo <= hi) if hi is not None else (empty < self.MISSES):
             try:
-                rows += db.execute(q, (lo, lo + self.WINDOW, *tids)).fetchall()
+                got = db.execute(q, (lo, lo + self.WINDOW, *tids)).fetchall()
                 found = db.execute(q_any, (lo, lo + self.WINDOW)).fetchone()[0]
+                rows += got
             except sqlite3.Error:
                 found = 0
                 for i in range(lo, lo + self.WINDOW):
@@ -338,6 +339,8 @@ class Sqlite3Storage:
         rows.sort(key=lambda r: (r[2], r[0]))
         for _, tid, t, data in rows[skip:]:
             yield self._by_topic[f, tid], int(t), bytes(data)
+
+    last_messages = messages
 
     def close(self) -> None:
         import shutil
@@ -390,6 +393,8 @@ class Ros1Storage:
                 n += 1
         except Exception as err:  # noqa: BLE001  a damaged chunk part-way through
             self.warn(f"{self.path.name}: unreadable after {n} messages ({type(err).__name__}); the rest is skipped")
+
+    last_messages = messages
 
     def close(self) -> None:
         if self._indexed is not None:
@@ -511,10 +516,8 @@ class BagSet:
         if conn is None:
             return {}
         try:
-            ts = self._store_for(conn)
-            _, _, raw = next(iter(getattr(storage, "last_messages", storage.messages)({conn.id})))
-            msg = ts.deserialize_ros1(raw, CHECKSUMS_TYPE) if conn.encoding == "ros1" else ts.deserialize_cdr(
-                raw, CHECKSUMS_TYPE)
+            _, _, raw = next(iter(storage.last_messages({conn.id})))
+            msg = self.deserialize(raw, conn)
             ids = {c.topic: c.id for c in storage.connections}
             out: dict[tuple[int, int], set[int]] = {}
             for ti, t, crc in zip(msg.topic, msg.stamp_ns, msg.crc32):
@@ -569,12 +572,7 @@ class BagSet:
         """A type store that decodes ``conn``, or the BagError that says why none can: the set's
         shared store with the bag's definition registered (a store of its own when it conflicts with
         another bag's), or gapperc's store where the bag defines nothing."""
-        from rosbags.typesys import (
-            Stores,
-            get_types_from_idl,
-            get_types_from_msg,
-            get_typestore,
-        )
+        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
         if conn.encoding not in ("cdr", "ros1"):
             return BagError(f"{conn.topic}: unknown message encoding {conn.encoding!r}")
