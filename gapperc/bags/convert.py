@@ -27,6 +27,11 @@ def to_ns(t: float) -> int:
     return int(round(t * 1e9))
 
 
+def header_s(header) -> float:
+    """A std_msgs/Header's stamp, s."""
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
 def cloud_msg(ts, points: np.ndarray, t_ns: int, frame: str = "velodyne"):
     """XYZIRT structured points (n,) → PointCloud2 (the Velodyne driver's field names)."""
     fields = [make(ts, "sensor_msgs/msg/PointField", name=n, offset=int(points.dtype.fields[n][1]),

@@ -10,7 +10,7 @@ from typing import Protocol
 
 import numpy as np
 
-from gapperc.bags.convert import cloud_points
+from gapperc.bags.convert import cloud_points, header_s
 from gapperc.bags.types import BagError
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 
@@ -23,16 +23,12 @@ class LidarMessageSource(Protocol):
     def scan(self, msg, t_ns: int) -> Scan: ...
 
 
-def _stamp_s(h) -> float:
-    return h.stamp.sec + h.stamp.nanosec * 1e-9
-
-
 class PointCloud2Source:
     msgtype = "sensor_msgs/msg/PointCloud2"
 
     def scan(self, msg, t_ns: int) -> Scan:
         pts = cloud_points(msg)
-        return Scan(_stamp_s(msg.header), pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
+        return Scan(header_s(msg.header), pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
 
 
 

@@ -19,6 +19,7 @@ from gapperc.bags import convert as C
 from gapperc.bags.reader import BagSet
 from gapperc.bags.sources import LIDAR_SOURCES
 from gapperc.bags.types import BagError
+from gapperc.choices import PoseSource, values
 from gapperc.grid import FREE
 from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_POINT_RANGE_M, MAX_TIME_S
 from gapperc.perception import PerceptionStack
@@ -82,10 +83,6 @@ class BagGrids:
 
 MAX_QUAT_NORM_ERROR = 0.1
 """How far a quaternion's norm may be from 1 before its message is skipped (it is normalised)."""
-
-
-def _stamp(h) -> float:
-    return h.stamp.sec + h.stamp.nanosec * 1e-9
 
 
 def _pose6(p, q, stamp: float) -> np.ndarray | None:
@@ -184,24 +181,26 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
                 if progress is not None:
                     progress(1)
             elif conn.topic == f"{lidar.topic}/no_return":
-                t = _stamp(msg.header)
+                t = C.header_s(msg.header)
                 if not (np.isfinite(t) and abs(t) <= MAX_TIME_S):
                     raise BagError(f"stamp {t} is not a time")
                 no_returns[_key(t)] = C.cloud_points(msg)
             elif conn.topic == pose_topic_name and kind == "odom":
-                p6 = _pose6(msg.pose.pose.position, msg.pose.pose.orientation, _stamp(msg.header))
+                t = C.header_s(msg.header)
+                p6 = _pose6(msg.pose.pose.position, msg.pose.pose.orientation, t)
                 if p6 is None:
                     raise BagError("non-finite or out-of-range pose or stamp, or a quaternion that is no rotation")
-                pose_t.append(_stamp(msg.header))
+                pose_t.append(t)
                 poses.append(p6)
                 pose_k.append(k)
             elif conn.topic == pose_topic_name and kind == "tf":
                 for tr in msg.transforms:
                     if tr.child_frame_id == "base_link":
-                        p6 = _pose6(tr.transform.translation, tr.transform.rotation, _stamp(tr.header))
+                        t = C.header_s(tr.header)
+                        p6 = _pose6(tr.transform.translation, tr.transform.rotation, t)
                         if p6 is None:
                             raise BagError("non-finite or out-of-range transform to base_link")
-                        pose_t.append(_stamp(tr.header))
+                        pose_t.append(t)
                         poses.append(p6)
                         pose_k.append(k)
             elif conn.topic == "/tf_static":
@@ -211,7 +210,7 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
                                        f"{tr.child_frame_id}")
                     statics[(tr.header.frame_id, tr.child_frame_id)] = tr.transform
             elif conn.topic == "/joint_states" and "gimbal" in list(msg.name):
-                t, a = _stamp(msg.header), float(np.asarray(msg.position)[list(msg.name).index("gimbal")])
+                t, a = C.header_s(msg.header), float(np.asarray(msg.position)[list(msg.name).index("gimbal")])
                 if not (np.isfinite(t) and np.isfinite(a) and abs(t) <= MAX_TIME_S):
                     raise BagError("non-finite gimbal angle or stamp")
                 gimbal_t.append(t)
@@ -294,7 +293,8 @@ def _no_spikes(t: np.ndarray, xyz: np.ndarray, index: np.ndarray, topic: str, su
 
 def _on_the_line(t: np.ndarray, a: np.ndarray, index: np.ndarray, summary: BagSummary) -> np.ndarray:
     """(n,) bool: gimbal readings within GIMBAL_TOLERANCE_RAD of the constant-rate line through the
-    others (a least-squares fit after dropping what lies farther than that from a first, median fit)."""
+    others (the median rate between readings and the median phase, robust to a few outliers; the
+    mount is then fitted by least squares to the readings kept)."""
     keep = np.abs(a) <= 1e6
     if keep.sum() >= 3:
         order = np.argsort(t, kind="stable")
@@ -348,8 +348,8 @@ POSE_TYPES = {"nav_msgs/msg/Odometry": "odom", "tf2_msgs/msg/TFMessage": "tf"}
 
 def _pick_pose(conns, topic, kind) -> tuple[str | None, str]:
     """The pose topic and its kind (odom, tf), or (None, "none") for a static sensor."""
-    if kind not in ("auto", "odom", "tf", "none"):
-        raise BagError(f"pose source must be auto, odom, tf or none, got {kind!r}")
+    if kind not in values(PoseSource):
+        raise BagError(f"pose source must be one of {', '.join(values(PoseSource))}, got {kind!r}")
     if kind == "none":
         return None, "none"
     if topic is not None:
