@@ -11,6 +11,7 @@ import struct
 import zlib
 from pathlib import Path
 
+import numpy as np
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
@@ -75,8 +76,6 @@ class BagWriter:
         """The CRC-32 of every message so far, as one :data:`CHECKSUMS_TOPIC` message stamped last:
         sqlite3 and ROS 1 bags carry no checksums of their own, and in an mcap a chunk that fails its
         CRC still gives up the messages that match theirs."""
-        import numpy as np
-
         a = np.array(self._crcs, np.int64).reshape(-1, 3)
         msg = make(self.ts, CHECKSUMS_TYPE, topics=list(self._topics), topic=a[:, 0].astype(np.uint16),
                    stamp_ns=a[:, 1].astype(np.int64), crc32=a[:, 2].astype(np.uint32))
@@ -113,6 +112,7 @@ def add_mcap_checksums(path: Path) -> None:
     uncompressed records), the data section's and the summary's, so that damage is detected by any
     mcap reader (:mod:`gapperc.bags.reader` checks every chunk)."""
     data = bytearray(path.read_bytes())
+    patched = []  # offsets of the CRC fields filled in
     pos = 8  # after the magic
     while pos + 9 <= len(data):
         op, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
@@ -125,12 +125,18 @@ def add_mcap_checksums(path: Path) -> None:
                 raise BagError(f"{path}: compressed chunks ({compression.decode()}) are not checksummed here")
             records = data[body + 40 + n_comp:body + 40 + n_comp + n_rec]
             struct.pack_into("<I", data, body + 24, zlib.crc32(records))
+            patched.append(body + 24)
         elif op == 0x0F:  # DataEnd: the CRC of every byte before it
             struct.pack_into("<I", data, body, zlib.crc32(data[:pos]))
+            patched.append(body)
         elif op == 0x02:  # Footer: summary start, summary offset start, summary crc
             (summary_start,) = struct.unpack_from("<Q", data, body)
             if summary_start:
                 struct.pack_into("<I", data, body + 16, zlib.crc32(data[summary_start:body + 16]))
+                patched.append(body + 16)
             break
         pos = body + length
-    path.write_bytes(bytes(data))
+    with open(path, "r+b") as f:  # only the 4-byte fields change: write just them
+        for offset in patched:
+            f.seek(offset)
+            f.write(data[offset:offset + 4])
