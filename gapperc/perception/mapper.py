@@ -155,12 +155,12 @@ class PerceptionStack:
         self._logodds_flat, self._ground_flat = self.logodds.reshape(K, -1), self.ground.reshape(-1)  # views
         self._counts = np.zeros(3, np.int64)
         self._stamp = np.zeros((K, n * n), np.int64)  # last scan that hit each cell of each layer
-        P = config.kernel_params(0.0)
-        self._diff = np.zeros((P.n_bearings, P.n_ranges + 1, K), np.int32)
         self._layers = np.asarray(config.layers, np.float64)
         # from above the body, only beams descending more steeply than this can reach it
         mx, my, mz = sensor.mount_xyz
         steep = 0.9 * np.sqrt(boxes_min_slope2(robot.BODY_BOXES, sensor.kernel_params.xyz, 0.0))
+        self._params = config.kernel_params(steep)
+        self._diff = np.zeros((self._params.n_bearings, self._params.n_ranges + 1, K), np.int32)
         self._tilt_z = sensor.kernel_params.tilt[2]  # climb of a velodyne vector in base_link
         self._rise = config.obstacle_max - mz + 0.02  # 2 cm to spare for the robot's climb in a scan
         self._mount_r = float(np.linalg.norm(sensor.mount_xyz))  # how far a lean moves the sensor, per rad
@@ -168,7 +168,6 @@ class PerceptionStack:
         self._body_slope = min([(mz - hi[2]) / r for lo, hi in robot.BODY_BOXES
                                 if mz > hi[2] and (r := min(hi[0] - mx, mx - lo[0], hi[1] - my, my - lo[1])) > 0]
                                or [np.inf])
-        self._params = config.kernel_params(steep)
 
     # -- the rolling window ---------------------------------------------------------------------
     def _recentre(self, xy: np.ndarray) -> None:
@@ -195,9 +194,10 @@ class PerceptionStack:
 
     # -- fusion ---------------------------------------------------------------------------------
     def update(self, scan: Scan, poses: Trajectory) -> None:
-        """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times). Points
-        and beams whose firing time is not finite are rejected (counted as non-finite) here, before
-        the kernels index anything with them."""
+        """Fuse one scan with the believed ``poses`` (a trajectory covering the scan's times). Returns
+        farther than ``MAX_POINT_RANGE_M``, and points and beams timed outside ±``MAX_SCAN_S`` (or not
+        at all), are rejected here (``stats.rejected_out_of_range``), before the kernels index
+        anything with them; non-finite points are counted by the kernel."""
         if not np.isfinite(scan.stamp):
             raise PerceptionError(f"scan stamp {scan.stamp} is not finite")
         p = scan.points
