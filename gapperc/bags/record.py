@@ -1,5 +1,6 @@
-"""Episodes as bags: the robot drives through a doorway (scripted gap behaviour by default) with
-the simulated lidar and perception stack running, every topic written with its standard type.
+"""Episodes as bags: the robot drives through a doorway (the selection environment, its gap
+behaviour the scripted one) with the simulated lidar and perception stack running, every topic
+written with its standard type.
 
 Topics: ``/velodyne_points`` (PointCloud2, XYZIRT per revolution, frame ``velodyne``, stamped at
 the revolution start), ``/velodyne_points/no_return`` (the same revolution's beams that returned
@@ -84,25 +85,26 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
                                 max_steps=int(round(seconds / CONTROL_DT)))
     start = robot.start_pose(world.meta.markers, world.meta.normal) if start is None else np.asarray(start, float)
     steps = []
+
+    def write_pending(command, tau=None):
+        """The revolutions the source fused since the last call, with the command that moved them."""
+        for rev in revolutions:
+            steps.append(_write_revolution(bag, world, source.sensor, rev, command, env.target, tau=tau,
+                                           first=not steps))
+            if progress is not None:
+                progress(1)
+        revolutions.clear()
+
     with BagWriter(out, storage=storage, distro=distro) as bag:
         _write_statics(bag, world, source.sensor)
         env.reset(seed=seed, options={"world_index": 0, "pose": start})
-        for rev in revolutions:  # the warm-up, standing still
-            steps.append(_write_revolution(bag, world, source.sensor, rev, np.zeros(2), env.target, first=not steps))
-            if progress is not None:
-                progress(1)
+        write_pending(np.zeros(2))  # the warm-up, standing still
         done = False
         while not done:
-            revolutions.clear()
             tau = tau_label(env.target)
             _, _, term, trunc, info = env.step(np.array([tau], np.float32))
             done = term or trunc
-            command = info["command"] * np.array([env.drive.v_max, env.drive.w_max])
-            for rev in revolutions:
-                steps.append(_write_revolution(bag, world, source.sensor, rev, command, env.target, tau=tau,
-                                               first=not steps))
-            if progress is not None:
-                progress(1)
+            write_pending(info["command"] * np.array([env.drive.v_max, env.drive.w_max]), tau)
     t, perceived, truth = (np.array(v) for v in zip(*steps))
     return RecordedEpisode(bag.final, len(steps), t, perceived, truth, f"m{env.target + 1}")
 

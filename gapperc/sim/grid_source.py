@@ -4,7 +4,7 @@ grids are wrong). All follow one protocol, so an environment takes any of them."
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
@@ -14,6 +14,9 @@ from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.sim.physics import CONTROL_DT, RobotSim
 from gapperc.world.doorway import swing_leaves
 from gapperc.world.world import World
+
+if TYPE_CHECKING:  # the sensors stage is imported when a lidar source is made
+    from gapperc.sensors import Scan, Trajectory
 
 LEAF_RESYNC_RAD = np.deg2rad(2.0)
 """A leaf that swung further than this is moved in the lidar's and ground truth's world too."""
@@ -71,12 +74,12 @@ class GroundTruthSource(_LeafTracking):
 @dataclass(frozen=True, eq=False)
 class Revolution:
     """One revolution a :class:`LidarGridSource` simulated and fused: the ``scan``, the ``true`` and
-    ``believed`` trajectories (``Trajectory``) over it and ``states``, the three-state grid (80, 80)
+    ``believed`` trajectories over it and ``states``, the three-state grid (80, 80)
     at the believed pose of the scan's end, after fusing it."""
 
-    scan: object
-    true: object
-    believed: object
+    scan: Scan
+    true: Trajectory
+    believed: Trajectory
     states: np.ndarray
 
 
