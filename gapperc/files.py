@@ -30,7 +30,7 @@ MARK = ".gapperc-output"
 """A file in every folder gapperc writes: the evidence that ``--overwrite`` may replace it."""
 _TMP = re.compile(r"^\.(?P<name>.+)\.gapperc-tmp-(?P<pid>\d+)-[0-9a-f]{8}")
 _LEGACY_TMP = re.compile(r"^\.(?P<name>.+)\.(tmp\.npz|tmp\.mp4|partial-[0-9a-f]{8})$")
-"""Temporaries of earlier gapperc versions (``np.savez``, bag scratch and ``mkdtemp`` names)."""
+"""Temporaries of earlier gapperc versions (``np.savez`` and MP4 names, bag scratch folders)."""
 
 
 def safe_name(name: object, what: str) -> str:
@@ -43,12 +43,13 @@ def safe_name(name: object, what: str) -> str:
 
 
 def _alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (one of another user's counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass
     return True
 
 
@@ -63,7 +64,7 @@ def sweep_stale(target: str | os.PathLike) -> list[Path]:
     """Remove the temporaries that killed runs left beside ``target``: ours whose process is gone,
     and the fixed-name ones of earlier versions. Returns what was removed."""
     target = Path(target)
-    parent = target.parent if str(target.parent) else Path(".")
+    parent = target.parent
     if not parent.is_dir():
         return []
     gone = []
