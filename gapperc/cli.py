@@ -70,12 +70,7 @@ def make_world(
 ) -> None:
     """Generate doorway worlds: one PLY mesh and one JSON sidecar each, plus set.json."""
     from gapperc.config import build_config
-    from gapperc.world import (
-        DoorwayConfig,
-        make_doorway,
-        make_world_set,
-        save_world_set,
-    )
+    from gapperc.world import DoorwayConfig, make_doorway, make_world_set, save_world_set
 
     base = build_config(DoorwayConfig, config)
     over = {}
@@ -117,13 +112,13 @@ def render_grid(
     from gapperc.render import grid_image, write_png
     from gapperc.files import atomic_output, claim_output
     from gapperc.perception import ground_truth_grids
-    from gapperc.world import load_worlds
+    from gapperc.world import load_worlds, world_files
 
     worlds = load_worlds(world)
     several = len(worlds) > 1
     if not several and out.suffix.lower() != ".png":
         raise ConfigError(f"--out {out}: a grid is written as PNG; name the file NAME.png")
-    claim_output(out, inputs=[world], overwrite=overwrite, folder=several)
+    claim_output(out, inputs=world_files(world), overwrite=overwrite, folder=several)
     with atomic_output(out, folder=several) as tmp:
         for w in worlds:
             pose = robot.start_pose(w.meta.markers, w.meta.normal)
@@ -167,9 +162,9 @@ def raycast_world(
     from gapperc.sensors import SensorConfig, Trajectory, odometry_preset, preset
     from gapperc.sensors.run import write_raycast
     from gapperc.sensors.run import raycast_world as run
-    from gapperc.world import load_world
+    from gapperc.world import load_world, world_files
 
-    inputs = [world, world.with_suffix(".json")] + ([trajectory] if trajectory else [])
+    inputs = world_files(world) + ([trajectory] if trajectory else [])
     if fmt != CloudFormat.bag:
         claim_output(out, inputs=inputs, overwrite=overwrite, folder=fmt != CloudFormat.npz)
     odo, noise_cfg = odometry_preset(odometry.value), preset(noise.value)
@@ -208,11 +203,11 @@ def fuse(
     from gapperc.evaluate.preview import preview_paths
     from gapperc.files import claim_outputs
     from gapperc.perception.run import fuse_scans, load_clouds, metrics_path, save_fused
-    from gapperc.world import load_world
+    from gapperc.world import load_world, world_files
 
     claim_outputs([out, *(preview_paths(out.with_suffix("")) if preview else ()),
                    *([metrics_path(out)] if world else ())],
-                  inputs=[clouds] + ([world, world.with_suffix(".json")] if world else []), overwrite=overwrite)
+                  inputs=[clouds] + (world_files(world) if world else []), overwrite=overwrite)
     scans, believed, true, sensor = load_clouds(clouds)
     w = load_world(world) if world else None
     with tqdm(total=len(scans), desc="scans", unit="scan", disable=None) as bar:
@@ -340,13 +335,7 @@ def _command() -> str:
 def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overwrite):
     from gapperc.dataset.torch_dataset import GapDataset
     from gapperc.files import claim_output
-    from gapperc.learn.offline import (
-        TrainConfig,
-        checkpoint_paths,
-        evaluate,
-        save_checkpoint,
-        train,
-    )
+    from gapperc.learn.offline import TrainConfig, checkpoint_paths, evaluate, save_checkpoint, train
 
     for path in checkpoint_paths(out):
         claim_output(path, inputs=[data, test_data], overwrite=overwrite, what="checkpoint")

@@ -102,6 +102,11 @@ def test_folder_outputs_never_replace_what_the_user_owns(world_dir, tmp_path):
 
 def test_an_output_that_is_an_input_is_always_refused(clouds, world_dir, tmp_path):
     before = digest(clouds)
+    mesh = world_dir / "smoke_000.ply"  # the mesh the sidecar names is an input too
+    kept = digest(mesh)
+    refused(cli("raycast-world", world_dir / "smoke_000.json", "--duration", "0.2", "--out", mesh, "--overwrite"),
+            "input")
+    assert digest(mesh) == kept
     refused(cli("fuse", clouds, "--out", clouds), "input")
     refused(cli("fuse", clouds, "--out", clouds, "--overwrite"), "input")
     # the preview beside the grids would land on the input, or on the grids themselves

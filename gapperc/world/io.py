@@ -79,6 +79,23 @@ def _vec(d, key, n, path):
     return v
 
 
+def world_files(path: str | os.PathLike) -> list[Path]:
+    """The files a world at ``path`` (sidecar, mesh or world-set folder) is read from: what an
+    output must never overwrite. Best effort on a sidecar that does not parse (loading reports it)."""
+    path = Path(path)
+    if path.is_dir():
+        return [path]
+    side = path if path.suffix == ".json" else path.with_suffix(".json")
+    files = [path, side]
+    try:
+        mesh = json.loads(side.read_text()).get("mesh")
+        if isinstance(mesh, str):
+            files.append(side.parent / mesh)
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+        pass
+    return files
+
+
 def load_world(path: str | os.PathLike) -> World:
     """Load a world from its sidecar (``.json``) or its mesh (the sidecar beside it, same stem).
 
