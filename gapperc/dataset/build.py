@@ -34,7 +34,7 @@ def _worlds(spec: DatasetSpec):
 
 def _episode_job(args):
     spec_dict, index, out = args
-    spec = DatasetSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec_dict.items()})
+    spec = DatasetSpec(**spec_dict)
     path = Path(out) / "episodes" / f"ep_{index:05d}.npz"
     if path.exists():
         n = _finished_length(path)
