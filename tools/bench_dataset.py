@@ -29,7 +29,7 @@ def main() -> None:
                 dt = time.perf_counter() - t
             key = f"{'lidar' if 'lidar' in sources else 'gt'}_w{workers}_samples_per_s"
             out[key] = round(m.samples / dt, 1)
-            print(f"{key:28s} {m['samples'] / dt:8.1f}  ({m['samples']} samples in {dt:.1f} s)")
+            print(f"{key:28s} {m.samples / dt:8.1f}  ({m.samples} samples in {dt:.1f} s)")
     out["ratio_lidar_vs_gt_w1"] = round(out["lidar_w1_samples_per_s"] / out["gt_w1_samples_per_s"], 3)
     out["speedup_2_workers_lidar"] = round(out["lidar_w2_samples_per_s"] / out["lidar_w1_samples_per_s"], 2)
     print(json.dumps(out))
