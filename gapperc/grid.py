@@ -7,6 +7,8 @@ ahead, column 0 is 4 m to the left, the robot's centre is the corner shared by c
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 GRID_SIZE = 80
@@ -56,3 +58,9 @@ def wrap_angle(a):
 
         return torch.atan2(torch.sin(a), torch.cos(a))
     return np.angle(np.exp(1j * np.asarray(a)))
+
+
+def wrap_scalar(a: float) -> float:
+    """One angle to [-pi, pi] by ``math.remainder``: for the physics' and the reward's per-step
+    scalars, without numpy's per-call cost (a few µs, 5-10 % of a ground-truth env step)."""
+    return math.remainder(a, 2 * math.pi)

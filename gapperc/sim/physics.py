@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from gapperc import robot
-from gapperc.grid import wrap_angle
+from gapperc.grid import wrap_scalar
 from gapperc.sensors.trajectory import quat_to_rpy
 from gapperc.sim.model import RobotParams, build_mjcf
 from gapperc.world.world import World
@@ -103,7 +103,7 @@ class RobotSim:
         now, prev = self.pose6(), self._prev
 
         def dwrap(a, b):
-            return float(wrap_angle(float(a) - float(b))) / CONTROL_DT
+            return wrap_scalar(float(a) - float(b)) / CONTROL_DT
 
         fwd = (math.cos(prev[5]) * (now[0] - prev[0]) + math.sin(prev[5]) * (now[1] - prev[1])) / CONTROL_DT
         s = np.array([fwd, now[3], now[4], now[5], dwrap(now[3], prev[3]), dwrap(now[4], prev[4]),

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 
-from gapperc.grid import wrap_angle
+from gapperc.grid import wrap_scalar
 
 COEFFS = {"r_v": 1.5, "r_theta": -0.1, "r_a": -0.05, "r_phi": -0.75, "r_s": -0.001, "r_back": -0.25}
 """r = 1.5 r_v - 0.1 r_θ - 0.05 r_a - 0.75 r_φ - 0.001 r_s - 0.25 r_back."""
@@ -24,7 +24,7 @@ def gap_reward_terms(prev_xy, xy, yaw, target_xy, yaw_rate, roll, pitch, action,
     bearing = math.atan2(ty - y, tx - x)
     return {
         "r_v": ((x - px) * (tx - px) + (y - py) * (ty - py)) / norm / dt,
-        "r_theta": abs(float(wrap_angle(bearing - float(yaw)))),
+        "r_theta": abs(wrap_scalar(bearing - float(yaw))),
         "r_a": abs(float(yaw_rate)),
         "r_phi": abs(float(roll)) + abs(float(pitch)),
         "r_s": float(sum((float(a) - float(b)) ** 2 for a, b in zip(action, prev_action))),
