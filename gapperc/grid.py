@@ -36,6 +36,8 @@ def cell_of(x, y):
 
 TAU_TARGETS = (1, 2)
 """Marker indices (m2, m3) during which τ's label is 1: the gap behaviour's stretch."""
+GAP_ENTRY, GAP_EXIT = TAU_TARGETS
+"""World marker indices the gap behaviour works between: m2 (entrance) and m3 (exit)."""
 
 
 def tau_label(target: int) -> float:

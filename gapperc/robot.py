@@ -22,6 +22,11 @@ BODY_BOXES = np.array([
 """(2, 2, 3) body and payload boxes (lo, hi) in base_link, m: what occludes the lidar."""
 BODY_BOXES.flags.writeable = False
 
+FOOTPRINT = np.array([[LENGTH_M / 2, WIDTH_M / 2], [LENGTH_M / 2, -WIDTH_M / 2],
+                      [-LENGTH_M / 2, -WIDTH_M / 2], [-LENGTH_M / 2, WIDTH_M / 2]])
+"""(4, 2) corners of the body's outline in base_link, m (front left, front right, rear right, rear left)."""
+FOOTPRINT.flags.writeable = False
+
 START_BACK_M = 1.5
 """How far before its first marker an episode starts, m (PAPER.md)."""
 
@@ -32,3 +37,11 @@ def start_pose(markers, normal, *, marker: int = 0, back_m: float = START_BACK_M
     n = np.asarray(normal, float)
     p = np.asarray(markers, float)[marker] - back_m * n
     return np.array([p[0], p[1], np.arctan2(n[1], n[0])])
+
+
+def footprint_corners(pose) -> np.ndarray:
+    """(..., 4, 2) map xy of the footprint's corners at ``pose`` (..., 3) x, y, yaw."""
+    pose = np.asarray(pose, float)
+    c, s = np.cos(pose[..., 2, None]), np.sin(pose[..., 2, None])
+    fx, fy = FOOTPRINT[:, 0], FOOTPRINT[:, 1]
+    return np.stack([pose[..., 0, None] + c * fx - s * fy, pose[..., 1, None] + s * fx + c * fy], axis=-1)

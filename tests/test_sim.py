@@ -14,6 +14,7 @@ from gapperc.grid import wrap_angle
 from gapperc.sim.labels import polar
 from gapperc.sim.passability import attempt_gap
 from gapperc.sim.rewards import COEFFS, gap_reward, gap_reward_terms
+from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.sim.vector import make_vector_env
 from gapperc.world import DoorwayConfig, make_doorway
 from helpers import box_world
@@ -106,17 +107,58 @@ def test_start_distribution_and_target_switch(smoke_worlds):
     env = GapBehaviourEnv(worlds=smoke_worlds)
     for seed in range(20):
         _, info = env.reset(seed=seed)
+        assert info["target"] == "m2"
         w = env.world
         n = np.asarray(w.meta.normal)
-        c = np.asarray(w.meta.markers[0])[:2] - 1.5 * n[:2]
+        c = np.asarray(w.meta.markers[1])[:2] - 1.5 * n[:2]  # 1.5 m before the entrance, world m2
         p = info["pose"]
         assert np.hypot(*(p[:2] - c)) <= 1.5 + 1e-6
         assert abs(wrap_angle(p[2] - np.arctan2(n[1], n[0]))) <= 1.5 + 1e-6
-    # put the robot on m1: the target becomes m2
-    m1 = np.asarray(env.world.meta.markers[0])
-    env.reset(seed=0, options={"pose": [m1[0] - 0.3, m1[1], 0.0]})
+    # put the robot on m2: the target becomes m3, through the gap
+    m2 = np.asarray(env.world.meta.markers[1])
+    env.reset(seed=0, options={"pose": [m2[0] - 0.3, m2[1], 0.0]})
     _, _, _, _, info = env.step([0.5, 0.0])
-    assert info["target"] == "m2"
+    assert info["target"] == "m3"
+
+
+def _rear_past_wall(world, pose) -> bool:
+    """The footprint's rearmost corner beyond the wall's exit face (the gap's normal is +x here)."""
+    m = world.meta
+    assert np.allclose(m.normal, (1, 0, 0))
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    xs = [pose[0] + c * dx - s * dy for dx in (-0.7, 0.7) for dy in (-0.39, 0.39)]
+    return min(xs) > m.gap_centre[0] + m.wall_thickness / 2
+
+
+def test_gap_episode_succeeds_only_once_the_footprint_has_crossed_the_wall():
+    w = make_doorway(DoorwayConfig(width=(0.86, 0.86)), seed=3, door_type="plain")
+    m3 = np.asarray(w.meta.markers[2])
+    env = GapBehaviourEnv(worlds=[w])
+    # within reach of m3 but the rear still in the wall's thickness: not yet a success
+    for back in (0.45, 0.3, 0.15):
+        env.reset(seed=0, options={"pose": [m3[0] - back, m3[1], 0.0]})
+        env.target = 2
+        *_, term, _, info = env.step([0.0, 0.0])
+        assert not _rear_past_wall(w, info["pose"]) and not info["success"] and not term
+    # driven by the scripted behaviour from its start distribution: success comes, and only past the wall
+    successes = 0
+    for seed in range(4):
+        _, info = env.reset(seed=seed)
+        for _ in range(env.max_steps):
+            ctx = Context(w, env.sim.pose2d(), m3[:2])
+            _, _, term, trunc, info = env.step(scripted_gap(None, ctx))
+            if info["success"]:
+                assert _rear_past_wall(w, info["pose"]) and info["target"] == "m3"
+                successes += 1
+            if term or trunc:
+                break
+    assert successes >= 3
+
+
+def test_footprint_corners_match_rotation():
+    pose = np.array([[1.0, 2.0, np.pi / 2]])
+    c = robot.footprint_corners(pose)[0]
+    np.testing.assert_allclose(c, [[1 - 0.39, 2.7], [1 + 0.39, 2.7], [1 + 0.39, 1.3], [1 - 0.39, 1.3]], atol=1e-9)
 
 
 def test_selection_labels_match_geometry(smoke_worlds):

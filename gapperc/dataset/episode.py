@@ -62,7 +62,7 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
             action = np.array([tau], np.float32)
             goal = obs["goal"]
         else:
-            ctx = Context(env.world, pose, np.asarray(env.world.meta.markers[1])[:2])
+            ctx = Context(env.world, pose, np.asarray(env.world.meta.markers[env.target])[:2])
             action = rng.uniform(-1, 1, 2) if spec.driver == "random" else scripted_gap(obs, ctx)
             tau, goal = 1.0, np.zeros(2, np.float32)
         rows["grid_gt"].append(np.packbits(gt, axis=-1))

@@ -26,7 +26,8 @@ class DatasetSpec:
     ``go_to_goal`` otherwise), ``stack`` (as scripted, with the Hybrid A* stack for τ = 0),
     ``go_to_goal`` (never the gap behaviour) or ``random`` (uniform τ and random gap actions)."""
     env: str = "selection"
-    """Start distribution: ``selection`` (4.5 m before m2, any heading) or ``gap`` (1.5 m before m1)."""
+    """Start distribution: ``selection`` (4.5 m before m2, any heading) or ``gap`` (1.5 m before m2,
+    targets m2 then m3)."""
     grid_sources: tuple[str, ...] = ("gt", "lidar")
     """Grids stored per step; ``gt`` is always stored."""
     three_state: bool = False

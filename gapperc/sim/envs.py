@@ -2,11 +2,13 @@
 
 ``GapBehaviourEnv`` — observation ``{"grid": (1, 80, 80) uint8, "state": (5, 7) float32}`` (robot
 state rs_t of the last 5 steps, newest first); action ``[v, w]`` in [-1, 1] scaled by
-``DriveParams.v_max`` (1.0 m/s) and ``w_max`` (1.0 rad/s). Start uniform in a 1.5 m disc centred
-1.5 m before m1, heading within ±1.5 rad of the gap's normal. Target m1, then m2 once within
-0.5 m of m1; success (terminated) on reaching m2; also terminated if the robot tips over (roll or
-pitch beyond 1.2 rad); truncated after 180 steps of 0.1 s. Reward as PAPER.md, each term in
-``info["reward_terms"]``.
+``DriveParams.v_max`` (1.0 m/s) and ``w_max`` (1.0 rad/s). It works from the gap's entrance to
+its exit, world m2 → m3 (the paper's m1 and m2). Start uniform in a 1.5 m disc centred 1.5 m
+before m2, heading within ±1.5 rad of the gap's normal. Target m2, then m3 once within 0.5 m of
+m2; success (terminated) on reaching m3 with the whole footprint past the wall's exit face; also
+terminated if the robot tips over (roll or pitch beyond 1.2 rad); truncated after 180 steps of
+0.1 s. Reward as PAPER.md, each term in ``info["reward_terms"]``. ``info["target"]`` names the
+world marker (``"m2"``, ``"m3"``).
 
 ``BehaviourSelectionEnv`` — observation adds ``"goal": (2,)`` [distance, angle] of the current
 goal marker (m1, then m4 once m1 is reached) in base_link; action τ in [0, 1]: τ > 0.5 runs the
@@ -28,9 +30,9 @@ from gymnasium import spaces
 
 from gapperc import robot
 from gapperc.errors import ConfigError
-from gapperc.grid import GRID_SIZE, tau_label
+from gapperc.grid import GAP_ENTRY, GAP_EXIT, GRID_SIZE, tau_label
 from gapperc.sim.grid_source import GridSource, make_grid_source
-from gapperc.sim.labels import aux_labels, polar, sample_start
+from gapperc.sim.labels import aux_labels, polar, sample_start, through_gap
 from gapperc.sim.physics import DriveParams, RobotSim
 from gapperc.sim.rewards import gap_reward, gap_reward_terms
 from gapperc.sim.scripted import Context, go_to_goal, scripted_gap
@@ -133,16 +135,17 @@ class GapBehaviourEnv(_Base):
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def _start_pose(self):
-        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal)
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=GAP_ENTRY)
         return sample_start(self.world, self.np_random, centre=centre[:2], radius=1.5, heading=float(centre[2]),
                             heading_spread=1.5)
 
     def reset(self, *, seed=None, options=None):
         self._start(seed, options)
+        self.target = GAP_ENTRY
         return self._obs(), self._info()
 
     def _info(self, terms=None, success=False):
-        info = {"target": "m1" if self.target == 0 else "m2", "success": success, "world": self.world.name,
+        info = {"target": f"m{self.target + 1}", "success": success, "world": self.world.name,
                 "pose": self.sim.pose2d().astype(np.float32)}
         if terms is not None:
             info["reward_terms"] = terms
@@ -151,13 +154,13 @@ class GapBehaviourEnv(_Base):
     def step(self, action):
         a, prev_xy = self._drive(action)
         p = self.sim.pose6()
-        if self.target == 0 and self._reached(0):
-            self.target = 1
-        tgt = np.asarray(self.world.meta.markers[1 if self.target else 0])[:2]
+        if self.target == GAP_ENTRY and self._reached(GAP_ENTRY):
+            self.target = GAP_EXIT
+        tgt = np.asarray(self.world.meta.markers[self.target])[:2]
         terms = gap_reward_terms(prev_xy, p[:2], p[5], tgt, self.states[0, 6], p[3], p[4], a, self.prev_action,
                                  self.states[0, 0])
         self.prev_action = a.astype(np.float32)
-        success = self.target == 1 and self._reached(1)
+        success = self.target == GAP_EXIT and self._reached(GAP_EXIT) and through_gap(self.world, self.sim.pose2d())
         terminated = bool(success or self._tipped())
         truncated = bool(not terminated and self.steps >= self.max_steps)
         return self._obs(), gap_reward(terms), terminated, truncated, self._info(terms, success)

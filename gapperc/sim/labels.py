@@ -21,6 +21,13 @@ def aux_labels(world: World, pose: np.ndarray) -> np.ndarray:
     return np.concatenate([[world.meta.width], polar(pose, m[1]), polar(pose, m[2])]).astype(np.float32)
 
 
+def through_gap(world: World, pose: np.ndarray) -> bool:
+    """Whether the robot's whole footprint at ``pose`` (3,) lies past the wall's exit face."""
+    m = world.meta
+    ahead = (robot.footprint_corners(pose) - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2]
+    return bool(ahead.min() > m.wall_thickness / 2)
+
+
 def footprint_free(world: World, pose: np.ndarray) -> bool:
     """Whether the robot's footprint at ``pose`` lies on free ground-truth cells."""
     g = ground_truth_grids(world, np.asarray(pose, float)[None])[0]

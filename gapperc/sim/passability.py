@@ -1,4 +1,4 @@
-"""Is a gap passable in the physics? The scripted gap behaviour tries it from before m1."""
+"""Is a gap passable in the physics? The scripted gap behaviour tries it from before m2."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -6,7 +6,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gapperc import robot
-from gapperc.sim.labels import sample_start
+from gapperc.grid import GAP_ENTRY, GAP_EXIT
+from gapperc.sim.labels import sample_start, through_gap
 from gapperc.sim.physics import RobotSim
 from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.world.world import World
@@ -14,8 +15,8 @@ from gapperc.world.world import World
 
 @dataclass(frozen=True, eq=False)
 class GapAttempt:
-    """How one attempt went: ``success`` (m3 reached), ``steps`` of 0.1 s, the final ``pose`` (3,)
-    and ``contact_steps``, the steps with contact between the robot and the world."""
+    """How one attempt went: ``success`` (m3 reached, footprint past the wall), ``steps`` of 0.1 s,
+    the final ``pose`` (3,) and ``contact_steps``, the steps with contact between the robot and the world."""
 
     success: bool
     steps: int
@@ -25,21 +26,21 @@ class GapAttempt:
 
 def attempt_gap(world: World, *, seed: int = 0, max_steps: int = 300, start=None) -> GapAttempt:
     """Drive the scripted behaviour from a start pose (default: the gap behaviour's start
-    distribution, drawn from ``seed``) until the robot reaches m3, the exit marker (its rear is then
-    clear of the wall), or ``max_steps`` of 0.1 s pass. Returns success, steps, final pose, contacts."""
+    distribution, drawn from ``seed``) until the robot reaches m3, the exit marker, with its whole
+    footprint past the wall, or ``max_steps`` of 0.1 s pass. Returns success, steps, final pose, contacts."""
     rng = np.random.default_rng(seed)
     if start is None:
-        centre = robot.start_pose(world.meta.markers, world.meta.normal)
+        centre = robot.start_pose(world.meta.markers, world.meta.normal, marker=GAP_ENTRY)
         start = sample_start(world, rng, centre=centre[:2], radius=1.5, heading=float(centre[2]), heading_spread=1.5)
     sim = RobotSim(world, seed=seed)
     sim.reset(start)
-    m3 = np.asarray(world.meta.markers[2])[:2]
+    m3 = np.asarray(world.meta.markers[GAP_EXIT])[:2]
     touched = 0
     for step in range(1, max_steps + 1):
         a = scripted_gap(None, Context(world, sim.pose2d(), m3))
         sim.step(a[0] * sim.drive.v_max, a[1] * sim.drive.w_max)
         touched += sim.contacts_with() > 0
-        if np.hypot(*(sim.pose2d()[:2] - m3)) < robot.MARKER_REACH_M:
+        if np.hypot(*(sim.pose2d()[:2] - m3)) < robot.MARKER_REACH_M and through_gap(world, sim.pose2d()):
             return GapAttempt(True, step, sim.pose2d(), int(touched))
     return GapAttempt(False, max_steps, sim.pose2d(), int(touched))
 
