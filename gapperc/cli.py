@@ -323,7 +323,8 @@ def build_dataset(
     typer.echo(f"{m.episodes} episodes, {m.samples} samples -> {out}")
 
 
-train_app = typer.Typer(help="Offline training of the selector network.", no_args_is_help=True)
+train_app = typer.Typer(help="Training: the regressor and supervised selector offline, the policies online (PPO).",
+                        no_args_is_help=True)
 app.add_typer(train_app, name="train")
 
 
@@ -368,24 +369,112 @@ def train_aux(
     _train("aux", data, test_data, out, grid_source.value, epochs, seed, _command(), overwrite)
 
 
+def _train_online(out, config, resume, overwrite, **values) -> None:
+    from tqdm import tqdm
+
+    from gapperc.config import build_config
+    from gapperc.learn.online import OnlineConfig, claim_run, train_online
+
+    cfg = build_config(OnlineConfig, config, **values)
+    claim_run(out, resume=resume, overwrite=overwrite)
+    bar = tqdm(total=cfg.iterations * cfg.envs * cfg.n_steps, unit="step", dynamic_ncols=True)
+
+    def progress(row):
+        bar.n = row["step"]
+        rate = row["success_recent"]
+        bar.set_postfix_str(f"{row['steps_per_s']:.0f} steps/s, success {'-' if rate is None else f'{rate:.0%}'}")
+
+    try:
+        metrics = train_online(cfg, out, resume=resume, progress=progress, command=_command())
+    finally:
+        bar.close()
+    for src, m in metrics["test"].items():
+        typer.echo(f"test {src}: success {m['success_rate']:.1%} over {m['n_episodes']} episodes")
+    typer.echo(f"wrote {Path(out).with_suffix('.pt')} (card {Path(out).with_suffix('.md')})")
+
+
+@train_app.command("gap-policy")
+@guarded
+def train_gap_policy(
+    out: Path = typer.Option(..., "--out", help="Checkpoint stem: STEM.pt, .md, .metrics.json, .png, STEM.run/."),
+    worlds: Optional[str] = typer.Option(None, help="World set trained on, a name or a folder [default: train]."),
+    grid_source: Optional[str] = typer.Option(None, help="Training grids: gt (default), gt+noise, lidar or mix (the "
+                                                          "three in turn across the environments)."),
+    steps: Optional[int] = typer.Option(None, min=1, help="Environment steps [default: 300000]."),
+    envs: Optional[int] = typer.Option(None, min=1, help="Environments stepped together [default: 16]."),
+    workers: Optional[int] = typer.Option(None, min=1, help="Processes stepping them [default: 2]."),
+    seed: int = typer.Option(0, **SEED),
+    resume: bool = typer.Option(False, help="Continue the run of that stem from its last checkpoint."),
+    config: Optional[Path] = typer.Option(None, help="TOML of OnlineConfig keys (gapperc/learn/online.py)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing checkpoint (and run) of that stem."),
+) -> None:
+    """Train the gap behaviour policy with PPO on GapBehaviour-v0 (world m2 to m3, through the gap)."""
+    _train_online(out, config, resume, overwrite, task="gap", grid_source=grid_source, seed=seed, worlds=worlds,
+                  steps=steps, envs=envs, workers=workers)
+
+
+@app.command("evaluate-policy")
+@guarded
+def evaluate_policy(
+    checkpoint: Path = typer.Argument(..., help="A policy checkpoint (train gap-policy / train selector --rl)."),
+    worlds: str = typer.Option("test", help="World set (a name or a folder)."),
+    grid_source: str = typer.Option("gt", help="Grids the policy sees: gt, gt+noise or lidar."),
+    episodes: int = typer.Option(30, min=1, help="Episodes (episode k on world k mod the set's size)."),
+    seed: int = typer.Option(0, **SEED),
+    workers: int = typer.Option(1, min=1, help="Processes."),
+    gap_policy: Optional[Path] = typer.Option(None, help="Selector: the gap policy underneath (default: its own)."),
+    stack: str = typer.Option("stack", help="Selector: the behaviour stack, stack or go_to_goal."),
+) -> None:
+    """Roll a trained policy out with deterministic actions; print one JSON line of its success."""
+    import json
+
+    from gapperc.learn.policy_eval import evaluate_policy as run
+    from gapperc.world import world_set
+
+    res = run(checkpoint, worlds=world_set(worlds), grid_source=grid_source, episodes=episodes, seed=seed,
+              workers=workers, gap_policy=str(gap_policy) if gap_policy else None, stack=stack)
+    typer.echo(json.dumps(res, allow_nan=False))
+
+
 @train_app.command("selector")
 @guarded
 def train_selector(
-    data: Path = typer.Option(..., help="Training dataset folder."),
-    test_data: Path = typer.Option(..., help="Test dataset folder (unseen worlds)."),
+    data: Optional[Path] = typer.Option(None, help="Training dataset folder (--supervised)."),
+    test_data: Optional[Path] = typer.Option(None, help="Test dataset folder, unseen worlds (--supervised)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint stem."),
-    supervised: bool = typer.Option(True, "--supervised/--rl", help="The paper's supervised baseline (RL: not yet)."),
-    grid_source: GridSource = typer.Option(GridSource.gt, help="Training grids."),
-    epochs: int = typer.Option(8, min=1, help="Epochs."),
+    supervised: bool = typer.Option(True, "--supervised/--rl",
+                                    help="The paper's supervised baseline, or PPO on BehaviourSelection-v0."),
+    grid_source: Optional[str] = typer.Option(None, help="Training grids: gt (default), gt+noise, lidar (--rl also: "
+                                                          "mix)."),
+    epochs: int = typer.Option(8, min=1, help="Epochs (--supervised)."),
     seed: int = typer.Option(0, **SEED),
-    overwrite: bool = typer.Option(False, help="Replace an existing checkpoint of that stem."),
+    aux: Optional[bool] = typer.Option(None, "--aux/--no-aux",
+                                       help="--rl: train the auxiliary head jointly (default), or the ablation."),
+    gap_policy: Optional[Path] = typer.Option(None, help="--rl: gap policy underneath (default: the scripted one)."),
+    stack: Optional[str] = typer.Option(None, help="--rl: behaviour stack underneath, stack (Hybrid A*, default) or "
+                                                    "go_to_goal."),
+    overwrite: bool = typer.Option(False, help="Replace an existing checkpoint (and run) of that stem."),
+    worlds: Optional[str] = typer.Option(None, help="--rl: world set trained on [default: train]."),
+    steps: Optional[int] = typer.Option(None, min=1, help="--rl: environment steps [default: 300000]."),
+    envs: Optional[int] = typer.Option(None, min=1, help="--rl: environments stepped together [default: 16]."),
+    workers: Optional[int] = typer.Option(None, min=1, help="--rl: processes stepping them [default: 2]."),
+    resume: bool = typer.Option(False, help="--rl: continue the run of that stem from its last checkpoint."),
+    config: Optional[Path] = typer.Option(None, help="--rl: TOML of OnlineConfig keys (gapperc/learn/online.py)."),
 ) -> None:
-    """Train the selector on the τ label (MSE) with the auxiliary loss."""
+    """Train the selector: on the τ label (MSE) with the auxiliary loss, or online with PPO (--rl)."""
     from gapperc.errors import ConfigError
 
     if not supervised:
-        raise ConfigError("only --supervised training is available; RL training of the selector is not implemented")
-    _train("selector", data, test_data, out, grid_source.value, epochs, seed, _command(), overwrite)
+        _train_online(out, config, resume, overwrite, task="selector", grid_source=grid_source, seed=seed, aux=aux,
+                      gap_policy=str(gap_policy) if gap_policy else None, stack=stack, worlds=worlds, steps=steps,
+                      envs=envs, workers=workers)
+        return
+    if data is None or test_data is None:
+        raise ConfigError("--supervised training needs --data and --test-data")
+    grid_source = grid_source or "gt"
+    if grid_source not in GridSource._value2member_map_:
+        raise ConfigError(f"unknown grid source {grid_source!r}; known: {', '.join(GridSource._value2member_map_)}")
+    _train("selector", data, test_data, out, grid_source, epochs, seed, _command(), overwrite)
 
 
 @app.command()

@@ -1,6 +1,13 @@
 """Small hand-made worlds whose geometry the tests know exactly, and numpy references for the
-compiled kernels."""
+compiled kernels; the CLI run in this process."""
 from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import os
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -42,3 +49,31 @@ def sensor_frames(times, trajectory, sensor):
     pose = trajectory.at(times)
     r_wb = rpy_to_matrix(pose[:, 3:])
     return r_wb @ r_bv, pose[:, :3] + np.einsum("kij,kj->ki", r_wb, o_bv)
+
+
+def cli(*args, cwd=None) -> subprocess.CompletedProcess:
+    """``gapperc ARGS`` through its entry point, in this process (the kill tests use real processes)."""
+    from gapperc.cli import main
+
+    out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
+    try:
+        os.chdir(cwd or here)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = main([str(a) for a in args])
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(args, rc, out.getvalue(), err.getvalue())
+
+
+def refused(r: subprocess.CompletedProcess, needle: str = "") -> None:
+    """Exit 2, one line on stderr, no traceback (and ``needle`` in it)."""
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert needle in lines[0], lines[0]
+
+
+def digest(path: Path) -> dict:
+    """Every file under ``path`` (or ``path`` itself) → sha256: what must survive a refused run."""
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}

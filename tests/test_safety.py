@@ -3,9 +3,6 @@ user errors are one line and exit 2 before anything is written, killed runs leav
 temporaries behind."""
 from __future__ import annotations
 
-import contextlib
-import hashlib
-import io
 import json
 import os
 import signal
@@ -18,36 +15,9 @@ import numpy as np
 import pytest
 
 from gapperc.files import MARK, atomic_output, sweep_stale
+from helpers import cli, digest, refused
 
 SMOKE_SPEC = Path(__file__).resolve().parents[1] / "datasets" / "smoke.toml"
-
-
-def cli(*args, cwd=None) -> subprocess.CompletedProcess:
-    """``gapperc ARGS`` through its entry point, in this process (the kill tests use real processes)."""
-    from gapperc.cli import main
-
-    out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
-    try:
-        os.chdir(cwd or here)
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            rc = main([str(a) for a in args])
-    finally:
-        os.chdir(here)
-    return subprocess.CompletedProcess(args, rc, out.getvalue(), err.getvalue())
-
-
-def refused(r: subprocess.CompletedProcess, needle: str = "") -> None:
-    """Exit 2, one line on stderr, no traceback (and ``needle`` in it)."""
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert needle in lines[0], lines[0]
-
-
-def digest(path: Path) -> dict:
-    """Every file under ``path`` (or ``path`` itself) → sha256: what must survive a refused run."""
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
 @pytest.fixture(scope="module")

@@ -27,18 +27,30 @@ def _stack(obs_list: list[dict]) -> dict:
     return {k: np.stack([o[k] for o in obs_list]) for k in obs_list[0]}
 
 
+def member_sources(grid_source, num_envs: int) -> list:
+    """One grid source per member: ``grid_source`` for all, or a list of ``num_envs`` (a mix: domain
+    randomisation across the members)."""
+    if isinstance(grid_source, (list, tuple)):
+        if len(grid_source) != num_envs:
+            raise ValueError(f"{len(grid_source)} grid sources for {num_envs} environments")
+        return list(grid_source)
+    return [grid_source] * num_envs
+
+
 class GapVectorEnv(gym.vector.VectorEnv):
     """``num_envs`` copies of ``env_cls`` sharing one world list, stepped in this process; see
-    :func:`make_vector_env` to spread them over worker processes."""
+    :func:`make_vector_env` to spread them over worker processes. ``grid_source`` may be a list, one
+    per member."""
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
         worlds = _worlds(worlds)
-        batched = env_kwargs.get("grid_source", "gt") == "gt"  # plain ground truth: cropped for all at once
-        self.envs = [env_cls(worlds=worlds, grid_provided=batched, **env_kwargs) for _ in range(num_envs)]
+        sources = member_sources(env_kwargs.pop("grid_source", "gt"), num_envs)
+        self._batched = [s == "gt" for s in sources]  # plain ground truth: cropped for all at once
+        self.envs = [env_cls(worlds=worlds, grid_provided=b, grid_source=s, **env_kwargs)
+                     for s, b in zip(sources, self._batched)]
         self.num_envs = num_envs
-        self._batched = [batched] * num_envs
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
@@ -151,16 +163,20 @@ class SubprocGapVectorEnv(gym.vector.VectorEnv):
 
         worlds = _worlds(worlds)
         self.num_envs = num_envs
+        sources = member_sources(env_kwargs.pop("grid_source", "gt"), num_envs)
         self.sizes = [len(a) for a in np.array_split(np.arange(num_envs), workers) if len(a)]
         ctx = mp.get_context("fork")
         self.conns, self.procs = [], []
+        start = 0
         for n in self.sizes:
             a, b = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(b, n, env_cls, worlds, env_kwargs), daemon=True)
+            kw = {**env_kwargs, "grid_source": sources[start:start + n]}
+            start += n
+            p = ctx.Process(target=_worker, args=(b, n, env_cls, worlds, kw), daemon=True)
             p.start()
             self.conns.append(a)
             self.procs.append(p)
-        probe = env_cls(worlds=worlds[:1], **env_kwargs)
+        probe = env_cls(worlds=worlds[:1], grid_source=sources[0], **env_kwargs)
         self.single_observation_space, self.single_action_space = probe.observation_space, probe.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)

@@ -30,3 +30,12 @@ def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[W
                      name=f"{name}_{i:03d}")
         for i in range(count)
     ]
+
+
+def world_set(spec: str) -> list[World]:
+    """A named set (``train``, ``test``, ``smoke``) or, for any other ``spec``, the worlds at that path."""
+    if spec in SETS:
+        return make_world_set(spec)
+    from gapperc.world.io import load_worlds
+
+    return load_worlds(spec)

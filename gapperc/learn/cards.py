@@ -1,0 +1,72 @@
+"""Model cards of the online-trained policies: ``STEM.md``, ``STEM.metrics.json`` and the training
+curve ``STEM.png`` (success rate against steps), each written whole."""
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import asdict
+
+from gapperc.files import write_bytes, write_json, write_text
+from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
+
+
+def curve_png(history: list[dict], curve: list[dict]) -> bytes:
+    """Training success (sampled actions, per iteration) and test success per grid source
+    (deterministic actions) against environment steps, with training wall time on the top axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    steps = [h["step"] for h in history if h.get("success_rate") is not None]
+    ax.plot(steps, [h["success_rate"] for h in history if h.get("success_rate") is not None], color="0.6", lw=1,
+            label="training episodes (sampled actions)")
+    sources = sorted({k for c in curve for k in c if k.startswith("test.")})
+    for key in sources:
+        pts = [(c["step"], c[key]) for c in curve if c.get(key) is not None]
+        if pts:
+            ax.plot(*zip(*pts), marker="o", label=f"{key.split('.')[1]} test doorways (deterministic)")
+    ax.axhline(0.9, color="k", ls=":", lw=0.8)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    if history and history[-1]["step"]:
+        per_step = max(history[-1]["wall_s"], 1e-9) / history[-1]["step"]
+        top = ax.secondary_xaxis("top", functions=(lambda s: s * per_step, lambda w: w / per_step))
+        top.set_xlabel("training wall time, s")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command: str) -> None:
+    net_doc = (GapActorCritic if cfg.task == "gap" else SelectorActorCritic).__doc__.strip()
+    write_json(paths["metrics"], metrics)
+    write_bytes(paths["curve"], curve_png(history, metrics["curve"]))
+    name = paths["policy"].stem
+    lines = [f"# {name}", "", f"Made by: `{command or 'gapperc.learn.online.train_online'}`", "",
+             f"PPO ({'GapBehaviour-v0' if cfg.task == 'gap' else 'BehaviourSelection-v0'}), "
+             f"{metrics['steps']:,} environment steps in {metrics['iterations']} iterations, "
+             f"{metrics['train_wall_s']:.0f} s of training wall time (measurements excluded) on this machine "
+             f"({cfg.workers} worker processes, {cfg.threads} learner threads).", "",
+             f"![training curve]({paths['curve'].name})", "", "## Data", "",
+             f"Trained on the `{cfg.worlds}` world set with `{cfg.grid_source}` grids; measured on the "
+             f"`{cfg.eval_worlds}` doorways, deterministic actions, the episodes of "
+             f"`gapperc evaluate-policy {paths['policy'].as_posix()} --worlds {cfg.eval_worlds} "
+             f"--episodes {cfg.eval_episodes} "
+             f"--seed {10_000 + cfg.seed} --grid-source SOURCE`.", "", "## Network", "", net_doc, "",
+             "## Training config", "", "```json", json.dumps(asdict(cfg), indent=1), "```", "",
+             "## Metrics (test doorways)", ""]
+    for src, m in metrics["test"].items():
+        rate = m["success_rate"]
+        lines.append(f"- `{src}` grids: success {rate:.1%}, mean time {m['mean_time_s'] or 0:.1f} s, "
+                     f"failures {m['failures'] or 'none'}")
+    if metrics.get("time_to_90"):
+        lines += ["", "Time to 90 % test success: " + ", ".join(
+            f"`{s}` {v['step']:,} steps / {v['wall_s']:.0f} s" for s, v in metrics["time_to_90"].items())]
+    write_text(paths["card"], "\n".join(lines) + "\n")

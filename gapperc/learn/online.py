@@ -1,0 +1,417 @@
+"""Online PPO training of the gap policy (``GapBehaviour-v0``) and the RL selector
+(``BehaviourSelection-v0``, τ reward, auxiliary head trained jointly), resumable.
+
+Each iteration resets every member of the vector env from seeds of (``seed``, iteration), rolls
+``n_steps`` steps (the gap env's 180-step episode, as the paper updates at the end of each
+episode), and runs one PPO update (``ppo.update``). Everything the next iteration depends on (weights,
+optimiser, the action-sampling and minibatch generator, counters, history) is saved at iteration
+boundaries, so a run resumed from its last checkpoint computes what an uninterrupted one would, to
+the byte, on the same machine and thread count.
+
+A run with ``--out STEM`` writes ``STEM.run/`` (``state.pt``, the resumable checkpoint, written every
+``checkpoint_s`` seconds and at the end; ``tb/``, TensorBoard logs; ``history.jsonl``), and at
+the end the policy ``STEM.pt``, ``STEM.metrics.json``, the curve ``STEM.png`` and the card ``STEM.md``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gapperc.config import check_fields
+from gapperc.errors import ConfigError
+from gapperc.files import atomic_output, write_text
+from gapperc.learn import ppo
+from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
+from gapperc.learn.offline import aux_loss
+from gapperc.learn.policies import as_tensors, load_policy, save_policy
+
+TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
+TRAIN_SOURCES = ("gt", "gt+noise", "lidar", "mix")
+MIX = ("gt", "gt+noise", "lidar")
+"""The members' grid sources under ``mix``, in turn."""
+RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sources")
+"""Fields a resumed run may change: how long it runs, how often it saves and measures."""
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """One online PPO run; every default here."""
+
+    task: str = "gap"
+    """``gap`` (the gap behaviour) or ``selector`` (behaviour selection)."""
+    worlds: str = "train"
+    """World set trained on: a named set or a world-set folder."""
+    grid_source: str = "gt"
+    """Training grids: gt, gt+noise, lidar, or mix (members in turn gt, gt+noise, lidar)."""
+    steps: int = 300_000
+    """Environment steps to train for (rounded up to whole iterations)."""
+    envs: int = 16
+    """Members of the vector env (the paper's 16 workers)."""
+    workers: int = 2
+    """Processes the members are stepped in."""
+    n_steps: int = 180
+    """Steps per member per iteration."""
+    epochs: int = 4
+    minibatch: int = 360
+    """Samples per gradient step: 32 steps per update of 16 x 180 samples."""
+    lr: float = 1e-3
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    aux: bool = True
+    """Selector: train the auxiliary head jointly (False: the ablation, no head)."""
+    aux_weight: float = 1.0
+    gap_policy: str = ""
+    """Selector: the gap policy checkpoint underneath ("" = the scripted gap behaviour)."""
+    stack: str = "stack"
+    """Selector: the behaviour stack underneath, ``stack`` (Hybrid A*) or ``go_to_goal``."""
+    seed: int = 0
+    threads: int = 2
+    """Torch threads of the learner."""
+    checkpoint_s: float = 120.0
+    """Seconds between resumable checkpoints."""
+    eval_every: int = 10
+    """Iterations between measurements on the test doorways (0: only at the end)."""
+    eval_episodes: int = 30
+    eval_worlds: str = "test"
+    """World set measured on (during training, and at the end with gt and lidar grids)."""
+    eval_sources: tuple[str, ...] = ("gt",)
+    """Grid sources measured during training (all of gt and lidar at the end)."""
+
+    def __post_init__(self):
+        check_fields(self)
+        if self.task not in TASKS:
+            raise ConfigError(f"task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        if self.grid_source not in TRAIN_SOURCES:
+            raise ConfigError(f"unknown grid source {self.grid_source!r}; known: {', '.join(TRAIN_SOURCES)}")
+        bad = [s for s in self.eval_sources if s not in MIX]
+        if bad:
+            raise ConfigError(f"unknown evaluation grid source {bad[0]!r}; known: {', '.join(MIX)}")
+        if self.stack not in ("stack", "go_to_goal"):
+            raise ConfigError(f"stack must be stack or go_to_goal, got {self.stack!r}")
+        if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
+            raise ConfigError("steps, envs, workers, n_steps, epochs, minibatch and threads must be >= 1")
+        if self.workers > self.envs:
+            raise ConfigError(f"{self.workers} workers for {self.envs} environments: at most one per environment")
+        if not (self.lr > 0 and 0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0):
+            raise ConfigError("need lr > 0, 0 < gamma <= 1, 0 <= gae_lambda <= 1 and clip > 0")
+
+    @property
+    def kind(self) -> str:
+        return TASKS[self.task]
+
+    @property
+    def iterations(self) -> int:
+        return -(-self.steps // (self.envs * self.n_steps))
+
+    def sources(self) -> list[str]:
+        if self.grid_source == "mix":
+            return [MIX[i % len(MIX)] for i in range(self.envs)]
+        return [self.grid_source] * self.envs
+
+
+def run_paths(out: str | Path) -> dict[str, Path]:
+    """Every file a run with stem ``out`` writes."""
+    out = Path(out)
+    run = out.with_name(out.name + ".run")
+    return {"policy": out.with_suffix(".pt"), "metrics": out.with_suffix(".metrics.json"),
+            "card": out.with_suffix(".md"), "curve": out.with_suffix(".png"), "run": run,
+            "state": run / "state.pt", "tb": run / "tb", "history": run / "history.jsonl"}
+
+
+def make_net(cfg: OnlineConfig):
+    torch.manual_seed(cfg.seed)
+    return GapActorCritic() if cfg.task == "gap" else SelectorActorCritic(aux=cfg.aux)
+
+
+def make_train_env(cfg: OnlineConfig, worlds):
+    from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
+    from gapperc.sim.vector import make_vector_env
+
+    kw = {}
+    if cfg.task == "selector":
+        from gapperc.learn.policies import PolicyController
+        from gapperc.sim.scripted import scripted_gap
+
+        kw = {"gap_behaviour": PolicyController(load_policy(cfg.gap_policy, "gap_policy")[0]) if cfg.gap_policy
+              else scripted_gap, "behaviour_stack": cfg.stack}
+    env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
+    return make_vector_env(cfg.envs, workers=cfg.workers, env_cls=env_cls, worlds=worlds, grid_source=cfg.sources(),
+                           max_steps=cfg.n_steps if cfg.task == "gap" else None, **kw)
+
+
+def _sample(net, dist, gen: torch.Generator) -> torch.Tensor:
+    """An action drawn with ``gen`` (torch's own ``sample`` takes no generator)."""
+    if isinstance(dist, torch.distributions.Normal):
+        return dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)
+    return (torch.rand(dist.probs.shape, generator=gen) < dist.probs).float()
+
+
+class Rollout:
+    """One iteration's (T, N, ...) buffers and the episodes that ended in it."""
+
+    def __init__(self, T: int, N: int, obs_space: dict, act_dim: int):
+        self.obs = {k: np.zeros((T, N, *v.shape[1:]), v.dtype) for k, v in obs_space.items()}
+        self.action = np.zeros((T, N, act_dim), np.float32)
+        self.logp = np.zeros((T, N), np.float32)
+        self.value = np.zeros((T, N), np.float32)
+        self.reward = np.zeros((T, N), np.float32)
+        self.done = np.zeros((T, N), np.float32)
+        self.aux = np.zeros((T, N, 5), np.float32)
+        self.episodes: list[dict] = []
+
+
+@torch.no_grad()
+def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> tuple[Rollout, dict]:
+    """Reset every member from ``seed`` and roll ``cfg.n_steps`` steps with sampled actions. A truncated
+    episode's reward gets γ V(final observation) added (bootstrapping the time limit)."""
+    obs, info = env.reset(seed=seed)
+    T, N = cfg.n_steps, cfg.envs
+    act_dim = 2 if cfg.task == "gap" else 1
+    buf = Rollout(T, N, obs, act_dim)
+    ep_ret, ep_len = np.zeros(N), np.zeros(N, int)
+    aux = np.asarray(info["aux"], np.float32) if "aux" in info else None
+    for t in range(T):
+        for k, v in obs.items():
+            buf.obs[k][t] = v
+        if aux is not None:
+            buf.aux[t] = aux
+        dist, value, _ = net.dist(as_tensors(obs))
+        action = _sample(net, dist, gen)
+        buf.logp[t] = net.log_prob(dist, action).numpy()
+        buf.value[t] = value.numpy()
+        buf.action[t] = action.numpy().reshape(N, act_dim)
+        obs, rew, term, trunc, info = env.step(buf.action[t])
+        rew = np.asarray(rew, np.float64)
+        ep_ret += rew
+        ep_len += 1
+        if trunc.any():
+            final = info["final_obs"]
+            idx = np.flatnonzero(trunc)
+            fo = {k: np.stack([final[i][k] for i in idx]) for k in obs}
+            rew[idx] += cfg.gamma * net.dist(as_tensors(fo))[1].numpy()
+        buf.reward[t] = rew
+        done = term | trunc
+        buf.done[t] = done
+        for i in np.flatnonzero(done):
+            fi = info["final_info"][i]
+            buf.episodes.append({"success": bool(fi["success"]), "return": float(ep_ret[i]), "length": int(ep_len[i])})
+            ep_ret[i], ep_len[i] = 0.0, 0
+        if "aux" in info:
+            aux = np.asarray(info["aux"], np.float32)
+    last_value = net.dist(as_tensors(obs))[1].numpy()
+    return buf, {"last_value": last_value}
+
+
+def flatten(buf: Rollout, adv: np.ndarray, ret: np.ndarray) -> dict:
+    T, N = buf.reward.shape
+    out = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in buf.obs.items()}
+    out.update(action=torch.from_numpy(buf.action.reshape(T * N, -1)), logp=torch.from_numpy(buf.logp.reshape(-1)),
+               adv=torch.from_numpy(adv.reshape(-1)), ret=torch.from_numpy(ret.reshape(-1)),
+               aux=torch.from_numpy(buf.aux.reshape(T * N, 5)))
+    return out
+
+
+def _diff(a: dict, b: dict) -> list[str]:
+    return [k for k in a if k not in RESUMABLE and a.get(k) != b.get(k)]
+
+
+def _state(cfg, net, opt, gen, it, step, wall_s, history, evals, recent) -> dict:
+    return {"config": asdict(cfg), "iteration": it, "global_step": step, "wall_s": wall_s, "net": net.state_dict(),
+            "opt": opt.state_dict(), "gen": gen.get_state(), "history": history, "evals": evals, "recent": recent}
+
+
+def _save_state(path: Path, state: dict) -> None:
+    with atomic_output(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_state(path: Path, cfg: OnlineConfig) -> dict:
+    """The resumable state at ``path``; a run of another config is refused (ConfigError)."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: nothing to resume (no checkpoint of that run)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        saved = state["config"]
+    except Exception as err:
+        raise ConfigError(f"{path}: not a readable training checkpoint ({type(err).__name__})") from err
+    saved["eval_sources"] = tuple(saved.get("eval_sources", ()))
+    changed = _diff(asdict(cfg), saved)
+    if changed:
+        k = changed[0]
+        raise ConfigError(f"--resume with another config: {k} was {saved.get(k)!r}, now {getattr(cfg, k)!r} "
+                          f"({len(changed)} field(s) differ; only {', '.join(RESUMABLE)} may change)")
+    return state
+
+
+def claim_run(out: str | Path, *, resume: bool, overwrite: bool) -> dict[str, Path]:
+    """Check, before any work, that a run with stem ``out`` may write its files: a new run refuses an
+    existing one (unless ``overwrite``, which replaces only a run folder gapperc wrote); ``resume``
+    needs the earlier run's checkpoint and may replace its final files."""
+    from gapperc.files import MARK, OutputError, claim_outputs
+
+    paths = run_paths(out)
+    run = paths["run"]
+    if resume:
+        if not paths["state"].is_file():
+            raise ConfigError(f"{run}: nothing to resume (no checkpoint of that run)")
+    elif run.exists():
+        if not overwrite:
+            raise OutputError(f"run {run} exists (pass --resume to continue it or --overwrite to start again)")
+        if not (run / MARK).is_file():
+            raise OutputError(f"run {run} holds files gapperc did not write; it is never replaced, "
+                              "choose another --out")
+    claim_outputs([paths[k] for k in ("policy", "metrics", "card", "curve")], overwrite=overwrite or resume,
+                  what="checkpoint")
+    return paths
+
+
+def _open_run(paths: dict, resume: bool, history: list[dict]) -> None:
+    """A fresh run folder (marked as gapperc's), or the resumed one with ``history.jsonl`` cut back to
+    the checkpoint's iterations (the ones after it are computed again, identically)."""
+    import shutil
+
+    from gapperc.files import MARK
+
+    run = paths["run"]
+    if not resume and run.exists():
+        shutil.rmtree(run)
+    run.mkdir(parents=True, exist_ok=True)
+    (run / MARK).write_text("written by gapperc; `--overwrite` may replace this folder\n")
+    write_text(paths["history"], "".join(json.dumps(h) + "\n" for h in history))
+
+
+def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, progress=None,
+                 command: str = "") -> dict:
+    """Train, checkpointing under ``STEM.run``; returns the final metrics. ``progress(dict)`` is called
+    after every iteration with steps, steps/s and success so far. The caller has :func:`claim_run`."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from gapperc.world import world_set
+
+    paths = run_paths(out)
+    torch.set_num_threads(cfg.threads)
+    worlds = world_set(cfg.worlds)
+    test_worlds = world_set(cfg.eval_worlds)
+    net = make_net(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    it, step, wall_s, history, evals, recent = 0, 0, 0.0, [], [], []
+    if resume:
+        st = load_state(paths["state"], cfg)
+        net.load_state_dict(st["net"])
+        opt.load_state_dict(st["opt"])
+        gen.set_state(st["gen"])
+        it, step, wall_s, history, evals, recent = (st[k] for k in ("iteration", "global_step", "wall_s", "history",
+                                                                    "evals", "recent"))
+    env = make_train_env(cfg, worlds)  # a bad gap policy fails here, before the run folder is touched
+    try:
+        _open_run(paths, resume, history)
+        writer = SummaryWriter(str(paths["tb"]), purge_step=step if resume else None)
+    except BaseException:
+        env.close()
+        raise
+    aux_fn = aux_loss if cfg.task == "selector" and cfg.aux else None
+    last_save = time.monotonic()
+    try:
+        while it < cfg.iterations:
+            t0 = time.monotonic()
+            seed = int(np.random.SeedSequence(cfg.seed, spawn_key=(it,)).generate_state(1)[0] % 2**31)
+            buf, extra = collect(net, env, cfg, seed, gen)
+            t1 = time.monotonic()
+            adv, ret = ppo.gae(buf.reward, buf.value, buf.done, extra["last_value"], gamma=cfg.gamma,
+                               lam=cfg.gae_lambda)
+            stats = ppo.update(net, opt, flatten(buf, adv, ret), epochs=cfg.epochs, minibatch=cfg.minibatch,
+                               clip=cfg.clip, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
+                               max_grad_norm=cfg.max_grad_norm, generator=gen, aux_loss=aux_fn,
+                               aux_weight=cfg.aux_weight)
+            t2 = time.monotonic()
+            it += 1
+            n = cfg.envs * cfg.n_steps
+            step += n
+            wall_s += t2 - t0
+            recent = (recent + [e["success"] for e in buf.episodes])[-200:]
+            row = {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "steps_per_s": n / (t2 - t0),
+                   "rollout_steps_per_s": n / (t1 - t0),
+                   "success_rate": float(np.mean([e["success"] for e in buf.episodes])) if buf.episodes else None,
+                   "success_recent": float(np.mean(recent)) if recent else None,
+                   "episode_return": float(np.mean([e["return"] for e in buf.episodes])) if buf.episodes else None,
+                   "episodes": len(buf.episodes), **asdict(stats)}
+            if cfg.eval_every and it % cfg.eval_every == 0 and it < cfg.iterations:
+                evals.append(_measure(net, cfg, test_worlds, it, step, wall_s, cfg.eval_sources))
+                row["test"] = evals[-1]["test"]
+            history.append(row)
+            _log(writer, row)
+            with open(paths["history"], "a") as f:
+                f.write(json.dumps(row) + "\n")
+            if progress is not None:
+                progress(row)
+            if time.monotonic() - last_save >= cfg.checkpoint_s or it == cfg.iterations:
+                _save_state(paths["state"], _state(cfg, net, opt, gen, it, step, wall_s, history, evals, recent))
+                last_save = time.monotonic()
+    finally:
+        env.close()
+        writer.close()
+    final = _measure(net, cfg, test_worlds, it, step, wall_s, ("gt", "lidar"))
+    metrics = {"task": cfg.task, "kind": cfg.kind, "steps": step, "iterations": it, "train_wall_s": round(wall_s, 1),
+               "train": {"success_rate_last_200": float(np.mean(recent)) if recent else None},
+               "test": final["test"], "curve": [_curve_point(e) for e in evals + [final]],
+               "time_to_90": _time_to(evals + [final], 0.9)}
+    save_policy(net, paths["policy"], train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
+    from gapperc.learn.cards import write_card
+
+    write_card(paths, cfg, metrics, history, command=command)
+    return metrics
+
+
+def _measure(net, cfg, worlds, it, step, wall_s, sources) -> dict:
+    """Deterministic success on the test doorways, per grid source (policy_eval's episodes)."""
+    from gapperc.learn.policy_eval import make_env, run_episode, summarise
+
+    gap = load_policy(cfg.gap_policy, "gap_policy")[0] if cfg.task == "selector" and cfg.gap_policy else None
+    net.eval()
+    test = {}
+    for src in sources:
+        env = make_env(cfg.kind, worlds, src, gap_policy=gap, stack=cfg.stack)
+        res = [run_episode(net, env, e, 10_000 + cfg.seed) for e in range(cfg.eval_episodes)]
+        test[src] = summarise(res)
+        env.close()
+    net.train()
+    return {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "test": test}
+
+
+def _curve_point(e: dict) -> dict:
+    return {"step": e["step"], "wall_s": e["wall_s"],
+            **{f"test.{s}.success_rate": m["success_rate"] for s, m in e["test"].items()}}
+
+
+def _time_to(evals: list[dict], rate: float) -> dict:
+    """Per grid source, the first (step, training wall s) at which test success reached ``rate``."""
+    out = {}
+    for e in evals:
+        for src, m in e["test"].items():
+            if src not in out and (m["success_rate"] or 0) >= rate:
+                out[src] = {"step": e["step"], "wall_s": e["wall_s"]}
+    return out
+
+
+def _log(writer, row: dict) -> None:
+    s = row["step"]
+    for key, tag in (("episode_return", "rollout/episode_return"), ("success_rate", "rollout/success_rate"),
+                     ("policy_loss", "train/policy_loss"), ("value_loss", "train/value_loss"),
+                     ("entropy", "train/entropy"), ("approx_kl", "train/approx_kl"),
+                     ("clip_fraction", "train/clip_fraction"), ("aux_loss", "train/aux_loss"),
+                     ("steps_per_s", "time/steps_per_s"), ("rollout_steps_per_s", "time/rollout_steps_per_s")):
+        if row.get(key) is not None:
+            writer.add_scalar(tag, row[key], s)
+    for src, m in row.get("test", {}).items():
+        writer.add_scalar(f"test/{src}/success_rate", m["success_rate"], s)
+    writer.flush()

@@ -1,0 +1,67 @@
+"""Trained policies on disk and in the simulator: ``STEM.pt`` files of the PPO policies, loading
+them by kind, and the gap policy as the selection env's gap behaviour."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gapperc.errors import ConfigError
+from gapperc.files import atomic_output
+from gapperc.learn.networks import POLICIES
+
+FORMAT = "gapperc.policy/1"
+
+
+def save_policy(net, path: str | Path, *, train: dict, info: dict) -> Path:
+    """``path`` (a ``.pt``): format tag, kind, network config, training config, ``info`` (steps, wall
+    time) and weights, written whole through a temporary name."""
+    with atomic_output(path) as tmp:
+        torch.save({"format": FORMAT, "kind": net.kind, "net": net.config, "train": train, "info": info,
+                    "state_dict": net.state_dict()}, tmp)
+    return Path(path)
+
+
+def load_policy(path: str | Path, kind: str | None = None):
+    """The policy network in ``path`` (eval mode) and its checkpoint dict (less the weights). ``kind``
+    (``gap_policy``, ``selector_rl``) refuses a checkpoint of another kind with a ConfigError."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such checkpoint") from None
+    except Exception as err:  # torch raises many types for a bad file
+        raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT or ck.get("kind") not in POLICIES:
+        what = ck.get("arch") or ck.get("kind") if isinstance(ck, dict) else None
+        raise ConfigError(f"{path}: not a gapperc policy checkpoint ({what or 'unknown content'}); "
+                          f"expected one written by `gapperc train gap-policy` or `train selector --rl`")
+    if kind is not None and ck["kind"] != kind:
+        raise ConfigError(f"{path}: a {ck['kind']} checkpoint, expected a {kind}")
+    net = POLICIES[ck["kind"]](**ck["net"])
+    net.load_state_dict(ck.pop("state_dict"))
+    return net.eval(), ck
+
+
+def as_tensors(obs: dict, batched: bool = True) -> dict:
+    """Observation arrays → tensors (a leading batch axis added unless ``batched``)."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v if batched else np.asarray(v)[None])) for k, v in obs.items()}
+
+
+@torch.no_grad()
+def greedy_action(net, obs: dict) -> np.ndarray:
+    """The deterministic action of ``net`` for one observation: the gap policy's mean [v, w] clipped
+    to [-1, 1], or the selector's τ ∈ {0, 1}."""
+    dist, _, _ = net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "goal") if k in obs}, batched=False))
+    return net.greedy(dist)[0].numpy().astype(np.float32).reshape(-1)
+
+
+class PolicyController:
+    """A trained gap policy as the selection env's gap behaviour: ``f(obs, ctx) -> [v, w]``, from the
+    grid and state alone (``ctx`` is privileged and ignored)."""
+
+    def __init__(self, net):
+        self.net = net
+
+    def __call__(self, obs, ctx) -> np.ndarray:
+        return greedy_action(self.net, obs)

@@ -1,0 +1,129 @@
+"""Measuring a trained policy: deterministic roll-outs on a world set, one JSON-ready summary.
+
+An episode is a pure function of (policy, world, grid source, seed): the policy runs one
+observation at a time, so the same episode gives the same bytes in any worker and at any worker
+count. Success for a gap policy is ``GapBehaviour-v0``'s (world m3 reached with the footprint past
+the wall); for a selector, ``BehaviourSelection-v0``'s (world m4 reached with the whole stack).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from gapperc.errors import ConfigError
+from gapperc.learn.policies import PolicyController, greedy_action, load_policy
+
+GRID_SOURCES = ("gt", "gt+noise", "lidar")
+STUCK_WINDOW = 50
+"""Steps (5 s) over which an episode that ends unsuccessfully moved less than ``STUCK_M``: stuck."""
+STUCK_M = 0.2
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    episode: int
+    world: str
+    door_type: str
+    width: float
+    seed: int
+    success: bool
+    steps: int
+    time_s: float
+    cause: str
+    """``success``, ``tipped`` (roll or pitch past the limit), ``stuck`` or ``timeout``."""
+    contact_steps: int
+    episode_return: float
+    gap_behaviour_steps: int
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    return int(np.random.SeedSequence(seed, spawn_key=(episode,)).generate_state(1)[0] % 2**31)
+
+
+def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str = "stack"):
+    """The environment a policy of ``kind`` is measured (and trained) in."""
+    from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
+    from gapperc.sim.scripted import scripted_gap
+
+    if grid_source not in GRID_SOURCES:
+        raise ConfigError(f"unknown grid source {grid_source!r}; known: {', '.join(GRID_SOURCES)}")
+    if kind == "gap_policy":
+        return GapBehaviourEnv(worlds=worlds, grid_source=grid_source)
+    gap = scripted_gap if gap_policy is None else PolicyController(gap_policy)
+    return BehaviourSelectionEnv(worlds=worlds, grid_source=grid_source, gap_behaviour=gap, behaviour_stack=stack)
+
+
+def run_episode(net, env, episode: int, seed: int) -> EpisodeResult:
+    """One deterministic episode of ``net`` in ``env`` on world ``episode % len(env.worlds)``."""
+    s = episode_seed(seed, episode)
+    wi = episode % len(env.worlds)
+    obs, info = env.reset(seed=s, options={"world_index": wi})
+    trail, contacts, ret, gap_steps = [env.sim.pose2d()[:2]], 0, 0.0, 0
+    term = trunc = False
+    while not (term or trunc):
+        obs, r, term, trunc, info = env.step(greedy_action(net, obs))
+        ret += float(r)
+        contacts += env.sim.contacts_with() > 0
+        gap_steps += bool(info.get("gap_behaviour", net.kind == "gap_policy"))
+        trail.append(env.sim.pose2d()[:2])
+    success = bool(info["success"])
+    moved = float(np.hypot(*(trail[-1] - trail[max(0, len(trail) - 1 - STUCK_WINDOW)])))
+    cause = "success" if success else "tipped" if term else "stuck" if moved < STUCK_M else "timeout"
+    m = env.world.meta
+    return EpisodeResult(episode, env.world.name, m.door_type, float(m.width), s, success, env.steps,
+                         round(env.steps * 0.1, 1), cause, int(contacts), ret, gap_steps)
+
+
+def summarise(results: list[EpisodeResult]) -> dict:
+    """``success_rate``, ``mean_time_s`` (of the successes; None without any), failure causes counted."""
+    ok = [r for r in results if r.success]
+    causes: dict[str, int] = {}
+    for r in results:
+        if not r.success:
+            causes[r.cause] = causes.get(r.cause, 0) + 1
+    return {"n_episodes": len(results), "success_rate": len(ok) / len(results) if results else None,
+            "mean_time_s": float(np.mean([r.time_s for r in ok])) if ok else None,
+            "mean_contact_steps": float(np.mean([r.contact_steps for r in results])) if results else None,
+            "failures": causes}
+
+
+def _job(args):
+    path, kind, worlds, grid_source, episodes, seed, gap_policy, stack = args
+    import torch
+
+    torch.set_num_threads(1)
+    net, _ = load_policy(path, kind)
+    gap = load_policy(gap_policy, "gap_policy")[0] if gap_policy else None
+    env = make_env(kind, worlds, grid_source, gap_policy=gap, stack=stack)
+    return [run_episode(net, env, e, seed) for e in episodes]
+
+
+def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30, seed: int = 0, workers: int = 1,
+                    gap_policy=None, stack: str = "stack", progress=None) -> dict:
+    """Roll the policy in checkpoint ``path`` out for ``episodes`` episodes (episode k on world
+    k mod len(worlds), seed from (``seed``, k)), deterministic actions. A selector runs over the
+    gap policy in ``gap_policy`` (default: the one its training used; None there: the scripted one).
+    Returns the summary with every episode under ``"episodes"``."""
+    net, ck = load_policy(path)
+    if episodes < 1:
+        raise ConfigError(f"need at least one episode, got {episodes}")
+    if ck["kind"] == "selector_rl" and gap_policy is None:
+        gap_policy = ck["train"].get("gap_policy") or None
+    make_env(ck["kind"], worlds[:1], grid_source)  # a bad grid source fails here, before any worker
+    chunks = [list(c) for c in np.array_split(np.arange(episodes), max(1, min(workers, episodes))) if len(c)]
+    jobs = [(str(path), ck["kind"], worlds, grid_source, [int(e) for e in c], seed, gap_policy, stack) for c in chunks]
+    results: list[EpisodeResult] = []
+    if len(jobs) == 1:
+        results = _job(jobs[0])
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(len(jobs)) as pool:
+            for part in pool.imap(_job, jobs):
+                results.extend(part)
+                if progress is not None:
+                    progress(len(part))
+    out = {"checkpoint": str(path), "kind": ck["kind"], "grid_source": grid_source, "seed": seed,
+           **summarise(results), "episodes": [asdict(r) for r in results]}
+    return out

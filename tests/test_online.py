@@ -1,0 +1,224 @@
+"""Online PPO: the arithmetic against hand-computed cases, SB3 on the VecEnv adapter, learning,
+resume and the command line."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gapperc.learn import ppo
+
+
+def test_gae_matches_hand_computed_case():
+    # two envs, three steps; env 0 ends after step 1 (index 1), env 1 never ends
+    r = np.array([[1.0, 0.5], [2.0, 0.0], [0.0, 1.0]])
+    v = np.array([[0.5, 1.0], [1.0, 0.5], [2.0, 0.2]])
+    d = np.array([[0, 0], [1, 0], [0, 0]], float)
+    last = np.array([3.0, 0.4])
+    g, lam = 0.9, 0.8
+    adv, ret = ppo.gae(r, v, d, last, gamma=g, lam=lam)
+    # env 0: step 2 bootstraps from last; step 1 is terminal; step 0 sees step 1
+    d02 = 0.0 + g * 3.0 - 2.0
+    d01 = 2.0 - 1.0
+    d00 = 1.0 + g * 1.0 - 0.5
+    a0 = [d00 + g * lam * d01, d01, d02]
+    d12 = 1.0 + g * 0.4 - 0.2
+    d11 = 0.0 + g * 0.2 - 0.5
+    d10 = 0.5 + g * 0.5 - 1.0
+    a1 = [d10 + g * lam * (d11 + g * lam * d12), d11 + g * lam * d12, d12]
+    np.testing.assert_allclose(adv[:, 0], a0, rtol=1e-6)
+    np.testing.assert_allclose(adv[:, 1], a1, rtol=1e-6)
+    np.testing.assert_allclose(ret, adv + v, rtol=1e-6)
+
+
+def test_clipped_surrogate_matches_hand_computed_case():
+    old = torch.log(torch.tensor([0.5, 0.5, 0.5, 0.5]))
+    new = torch.log(torch.tensor([0.8, 0.3, 0.55, 0.2]))  # ratios 1.6, 0.6, 1.1, 0.4
+    adv = torch.tensor([1.0, 1.0, -2.0, -1.0])
+    # per sample min(ρA, clip(ρ)A) with ε = 0.2: 1.2, 0.6, -2.2, -0.8
+    expected = -np.mean([1.2, 0.6, -2.2, -0.8])
+    assert float(ppo.clipped_surrogate(new, old, adv, 0.2)) == pytest.approx(expected)
+
+
+def _tiny(tmp_path, **kw):
+    from gapperc.learn.online import OnlineConfig
+
+    base = dict(worlds="smoke", eval_worlds="smoke", envs=2, workers=1, n_steps=20, minibatch=20, epochs=2,
+                eval_every=0, eval_episodes=1, threads=1, checkpoint_s=0.0, steps=120)
+    base.update(kw)
+    return OnlineConfig(**base)
+
+
+def _weights(path) -> bytes:
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    return b"".join(t.numpy().tobytes() for t in ck["state_dict"].values())
+
+
+def test_resumed_run_equals_uninterrupted_one(tmp_path):
+    from gapperc.learn.online import claim_run, train_online
+
+    full = _tiny(tmp_path)
+    claim_run(tmp_path / "a", resume=False, overwrite=False)
+    train_online(full, tmp_path / "a")
+    # the same run stopped after two of its three iterations, then resumed
+    claim_run(tmp_path / "b", resume=False, overwrite=False)
+    train_online(_tiny(tmp_path, steps=80), tmp_path / "b")
+    first = _weights(tmp_path / "b.pt")
+    claim_run(tmp_path / "b", resume=True, overwrite=False)
+    train_online(full, tmp_path / "b", resume=True)
+    assert _weights(tmp_path / "b.pt") == _weights(tmp_path / "a.pt") != first
+    hist = [json.loads(line) for line in (tmp_path / "b.run" / "history.jsonl").read_text().splitlines()]
+    assert [h["iteration"] for h in hist] == [1, 2, 3]
+    # another config is refused, by name
+    from gapperc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="lr"):
+        train_online(_tiny(tmp_path, lr=5e-4), tmp_path / "b", resume=True)
+
+
+def test_sb3_ppo_on_the_adapter_bootstraps_truncations_from_the_terminal_observation(smoke_worlds):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.utils import obs_as_tensor
+
+    from gapperc.learn.sb3 import SB3VecEnv
+    from gapperc.sim.vector import make_vector_env
+
+    seen = []  # (step, env, raw reward, terminal obs, next obs) of every truncation
+
+    class Recording(SB3VecEnv):
+        t = 0
+
+        def step_wait(self):
+            obs, rew, done, infos = super().step_wait()
+            for i in np.flatnonzero(done):
+                assert infos[i]["TimeLimit.truncated"]
+                seen.append((self.t % 8, i, float(rew[i]), infos[i]["terminal_observation"],
+                             {k: v[i] for k, v in obs.items()}))
+            self.t += 1
+            return obs, rew, done, infos
+
+    env = Recording(make_vector_env(2, worlds=smoke_worlds, max_steps=5))
+    assert env.observation_space["grid"].high.max() == 255  # SB3 sees an image, not a flat vector
+    checked = []
+
+    class Check(BaseCallback):
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            buf = self.model.rollout_buffer
+            for t, i, raw, term_obs, next_obs in seen:
+                with torch.no_grad():
+                    v_term = float(self.model.policy.predict_values(
+                        obs_as_tensor({k: v[None] for k, v in term_obs.items()}, "cpu"))[0, 0])
+                    v_next = float(self.model.policy.predict_values(
+                        obs_as_tensor({k: v[None] for k, v in next_obs.items()}, "cpu"))[0, 0])
+                expected = raw + self.model.gamma * v_term
+                assert buf.rewards[t, i] == pytest.approx(expected, abs=1e-5)
+                assert abs(v_term - v_next) > 1e-6  # the terminal observation, not the reset one
+                checked.append(t)
+            seen.clear()
+
+    model = PPO("MultiInputPolicy", env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu")
+    model.learn(32, callback=Check())
+    assert len(checked) >= 4
+    env.close()
+
+
+TINY = ["--worlds", "smoke", "--steps", "40", "--envs", "2", "--workers", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cfg") / "tiny.toml"
+    p.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_episodes = 1\n'
+                 'eval_worlds = "smoke"\nthreads = 1\n')
+    return p
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory, tiny_config):
+    from helpers import cli
+
+    out = tmp_path_factory.mktemp("pol") / "gap"
+    r = cli("train", "gap-policy", "--out", out, "--config", tiny_config, *TINY)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_train_gap_policy_writes_card_metrics_curve_and_logs(tiny_policy):
+    stem = tiny_policy
+    for suffix in (".pt", ".md", ".metrics.json", ".png"):
+        assert stem.with_suffix(suffix).is_file()
+    m = json.loads(stem.with_suffix(".metrics.json").read_text())
+    assert set(m["test"]) == {"gt", "lidar"} and 0 <= m["test"]["lidar"]["success_rate"] <= 1
+    card = stem.with_suffix(".md").read_text()
+    assert "gapperc train gap-policy" in card and "evaluate-policy" in card
+    tb = list((stem.parent / "gap.run" / "tb").glob("events.out.tfevents.*"))
+    assert tb, "no TensorBoard event file"
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tb[0].parent))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"rollout/episode_return", "train/approx_kl", "train/entropy", "time/steps_per_s"} <= tags
+
+
+def test_evaluate_policy_prints_one_json_line_that_replays(tiny_policy):
+    from helpers import cli
+
+    args = ("evaluate-policy", tiny_policy.with_suffix(".pt"), "--worlds", "smoke", "--episodes", "3", "--seed", "4")
+    a = cli(*args)
+    assert a.returncode == 0, a.stderr
+    lines = a.stdout.strip().splitlines()
+    assert len(lines) == 1
+    res = json.loads(lines[0])
+    eps = res["episodes"]
+    assert len(eps) == 3 and res["success_rate"] == sum(e["success"] for e in eps) / 3
+    assert sum(res["failures"].values()) == sum(not e["success"] for e in eps)
+    b = cli(*args, "--workers", "2")
+    assert json.loads(b.stdout) == res  # the same episodes in any worker count
+
+
+def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
+    from helpers import cli, digest, refused
+
+    before = digest(tiny_policy.parent)
+    refused(cli("evaluate-policy", "policies/selector_supervised.pt", "--worlds", "smoke", "--episodes", "1"),
+            "not a gapperc policy checkpoint")
+    refused(cli("evaluate-policy", tiny_policy.with_suffix(".pt"), "--grid-source", "blocks", "--worlds", "smoke"),
+            "unknown grid source")
+    refused(cli("train", "gap-policy", "--out", tmp_path / "x", "--grid-source", "blocks", *TINY),
+            "unknown grid source")
+    refused(cli("train", "gap-policy", "--out", tiny_policy, "--config", tiny_config, *TINY), "--resume")
+    refused(cli("train", "gap-policy", "--out", tiny_policy, "--config", tiny_config, *TINY, "--seed", "3",
+                "--resume"), "another config: seed")
+    refused(cli("train", "gap-policy", "--out", tmp_path / "y", "--resume", *TINY), "nothing to resume")
+    refused(cli("train", "selector", "--rl", "--out", tmp_path / "z", "--gap-policy",
+                "policies/selector_supervised.pt", *TINY), "not a gapperc policy checkpoint")
+    assert digest(tiny_policy.parent) == before
+    assert not list(tmp_path.iterdir())
+
+
+def test_short_run_on_an_easy_doorway_beats_the_untrained_policy(tmp_path):
+    from gapperc.learn.online import claim_run, make_net, train_online
+    from gapperc.learn.policies import load_policy
+    from gapperc.learn.policy_eval import make_env, run_episode
+    from gapperc.world import DoorwayConfig, make_doorway, save_world_set
+
+    easy = make_doorway(DoorwayConfig(width=(0.95, 0.95), clutter=(0, 0)), seed=1, door_type="plain", name="easy")
+    save_world_set([easy], tmp_path / "easy", info={"name": "easy"})
+    cfg = _tiny(tmp_path, worlds=str(tmp_path / "easy"), eval_worlds=str(tmp_path / "easy"), envs=4, n_steps=60,
+                minibatch=60, epochs=4, steps=4 * 60 * 12, threads=2)
+    claim_run(tmp_path / "p", resume=False, overwrite=False)
+    train_online(cfg, tmp_path / "p")
+    env = make_env("gap_policy", [easy], "gt")
+
+    def mean_return(net):
+        return np.mean([run_episode(net, env, e, 99).episode_return for e in range(4)])
+
+    untrained, trained = mean_return(make_net(cfg).eval()), mean_return(load_policy(tmp_path / "p.pt")[0])
+    assert trained > untrained + 5.0, (untrained, trained)

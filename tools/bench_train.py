@@ -1,0 +1,143 @@
+"""End-to-end PPO training throughput on GapBehaviour-v0 with gt grids: gapperc's trainer against
+stable-baselines3's PPO on its own SubprocVecEnv of single environments, in the same run, with the
+same network (gapperc's GapActorCritic layout as an SB3 features extractor and heads), n_steps,
+batch size and epochs.
+
+    .venv/bin/python tools/bench_train.py [--envs 16] [--iterations 6]
+
+Prints env-steps/s of both (first iteration excluded: world loading and MuJoCo compiles), the
+rollout-only figure of gapperc's, and one JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def bench_gapperc(cfg, iterations: int) -> dict:
+    from gapperc.learn import ppo
+    from gapperc.learn.online import collect, flatten, make_net, make_train_env
+    from gapperc.world import make_world_set
+
+    torch.set_num_threads(cfg.threads)
+    env = make_train_env(cfg, make_world_set("train"))
+    net = make_net(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
+    gen = torch.Generator().manual_seed(0)
+    rollout_s = total_s = 0.0
+    for it in range(iterations + 1):
+        t0 = time.perf_counter()
+        buf, extra = collect(net, env, cfg, it, gen)
+        t1 = time.perf_counter()
+        adv, ret = ppo.gae(buf.reward, buf.value, buf.done, extra["last_value"], gamma=cfg.gamma, lam=cfg.gae_lambda)
+        ppo.update(net, opt, flatten(buf, adv, ret), epochs=cfg.epochs, minibatch=cfg.minibatch, clip=cfg.clip,
+                   vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, max_grad_norm=cfg.max_grad_norm, generator=gen)
+        t2 = time.perf_counter()
+        if it:
+            rollout_s += t1 - t0
+            total_s += t2 - t0
+    env.close()
+    n = iterations * cfg.envs * cfg.n_steps
+    return {"steps_per_s": n / total_s, "rollout_steps_per_s": n / rollout_s}
+
+
+class _Extractor(nn.Module):
+    """GapActorCritic's shared features for SB3: policy_trunk on the grid (SB3 hands it scaled to
+    [0, 1]), FC 800→256 ReLU, joined with the flattened state."""
+
+    def __init__(self, observation_space, width: int = 256):
+        super().__init__()
+        from gapperc.learn.networks import POLICY_FEATURES, policy_trunk
+
+        self.trunk = policy_trunk()
+        self.grid_fc = nn.Sequential(nn.Linear(POLICY_FEATURES, width), nn.ReLU())
+        self.features_dim = width + 35
+
+    def forward(self, obs):
+        return torch.cat([self.grid_fc(self.trunk(obs["grid"])), obs["state"].flatten(1)], dim=1)
+
+
+def _sb3_extractor_class():
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class Extractor(BaseFeaturesExtractor):
+        def __init__(self, observation_space):
+            inner = _Extractor(observation_space)
+            super().__init__(observation_space, inner.features_dim)
+            self.inner = inner
+
+        def forward(self, obs):
+            return self.inner(obs)
+
+    return Extractor
+
+
+def _make_single(seed):
+    def make():
+        from gapperc.learn.sb3 import _obs, _space
+        from gapperc.sim.envs import GapBehaviourEnv
+        import gymnasium as gym
+
+        class ImageGrid(gym.ObservationWrapper):
+            def __init__(self, env):
+                super().__init__(env)
+                self.observation_space = _space(env.observation_space)
+
+            def observation(self, obs):
+                return _obs(obs)
+
+        return ImageGrid(GapBehaviourEnv(worlds="train"))
+
+    return make
+
+
+def bench_sb3(cfg, iterations: int) -> dict:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    torch.set_num_threads(cfg.threads)
+    venv = SubprocVecEnv([_make_single(i) for i in range(cfg.envs)], start_method="fork")
+    model = PPO("MultiInputPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.minibatch, n_epochs=cfg.epochs,
+                learning_rate=cfg.lr, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip,
+                max_grad_norm=cfg.max_grad_norm, seed=0, device="cpu", verbose=0,
+                policy_kwargs={"features_extractor_class": _sb3_extractor_class(), "net_arch": dict(pi=[64, 64],
+                               vf=[64, 64]), "activation_fn": nn.Tanh, "share_features_extractor": True})
+    per_iter = cfg.envs * cfg.n_steps
+    model.learn(per_iter)  # warm-up iteration
+    t0 = time.perf_counter()
+    model.learn(iterations * per_iter, reset_num_timesteps=False)
+    total_s = time.perf_counter() - t0
+    venv.close()
+    return {"steps_per_s": iterations * per_iter / total_s}
+
+
+def main() -> None:
+    from gapperc.learn.online import OnlineConfig
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--iterations", type=int, default=6)
+    args = ap.parse_args()
+    cfg = OnlineConfig(envs=args.envs, workers=args.workers)
+    ours = bench_gapperc(cfg, args.iterations)
+    print(f"gapperc PPO: {ours['steps_per_s']:.0f} env-steps/s end to end, rollout alone "
+          f"{ours['rollout_steps_per_s']:.0f} steps/s ({cfg.envs} envs, {cfg.workers} worker process(es))")
+    sb3 = bench_sb3(cfg, args.iterations)
+    print(f"stable-baselines3 PPO (SubprocVecEnv of {cfg.envs} single envs): {sb3['steps_per_s']:.0f} env-steps/s")
+    ratio = ours["steps_per_s"] / sb3["steps_per_s"]
+    print(f"ratio vs SB3: {ratio:.2f}")
+    print(json.dumps({"bench": "train", "steps_per_s": round(ours["steps_per_s"], 1),
+                      "rollout_steps_per_s": round(ours["rollout_steps_per_s"], 1),
+                      "sb3_steps_per_s": round(sb3["steps_per_s"], 1), "ratio_vs_sb3": round(ratio, 2),
+                      "envs": cfg.envs, "n_steps": cfg.n_steps, "batch": cfg.minibatch, "epochs": cfg.epochs,
+                      "threads": cfg.threads, "numpy": np.__version__}))
+
+
+if __name__ == "__main__":
+    main()
