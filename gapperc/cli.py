@@ -328,9 +328,15 @@ train_app = typer.Typer(help="Training: the regressor and supervised selector of
 app.add_typer(train_app, name="train")
 
 
+_ARGV: list[str] = []
+"""The arguments :func:`main` was called with."""
+
+
 def _command() -> str:
     """The command line as typed, for the model card."""
-    return " ".join(["gapperc", *sys.argv[1:]])
+    import shlex
+
+    return shlex.join(["gapperc", *_ARGV])
 
 
 def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overwrite):
@@ -377,17 +383,21 @@ def _train_online(out, config, resume, overwrite, **values) -> None:
 
     cfg = build_config(OnlineConfig, config, **values)
     claim_run(out, resume=resume, overwrite=overwrite)
-    bar = tqdm(total=cfg.iterations * cfg.envs * cfg.n_steps, unit="step", dynamic_ncols=True)
+    bars = []  # made at the first iteration, after every check has passed
 
     def progress(row):
-        bar.n = row["step"]
+        if not bars:
+            bars.append(tqdm(total=cfg.iterations * cfg.envs * cfg.n_steps, unit="step", dynamic_ncols=True))
         rate = row["success_recent"]
-        bar.set_postfix_str(f"{row['steps_per_s']:.0f} steps/s, success {'-' if rate is None else f'{rate:.0%}'}")
+        bars[0].set_postfix_str(f"{row['steps_per_s']:.0f} steps/s, success {'-' if rate is None else f'{rate:.0%}'}",
+                                refresh=False)
+        bars[0].update(row["step"] - bars[0].n)
 
     try:
         metrics = train_online(cfg, out, resume=resume, progress=progress, command=_command())
     finally:
-        bar.close()
+        for bar in bars:
+            bar.close()
     for src, m in metrics["test"].items():
         typer.echo(f"test {src}: success {m['success_rate']:.1%} over {m['n_episodes']} episodes")
     typer.echo(f"wrote {Path(out).with_suffix('.pt')} (card {Path(out).with_suffix('.md')})")
@@ -423,7 +433,8 @@ def evaluate_policy(
     seed: int = typer.Option(0, **SEED),
     workers: int = typer.Option(1, min=1, help="Processes."),
     gap_policy: Optional[Path] = typer.Option(None, help="Selector: the gap policy underneath (default: its own)."),
-    stack: str = typer.Option("stack", help="Selector: the behaviour stack, stack or go_to_goal."),
+    stack: Optional[str] = typer.Option(None, help="Selector: the behaviour stack, stack or go_to_goal (default: "
+                                                    "its own)."),
 ) -> None:
     """Roll a trained policy out with deterministic actions; print one JSON line of its success."""
     import json
@@ -512,6 +523,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, terminate)
+    _ARGV[:] = sys.argv[1:] if argv is None else [str(a) for a in argv]
     try:
         code = app(args=argv, standalone_mode=False, prog_name="gapperc")
     except _usage_errors() as err:

@@ -154,7 +154,7 @@ def test_train_gap_policy_writes_card_metrics_curve_and_logs(tiny_policy):
     for suffix in (".pt", ".md", ".metrics.json", ".png"):
         assert stem.with_suffix(suffix).is_file()
     m = json.loads(stem.with_suffix(".metrics.json").read_text())
-    assert set(m["test"]) == {"gt", "lidar"} and 0 <= m["test"]["lidar"]["success_rate"] <= 1
+    assert set(m["test"]) == {"gt", "gt+noise", "lidar"} and 0 <= m["test"]["lidar"]["success_rate"] <= 1
     card = stem.with_suffix(".md").read_text()
     assert "gapperc train gap-policy" in card and "evaluate-policy" in card
     tb = list((stem.parent / "gap.run" / "tb").glob("events.out.tfevents.*"))
@@ -187,7 +187,7 @@ def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
     from helpers import cli, digest, refused
 
     before = digest(tiny_policy.parent)
-    refused(cli("evaluate-policy", "policies/selector_supervised.pt", "--worlds", "smoke", "--episodes", "1"),
+    refused(cli("evaluate-policy", "policies/aux_regressor.pt", "--worlds", "smoke", "--episodes", "1"),
             "not a gapperc policy checkpoint")
     refused(cli("evaluate-policy", tiny_policy.with_suffix(".pt"), "--grid-source", "blocks", "--worlds", "smoke"),
             "unknown grid source")
@@ -198,27 +198,47 @@ def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
                 "--resume"), "another config: seed")
     refused(cli("train", "gap-policy", "--out", tmp_path / "y", "--resume", *TINY), "nothing to resume")
     refused(cli("train", "selector", "--rl", "--out", tmp_path / "z", "--gap-policy",
-                "policies/selector_supervised.pt", *TINY), "not a gapperc policy checkpoint")
+                "policies/selector_supervised.pt", *TINY), "expected a gap_policy")
     assert digest(tiny_policy.parent) == before
     assert not list(tmp_path.iterdir())
 
 
 def test_short_run_on_an_easy_doorway_beats_the_untrained_policy(tmp_path):
-    from gapperc.learn.online import claim_run, make_net, train_online
-    from gapperc.learn.policies import load_policy
-    from gapperc.learn.policy_eval import make_env, run_episode
+    from gapperc.learn.online import claim_run, train_online
     from gapperc.world import DoorwayConfig, make_doorway, save_world_set
 
     easy = make_doorway(DoorwayConfig(width=(0.95, 0.95), clutter=(0, 0)), seed=1, door_type="plain", name="easy")
     save_world_set([easy], tmp_path / "easy", info={"name": "easy"})
-    cfg = _tiny(tmp_path, worlds=str(tmp_path / "easy"), eval_worlds=str(tmp_path / "easy"), envs=4, n_steps=60,
-                minibatch=60, epochs=4, steps=4 * 60 * 12, threads=2)
+    cfg = _tiny(tmp_path, worlds=str(tmp_path / "easy"), eval_worlds=str(tmp_path / "easy"), envs=4, n_steps=180,
+                minibatch=180, epochs=8, lr=3e-3, steps=4 * 180 * 20, threads=2)
     claim_run(tmp_path / "p", resume=False, overwrite=False)
     train_online(cfg, tmp_path / "p")
-    env = make_env("gap_policy", [easy], "gt")
+    hist = [json.loads(line) for line in (tmp_path / "p.run" / "history.jsonl").read_text().splitlines()]
+    first, last = (np.mean([h["episode_return"] for h in part]) for part in (hist[:4], hist[-4:]))
+    assert last > first + 10.0, (first, last)
 
-    def mean_return(net):
-        return np.mean([run_episode(net, env, e, 99).episode_return for e in range(4)])
 
-    untrained, trained = mean_return(make_net(cfg).eval()), mean_return(load_policy(tmp_path / "p.pt")[0])
-    assert trained > untrained + 5.0, (untrained, trained)
+def test_mix_gives_each_member_its_grid_source(smoke_worlds):
+    from gapperc.learn.online import OnlineConfig
+    from gapperc.sim.grid_source import GroundTruthSource, LidarGridSource, NoisyGroundTruthSource
+    from gapperc.sim.vector import make_vector_env
+
+    cfg = OnlineConfig(grid_source="mix", envs=4, workers=1)
+    assert cfg.sources() == ["gt", "gt+noise", "lidar", "gt"]
+    env = make_vector_env(4, worlds=smoke_worlds, grid_source=cfg.sources())
+    kinds = [type(e.source) for e in env.envs]
+    assert kinds == [GroundTruthSource, NoisyGroundTruthSource, LidarGridSource, GroundTruthSource]
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(np.zeros((4, 2)))
+    # the lidar member's grid shows its unknown near field, the ground-truth members' do not
+    near = obs["grid"][:, 0, 30:50, 30:50].mean(axis=(1, 2))
+    assert near[2] > near[0] + 0.05 and near[0] == near[3] == 0
+
+
+def test_worker_count_does_not_change_the_weights(tmp_path):
+    from gapperc.learn.online import claim_run, train_online
+
+    for name, workers in (("one", 1), ("two", 2)):
+        claim_run(tmp_path / name, resume=False, overwrite=False)
+        train_online(_tiny(tmp_path, steps=80, workers=workers), tmp_path / name)
+    assert _weights(tmp_path / "one.pt") == _weights(tmp_path / "two.pt")

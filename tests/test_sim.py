@@ -213,3 +213,14 @@ def test_other_grid_sources(source, smoke_worlds):
     # both see the wall ahead where the ground truth has it
     wall_rows = np.flatnonzero(gt[:, :30].mean(1) > 0.5)
     assert len(wall_rows) and g[wall_rows.min():wall_rows.max() + 1, :30].mean() > 0.5
+
+
+def test_merged_infos_keep_one_entry_per_member_when_a_worker_lacks_a_key():
+    from gapperc.sim.vector import _merge_infos
+
+    a = {"command": np.ones((2, 2)), "success": np.array([False, True])}
+    b = {"success": np.array([False])}  # this worker's only member was just reset: no command yet
+    out = _merge_infos([a, b], [2, 1])
+    assert len(out["command"]) == 3 and out["command"][2] is None
+    np.testing.assert_array_equal(out["command"][1], [1.0, 1.0])
+    np.testing.assert_array_equal(out["success"], [False, True, False])

@@ -32,9 +32,9 @@ def bench_gapperc(cfg, iterations: int) -> dict:
     rollout_s = total_s = 0.0
     for it in range(iterations + 1):
         t0 = time.perf_counter()
-        buf, extra = collect(net, env, cfg, it, gen)
+        buf = collect(net, env, cfg, it, gen)
         t1 = time.perf_counter()
-        adv, ret = ppo.gae(buf.reward, buf.value, buf.done, extra["last_value"], gamma=cfg.gamma, lam=cfg.gae_lambda)
+        adv, ret = ppo.gae(buf.reward, buf.value, buf.done, buf.last_value, gamma=cfg.gamma, lam=cfg.gae_lambda)
         ppo.update(net, opt, flatten(buf, adv, ret), epochs=cfg.epochs, minibatch=cfg.minibatch, clip=cfg.clip,
                    vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, max_grad_norm=cfg.max_grad_norm, generator=gen)
         t2 = time.perf_counter()
@@ -79,17 +79,8 @@ def _sb3_extractor_class():
 
 def _make_single(seed):
     def make():
-        from gapperc.learn.sb3 import _obs, _space
+        from gapperc.learn.sb3 import ImageGrid
         from gapperc.sim.envs import GapBehaviourEnv
-        import gymnasium as gym
-
-        class ImageGrid(gym.ObservationWrapper):
-            def __init__(self, env):
-                super().__init__(env)
-                self.observation_space = _space(env.observation_space)
-
-            def observation(self, obs):
-                return _obs(obs)
 
         return ImageGrid(GapBehaviourEnv(worlds="train"))
 

@@ -2,6 +2,7 @@
 curve ``STEM.png`` (success rate against steps), each written whole."""
 from __future__ import annotations
 
+import inspect
 import io
 import json
 from dataclasses import asdict
@@ -45,7 +46,7 @@ def curve_png(history: list[dict], curve: list[dict]) -> bytes:
 
 
 def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command: str) -> None:
-    net_doc = (GapActorCritic if cfg.task == "gap" else SelectorActorCritic).__doc__.strip()
+    net_doc = inspect.cleandoc((GapActorCritic if cfg.task == "gap" else SelectorActorCritic).__doc__)
     write_json(paths["metrics"], metrics)
     write_bytes(paths["curve"], curve_png(history, metrics["curve"]))
     name = paths["policy"].stem
@@ -53,7 +54,8 @@ def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command:
              f"PPO ({'GapBehaviour-v0' if cfg.task == 'gap' else 'BehaviourSelection-v0'}), "
              f"{metrics['steps']:,} environment steps in {metrics['iterations']} iterations, "
              f"{metrics['train_wall_s']:.0f} s of training wall time (measurements excluded) on this machine "
-             f"({cfg.workers} worker processes, {cfg.threads} learner threads).", "",
+             f"({cfg.workers} worker process(es), {cfg.threads} learner threads)."
+             + (f" Fine-tuned from `{cfg.init}` (see its card for how that was trained)." if cfg.init else ""), "",
              f"![training curve]({paths['curve'].name})", "", "## Data", "",
              f"Trained on the `{cfg.worlds}` world set with `{cfg.grid_source}` grids; measured on the "
              f"`{cfg.eval_worlds}` doorways, deterministic actions, the episodes of "

@@ -79,14 +79,14 @@ class GapActorCritic(nn.Module):
 
     kind = "gap_policy"
 
-    def __init__(self, width: int = 256, head: int = 64):
+    def __init__(self, width: int = 256, head: int = 64, log_std_init: float = 0.0):
         super().__init__()
         self.trunk = policy_trunk()
         self.grid_fc = nn.Sequential(nn.Linear(POLICY_FEATURES, width), nn.ReLU())
         self.pi = _mlp(width + 35, head, 2, 0.01)
         self.vf = _mlp(width + 35, head, 1, 1.0)
-        self.log_std = nn.Parameter(torch.zeros(2))
-        self.config = {"width": width, "head": head}
+        self.log_std = nn.Parameter(torch.full((2,), float(log_std_init)))
+        self.config = {"width": width, "head": head, "log_std_init": log_std_init}
 
     def features(self, obs: dict) -> torch.Tensor:
         grid = obs["grid"].float()
@@ -162,6 +162,26 @@ class SelectorActorCritic(nn.Module):
     @staticmethod
     def greedy(dist):
         return (dist.logits > 0).float()
+
+
+class SupervisedSelector(nn.Module):
+    """The supervised :class:`SelectorNet` behind the policies' interface, so that it is rolled out and
+    measured like the RL selector: τ > 0.5 runs the gap behaviour."""
+
+    kind = "selector_supervised"
+
+    def __init__(self, net: SelectorNet):
+        super().__init__()
+        self.net = net
+        self.config = net.config
+
+    def dist(self, obs: dict):
+        tau, aux = self.net(obs["grid"].float(), obs["state"], obs["goal"])
+        return torch.distributions.Bernoulli(probs=tau.clamp(1e-6, 1 - 1e-6)), None, aux
+
+    @staticmethod
+    def greedy(dist):
+        return (dist.probs > 0.5).float()
 
 
 POLICIES = {c.kind: c for c in (GapActorCritic, SelectorActorCritic)}

@@ -29,6 +29,7 @@ from gapperc.learn import ppo
 from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import as_tensors, load_policy, save_policy
+from gapperc.learn.policy_eval import STACKS
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = ("gt", "gt+noise", "lidar", "mix")
@@ -60,15 +61,21 @@ class OnlineConfig:
     minibatch: int = 360
     """Samples per gradient step: 32 steps per update of 16 x 180 samples."""
     lr: float = 1e-3
+    anneal_steps: int = 0
+    """Steps over which the learning rate falls linearly to a tenth of ``lr`` (0: constant)."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip: float = 0.2
     vf_coef: float = 0.5
     ent_coef: float = 0.0
     max_grad_norm: float = 0.5
+    log_std_init: float = -0.5
+    """Gap policy: initial log standard deviation of its actions (std 0.61 of the [-1, 1] range)."""
     aux: bool = True
     """Selector: train the auxiliary head jointly (False: the ablation, no head)."""
     aux_weight: float = 1.0
+    init: str = ""
+    """A policy checkpoint of the same kind to start from ("" = fresh weights): fine-tuning."""
     gap_policy: str = ""
     """Selector: the gap policy checkpoint underneath ("" = the scripted gap behaviour)."""
     stack: str = "stack"
@@ -84,7 +91,7 @@ class OnlineConfig:
     eval_worlds: str = "test"
     """World set measured on (during training, and at the end with gt and lidar grids)."""
     eval_sources: tuple[str, ...] = ("gt",)
-    """Grid sources measured during training (all of gt and lidar at the end)."""
+    """Grid sources measured during training (all three at the end)."""
 
     def __post_init__(self):
         check_fields(self)
@@ -95,8 +102,10 @@ class OnlineConfig:
         bad = [s for s in self.eval_sources if s not in MIX]
         if bad:
             raise ConfigError(f"unknown evaluation grid source {bad[0]!r}; known: {', '.join(MIX)}")
-        if self.stack not in ("stack", "go_to_goal"):
-            raise ConfigError(f"stack must be stack or go_to_goal, got {self.stack!r}")
+        if self.stack not in STACKS:
+            raise ConfigError(f"unknown behaviour stack {self.stack!r}; known: {', '.join(STACKS)}")
+        if self.anneal_steps < 0:
+            raise ConfigError(f"anneal_steps must be >= 0, got {self.anneal_steps}")
         if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
             raise ConfigError("steps, envs, workers, n_steps, epochs, minibatch and threads must be >= 1")
         if self.workers > self.envs:
@@ -128,8 +137,18 @@ def run_paths(out: str | Path) -> dict[str, Path]:
 
 
 def make_net(cfg: OnlineConfig):
+    """Fresh weights from ``cfg.seed``, or those of ``cfg.init``."""
     torch.manual_seed(cfg.seed)
-    return GapActorCritic() if cfg.task == "gap" else SelectorActorCritic(aux=cfg.aux)
+    if cfg.init:
+        net, _ = load_policy(cfg.init, cfg.kind)
+        return net.train()
+    return GapActorCritic(log_std_init=cfg.log_std_init) if cfg.task == "gap" else SelectorActorCritic(aux=cfg.aux)
+
+
+def learning_rate(cfg: OnlineConfig, step: int) -> float:
+    if not cfg.anneal_steps:
+        return cfg.lr
+    return cfg.lr * max(0.1, 1.0 - step / cfg.anneal_steps)
 
 
 def make_train_env(cfg: OnlineConfig, worlds):
@@ -148,7 +167,7 @@ def make_train_env(cfg: OnlineConfig, worlds):
                            max_steps=cfg.n_steps if cfg.task == "gap" else None, **kw)
 
 
-def _sample(net, dist, gen: torch.Generator) -> torch.Tensor:
+def _sample(dist, gen: torch.Generator) -> torch.Tensor:
     """An action drawn with ``gen`` (torch's own ``sample`` takes no generator)."""
     if isinstance(dist, torch.distributions.Normal):
         return dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)
@@ -166,11 +185,13 @@ class Rollout:
         self.reward = np.zeros((T, N), np.float32)
         self.done = np.zeros((T, N), np.float32)
         self.aux = np.zeros((T, N, 5), np.float32)
+        self.last_value = np.zeros(N, np.float32)
+        """V of the observation after the last step."""
         self.episodes: list[dict] = []
 
 
 @torch.no_grad()
-def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> tuple[Rollout, dict]:
+def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> Rollout:
     """Reset every member from ``seed`` and roll ``cfg.n_steps`` steps with sampled actions. A truncated
     episode's reward gets γ V(final observation) added (bootstrapping the time limit)."""
     obs, info = env.reset(seed=seed)
@@ -185,7 +206,7 @@ def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> tup
         if aux is not None:
             buf.aux[t] = aux
         dist, value, _ = net.dist(as_tensors(obs))
-        action = _sample(net, dist, gen)
+        action = _sample(dist, gen)
         buf.logp[t] = net.log_prob(dist, action).numpy()
         buf.value[t] = value.numpy()
         buf.action[t] = action.numpy().reshape(N, act_dim)
@@ -207,8 +228,8 @@ def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> tup
             ep_ret[i], ep_len[i] = 0.0, 0
         if "aux" in info:
             aux = np.asarray(info["aux"], np.float32)
-    last_value = net.dist(as_tensors(obs))[1].numpy()
-    return buf, {"last_value": last_value}
+    buf.last_value = net.dist(as_tensors(obs))[1].numpy()
+    return buf
 
 
 def flatten(buf: Rollout, adv: np.ndarray, ret: np.ndarray) -> dict:
@@ -325,10 +346,11 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
         while it < cfg.iterations:
             t0 = time.monotonic()
             seed = int(np.random.SeedSequence(cfg.seed, spawn_key=(it,)).generate_state(1)[0] % 2**31)
-            buf, extra = collect(net, env, cfg, seed, gen)
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(cfg, step)
+            buf = collect(net, env, cfg, seed, gen)
             t1 = time.monotonic()
-            adv, ret = ppo.gae(buf.reward, buf.value, buf.done, extra["last_value"], gamma=cfg.gamma,
-                               lam=cfg.gae_lambda)
+            adv, ret = ppo.gae(buf.reward, buf.value, buf.done, buf.last_value, gamma=cfg.gamma, lam=cfg.gae_lambda)
             stats = ppo.update(net, opt, flatten(buf, adv, ret), epochs=cfg.epochs, minibatch=cfg.minibatch,
                                clip=cfg.clip, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
                                max_grad_norm=cfg.max_grad_norm, generator=gen, aux_loss=aux_fn,
@@ -339,7 +361,8 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
             step += n
             wall_s += t2 - t0
             recent = (recent + [e["success"] for e in buf.episodes])[-200:]
-            row = {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "steps_per_s": n / (t2 - t0),
+            row = {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "lr": opt.param_groups[0]["lr"],
+                   "steps_per_s": n / (t2 - t0),
                    "rollout_steps_per_s": n / (t1 - t0),
                    "success_rate": float(np.mean([e["success"] for e in buf.episodes])) if buf.episodes else None,
                    "success_recent": float(np.mean(recent)) if recent else None,
@@ -360,16 +383,31 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     finally:
         env.close()
         writer.close()
-    final = _measure(net, cfg, test_worlds, it, step, wall_s, ("gt", "lidar"))
+    save_policy(net, paths["policy"], train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
+    final = _measure_saved(paths["policy"], cfg, test_worlds, it, step, wall_s)
     metrics = {"task": cfg.task, "kind": cfg.kind, "steps": step, "iterations": it, "train_wall_s": round(wall_s, 1),
                "train": {"success_rate_last_200": float(np.mean(recent)) if recent else None},
                "test": final["test"], "curve": [_curve_point(e) for e in evals + [final]],
                "time_to_90": _time_to(evals + [final], 0.9)}
-    save_policy(net, paths["policy"], train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
     from gapperc.learn.cards import write_card
 
     write_card(paths, cfg, metrics, history, command=command)
     return metrics
+
+
+def _measure_saved(policy: Path, cfg, worlds, it, step, wall_s) -> dict:
+    """The final measurement, of the saved policy, on every grid source, over ``cfg.workers`` processes
+    (the same episodes as :func:`_measure`'s: each is a pure function of policy, world and seed)."""
+    from gapperc.learn.policy_eval import evaluate_policy
+
+    test = {}
+    for src in MIX:
+        res = evaluate_policy(policy, worlds=worlds, grid_source=src, episodes=cfg.eval_episodes,
+                              seed=10_000 + cfg.seed, workers=cfg.workers, gap_policy=cfg.gap_policy or None,
+                              stack=cfg.stack)
+        test[src] = {k: res[k] for k in ("n_episodes", "success_rate", "mean_time_s", "mean_contact_steps",
+                                         "failures")}
+    return {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "test": test}
 
 
 def _measure(net, cfg, worlds, it, step, wall_s, sources) -> dict:

@@ -2,6 +2,7 @@
 them by kind, and the gap policy as the selection env's gap behaviour."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,8 @@ import torch
 
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output
-from gapperc.learn.networks import POLICIES
+from gapperc.learn.networks import ARCH, POLICIES, SupervisedSelector
+from gapperc.learn.offline import load_checkpoint
 
 FORMAT = "gapperc.policy/1"
 
@@ -24,14 +26,20 @@ def save_policy(net, path: str | Path, *, train: dict, info: dict) -> Path:
 
 
 def load_policy(path: str | Path, kind: str | None = None):
-    """The policy network in ``path`` (eval mode) and its checkpoint dict (less the weights). ``kind``
-    (``gap_policy``, ``selector_rl``) refuses a checkpoint of another kind with a ConfigError."""
+    """The policy network in ``path`` (eval mode) and its checkpoint dict (less the weights): a PPO
+    policy, or the supervised selector (``train selector --supervised``) behind the same interface.
+    ``kind`` (``gap_policy``, ``selector_rl``, ``selector_supervised``) refuses a checkpoint of
+    another kind with a ConfigError."""
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such checkpoint") from None
     except Exception as err:  # torch raises many types for a bad file
         raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
+    if isinstance(ck, dict) and ck.get("arch") == ARCH and ck.get("train", {}).get("mode") == "selector":
+        if kind not in (None, SupervisedSelector.kind):
+            raise ConfigError(f"{path}: a supervised selector checkpoint, expected a {kind}")
+        return SupervisedSelector(load_checkpoint(path)).eval(), {"kind": SupervisedSelector.kind, "train": ck["train"]}
     if not isinstance(ck, dict) or ck.get("format") != FORMAT or ck.get("kind") not in POLICIES:
         what = ck.get("arch") or ck.get("kind") if isinstance(ck, dict) else None
         raise ConfigError(f"{path}: not a gapperc policy checkpoint ({what or 'unknown content'}); "
@@ -58,10 +66,15 @@ def greedy_action(net, obs: dict) -> np.ndarray:
 
 class PolicyController:
     """A trained gap policy as the selection env's gap behaviour: ``f(obs, ctx) -> [v, w]``, from the
-    grid and state alone (``ctx`` is privileged and ignored)."""
+    grid and state alone (``ctx`` is privileged and ignored). In a worker process of a vector env it
+    runs on one thread, leaving the learner's cores to the learner."""
 
     def __init__(self, net):
         self.net = net
+        self._pid = os.getpid()
 
     def __call__(self, obs, ctx) -> np.ndarray:
+        if os.getpid() != self._pid:
+            torch.set_num_threads(1)
+            self._pid = os.getpid()
         return greedy_action(self.net, obs)

@@ -15,6 +15,9 @@ from gapperc.errors import ConfigError
 from gapperc.learn.policies import PolicyController, greedy_action, load_policy
 
 GRID_SOURCES = ("gt", "gt+noise", "lidar")
+STACKS = ("stack", "go_to_goal")
+"""The behaviour stack under a selector: Hybrid A* with decollide and orientation correction, or a
+plain go-to-goal controller."""
 STUCK_WINDOW = 50
 """Steps (5 s) over which an episode that ends unsuccessfully moved less than ``STUCK_M``: stuck."""
 STUCK_M = 0.2
@@ -50,6 +53,8 @@ def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str
         raise ConfigError(f"unknown grid source {grid_source!r}; known: {', '.join(GRID_SOURCES)}")
     if kind == "gap_policy":
         return GapBehaviourEnv(worlds=worlds, grid_source=grid_source)
+    if stack not in STACKS:
+        raise ConfigError(f"unknown behaviour stack {stack!r}; known: {', '.join(STACKS)}")
     gap = scripted_gap if gap_policy is None else PolicyController(gap_policy)
     return BehaviourSelectionEnv(worlds=worlds, grid_source=grid_source, gap_behaviour=gap, behaviour_stack=stack)
 
@@ -100,16 +105,18 @@ def _job(args):
 
 
 def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30, seed: int = 0, workers: int = 1,
-                    gap_policy=None, stack: str = "stack", progress=None) -> dict:
+                    gap_policy=None, stack: str | None = None, progress=None) -> dict:
     """Roll the policy in checkpoint ``path`` out for ``episodes`` episodes (episode k on world
     k mod len(worlds), seed from (``seed``, k)), deterministic actions. A selector runs over the
-    gap policy in ``gap_policy`` (default: the one its training used; None there: the scripted one).
+    gap policy in ``gap_policy`` and the behaviour ``stack`` (default: those its training used; no
+    gap policy there: the scripted one).
     Returns the summary with every episode under ``"episodes"``."""
     net, ck = load_policy(path)
     if episodes < 1:
         raise ConfigError(f"need at least one episode, got {episodes}")
-    if ck["kind"] == "selector_rl" and gap_policy is None:
-        gap_policy = ck["train"].get("gap_policy") or None
+    if ck["kind"] != "gap_policy":
+        gap_policy = gap_policy or ck["train"].get("gap_policy") or None
+        stack = stack or ck["train"].get("stack", "stack")
     make_env(ck["kind"], worlds[:1], grid_source)  # a bad grid source fails here, before any worker
     chunks = [list(c) for c in np.array_split(np.arange(episodes), max(1, min(workers, episodes))) if len(c)]
     jobs = [(str(path), ck["kind"], worlds, grid_source, [int(e) for e in c], seed, gap_policy, stack) for c in chunks]

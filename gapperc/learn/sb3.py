@@ -10,6 +10,7 @@ unchanged.
 """
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
@@ -17,13 +18,26 @@ from stable_baselines3.common.vec_env import VecEnv
 GRID_SCALE = 255
 
 
-def _space(space: spaces.Dict) -> spaces.Dict:
+def image_space(space: spaces.Dict) -> spaces.Dict:
+    """The observation space with the grid as an SB3 image: ``Box(0, 255, (1, 80, 80), uint8)``."""
     grid = space["grid"]
     return spaces.Dict({**space.spaces, "grid": spaces.Box(0, GRID_SCALE, grid.shape, np.uint8)})
 
 
-def _obs(obs: dict) -> dict:
+def image_obs(obs: dict) -> dict:
+    """An observation (single or batched) with the grid's {0, 1} scaled to {0, 255}."""
     return {**obs, "grid": (obs["grid"] * GRID_SCALE).astype(np.uint8)}
+
+
+class ImageGrid(gym.ObservationWrapper):
+    """One gapperc env with its grid as an SB3 image, for SB3's own ``DummyVecEnv`` / ``SubprocVecEnv``."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = image_space(env.observation_space)
+
+    def observation(self, obs):
+        return image_obs(obs)
 
 
 class SB3VecEnv(VecEnv):
@@ -31,7 +45,7 @@ class SB3VecEnv(VecEnv):
 
     def __init__(self, venv):
         self.venv = venv
-        super().__init__(venv.num_envs, _space(venv.single_observation_space), venv.single_action_space)
+        super().__init__(venv.num_envs, image_space(venv.single_observation_space), venv.single_action_space)
         self._actions = None
 
     def reset(self):
@@ -40,7 +54,7 @@ class SB3VecEnv(VecEnv):
         obs, info = self.venv.reset(seed=seed)
         self._reset_seeds()
         self.reset_infos = self._split(info, {})
-        return _obs(obs)
+        return image_obs(obs)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
@@ -51,10 +65,10 @@ class SB3VecEnv(VecEnv):
         infos = self._split(info, info.get("final_info"))
         for i in np.flatnonzero(done):
             final = info["final_info"][i]
-            infos[i] = {**final, "terminal_observation": {k: v[0] for k, v in _obs(
+            infos[i] = {**final, "terminal_observation": {k: v[0] for k, v in image_obs(
                 {k: v[None] for k, v in info["final_obs"][i].items()}).items()},
                 "TimeLimit.truncated": bool(trunc[i] and not term[i])}
-        return _obs(obs), np.asarray(rew, np.float32), done, infos
+        return image_obs(obs), np.asarray(rew, np.float32), done, infos
 
     def _split(self, info: dict, final) -> list[dict]:
         """gymnasium's dict of arrays → SB3's list of per-env dicts (scalars only: SB3 reads ``success``

@@ -133,8 +133,11 @@ def _merge_infos(parts: list[dict], sizes: list[int]) -> dict:
                 arrs.append(_objarray([None] * n))
         if sub is not None:
             out[k] = {kk: np.concatenate([a[kk] for a in arrs]) for kk in sub}
+        elif len({a.shape[1:] for a in arrs}) > 1 or any(a.dtype == object for a in arrs):
+            # a key some members lack this step (just reset): one object per member
+            out[k] = np.concatenate([_objarray(list(a)) if a.ndim > 1 else a for a in arrs])
         else:
-            out[k] = np.concatenate([a if a.dtype != object or a.ndim == 1 else _objarray(list(a)) for a in arrs])
+            out[k] = np.concatenate(arrs)
     return out
 
 
