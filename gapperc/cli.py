@@ -482,9 +482,11 @@ def train_selector(
         return
     if data is None or test_data is None:
         raise ConfigError("--supervised training needs --data and --test-data")
+    from gapperc.choices import values
+
     grid_source = grid_source or "gt"
-    if grid_source not in GridSource._value2member_map_:
-        raise ConfigError(f"unknown grid source {grid_source!r}; known: {', '.join(GridSource._value2member_map_)}")
+    if grid_source not in values(GridSource):
+        raise ConfigError(f"unknown grid source {grid_source!r}; known: {', '.join(values(GridSource))}")
     _train("selector", data, test_data, out, grid_source, epochs, seed, _command(), overwrite)
 
 

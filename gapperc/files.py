@@ -140,6 +140,11 @@ def claim_outputs(outs: Iterable[str | os.PathLike], *, inputs: Iterable[str | o
     return outs
 
 
+def mark_folder(folder: Path) -> None:
+    """Put :data:`MARK` in ``folder``: gapperc wrote it, so ``--overwrite`` may replace it."""
+    (Path(folder) / MARK).write_text("written by gapperc; `--overwrite` may replace this folder\n")
+
+
 @contextmanager
 def atomic_output(target: str | os.PathLike, *, folder: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``target`` to write (a file, or with ``folder`` an existing empty
@@ -152,7 +157,7 @@ def atomic_output(target: str | os.PathLike, *, folder: bool = False) -> Iterato
     try:
         if folder:
             tmp.mkdir()
-            (tmp / MARK).write_text("written by gapperc; `--overwrite` may replace this folder\n")
+            mark_folder(tmp)
         yield tmp
         if folder and target.is_dir():
             old = temporary_sibling(target)

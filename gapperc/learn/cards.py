@@ -61,7 +61,7 @@ def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command:
              f"`{cfg.eval_worlds}` doorways, deterministic actions, the episodes of "
              f"`gapperc evaluate-policy {paths['policy'].as_posix()} --worlds {cfg.eval_worlds} "
              f"--episodes {cfg.eval_episodes} "
-             f"--seed {10_000 + cfg.seed} --grid-source SOURCE`.", "", "## Network", "", net_doc, "",
+             f"--seed {cfg.eval_seed} --grid-source SOURCE`.", "", "## Network", "", net_doc, "",
              "## Training config", "", "```json", json.dumps(asdict(cfg), indent=1), "```", "",
              "## Metrics (test doorways)", ""]
     for src, m in metrics["test"].items():

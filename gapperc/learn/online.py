@@ -28,8 +28,8 @@ from gapperc.files import atomic_output, write_text
 from gapperc.learn import ppo
 from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
 from gapperc.learn.offline import aux_loss
-from gapperc.learn.policies import as_tensors, load_policy, save_policy
-from gapperc.learn.policy_eval import STACKS
+from gapperc.learn.policies import as_tensors, gap_behaviour, load_policy, save_policy
+from gapperc.learn.policy_eval import STACKS, derived_seed
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = ("gt", "gt+noise", "lidar", "mix")
@@ -118,6 +118,11 @@ class OnlineConfig:
         return TASKS[self.task]
 
     @property
+    def eval_seed(self) -> int:
+        """Seed of the measurement episodes, apart from the training seeds."""
+        return 10_000 + self.seed
+
+    @property
     def iterations(self) -> int:
         return -(-self.steps // (self.envs * self.n_steps))
 
@@ -157,11 +162,7 @@ def make_train_env(cfg: OnlineConfig, worlds):
 
     kw = {}
     if cfg.task == "selector":
-        from gapperc.learn.policies import PolicyController
-        from gapperc.sim.scripted import scripted_gap
-
-        kw = {"gap_behaviour": PolicyController(load_policy(cfg.gap_policy, "gap_policy")[0]) if cfg.gap_policy
-              else scripted_gap, "behaviour_stack": cfg.stack}
+        kw = {"gap_behaviour": gap_behaviour(cfg.gap_policy), "behaviour_stack": cfg.stack}
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     return make_vector_env(cfg.envs, workers=cfg.workers, env_cls=env_cls, worlds=worlds, grid_source=cfg.sources(),
                            max_steps=cfg.n_steps if cfg.task == "gap" else None, **kw)
@@ -277,19 +278,17 @@ def claim_run(out: str | Path, *, resume: bool, overwrite: bool) -> dict[str, Pa
     """Check, before any work, that a run with stem ``out`` may write its files: a new run refuses an
     existing one (unless ``overwrite``, which replaces only a run folder gapperc wrote); ``resume``
     needs the earlier run's checkpoint and may replace its final files."""
-    from gapperc.files import MARK, OutputError, claim_outputs
+    from gapperc.files import OutputError, claim_output, claim_outputs
 
     paths = run_paths(out)
     run = paths["run"]
     if resume:
         if not paths["state"].is_file():
             raise ConfigError(f"{run}: nothing to resume (no checkpoint of that run)")
-    elif run.exists():
-        if not overwrite:
-            raise OutputError(f"run {run} exists (pass --resume to continue it or --overwrite to start again)")
-        if not (run / MARK).is_file():
-            raise OutputError(f"run {run} holds files gapperc did not write; it is never replaced, "
-                              "choose another --out")
+    elif run.exists() and not overwrite:
+        raise OutputError(f"run {run} exists (pass --resume to continue it or --overwrite to start again)")
+    else:
+        claim_output(run, folder=True, overwrite=True, what="run")  # replaced only if gapperc wrote it
     claim_outputs([paths[k] for k in ("policy", "metrics", "card", "curve")], overwrite=overwrite or resume,
                   what="checkpoint")
     return paths
@@ -300,13 +299,13 @@ def _open_run(paths: dict, resume: bool, history: list[dict]) -> None:
     the checkpoint's iterations (the ones after it are computed again, identically)."""
     import shutil
 
-    from gapperc.files import MARK
+    from gapperc.files import mark_folder
 
     run = paths["run"]
     if not resume and run.exists():
         shutil.rmtree(run)
     run.mkdir(parents=True, exist_ok=True)
-    (run / MARK).write_text("written by gapperc; `--overwrite` may replace this folder\n")
+    mark_folder(run)
     write_text(paths["history"], "".join(json.dumps(h) + "\n" for h in history))
 
 
@@ -345,7 +344,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     try:
         while it < cfg.iterations:
             t0 = time.monotonic()
-            seed = int(np.random.SeedSequence(cfg.seed, spawn_key=(it,)).generate_state(1)[0] % 2**31)
+            seed = derived_seed(cfg.seed, it)
             for group in opt.param_groups:
                 group["lr"] = learning_rate(cfg, step)
             buf = collect(net, env, cfg, seed, gen)
@@ -403,7 +402,7 @@ def _measure_saved(policy: Path, cfg, worlds, it, step, wall_s) -> dict:
     test = {}
     for src in MIX:
         res = evaluate_policy(policy, worlds=worlds, grid_source=src, episodes=cfg.eval_episodes,
-                              seed=10_000 + cfg.seed, workers=cfg.workers, gap_policy=cfg.gap_policy or None,
+                              seed=cfg.eval_seed, workers=cfg.workers, gap_policy=cfg.gap_policy or None,
                               stack=cfg.stack)
         test[src] = {k: res[k] for k in ("n_episodes", "success_rate", "mean_time_s", "mean_contact_steps",
                                          "failures")}
@@ -414,12 +413,11 @@ def _measure(net, cfg, worlds, it, step, wall_s, sources) -> dict:
     """Deterministic success on the test doorways, per grid source (policy_eval's episodes)."""
     from gapperc.learn.policy_eval import make_env, run_episode, summarise
 
-    gap = load_policy(cfg.gap_policy, "gap_policy")[0] if cfg.task == "selector" and cfg.gap_policy else None
     net.eval()
     test = {}
     for src in sources:
-        env = make_env(cfg.kind, worlds, src, gap_policy=gap, stack=cfg.stack)
-        res = [run_episode(net, env, e, 10_000 + cfg.seed) for e in range(cfg.eval_episodes)]
+        env = make_env(cfg.kind, worlds, src, gap_policy=cfg.gap_policy or None, stack=cfg.stack)
+        res = [run_episode(net, env, e, cfg.eval_seed) for e in range(cfg.eval_episodes)]
         test[src] = summarise(res)
         env.close()
     net.train()

@@ -78,3 +78,13 @@ class PolicyController:
             torch.set_num_threads(1)
             self._pid = os.getpid()
         return greedy_action(self.net, obs)
+
+
+def gap_behaviour(gap_policy: str | None):
+    """The selection env's gap behaviour: the trained gap policy in checkpoint ``gap_policy``, or the
+    scripted one when None."""
+    if not gap_policy:
+        from gapperc.sim.scripted import scripted_gap
+
+        return scripted_gap
+    return PolicyController(load_policy(gap_policy, "gap_policy")[0])

@@ -12,7 +12,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from gapperc.errors import ConfigError
-from gapperc.learn.policies import PolicyController, greedy_action, load_policy
+from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy
+from gapperc.sim.physics import CONTROL_DT
 
 GRID_SOURCES = ("gt", "gt+noise", "lidar")
 STACKS = ("stack", "go_to_goal")
@@ -40,28 +41,34 @@ class EpisodeResult:
     gap_behaviour_steps: int
 
 
-def episode_seed(seed: int, episode: int) -> int:
-    return int(np.random.SeedSequence(seed, spawn_key=(episode,)).generate_state(1)[0] % 2**31)
+def derived_seed(seed: int, index: int) -> int:
+    """The seed of episode (or training iteration) ``index`` of a run seeded ``seed``, < 2**31."""
+    return int(np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(1)[0] % 2**31)
 
 
-def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str = "stack"):
-    """The environment a policy of ``kind`` is measured (and trained) in."""
-    from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
-    from gapperc.sim.scripted import scripted_gap
-
+def check_env(kind: str, grid_source: str, stack: str | None) -> None:
+    """ConfigError for a grid source, or (a selector's) behaviour stack, that :func:`make_env` does not know."""
     if grid_source not in GRID_SOURCES:
         raise ConfigError(f"unknown grid source {grid_source!r}; known: {', '.join(GRID_SOURCES)}")
+    if kind != "gap_policy" and stack not in STACKS:
+        raise ConfigError(f"unknown behaviour stack {stack!r}; known: {', '.join(STACKS)}")
+
+
+def make_env(kind: str, worlds, grid_source: str, *, gap_policy: str | None = None, stack: str = "stack"):
+    """The environment a policy of ``kind`` is measured in; a selector's runs over the gap policy in
+    checkpoint ``gap_policy`` (None: the scripted gap behaviour) and ``stack``."""
+    from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
+
+    check_env(kind, grid_source, stack)
     if kind == "gap_policy":
         return GapBehaviourEnv(worlds=worlds, grid_source=grid_source)
-    if stack not in STACKS:
-        raise ConfigError(f"unknown behaviour stack {stack!r}; known: {', '.join(STACKS)}")
-    gap = scripted_gap if gap_policy is None else PolicyController(gap_policy)
-    return BehaviourSelectionEnv(worlds=worlds, grid_source=grid_source, gap_behaviour=gap, behaviour_stack=stack)
+    return BehaviourSelectionEnv(worlds=worlds, grid_source=grid_source, gap_behaviour=gap_behaviour(gap_policy),
+                                 behaviour_stack=stack)
 
 
 def run_episode(net, env, episode: int, seed: int) -> EpisodeResult:
     """One deterministic episode of ``net`` in ``env`` on world ``episode % len(env.worlds)``."""
-    s = episode_seed(seed, episode)
+    s = derived_seed(seed, episode)
     wi = episode % len(env.worlds)
     obs, info = env.reset(seed=s, options={"world_index": wi})
     trail, contacts, ret, gap_steps = [env.sim.pose2d()[:2]], 0, 0.0, 0
@@ -77,7 +84,7 @@ def run_episode(net, env, episode: int, seed: int) -> EpisodeResult:
     cause = "success" if success else "tipped" if term else "stuck" if moved < STUCK_M else "timeout"
     m = env.world.meta
     return EpisodeResult(episode, env.world.name, m.door_type, float(m.width), s, success, env.steps,
-                         round(env.steps * 0.1, 1), cause, int(contacts), ret, gap_steps)
+                         round(env.steps * CONTROL_DT, 1), cause, int(contacts), ret, gap_steps)
 
 
 def summarise(results: list[EpisodeResult]) -> dict:
@@ -99,8 +106,7 @@ def _job(args):
 
     torch.set_num_threads(1)
     net, _ = load_policy(path, kind)
-    gap = load_policy(gap_policy, "gap_policy")[0] if gap_policy else None
-    env = make_env(kind, worlds, grid_source, gap_policy=gap, stack=stack)
+    env = make_env(kind, worlds, grid_source, gap_policy=gap_policy, stack=stack)
     return [run_episode(net, env, e, seed) for e in episodes]
 
 
@@ -117,7 +123,7 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
     if ck["kind"] != "gap_policy":
         gap_policy = gap_policy or ck["train"].get("gap_policy") or None
         stack = stack or ck["train"].get("stack", "stack")
-    make_env(ck["kind"], worlds[:1], grid_source)  # a bad grid source fails here, before any worker
+    check_env(ck["kind"], grid_source, stack)  # before any worker starts
     chunks = [list(c) for c in np.array_split(np.arange(episodes), max(1, min(workers, episodes))) if len(c)]
     jobs = [(str(path), ck["kind"], worlds, grid_source, [int(e) for e in c], seed, gap_policy, stack) for c in chunks]
     results: list[EpisodeResult] = []

@@ -32,7 +32,7 @@ from gapperc import robot
 from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY, GAP_EXIT, GRID_SIZE, tau_label
 from gapperc.sim.grid_source import GridSource, make_grid_source
-from gapperc.sim.labels import aux_labels, polar, sample_start, through_gap
+from gapperc.sim.labels import aux_labels, passed_gap, polar, reached, sample_start
 from gapperc.sim.physics import DriveParams, RobotSim
 from gapperc.sim.rewards import gap_reward, gap_reward_terms
 from gapperc.sim.scripted import Context, go_to_goal, scripted_gap
@@ -43,9 +43,9 @@ TIP_OVER_RAD = 1.2
 
 def _worlds(worlds) -> list[World]:
     if worlds is None or isinstance(worlds, str):
-        from gapperc.world import make_world_set
+        from gapperc.world import world_set
 
-        return make_world_set(worlds or "train")
+        return world_set(worlds or "train")
     worlds = list(worlds)
     if not worlds:
         raise ConfigError("no worlds given")
@@ -114,8 +114,7 @@ class _Base(gym.Env):
         return {"grid": self.grid[None].astype(np.uint8), "state": self.states.copy()}
 
     def _reached(self, marker: int) -> bool:
-        d = self.sim.pose2d()[:2] - np.asarray(self.world.meta.markers[marker])[:2]
-        return float(np.hypot(*d)) < robot.MARKER_REACH_M
+        return reached(self.world, self.sim.pose2d(), marker)
 
     def _tipped(self) -> bool:
         p = self.sim.pose6()
@@ -160,7 +159,7 @@ class GapBehaviourEnv(_Base):
         terms = gap_reward_terms(prev_xy, p[:2], p[5], tgt, self.states[0, 6], p[3], p[4], a, self.prev_action,
                                  self.states[0, 0])
         self.prev_action = a.astype(np.float32)
-        success = self.target == GAP_EXIT and self._reached(GAP_EXIT) and through_gap(self.world, self.sim.pose2d())
+        success = self.target == GAP_EXIT and passed_gap(self.world, self.sim.pose2d())
         terminated = bool(success or self._tipped())
         truncated = bool(not terminated and self.steps >= self.max_steps)
         return self._obs(), gap_reward(terms), terminated, truncated, self._info(terms, success)

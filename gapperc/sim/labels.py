@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from gapperc import robot
-from gapperc.grid import GRID_RES, GRID_SIZE, wrap_angle
+from gapperc.grid import GAP_EXIT, GRID_RES, GRID_SIZE, wrap_angle
 from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.world.world import World
 
@@ -21,11 +21,22 @@ def aux_labels(world: World, pose: np.ndarray) -> np.ndarray:
     return np.concatenate([[world.meta.width], polar(pose, m[1]), polar(pose, m[2])]).astype(np.float32)
 
 
+def reached(world: World, pose: np.ndarray, marker: int) -> bool:
+    """Whether the robot at ``pose`` (x, y, ...) is within reach of marker ``marker`` (0..3 = m1..m4)."""
+    d = np.asarray(pose)[:2] - np.asarray(world.meta.markers[marker])[:2]
+    return float(np.hypot(*d)) < robot.MARKER_REACH_M
+
+
 def through_gap(world: World, pose: np.ndarray) -> bool:
     """Whether the robot's whole footprint at ``pose`` (3,) lies past the wall's exit face."""
     m = world.meta
     ahead = (robot.footprint_corners(pose) - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2]
     return bool(ahead.min() > m.wall_thickness / 2)
+
+
+def passed_gap(world: World, pose: np.ndarray) -> bool:
+    """The gap behaviour's success: the exit marker (world m3) reached with the whole footprint past the wall."""
+    return reached(world, pose, GAP_EXIT) and through_gap(world, pose)
 
 
 def footprint_free(world: World, pose: np.ndarray) -> bool:

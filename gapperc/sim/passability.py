@@ -7,7 +7,7 @@ import numpy as np
 
 from gapperc import robot
 from gapperc.grid import GAP_ENTRY, GAP_EXIT
-from gapperc.sim.labels import sample_start, through_gap
+from gapperc.sim.labels import passed_gap, sample_start
 from gapperc.sim.physics import RobotSim
 from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.world.world import World
@@ -40,7 +40,7 @@ def attempt_gap(world: World, *, seed: int = 0, max_steps: int = 300, start=None
         a = scripted_gap(None, Context(world, sim.pose2d(), m3))
         sim.step(a[0] * sim.drive.v_max, a[1] * sim.drive.w_max)
         touched += sim.contacts_with() > 0
-        if np.hypot(*(sim.pose2d()[:2] - m3)) < robot.MARKER_REACH_M and through_gap(world, sim.pose2d()):
+        if passed_gap(world, sim.pose2d()):
             return GapAttempt(True, step, sim.pose2d(), int(touched))
     return GapAttempt(False, max_steps, sim.pose2d(), int(touched))
 
