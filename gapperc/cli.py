@@ -492,6 +492,50 @@ def train_selector(
 
 @app.command()
 @guarded
+def evaluate(
+    out: Path = typer.Option(..., "--out", help="Output folder: trials.csv, summary.json, table.md, report.html."),
+    modes: str = typer.Option("stack,manual,auto", help="Comma-separated modes: stack, manual, auto."),
+    worlds: str = typer.Option("test", help="World set (a name: test, narrow, sweep, ...; or a folder)."),
+    grid_source: GridSource = typer.Option(GridSource.lidar, help="Grids the stack and the policies see."),
+    trials: int = typer.Option(30, min=1, help="Trials per mode (trial k on world k mod the set's size)."),
+    seed: int = typer.Option(0, **SEED),
+    workers: int = typer.Option(1, min=1, help="Processes running trials."),
+    gap_policy: Optional[str] = typer.Option(None, help="Gap policy checkpoint, or 'scripted' [default: the "
+                                                        "committed one for the grid source]."),
+    selector: Optional[Path] = typer.Option(None, help="Selector checkpoint for auto [default: policies/"
+                                                       "selector_rl.pt]."),
+    time_limit: float = typer.Option(90.0, callback=positive, help="Seconds a trial may take."),
+    stall: float = typer.Option(30.0, callback=positive, help="Seconds without progress after which it gives up."),
+    overwrite: bool = typer.Option(False, help="Replace an earlier evaluation folder."),
+) -> None:
+    """The paper's Table I: paired trials of the behaviour stack, manual and autonomous selection."""
+    from tqdm import tqdm
+
+    from gapperc.evaluate.trials import EvalConfig, write_evaluation
+
+    cfg = EvalConfig(modes=tuple(m.strip() for m in modes.split(",") if m.strip()), worlds=worlds,
+                     grid_source=grid_source.value, trials=trials, seed=seed, gap_policy=gap_policy,
+                     selector=str(selector) if selector else None, time_limit_s=time_limit, stall_s=stall)
+    bars = []  # made when the first trial ends, after every check has passed
+
+    def progress(n):
+        if not bars:
+            bars.append(tqdm(total=len(cfg.modes) * cfg.trials, unit="trial", dynamic_ncols=True))
+        bars[0].update(n)
+
+    try:
+        summary = write_evaluation(cfg, out, workers=workers, overwrite=overwrite, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    for mode, s in summary["modes"].items():
+        typer.echo(f"{mode}: success {s['success_rate']:.1%} over {s['trials']} trials, mean time "
+                   f"{s['mean_time_s']:.1f} s, causes {s['causes']}")
+    typer.echo(f"wrote {out}/ (trials.csv, summary.json, table.md, report.html)")
+
+
+@app.command()
+@guarded
 def demo(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Output folder."),
     overwrite: bool = typer.Option(False,

@@ -69,7 +69,7 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
         rows["grid_lidar"].append(np.packbits(obs["grid"][0], axis=-1) if lidar else np.zeros(PACKED, np.uint8))
         rows["grid_noise"].append(np.packbits(noisy.corrupt(gt, rng), axis=-1) if noisy
                                   else np.zeros(PACKED, np.uint8))
-        rows["states3"].append(env.source.states(pose) if spec.three_state
+        rows["states3"].append(env.source.states_at(pose) if spec.three_state
                                else np.zeros((GRID_SIZE, GRID_SIZE), np.uint8))
         rows["state"].append(obs["state"])
         rows["goal"].append(goal)

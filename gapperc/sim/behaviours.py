@@ -14,6 +14,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from gapperc.grid import OCCUPIED, UNKNOWN
 from gapperc.sim.planner import Footprint, HybridAStar, PlannerConfig
 
 
@@ -22,7 +23,9 @@ class Situation:
     """What the behaviours decide on: ``grid`` (80, 80) 0 free / 1 blocked, ``goal`` (x, y) in
     base_link (None without a goal), ``roll``/``pitch`` (rad), ``operator`` a normalised [v, w]
     command or None, ``tau`` the selection output (None without a selector), ``obs`` the policy
-    observation handed to the gap behaviour."""
+    observation handed to the gap behaviour. ``states`` (80, 80) FREE / OCCUPIED / UNKNOWN, when
+    the perception stack gives them: the stack then treats only OCCUPIED as an obstacle and plans
+    through UNKNOWN at a cost, as a real stack does; without them every blocked cell is an obstacle."""
 
     grid: np.ndarray
     goal: np.ndarray | None = None
@@ -31,6 +34,16 @@ class Situation:
     operator: np.ndarray | None = None
     tau: float | None = None
     obs: dict | None = None
+    states: np.ndarray | None = None
+
+    @property
+    def occupied(self) -> np.ndarray:
+        """(80, 80) bool: the cells the stack must not touch."""
+        return self.grid > 0 if self.states is None else self.states == OCCUPIED
+
+    @property
+    def unknown(self) -> np.ndarray | None:
+        return None if self.states is None else self.states == UNKNOWN
 
 
 @dataclass(frozen=True)
@@ -91,11 +104,12 @@ class Decollide:
         self.cand = np.column_stack([dd.ravel(), tt.ravel()])
 
     def decide(self, s):
-        if not self.footprint.collides(s.grid, 0.0, 0.0, 0.0)[0]:
+        occ = s.occupied
+        if not self.footprint.collides(occ, 0.0, 0.0, 0.0)[0]:
             return Decision(self.name, False, "footprint free")
         d, th = self.cand[:, 0], self.cand[:, 1]
         x, y = d * np.cos(th / 2), d * np.sin(th / 2)
-        free = ~self.footprint.collides(s.grid, x, y, th)
+        free = ~self.footprint.collides(occ, x, y, th)
         if not free.any():
             return Decision(self.name, True, "fatal cost in footprint, no free pose nearby", np.zeros(2))
         k = int(np.argmin(np.where(free, np.abs(d) + 0.2 * np.abs(th), np.inf)))
@@ -142,7 +156,7 @@ class PathFollow:
         dist = math.hypot(*goal)
         if dist > self.horizon:
             goal = goal * (self.horizon / dist)
-        self.plan = self.planner.plan(s.grid, (float(goal[0]), float(goal[1])))
+        self.plan = self.planner.plan(s.occupied, (float(goal[0]), float(goal[1])), unknown=s.unknown)
         if not self.plan.found:
             return Decision(self.name, True, "no contact-free path", np.zeros(2))
         p = self.plan.poses
@@ -157,10 +171,12 @@ class PathFollow:
 
 
 class Arbiter:
-    """Runs the highest-priority admissible behaviour; ``log`` keeps every step's decisions."""
+    """Runs the highest-priority admissible behaviour; ``log`` keeps every step's decisions (the
+    last ``keep`` steps; None keeps all)."""
 
-    def __init__(self, behaviours: list):
+    def __init__(self, behaviours: list, keep: int | None = None):
         self.behaviours = behaviours
+        self.keep = keep
         self.log: list[list[Decision]] = []
 
     def step(self, s: Situation) -> Decision:
@@ -172,6 +188,8 @@ class Arbiter:
                 chosen = d
                 break
         self.log.append(decisions)
+        if self.keep is not None and len(self.log) > self.keep:
+            del self.log[: len(self.log) - self.keep]
         return chosen or Decision("idle", True, "nothing admissible", np.zeros(2))
 
     def running(self) -> list[str]:
@@ -193,14 +211,19 @@ def behaviour_stack(gap_policy=None, planner: PlannerConfig | None = None) -> Ar
 
 class StackController:
     """The stack as a ``(obs, ctx) -> [v, w]`` behaviour for :class:`BehaviourSelectionEnv` (its τ <= 0.5
-    branch): goal from ``obs["goal"]`` (distance, angle), grid from ``obs["grid"]``, tilt from the state."""
+    branch): goal from ``obs["goal"]`` (distance, angle), grid from ``obs["grid"]`` and, when the env
+    hands them over, the three states from ``obs["states"]``; tilt from the state. ``last`` is the
+    decision of the latest step."""
 
     def __init__(self, planner: PlannerConfig | None = None):
         planner = planner or PlannerConfig()
-        self.arbiter = Arbiter([OrientationCorrection(), Decollide(planner.margin), PathFollow(planner)])
+        self.arbiter = Arbiter([OrientationCorrection(), Decollide(planner.margin), PathFollow(planner)], keep=1)
+        self.last: Decision | None = None
 
     def __call__(self, obs, ctx=None) -> np.ndarray:
         dist, ang = (float(v) for v in obs["goal"])
         goal = np.array([dist * math.cos(ang), dist * math.sin(ang)])
         state = obs["state"][0]
-        return self.arbiter.step(Situation(obs["grid"][0], goal, float(state[1]), float(state[2]), obs=obs)).action
+        self.last = self.arbiter.step(Situation(obs["grid"][0], goal, float(state[1]), float(state[2]), obs=obs,
+                                                states=obs.get("states")))
+        return self.last.action

@@ -14,11 +14,13 @@ world marker (``"m2"``, ``"m3"``).
 goal marker (m1, then m4 once m1 is reached) in base_link; action τ in [0, 1]: τ > 0.5 runs the
 gap behaviour (a callable ``f(obs, ctx) -> [v, w]``; the scripted one by default), otherwise the
 behaviour stack (``gapperc.sim.behaviours.StackController``: Hybrid A* path follow, decollide,
-orientation correction, over the same grid; ``"go_to_goal"`` for a plain controller). Targets m1 → m2 → m3 → m4,
+orientation correction, planning on the grid source's three states so that unknown space costs but
+does not block; ``"go_to_goal"`` for a plain controller). Targets m1 → m2 → m3 → m4,
 each reached within 0.5 m; reward 1 - τ² while the target is m1 or m4, 1 - (τ - 1)² while m2 or m3. Start
 uniform in a 1.5 m disc centred 4.5 m before m2, heading uniform. Success (terminated) on
 reaching m4; truncated after 300 steps (30 s). ``info`` carries ``aux`` [w, m2_dist, m2_angle,
-m3_dist, m3_angle] and ``tau_label``.
+m3_dist, m3_angle], ``tau_label`` and, after a step, ``behaviour``: the one that ran (``gap_behaviour``
+or the stack's ``path_follow``, ``decollide``, ``orientation_correction``).
 """
 from __future__ import annotations
 
@@ -217,7 +219,13 @@ class BehaviourSelectionEnv(_Base):
         obs = self._obs()
         ctx = Context(self.world, self.sim.pose2d(), self._goal_xy())
         use_gap = tau > 0.5
-        a = np.clip(np.asarray((self.gap_behaviour if use_gap else self.behaviour_stack)(obs, ctx), np.float64), -1, 1)
+        if use_gap:
+            a, ran = self.gap_behaviour(obs, ctx), "gap_behaviour"
+        else:
+            a = self.behaviour_stack({**obs, "states": self.source.states()}, ctx)
+            last = getattr(self.behaviour_stack, "last", None)
+            ran = last.behaviour if last is not None else "stack"
+        a = np.clip(np.asarray(a, np.float64), -1, 1)
         self._drive(a)
         while self.target < 3 and self._reached(self.target):
             self.target += 1
@@ -225,5 +233,5 @@ class BehaviourSelectionEnv(_Base):
         reward = 1.0 - (tau - label) ** 2
         terminated = bool(success or self._tipped())
         truncated = bool(not terminated and self.steps >= self.max_steps)
-        return self._obs(), reward, terminated, truncated, self._info({"success": success, "gap_behaviour": use_gap,
-                                                                      "command": a.astype(np.float32)})
+        return self._obs(), reward, terminated, truncated, self._info(
+            {"success": success, "gap_behaviour": use_gap, "behaviour": ran, "command": a.astype(np.float32)})

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Callable, Protocol
 import numpy as np
 
 from gapperc.errors import ConfigError
-from gapperc.grid import CELL_X, CELL_Y, GRID_CENTRE, GRID_SIZE
+from gapperc.grid import CELL_X, CELL_Y, FREE, GRID_CENTRE, GRID_SIZE, OCCUPIED, UNKNOWN
 from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.sim.physics import CONTROL_DT, RobotSim
 from gapperc.world.doorway import swing_leaves
@@ -27,6 +27,11 @@ class GridSource(Protocol):
 
     def observe(self, sim: RobotSim) -> np.ndarray:
         """(80, 80) uint8 grid at the robot's current pose, after a step (or the reset)."""
+        ...
+
+    def states(self) -> np.ndarray:
+        """(80, 80) uint8 FREE / OCCUPIED / UNKNOWN of the last observation (what a behaviour stack
+        plans on: its binary grid is ``states != FREE``)."""
         ...
 
 
@@ -47,13 +52,20 @@ class _LeafTracking:
 
 
 class GroundTruthSource(_LeafTracking):
+    """The paper's training map: every cell known, free (0) or occupied (1), so its three states
+    are the grid itself."""
+
     def reset(self, world, sim, rng):
         self._base_world = self.world = world
         self._angles = np.zeros(len(sim.leaf_joints))
 
     def observe(self, sim):
         self.sync(sim)
-        return ground_truth_grids(self.world, sim.pose2d()[None])[0]
+        self._states = ground_truth_grids(self.world, sim.pose2d()[None])[0]
+        return self._states
+
+    def states(self):
+        return self._states
 
     @staticmethod
     def observe_many(sources: list[GroundTruthSource], sims: list[RobotSim]) -> list[np.ndarray]:
@@ -67,7 +79,7 @@ class GroundTruthSource(_LeafTracking):
         for idx in groups.values():
             grids = ground_truth_grids(sources[idx[0]].world, np.stack([sims[i].pose2d() for i in idx]))
             for i, g in zip(idx, grids):
-                out[i] = g
+                out[i] = sources[i]._states = g
         return out
 
 
@@ -120,7 +132,8 @@ class LidarGridSource(_LeafTracking):
     def _fuse(self, scan, true, believed) -> None:
         self.stack.update(scan, believed)
         if self.on_revolution is not None:
-            self.on_revolution(Revolution(scan, true, believed, self.states(believed.pose2d(np.array([scan.end]))[0])))
+            end = believed.pose2d(np.array([scan.end]))[0]
+            self.on_revolution(Revolution(scan, true, believed, self.states_at(end)))
 
     def _believed(self, pose6):
         from gapperc.sensors import drifted
@@ -140,9 +153,13 @@ class LidarGridSource(_LeafTracking):
         believed = Trajectory(np.array([t0, t1]), np.stack([before, self._believed(now)]))
         self._fuse(self.lidar.scan(true, t0, t1), true, believed)
         self._last = now
-        return self.stack.grid(self._believed(now)[[0, 1, 5]])
+        self._states = self.states_at(self._believed(now)[[0, 1, 5]])
+        return (self._states != FREE).astype(np.uint8)
 
-    def states(self, pose: np.ndarray) -> np.ndarray:
+    def states(self):
+        return self._states
+
+    def states_at(self, pose: np.ndarray) -> np.ndarray:
         """The perception stack's three-state grid (80, 80) at ``pose`` (3,) (FREE / OCCUPIED /
         UNKNOWN), from everything fused so far."""
         return self.stack.states(np.asarray(pose, float)[None])[0]
@@ -171,10 +188,15 @@ class NoisyGroundTruthSource(GroundTruthSource):
         self.rng = rng
 
     def observe(self, sim):
-        return self.corrupt(super().observe(sim), self.rng)
+        self._states = self.corrupt_states(super().observe(sim), self.rng)
+        return (self._states != FREE).astype(np.uint8)
 
     def corrupt(self, g: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """A ground-truth grid (80, 80) with this source's lidar-like errors, drawn from ``rng``."""
+        return (self.corrupt_states(g, rng) != FREE).astype(np.uint8)
+
+    def corrupt_states(self, g: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """:meth:`corrupt` as three states: the cells it hides (shadows, out of view) UNKNOWN."""
         occ = g.astype(bool)
         k = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
         j = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
@@ -188,8 +210,8 @@ class NoisyGroundTruthSource(GroundTruthSource):
         holes = occ & (rng.random(occ.shape) < self.p_hole)
         out = (occ | grow | (rng.random(occ.shape) < self.p_speckle)) & ~holes
         shadow = occ[self._ri, self._ci].any(axis=0) & ~occ  # an obstacle between the robot and the cell
-        out |= shadow | (self._dist > self.view_m)
-        return out.astype(np.uint8)
+        hidden = (shadow | (self._dist > self.view_m)) & ~out
+        return np.where(out, OCCUPIED, np.where(hidden, UNKNOWN, FREE)).astype(np.uint8)
 
 
 def make_grid_source(name: str, **kw) -> GridSource:

@@ -41,6 +41,9 @@ class PlannerConfig:
     """Cost of a turn on the spot, per rad (as metres)."""
     goal_tolerance: float = 0.3
     max_expansions: int = 20000
+    unknown_cost: float = 0.1
+    """Extra cost per metre driven with the robot's centre on an unknown cell: unknown space is
+    traversable at a cost, never an obstacle (costmap_2d's ``allow_unknown``)."""
 
 
 class Footprint:
@@ -183,11 +186,13 @@ class HybridAStar:
         e, m = np.array(ends), np.array(mids)
         return e[:, 0], e[:, 1], e[:, 2], np.array(cs), m
 
-    def plan(self, occ: np.ndarray, goal_xy, start=(0.0, 0.0, 0.0)) -> Plan:
+    def plan(self, occ: np.ndarray, goal_xy, start=(0.0, 0.0, 0.0), unknown: np.ndarray | None = None) -> Plan:
         """A contact-free path from ``start`` to within ``goal_tolerance`` of ``goal_xy`` over the
-        binary grid ``occ`` (80, 80: non-zero is blocked)."""
+        binary grid ``occ`` (80, 80: non-zero is blocked). ``unknown`` (80, 80) bool: cells that
+        cost ``unknown_cost`` per metre to cross (an admissible heuristic still, as it ignores them)."""
         cfg = self.cfg
         occ = np.asarray(occ)
+        unknown = None if unknown is None or not cfg.unknown_cost else np.asarray(unknown, bool)
         # the robot's centre keeps at least its half width from every obstacle edge: admissible
         h = distance_heuristic(occ, goal_xy, robot.WIDTH_M / 2 + cfg.margin - 1e-6)
         clear = clearance(occ)
@@ -228,6 +233,10 @@ class HybridAStar:
             n_c = len(xs)
             both = self.footprint.collides(occ, np.r_[xs, mid[:, 0]], np.r_[ys, mid[:, 1]], np.r_[ts, mid[:, 2]], clear)
             free = ~(both[:n_c] | both[n_c:])
+            if unknown is not None:
+                r, c = cell_of(xs, ys)
+                r, c = np.clip(np.round(r).astype(int), 0, 79), np.clip(np.round(c).astype(int), 0, 79)
+                cs = cs + cfg.unknown_cost * cfg.step * unknown[r, c]
             hs = heur(xs, ys)
             for i in np.flatnonzero(free & np.isfinite(hs)):
                 child = (float(xs[i]), float(ys[i]), float(ts[i]))

@@ -1,4 +1,6 @@
-"""Named world sets: ``train`` (98, as in the paper), ``test`` (30 unseen), ``smoke`` (3)."""
+"""Named world sets: ``train`` (98, as in the paper), ``test`` (30 unseen), ``smoke`` (3), and two
+for the evaluation beyond the paper: ``narrow`` (20 unseen gaps of 0.70–0.77 m, too narrow to pass)
+and ``sweep`` (18 unseen gaps from 0.78 to 0.95 m, evenly spaced)."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,11 +10,15 @@ from gapperc.world.doorway import DoorwayConfig, make_doorway
 from gapperc.world.world import World
 
 SETS = {
-    # name: (count, seed stream, forced door types or None)
-    "train": (98, 20210001, None),
-    "test": (30, 20210002, None),
-    "smoke": (3, 20210003, ("plain", "single", "double")),
+    # name: (count, seed stream, forced door types or None, forced widths (min, max) or None)
+    "train": (98, 20210001, None, None),
+    "test": (30, 20210002, None, None),
+    "smoke": (3, 20210003, ("plain", "single", "double"), None),
+    "narrow": (20, 20210004, None, (0.70, 0.77)),
+    "sweep": (18, 20210005, None, (0.78, 0.95)),
 }
+EVEN_WIDTHS = {"sweep"}
+"""Sets whose widths are spaced evenly over their range instead of drawn."""
 
 
 def world_seed(stream: int, index: int) -> int:
@@ -24,10 +30,12 @@ def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[W
     """The named set's worlds, a pure function of its name and ``config``."""
     if name not in SETS:
         raise WorldError(f"unknown world set {name!r}; known: {', '.join(SETS)}")
-    count, stream, types = SETS[name]
+    count, stream, types, widths = SETS[name]
+    if widths is not None:
+        even = np.linspace(*widths, count) if name in EVEN_WIDTHS else None
     return [
-        make_doorway(config, seed=world_seed(stream, i), door_type=types[i] if types else None,
-                     name=f"{name}_{i:03d}")
+        make_doorway(config if widths is None else config.replace(width=widths if even is None else (even[i],) * 2),
+                     seed=world_seed(stream, i), door_type=types[i] if types else None, name=f"{name}_{i:03d}")
         for i in range(count)
     ]
 

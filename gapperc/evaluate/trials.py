@@ -1,0 +1,447 @@
+"""The paper's Table I experiment: paired trials of the behaviour stack, manual gap-behaviour
+selection and autonomous selection, each trial a pure function of (mode, world, seed).
+
+A trial is ``BehaviourSelection-v0`` from its start distribution (a 1.5 m disc 4.5 m before m2, any
+heading) to m4, run by one *mode*'s τ:
+
+- ``stack``: τ = 0 throughout, the behaviour stack alone with a waypoint behind the gap (1 action).
+- ``manual``: a simulated operator, as the paper's protocol has it: one waypoint; the gap
+  behaviour switched on when the robot has reached m1 (it waits near the gap, 1.5 m before its
+  entrance, where the stack hands over) and back to the stack once the whole footprint is past
+  the wall's exit face (3 actions). The operator watches the robot, not the grid.
+- ``auto``: the selector's greedy τ on every step (1 action).
+
+Every mode ends on success (m4 reached), on tipping over, after ``stall_s`` without progress (the
+distance to m4 not shrinking by ``progress_m``: the stack gives up) or at ``time_limit_s``. Seeds
+are paired: trial k of every mode starts from the same pose on the same world with the same sensor
+noise.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from gapperc import robot
+from gapperc.errors import ConfigError
+from gapperc.grid import GAP_ENTRY
+from gapperc.sim.labels import through_gap
+from gapperc.sim.physics import CONTROL_DT
+
+MODES = ("stack", "manual", "auto")
+GRID_SOURCES = ("gt", "gt+noise", "lidar")
+BEHAVIOURS = ("path_follow", "decollide", "orientation_correction", "gap_behaviour")
+CAUSES = ("success", "tipped", "oscillation", "switched_too_early", "switched_too_late", "no_path", "collision",
+          "stuck", "timeout")
+"""Why a trial ended, the first rule that holds (see :func:`failure_cause`)."""
+OSCILLATION_SWITCHES = 3
+"""Hand-overs from the gap behaviour to decollide in one trial from which it counts as oscillation."""
+POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
+DEFAULT_GAP_POLICY = {"gt": "gap_policy_gt.pt", "gt+noise": "gap_policy_lidar.pt", "lidar": "gap_policy_lidar.pt"}
+"""The committed gap policy for each grid source: the one trained (or fine-tuned) on such grids."""
+DEFAULT_SELECTOR = "selector_rl.pt"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    modes: tuple[str, ...] = MODES
+    worlds: str = "test"
+    """A world set name or folder; trial k runs on world k mod its size."""
+    grid_source: str = "lidar"
+    trials: int = 30
+    seed: int = 0
+    gap_policy: str | None = None
+    """A gap policy checkpoint; None: the committed one for the grid source, ``scripted``: the
+    privileged scripted gap behaviour."""
+    selector: str | None = None
+    """A selector checkpoint (RL or supervised); None: the committed RL selector."""
+    time_limit_s: float = 90.0
+    stall_s: float = 30.0
+    progress_m: float = 0.1
+
+    def __post_init__(self):
+        bad = [m for m in self.modes if m not in MODES]
+        if bad or not self.modes:
+            raise ConfigError(f"unknown mode {', '.join(map(repr, bad)) or '(none given)'}; known: {', '.join(MODES)}")
+        if len(set(self.modes)) != len(self.modes):
+            raise ConfigError(f"a mode is named twice in {','.join(self.modes)}")
+        if self.grid_source not in GRID_SOURCES:
+            raise ConfigError(f"unknown grid source {self.grid_source!r}; known: {', '.join(GRID_SOURCES)}")
+        if self.trials < 1:
+            raise ConfigError(f"need at least one trial, got {self.trials}")
+        if not (self.time_limit_s > 0 and self.stall_s > 0 and self.progress_m >= 0):
+            raise ConfigError("time_limit_s and stall_s must be > 0 and progress_m >= 0")
+
+    @property
+    def gap_policy_path(self) -> str | None:
+        """The gap policy checkpoint the trials use (None: the scripted gap behaviour)."""
+        if self.gap_policy == "scripted":
+            return None
+        return self.gap_policy or str(POLICIES_DIR / DEFAULT_GAP_POLICY[self.grid_source])
+
+    @property
+    def selector_path(self) -> str:
+        return self.selector or str(POLICIES_DIR / DEFAULT_SELECTOR)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One trial's row of ``trials.csv``. Times in s; ``*_s`` the time each behaviour ran."""
+
+    mode: str
+    trial: int
+    world: str
+    door_type: str
+    width: float
+    passable: bool
+    seed: int
+    success: bool
+    time_s: float
+    cause: str
+    operator_actions: int
+    switches: int
+    reached_m1: bool
+    through_gap: bool
+    contact_steps: int
+    path_follow_s: float
+    decollide_s: float
+    orientation_correction_s: float
+    gap_behaviour_s: float
+    wedged: bool
+    """Ended (unsuccessfully) with the robot touching the frame or leaves, or part of it inside the wall."""
+
+
+@dataclass(frozen=True)
+class Trace:
+    """What a trial did, step by step: ``poses`` (n + 1, 3) map x, y, yaw from the start;
+    ``behaviours`` (n,) index into BEHAVIOURS of the behaviour that ran each step."""
+
+    poses: np.ndarray
+    behaviours: np.ndarray
+
+
+class Operator:
+    """τ of the ``stack`` and ``manual`` modes from what the operator sees; ``actions`` counts the
+    operator's inputs (the waypoint is the first)."""
+
+    def __init__(self, mode: str):
+        self.mode, self.on, self.actions = mode, False, 1
+
+    def tau(self, env, obs=None) -> float:
+        if self.mode == "manual":
+            if not self.on and self.actions == 1 and env.target >= GAP_ENTRY:
+                self.on, self.actions = True, 2
+            elif self.on and through_gap(env.world, env.sim.pose2d()):
+                self.on, self.actions = False, 3
+        return float(self.on)
+
+
+def _wall_depth(world, pose) -> float:
+    """Signed distance (m) of the robot's centre from the wall's mid-plane along the direction of travel."""
+    m = world.meta
+    return float((np.asarray(pose)[:2] - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2])
+
+
+def _in_wall(world, pose) -> bool:
+    """Whether part of the footprint lies within the wall's slab (in the opening)."""
+    m = world.meta
+    depth = (robot.footprint_corners(pose) - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2]
+    return bool(depth.min() < m.wall_thickness / 2 and depth.max() > -m.wall_thickness / 2)
+
+
+def failure_cause(*, success: bool, tipped: bool, names: list[str], early_switch: bool, late_switch: bool,
+                  no_path_end: bool, wedged: bool, gave_up: bool) -> str:
+    """The first rule that holds, in the order of :data:`CAUSES`: tipped; ``OSCILLATION_SWITCHES``
+    hand-overs from the gap behaviour to decollide; the gap behaviour handed back to the stack at
+    the gap (within reach of m2 or past it) before the robot was through, and it never got through;
+    the stack, not the gap behaviour, ran when the robot arrived there and the gap behaviour only
+    later; the stack ran at the end with no contact-free path; the robot wedged against the frame
+    or leaves; gave up without progress; out of time."""
+    if success:
+        return "success"
+    if tipped:
+        return "tipped"
+    if sum(a == "gap_behaviour" and b == "decollide" for a, b in zip(names, names[1:])) >= OSCILLATION_SWITCHES:
+        return "oscillation"
+    if early_switch:
+        return "switched_too_early"
+    if late_switch:
+        return "switched_too_late"
+    if no_path_end:
+        return "no_path"
+    if wedged:
+        return "collision"
+    return "stuck" if gave_up else "timeout"
+
+
+class Selector:
+    """τ of the ``auto`` mode: the selector network's greedy output for each observation."""
+
+    actions = 1
+
+    def __init__(self, net):
+        self.net = net
+
+    def tau(self, env, obs) -> float:
+        from gapperc.learn.policies import greedy_action
+
+        return float(greedy_action(self.net, obs)[0])
+
+
+def chooser(mode: str, selector_net=None):
+    """What sets τ in ``mode``: an :class:`Operator` (stack, manual) or a :class:`Selector` (auto)."""
+    return Selector(selector_net) if mode == "auto" else Operator(mode)
+
+
+def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) -> tuple[Trial, Trace]:
+    """Trial ``trial`` of ``mode`` in ``env`` (a BehaviourSelectionEnv with the evaluation's gap
+    behaviour and grid source): world ``trial mod len(env.worlds)``, seed ``seed``, τ from
+    ``choose.tau(env, obs)`` (:func:`chooser`), its ``actions`` the operator's inputs."""
+    obs, info = env.reset(seed=seed, options={"world_index": trial % len(env.worlds)})
+    world, m4 = env.world, np.asarray(env.world.meta.markers[3])[:2]
+    m2_depth = _wall_depth(world, world.meta.markers[GAP_ENTRY])
+    poses, names, contacts = [env.sim.pose2d()], [], 0
+    best, last_progress = float(np.hypot(*(poses[0][:2] - m4))), 0
+    stall, limit = round(cfg.stall_s / CONTROL_DT), round(cfg.time_limit_s / CONTROL_DT)
+    reached_m1 = passed = early = False
+    arrived, late, reasons = None, False, []
+    term = gave_up = False
+    while True:
+        tau = choose.tau(env, obs)
+        was_on = bool(names) and names[-1] == "gap_behaviour"
+        obs, _, term, _, info = env.step(np.array([tau], np.float32))
+        pose = env.sim.pose2d()
+        names.append(info["behaviour"])
+        reasons.append(env.behaviour_stack.last.reason if info["behaviour"] != "gap_behaviour" else "")
+        depth = _wall_depth(world, poses[-1])
+        if arrived is None and depth > m2_depth - robot.MARKER_REACH_M:
+            arrived = names[-1] == "gap_behaviour"  # whether the gap behaviour ran on arriving at the gap
+        late |= arrived is False and names[-1] == "gap_behaviour"
+        if was_on and names[-1] != "gap_behaviour" and not through_gap(world, poses[-1]) \
+                and depth > m2_depth - robot.MARKER_REACH_M:
+            early = True  # handed back at the gap, before the robot was through
+        contacts += env.sim.contacts_with() > 0
+        poses.append(pose)
+        reached_m1 |= env.target > 0
+        passed |= through_gap(world, pose)
+        d = float(np.hypot(*(pose[:2] - m4)))
+        if d < best - cfg.progress_m:
+            best, last_progress = d, env.steps
+        if term or env.steps >= limit:
+            break
+        if env.steps - last_progress >= stall:
+            gave_up = True
+            break
+    success = bool(info["success"])
+    early = early and not passed
+    tail = reasons[-stall // 2:]
+    no_path_end = names[-1] != "gap_behaviour" and sum(r == "no contact-free path" for r in tail) > len(tail) / 2
+    wedged = not success and (env.sim.contacts_with() > 0 or _in_wall(world, poses[-1]))
+    m = world.meta
+    cause = failure_cause(success=success, tipped=term and not success, names=names, early_switch=early,
+                          late_switch=late, no_path_end=no_path_end, wedged=wedged, gave_up=gave_up)
+    counts = {b: sum(n == b for n in names) for b in BEHAVIOURS}
+    row = Trial(mode, trial, world.name, m.door_type, round(float(m.width), 4), bool(m.passable), seed, success,
+                round(env.steps * CONTROL_DT, 1), cause, choose.actions, sum(a != b for a, b in zip(names, names[1:])),
+                reached_m1, passed, int(contacts), *(round(counts[b] * CONTROL_DT, 1) for b in BEHAVIOURS), wedged)
+    trace = Trace(np.array(poses, np.float32), np.array([BEHAVIOURS.index(n) for n in names], np.uint8))
+    return row, trace
+
+
+def trial_fields() -> list[str]:
+    return [f.name for f in fields(Trial)]
+
+
+_WORKER: dict = {}
+"""Per process: the evaluation's env and selector, built once (:func:`_init`)."""
+
+
+def _init(cfg: EvalConfig) -> None:
+    import torch
+
+    from gapperc.learn.policies import gap_behaviour, load_policy
+    from gapperc.sim.envs import BehaviourSelectionEnv
+    from gapperc.world import world_set
+
+    torch.set_num_threads(1)
+    env = BehaviourSelectionEnv(worlds=world_set(cfg.worlds), grid_source=cfg.grid_source,
+                                gap_behaviour=gap_behaviour(cfg.gap_policy_path),
+                                max_steps=round(cfg.time_limit_s / CONTROL_DT) + 1)
+    selector = load_policy(cfg.selector_path)[0] if "auto" in cfg.modes else None
+    _WORKER.update(cfg=cfg, env=env, selector=selector)
+
+
+def _one(pair: tuple[str, int]) -> tuple[Trial, Trace]:
+    from gapperc.learn.policy_eval import derived_seed
+
+    cfg = _WORKER["cfg"]
+    mode, k = pair
+    return run_trial(_WORKER["env"], mode, chooser(mode, _WORKER["selector"]), k, derived_seed(cfg.seed, k), cfg)
+
+
+def check_inputs(cfg: EvalConfig) -> list:
+    """Refuse what would fail later, before any trial runs: the worlds (and, for ``auto``, that one
+    of them has a passable gap), the checkpoints and their kinds. Returns the worlds."""
+    from gapperc.learn.policies import load_policy
+    from gapperc.world import world_set
+
+    worlds = world_set(cfg.worlds)
+    if not worlds:
+        raise ConfigError(f"world set {cfg.worlds!r} holds no worlds")
+    if "auto" in cfg.modes and not any(w.meta.passable for w in worlds):
+        raise ConfigError(f"world set {cfg.worlds!r} has no passable gap: the auto mode's selector has nothing to "
+                          f"select; run stack and manual on it")
+    if cfg.gap_policy_path is not None:
+        load_policy(cfg.gap_policy_path, "gap_policy")
+    if "auto" in cfg.modes:
+        _, ck = load_policy(cfg.selector_path)
+        if ck["kind"] == "gap_policy":
+            raise ConfigError(f"{cfg.selector_path}: a gap_policy checkpoint, expected a selector "
+                              f"(selector_rl or selector_supervised)")
+    return worlds
+
+
+def run_trials(cfg: EvalConfig, *, workers: int = 1, progress=None) -> tuple[list[Trial], list[Trace]]:
+    """Every (mode, trial) pair of ``cfg``, spread over ``workers`` processes; rows in (mode, trial)
+    order, the same at any worker count. ``progress(n)`` is called as trials finish."""
+    check_inputs(cfg)
+    pairs = [(mode, k) for mode in cfg.modes for k in range(cfg.trials)]
+    done: dict[tuple[str, int], tuple[Trial, Trace]] = {}
+    n_proc = max(1, min(workers, len(pairs)))
+    if n_proc == 1:
+        _init(cfg)
+        results = map(_one, pairs)
+        pool = None
+    else:
+        import multiprocessing as mp
+
+        pool = mp.get_context("fork").Pool(n_proc, initializer=_init, initargs=(cfg,))
+        results = pool.imap(_one, pairs)  # one trial a task: the bar moves and the load balances
+    try:
+        for pair, res in zip(pairs, results):
+            done[pair] = res
+            if progress is not None:
+                progress(1)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+    ordered = [done[p] for p in pairs]
+    return [r for r, _ in ordered], [t for _, t in ordered]
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float | None, float | None]:
+    """The Wilson score interval (95 %) of a success rate k / n."""
+    if n == 0:
+        return None, None
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def _rate(rows: list[Trial]) -> dict:
+    k, n = sum(r.success for r in rows), len(rows)
+    lo, hi = wilson(k, n)
+    ok = [r.time_s for r in rows if r.success]
+    return {"trials": n, "successes": k, "success_rate": k / n if n else None, "ci95": [lo, hi],
+            "mean_time_s": float(np.mean([r.time_s for r in rows])) if rows else None,
+            "mean_time_success_s": float(np.mean(ok)) if ok else None}
+
+
+def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
+    """``summary.json``: per mode the success rate (Wilson 95 % interval), the mean time of all
+    trials (as the paper gives it) and of the successes, operator actions, reaching m1, failure
+    causes, time per behaviour; per door type and per width; on impassable gaps the refusals."""
+    out = {"grid_source": cfg.grid_source, "worlds": cfg.worlds, "trials": cfg.trials, "seed": cfg.seed,
+           "gap_policy": cfg.gap_policy_path or "scripted", "selector": cfg.selector_path if "auto" in cfg.modes
+           else None, "time_limit_s": cfg.time_limit_s, "stall_s": cfg.stall_s, "modes": {}}
+    for mode in cfg.modes:
+        mine = [r for r in rows if r.mode == mode]
+        passable = [r for r in mine if r.passable]
+        blocked = [r for r in mine if not r.passable]
+        s = _rate(passable) if passable else _rate(mine)
+        s.update({
+            "operator_actions": float(np.mean([r.operator_actions for r in mine])),
+            "reached_m1_rate": float(np.mean([r.reached_m1 for r in mine])),
+            "mean_switches": float(np.mean([r.switches for r in mine])),
+            "mean_contact_steps": float(np.mean([r.contact_steps for r in mine])),
+            "causes": {c: n for c in CAUSES if (n := sum(r.cause == c for r in mine))},
+            "behaviour_s": {b: float(np.mean([getattr(r, f"{b}_s") for r in mine])) for b in BEHAVIOURS},
+            "door_types": {d: _rate([r for r in passable if r.door_type == d])
+                           for d in sorted({r.door_type for r in passable})},
+            "widths": {f"{w:.2f}": _rate([r for r in mine if round(r.width, 2) == w])
+                       for w in sorted({round(r.width, 2) for r in mine})},
+        })
+        if blocked:
+            s["impassable"] = {"trials": len(blocked), "refusals": sum(not r.wedged for r in blocked),
+                               "wedges": sum(r.wedged for r in blocked),
+                               "refusal_rate": float(np.mean([not r.wedged for r in blocked]))}
+        if passable:
+            s["false_refusal_rate"] = float(np.mean([not r.success and not r.wedged and r.cause == "no_path"
+                                                     for r in passable]))
+        out["modes"][mode] = s
+    return out
+
+
+PAPER = {"stack": (0.0, 50.2, 1), "manual": (93.3, 29.7, 3), "auto": (63.3, 45.3, 1)}
+"""Table I of the paper (simulation, 30 trials): success %, time s, operator actions."""
+MODE_NAMES = {"stack": "behaviour stack", "manual": "manual gap behaviour selection",
+              "auto": "autonomous gap behaviour selection"}
+
+
+def table_md(summary: dict) -> str:
+    """Table I laid out as the paper's, with the paper's figures beside ours."""
+    lines = [f"Table I on `{summary['worlds']}` with `{summary['grid_source']}` grids, {summary['trials']} trials "
+             f"per mode (seed {summary['seed']}); time is the mean over all trials, as in the paper.", "",
+             "| mode | success % | 95 % CI | time (s) | operator actions | paper success % | paper time (s) |",
+             "|---|---|---|---|---|---|---|"]
+    for mode, s in summary["modes"].items():
+        lo, hi = s["ci95"]
+        ps, pt, _ = PAPER[mode]
+        lines.append(f"| {MODE_NAMES[mode]} | {100 * s['success_rate']:.1f} | {100 * lo:.0f}–{100 * hi:.0f} | "
+                     f"{s['mean_time_s']:.1f} | {s['operator_actions']:.0f} | {ps} | {pt} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, overwrite: bool = False,
+                     progress=None) -> dict:
+    """Run the trials and write ``out``/ ``trials.csv``, ``summary.json``, ``table.md`` and
+    ``report.html``, whole or not at all. Returns the summary."""
+    import csv
+    import io
+
+    from gapperc.evaluate.trial_report import report_html
+    from gapperc.files import atomic_output, claim_output, strict_json
+    from gapperc.world import world_set
+
+    claim_output(out, overwrite=overwrite, folder=True, what="evaluation folder")
+    rows, traces = run_trials(cfg, workers=workers, progress=progress)
+    summary = summarise(rows, cfg)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=trial_fields(), lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow(asdict(r))
+    import json
+
+    worlds = world_set(cfg.worlds)
+    with atomic_output(out, folder=True) as tmp:
+        (tmp / "trials.csv").write_text(buf.getvalue())
+        (tmp / "summary.json").write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False))
+        (tmp / "table.md").write_text(table_md(summary))
+        (tmp / "report.html").write_text(report_html(summary, rows, traces, worlds))
+    return summary
+
+
+def read_trials(path: Path) -> list[Trial]:
+    """``trials.csv`` back as Trial rows (types restored)."""
+    import csv
+
+    types = {f.name: f.type for f in fields(Trial)}
+    conv = {"int": int, "float": float, "bool": lambda v: v == "True", "str": str}
+    with open(path, newline="") as f:
+        return [Trial(**{k: conv[types[k]](v) for k, v in row.items()}) for row in csv.DictReader(f)]

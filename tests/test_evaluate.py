@@ -1,0 +1,198 @@
+"""`gapperc evaluate`: Table I's trials, their replay, the stack's reason to fail, the outputs and
+the report page in a real headless browser."""
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gapperc.evaluate.trials import EvalConfig, Operator, chooser, read_trials, run_trial
+from helpers import cli, digest, refused
+
+
+def _env(worlds, grid_source="gt", gap_behaviour=None):
+    from gapperc.sim.envs import BehaviourSelectionEnv
+    from gapperc.sim.scripted import scripted_gap
+
+    return BehaviourSelectionEnv(worlds=worlds, grid_source=grid_source, gap_behaviour=gap_behaviour or scripted_gap,
+                                 max_steps=2000)
+
+
+@pytest.fixture(scope="module")
+def test_worlds():
+    from gapperc.world import make_world_set
+
+    return make_world_set("test")[:2]
+
+
+class Forced:
+    """τ fixed for the whole trial."""
+
+    actions = 1
+
+    def __init__(self, tau):
+        self.value = tau
+
+    def tau(self, env, obs):
+        return self.value
+
+
+def test_a_trial_replays_byte_for_byte_from_its_seed(test_worlds):
+    cfg = EvalConfig(grid_source="gt", time_limit_s=20, stall_s=5)
+    a_env, b_env = _env(test_worlds), _env(test_worlds)
+    run_trial(b_env, "stack", Operator("stack"), 1, 7, cfg)  # another trial first: nothing may carry over
+    a, ta = run_trial(a_env, "manual", Operator("manual"), 0, 11, cfg)
+    b, tb = run_trial(b_env, "manual", Operator("manual"), 0, 11, cfg)
+    assert a == b
+    assert ta.poses.tobytes() == tb.poses.tobytes() and ta.behaviours.tobytes() == tb.behaviours.tobytes()
+    # a different seed starts elsewhere
+    _, tc = run_trial(_env(test_worlds), "manual", Operator("manual"), 0, 12, cfg)
+    assert not np.allclose(tc.poses[0], ta.poses[0])
+
+
+@pytest.mark.parametrize("grid_source", ["gt", "lidar"])
+def test_the_stack_reaches_m1_and_then_finds_no_path(test_worlds, grid_source):
+    """On the paper's gaps (0.80-0.85 m, narrower than the footprint plus its margin) the stack,
+    planning on the three-state map, drives to m1 and stops there for want of a path: the paper's
+    reason, with lidar grids as with ground truth."""
+    cfg = EvalConfig(grid_source=grid_source, time_limit_s=40, stall_s=4)
+    env = _env(test_worlds, grid_source)
+    row, trace = run_trial(env, "stack", Operator("stack"), 0, 3, cfg)
+    assert row.reached_m1 and not row.success and not row.through_gap
+    assert row.cause == "no_path"
+    assert row.gap_behaviour_s == 0 and row.path_follow_s > 0
+    m1 = np.asarray(test_worlds[0].meta.markers[0])[:2]
+    assert np.hypot(*(trace.poses[:, :2] - m1).T).min() < 0.5  # the trace agrees with the flag
+
+
+class BinaryStack:
+    """The behaviour stack handed the policies' binary grid instead of the three states."""
+
+    def __init__(self):
+        from gapperc.sim.behaviours import StackController
+
+        self.inner, self.last = StackController(), None
+
+    def __call__(self, obs, ctx):
+        action = self.inner({k: v for k, v in obs.items() if k != "states"}, ctx)
+        self.last = self.inner.last
+        return action
+
+
+def test_the_stack_on_the_binary_lidar_grid_stays_boxed_in(test_worlds):
+    """The failure the three states fix: on the binary grid the body's unknown ring reads as fatal
+    cost in the footprint, decollide finds no free pose, and the stack never reaches m1."""
+    from gapperc.sim.envs import BehaviourSelectionEnv
+
+    env = BehaviourSelectionEnv(worlds=test_worlds, grid_source="lidar", behaviour_stack=BinaryStack(),
+                                max_steps=2000)
+    row, trace = run_trial(env, "stack", Operator("stack"), 0, 3, EvalConfig(time_limit_s=20, stall_s=4))
+    assert not row.reached_m1 and row.cause == "stuck" and row.decollide_s == row.time_s
+    assert np.hypot(*(trace.poses[-1, :2] - trace.poses[0, :2])) < 0.3
+
+
+def test_forced_scripted_gap_behaviour_passes_and_disabled_fails():
+    """τ = 1 from the start with the scripted gap behaviour passes a gap the stack cannot; the same
+    trial with the gap behaviour disabled (it commands nothing) does not."""
+    from gapperc.world import DoorwayConfig, make_doorway
+
+    world = make_doorway(DoorwayConfig(width=(0.86, 0.86), door_types=("plain",), clutter=(0, 0)), seed=5)
+    cfg = EvalConfig(grid_source="gt", time_limit_s=40, stall_s=5)
+    on, _ = run_trial(_env([world]), "forced", Forced(1.0), 0, 1, cfg)
+    assert on.success and on.through_gap and on.gap_behaviour_s == on.time_s
+    off, _ = run_trial(_env([world], gap_behaviour=lambda obs, ctx: np.zeros(2)), "forced", Forced(1.0), 0, 1, cfg)
+    assert not off.success and not off.through_gap and off.cause == "stuck"
+    stack, _ = run_trial(_env([world]), "stack", Forced(0.0), 0, 1, cfg)
+    assert not stack.success and stack.cause == "no_path"
+
+
+def _chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.fail("chromium is not installed (tools/setup_system.sh installs it)")
+    return exe
+
+
+def screenshot(html_path, png_path, height=4000) -> np.ndarray:
+    """The page as headless Chromium renders it, (h, w, 3) uint8."""
+    import cv2
+
+    r = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                        f"--screenshot={png_path}", f"--window-size=1400,{height}", html_path.as_uri()],
+                       capture_output=True, text=True, timeout=120)
+    assert png_path.is_file(), r.stderr
+    return cv2.imread(str(png_path))[..., ::-1]
+
+
+def test_cli_writes_the_table_the_summary_matches_its_csv_and_the_page_renders(tmp_path):
+    out = tmp_path / "ev"
+    r = cli("evaluate", "--out", out, "--modes", "stack,manual", "--grid-source", "gt", "--trials", "3",
+            "--workers", "2", "--stall", "5", "--gap-policy", "scripted")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == [".gapperc-output", "report.html", "summary.json", "table.md",
+                                                     "trials.csv"]
+    summary = json.loads((out / "summary.json").read_text())
+    rows = read_trials(out / "trials.csv")
+    with open(out / "trials.csv", newline="") as f:
+        raw = list(csv.DictReader(f))
+    assert len(rows) == len(raw) == 6
+    for mode in ("stack", "manual"):
+        mine = [r for r in raw if r["mode"] == mode]
+        assert summary["modes"][mode]["success_rate"] == sum(r["success"] == "True" for r in mine) / len(mine)
+        assert summary["modes"][mode]["mean_time_s"] == pytest.approx(np.mean([float(r["time_s"]) for r in mine]))
+        causes = {}
+        for r in mine:
+            causes[r["cause"]] = causes.get(r["cause"], 0) + 1
+        assert summary["modes"][mode]["causes"] == causes
+    assert summary["modes"]["stack"]["operator_actions"] == 1
+    assert all(r.operator_actions == 3 for r in rows if r.mode == "manual" and r.through_gap)
+    # paired: every mode faces the same starts
+    assert [r.seed for r in rows if r.mode == "stack"] == [r.seed for r in rows if r.mode == "manual"]
+    table = (out / "table.md").read_text()
+    assert "| behaviour stack |" in table and "93.3" in table
+    # the same trials at one worker: the same bytes
+    again = tmp_path / "ev1"
+    assert cli("evaluate", "--out", again, "--modes", "stack,manual", "--grid-source", "gt", "--trials", "3",
+               "--stall", "5", "--gap-policy", "scripted").returncode == 0
+    assert (again / "trials.csv").read_bytes() == (out / "trials.csv").read_bytes()
+    assert (again / "report.html").read_bytes() == (out / "report.html").read_bytes()
+
+    img = screenshot(out / "report.html", tmp_path / "page.png")
+    # the success bars (#4c72b0), a path-follow trajectory (#1f77b4) and the manual trials'
+    # gap-behaviour stretches (#2ca02c) must be on screen: the figures decoded and were drawn
+    for rgb in ((0x4c, 0x72, 0xb0), (0x1f, 0x77, 0xb4), (0x2c, 0xa0, 0x2c)):
+        assert (np.abs(img.astype(int) - rgb).sum(axis=2) < 30).sum() > 50, rgb
+
+
+def test_bad_input_is_refused_and_writes_nothing(tmp_path):
+    out = tmp_path / "ev"
+    refused(cli("evaluate", "--out", out, "--modes", "stack,fly"), "unknown mode 'fly'")
+    refused(cli("evaluate", "--out", out, "--worlds", "narrow", "--modes", "auto", "--grid-source", "gt"),
+            "no passable gap")
+    refused(cli("evaluate", "--out", out, "--modes", "auto", "--selector", "policies/gap_policy.pt"),
+            "expected a selector")
+    refused(cli("evaluate", "--out", out, "--modes", "manual", "--gap-policy", "policies/selector_rl.pt"),
+            "expected a gap_policy")
+    assert not out.exists()
+    # an earlier evaluation survives a refused one over it
+    keep = tmp_path / "keep"
+    keep.mkdir()
+    (keep / "notes.txt").write_text("mine")
+    before = digest(keep)
+    refused(cli("evaluate", "--out", keep, "--modes", "stack", "--overwrite"), "gapperc did not write")
+    assert digest(keep) == before
+
+
+def test_config_refuses_impossible_values():
+    from gapperc.errors import ConfigError
+
+    for bad in (dict(modes=()), dict(modes=("stack", "stack")), dict(trials=0), dict(grid_source="radar"),
+                dict(stall_s=0)):
+        with pytest.raises(ConfigError):
+            replace(EvalConfig(), **bad)
+    assert chooser("manual").actions == 1
