@@ -506,6 +506,9 @@ def evaluate(
                                                        "selector_rl.pt]."),
     time_limit: float = typer.Option(90.0, callback=positive, help="Seconds a trial may take."),
     stall: float = typer.Option(30.0, callback=positive, help="Seconds without progress after which it gives up."),
+    refuse_after: float = typer.Option(10.0, min=0, callback=finite,
+                                       help="Seconds the gap behaviour may run without progress before it backs out "
+                                            "and refuses the gap (0: never, as in the paper)."),
     overwrite: bool = typer.Option(False, help="Replace an earlier evaluation folder."),
 ) -> None:
     """The paper's Table I: paired trials of the behaviour stack, manual and autonomous selection."""
@@ -515,7 +518,8 @@ def evaluate(
 
     cfg = EvalConfig(modes=tuple(m.strip() for m in modes.split(",") if m.strip()), worlds=worlds,
                      grid_source=grid_source.value, trials=trials, seed=seed, gap_policy=gap_policy,
-                     selector=str(selector) if selector else None, time_limit_s=time_limit, stall_s=stall)
+                     selector=str(selector) if selector else None, time_limit_s=time_limit, stall_s=stall,
+                     refuse_after_s=refuse_after or None)
     bars = []  # made when the first trial ends, after every check has passed
 
     def progress(n):

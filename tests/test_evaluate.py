@@ -196,3 +196,23 @@ def test_config_refuses_impossible_values():
         with pytest.raises(ConfigError):
             replace(EvalConfig(), **bad)
     assert chooser("manual").actions == 1
+
+
+def test_the_gap_guard_refuses_a_gap_too_narrow_instead_of_wedging():
+    """Forced into a 0.72 m gap, the unguarded gap behaviour wedges against the frame; the guarded
+    one stops making progress, backs out and stops clear of the wall."""
+    from gapperc.evaluate.trials import GapGuard
+    from gapperc.sim.scripted import scripted_gap
+    from gapperc.world import DoorwayConfig, make_doorway
+
+    world = make_doorway(DoorwayConfig(width=(0.72, 0.72), door_types=("plain",), clutter=(0, 0)), seed=5)
+    assert not world.meta.passable
+    cfg = EvalConfig(grid_source="gt", time_limit_s=40, stall_s=8, refuse_after_s=5)
+    bare, _ = run_trial(_env([world]), "forced", Forced(1.0), 0, 1, replace(cfg, refuse_after_s=None))
+    assert bare.wedged and not bare.success and bare.cause in ("collision", "stuck")
+    guard = GapGuard(scripted_gap, cfg.refuse_after_s, cfg.progress_m)
+    kept, trace = run_trial(_env([world], gap_behaviour=guard), "forced", Forced(1.0), 0, 1, cfg)
+    assert guard.refused and kept.cause == "refused" and not kept.wedged
+    x = trace.poses[:, 0]  # the wall's mid-plane is x = 0, travel +x
+    assert x[-1] < x.max() - 0.5  # it backed out of the opening
+    assert np.hypot(*(trace.poses[-1, :2] - trace.poses[-2, :2])) < 0.01  # and has nearly stopped

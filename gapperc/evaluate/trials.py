@@ -33,8 +33,8 @@ from gapperc.sim.physics import CONTROL_DT
 MODES = ("stack", "manual", "auto")
 GRID_SOURCES = ("gt", "gt+noise", "lidar")
 BEHAVIOURS = ("path_follow", "decollide", "orientation_correction", "gap_behaviour")
-CAUSES = ("success", "tipped", "oscillation", "switched_too_early", "switched_too_late", "no_path", "collision",
-          "stuck", "timeout")
+CAUSES = ("success", "tipped", "refused", "oscillation", "switched_too_early", "switched_too_late", "no_path",
+          "collision", "stuck", "timeout")
 """Why a trial ended, the first rule that holds (see :func:`failure_cause`)."""
 OSCILLATION_SWITCHES = 3
 """Hand-overs from the gap behaviour to decollide in one trial from which it counts as oscillation."""
@@ -60,6 +60,9 @@ class EvalConfig:
     time_limit_s: float = 90.0
     stall_s: float = 30.0
     progress_m: float = 0.1
+    refuse_after_s: float | None = 10.0
+    """The gap behaviour's guard (:class:`GapGuard`): seconds of it running without progress after
+    which it backs out and stops, refusing the gap; None runs it unguarded, as the paper did."""
 
     def __post_init__(self):
         bad = [m for m in self.modes if m not in MODES]
@@ -71,8 +74,9 @@ class EvalConfig:
             raise ConfigError(f"unknown grid source {self.grid_source!r}; known: {', '.join(GRID_SOURCES)}")
         if self.trials < 1:
             raise ConfigError(f"need at least one trial, got {self.trials}")
-        if not (self.time_limit_s > 0 and self.stall_s > 0 and self.progress_m >= 0):
-            raise ConfigError("time_limit_s and stall_s must be > 0 and progress_m >= 0")
+        if not (self.time_limit_s > 0 and self.stall_s > 0 and self.progress_m >= 0) or \
+                (self.refuse_after_s is not None and not self.refuse_after_s > 0):
+            raise ConfigError("time_limit_s, stall_s and refuse_after_s must be > 0 and progress_m >= 0")
 
     @property
     def gap_policy_path(self) -> str | None:
@@ -122,6 +126,40 @@ class Trace:
     behaviours: np.ndarray
 
 
+RETREAT = np.array([-0.4, 0.0])
+"""What the guard commands on refusing (normalised [v, w]): straight back out of the opening."""
+RETREAT_S = 2.5
+
+
+class GapGuard:
+    """The gap behaviour with the refusal the paper's lacked: when it has run ``refuse_after_s``
+    without bringing the robot ``progress_m`` closer to its goal (``obs["goal"]``, the waypoint
+    behind the gap), the gap does not admit the robot; it backs out for ``RETREAT_S`` and stops,
+    ``refused`` set, until :meth:`reset`. It watches only what the robot knows: its goal's distance."""
+
+    def __init__(self, behaviour, refuse_after_s: float, progress_m: float):
+        self.behaviour, self.progress_m = behaviour, progress_m
+        self.patience = round(refuse_after_s / CONTROL_DT)
+        self.reset()
+
+    def reset(self) -> None:
+        self.best, self.idle, self.back, self.refused = math.inf, 0, 0, False
+
+    def __call__(self, obs, ctx) -> np.ndarray:
+        if self.refused:
+            self.back += 1
+            return RETREAT if self.back <= round(RETREAT_S / CONTROL_DT) else np.zeros(2)
+        d = float(obs["goal"][0])
+        if d < self.best - self.progress_m or d > self.best + 1.0:  # progress, or a new goal
+            self.best, self.idle = d, 0
+        else:
+            self.idle += 1
+        if self.idle >= self.patience:
+            self.refused = True
+            return self(obs, ctx)
+        return self.behaviour(obs, ctx)
+
+
 class Operator:
     """τ of the ``stack`` and ``manual`` modes from what the operator sees; ``actions`` counts the
     operator's inputs (the waypoint is the first)."""
@@ -152,8 +190,9 @@ def _in_wall(world, pose) -> bool:
 
 
 def failure_cause(*, success: bool, tipped: bool, names: list[str], early_switch: bool, late_switch: bool,
-                  no_path_end: bool, wedged: bool, gave_up: bool) -> str:
-    """The first rule that holds, in the order of :data:`CAUSES`: tipped; ``OSCILLATION_SWITCHES``
+                  no_path_end: bool, wedged: bool, gave_up: bool, refused: bool = False) -> str:
+    """The first rule that holds, in the order of :data:`CAUSES`: tipped; the gap guard refused the
+    gap and the robot is clear of it; ``OSCILLATION_SWITCHES``
     hand-overs from the gap behaviour to decollide; the gap behaviour handed back to the stack at
     the gap (within reach of m2 or past it) before the robot was through, and it never got through;
     the stack, not the gap behaviour, ran when the robot arrived there and the gap behaviour only
@@ -163,6 +202,8 @@ def failure_cause(*, success: bool, tipped: bool, names: list[str], early_switch
         return "success"
     if tipped:
         return "tipped"
+    if refused and not wedged:
+        return "refused"
     if sum(a == "gap_behaviour" and b == "decollide" for a, b in zip(names, names[1:])) >= OSCILLATION_SWITCHES:
         return "oscillation"
     if early_switch:
@@ -200,6 +241,9 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     behaviour and grid source): world ``trial mod len(env.worlds)``, seed ``seed``, τ from
     ``choose.tau(env, obs)`` (:func:`chooser`), its ``actions`` the operator's inputs."""
     obs, info = env.reset(seed=seed, options={"world_index": trial % len(env.worlds)})
+    guard = env.gap_behaviour if isinstance(env.gap_behaviour, GapGuard) else None
+    if guard is not None:
+        guard.reset()
     world, m4 = env.world, np.asarray(env.world.meta.markers[3])[:2]
     m2_depth = _wall_depth(world, world.meta.markers[GAP_ENTRY])
     poses, names, contacts = [env.sim.pose2d()], [], 0
@@ -241,7 +285,8 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     wedged = not success and (env.sim.contacts_with() > 0 or _in_wall(world, poses[-1]))
     m = world.meta
     cause = failure_cause(success=success, tipped=term and not success, names=names, early_switch=early,
-                          late_switch=late, no_path_end=no_path_end, wedged=wedged, gave_up=gave_up)
+                          late_switch=late, no_path_end=no_path_end, wedged=wedged, gave_up=gave_up,
+                          refused=guard is not None and guard.refused)
     counts = {b: sum(n == b for n in names) for b in BEHAVIOURS}
     row = Trial(mode, trial, world.name, m.door_type, round(float(m.width), 4), bool(m.passable), seed, success,
                 round(env.steps * CONTROL_DT, 1), cause, choose.actions, sum(a != b for a, b in zip(names, names[1:])),
@@ -266,8 +311,10 @@ def _init(cfg: EvalConfig) -> None:
     from gapperc.world import world_set
 
     torch.set_num_threads(1)
-    env = BehaviourSelectionEnv(worlds=world_set(cfg.worlds), grid_source=cfg.grid_source,
-                                gap_behaviour=gap_behaviour(cfg.gap_policy_path),
+    behaviour = gap_behaviour(cfg.gap_policy_path)
+    if cfg.refuse_after_s is not None:
+        behaviour = GapGuard(behaviour, cfg.refuse_after_s, cfg.progress_m)
+    env = BehaviourSelectionEnv(worlds=world_set(cfg.worlds), grid_source=cfg.grid_source, gap_behaviour=behaviour,
                                 max_steps=round(cfg.time_limit_s / CONTROL_DT) + 1)
     selector = load_policy(cfg.selector_path)[0] if "auto" in cfg.modes else None
     _WORKER.update(cfg=cfg, env=env, selector=selector)
@@ -357,8 +404,9 @@ def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
     trials (as the paper gives it) and of the successes, operator actions, reaching m1, failure
     causes, time per behaviour; per door type and per width; on impassable gaps the refusals."""
     out = {"grid_source": cfg.grid_source, "worlds": cfg.worlds, "trials": cfg.trials, "seed": cfg.seed,
-           "gap_policy": cfg.gap_policy_path or "scripted", "selector": cfg.selector_path if "auto" in cfg.modes
-           else None, "time_limit_s": cfg.time_limit_s, "stall_s": cfg.stall_s, "modes": {}}
+           "gap_policy": cfg.gap_policy_path or "scripted", "refuse_after_s": cfg.refuse_after_s,
+           "selector": cfg.selector_path if "auto" in cfg.modes else None, "time_limit_s": cfg.time_limit_s,
+           "stall_s": cfg.stall_s, "modes": {}}
     for mode in cfg.modes:
         mine = [r for r in rows if r.mode == mode]
         passable = [r for r in mine if r.passable]
@@ -381,8 +429,7 @@ def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
                                "wedges": sum(r.wedged for r in blocked),
                                "refusal_rate": float(np.mean([not r.wedged for r in blocked]))}
         if passable:
-            s["false_refusal_rate"] = float(np.mean([not r.success and not r.wedged and r.cause == "no_path"
-                                                     for r in passable]))
+            s["false_refusal_rate"] = float(np.mean([r.cause in ("refused", "no_path") for r in passable]))
         out["modes"][mode] = s
     return out
 
