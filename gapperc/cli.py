@@ -495,15 +495,15 @@ def train_selector(
 def evaluate(
     out: Path = typer.Option(..., "--out", help="Output folder: trials.csv, summary.json, table.md, report.html."),
     modes: str = typer.Option("stack,manual,auto", help="Comma-separated modes: stack, manual, auto."),
-    worlds: str = typer.Option("test", help="World set (a name: test, narrow, sweep, ...; or a folder)."),
+    worlds: str = typer.Option("test", help="World sets, comma-separated (test, narrow, sweep, ... or folders)."),
     grid_source: GridSource = typer.Option(GridSource.lidar, help="Grids the stack and the policies see."),
     trials: int = typer.Option(30, min=1, help="Trials per mode (trial k on world k mod the set's size)."),
     seed: int = typer.Option(0, **SEED),
     workers: int = typer.Option(1, min=1, help="Processes running trials."),
     gap_policy: Optional[str] = typer.Option(None, help="Gap policy checkpoint, or 'scripted' [default: the "
                                                         "committed one for the grid source]."),
-    selector: Optional[Path] = typer.Option(None, help="Selector checkpoint for auto [default: policies/"
-                                                       "selector_rl.pt]."),
+    selector: Optional[Path] = typer.Option(None, help="Selector checkpoint for auto [default: the committed one "
+                                                       "for the grid source]."),
     time_limit: float = typer.Option(90.0, callback=positive, help="Seconds a trial may take."),
     stall: float = typer.Option(30.0, callback=positive, help="Seconds without progress after which it gives up."),
     refuse_after: float = typer.Option(10.0, min=0, callback=finite,

@@ -36,19 +36,22 @@ BEHAVIOURS = ("path_follow", "decollide", "orientation_correction", "gap_behavio
 CAUSES = ("success", "tipped", "refused", "oscillation", "switched_too_early", "switched_too_late", "no_path",
           "collision", "stuck", "timeout")
 """Why a trial ended, the first rule that holds (see :func:`failure_cause`)."""
-OSCILLATION_SWITCHES = 3
-"""Hand-overs from the gap behaviour to decollide in one trial from which it counts as oscillation."""
+OSCILLATION_SWITCHES = 5
+"""Hand-overs to decollide (from the gap behaviour or path follow) in one trial from which it counts
+as oscillation."""
 POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
 DEFAULT_GAP_POLICY = {"gt": "gap_policy_gt.pt", "gt+noise": "gap_policy_lidar.pt", "lidar": "gap_policy_lidar.pt"}
 """The committed gap policy for each grid source: the one trained (or fine-tuned) on such grids."""
-DEFAULT_SELECTOR = "selector_rl.pt"
+DEFAULT_SELECTOR = {"gt": "selector_rl.pt", "gt+noise": "selector_lidar.pt", "lidar": "selector_lidar.pt"}
+"""The committed selector for each grid source, likewise."""
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     modes: tuple[str, ...] = MODES
     worlds: str = "test"
-    """A world set name or folder; trial k runs on world k mod its size."""
+    """World sets (names or folders), comma-separated, taken together; trial k runs on world k mod
+    their total size."""
     grid_source: str = "lidar"
     trials: int = 30
     seed: int = 0
@@ -56,7 +59,7 @@ class EvalConfig:
     """A gap policy checkpoint; None: the committed one for the grid source, ``scripted``: the
     privileged scripted gap behaviour."""
     selector: str | None = None
-    """A selector checkpoint (RL or supervised); None: the committed RL selector."""
+    """A selector checkpoint (RL or supervised); None: the committed RL selector for the grid source."""
     time_limit_s: float = 90.0
     stall_s: float = 30.0
     progress_m: float = 0.1
@@ -87,7 +90,7 @@ class EvalConfig:
 
     @property
     def selector_path(self) -> str:
-        return self.selector or str(POLICIES_DIR / DEFAULT_SELECTOR)
+        return self.selector or str(POLICIES_DIR / DEFAULT_SELECTOR[self.grid_source])
 
 
 @dataclass(frozen=True)
@@ -192,19 +195,18 @@ def _in_wall(world, pose) -> bool:
 def failure_cause(*, success: bool, tipped: bool, names: list[str], early_switch: bool, late_switch: bool,
                   no_path_end: bool, wedged: bool, gave_up: bool, refused: bool = False) -> str:
     """The first rule that holds, in the order of :data:`CAUSES`: tipped; the gap guard refused the
-    gap and the robot is clear of it; ``OSCILLATION_SWITCHES``
-    hand-overs from the gap behaviour to decollide; the gap behaviour handed back to the stack at
-    the gap (within reach of m2 or past it) before the robot was through, and it never got through;
-    the stack, not the gap behaviour, ran when the robot arrived there and the gap behaviour only
-    later; the stack ran at the end with no contact-free path; the robot wedged against the frame
-    or leaves; gave up without progress; out of time."""
+    gap and the robot is clear of it; ``OSCILLATION_SWITCHES`` hand-overs to decollide; the gap
+    behaviour handed back to the stack at the gap (within reach of m2 or past it) before the robot
+    was through, and it never got through; the stack, not the gap behaviour, ran when the robot
+    arrived there and the gap behaviour only later; the stack ran at the end with no contact-free
+    path; the robot wedged against the frame or leaves; gave up without progress; out of time."""
     if success:
         return "success"
     if tipped:
         return "tipped"
     if refused and not wedged:
         return "refused"
-    if sum(a == "gap_behaviour" and b == "decollide" for a, b in zip(names, names[1:])) >= OSCILLATION_SWITCHES:
+    if sum(a != "decollide" and b == "decollide" for a, b in zip(names, names[1:])) >= OSCILLATION_SWITCHES:
         return "oscillation"
     if early_switch:
         return "switched_too_early"
@@ -308,13 +310,12 @@ def _init(cfg: EvalConfig) -> None:
 
     from gapperc.learn.policies import gap_behaviour, load_policy
     from gapperc.sim.envs import BehaviourSelectionEnv
-    from gapperc.world import world_set
 
     torch.set_num_threads(1)
     behaviour = gap_behaviour(cfg.gap_policy_path)
     if cfg.refuse_after_s is not None:
         behaviour = GapGuard(behaviour, cfg.refuse_after_s, cfg.progress_m)
-    env = BehaviourSelectionEnv(worlds=world_set(cfg.worlds), grid_source=cfg.grid_source, gap_behaviour=behaviour,
+    env = BehaviourSelectionEnv(worlds=load_worlds(cfg.worlds), grid_source=cfg.grid_source, gap_behaviour=behaviour,
                                 max_steps=round(cfg.time_limit_s / CONTROL_DT) + 1)
     selector = load_policy(cfg.selector_path)[0] if "auto" in cfg.modes else None
     _WORKER.update(cfg=cfg, env=env, selector=selector)
@@ -328,13 +329,19 @@ def _one(pair: tuple[str, int]) -> tuple[Trial, Trace]:
     return run_trial(_WORKER["env"], mode, chooser(mode, _WORKER["selector"]), k, derived_seed(cfg.seed, k), cfg)
 
 
+def load_worlds(spec: str) -> list:
+    """The worlds of comma-separated world sets, in order."""
+    from gapperc.world import world_set
+
+    return [w for part in spec.split(",") if part.strip() for w in world_set(part.strip())]
+
+
 def check_inputs(cfg: EvalConfig) -> list:
     """Refuse what would fail later, before any trial runs: the worlds (and, for ``auto``, that one
     of them has a passable gap), the checkpoints and their kinds. Returns the worlds."""
     from gapperc.learn.policies import load_policy
-    from gapperc.world import world_set
 
-    worlds = world_set(cfg.worlds)
+    worlds = load_worlds(cfg.worlds)
     if not worlds:
         raise ConfigError(f"world set {cfg.worlds!r} holds no worlds")
     if "auto" in cfg.modes and not any(w.meta.passable for w in worlds):
@@ -463,7 +470,6 @@ def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, overwrite:
 
     from gapperc.evaluate.trial_report import report_html
     from gapperc.files import atomic_output, claim_output, strict_json
-    from gapperc.world import world_set
 
     claim_output(out, overwrite=overwrite, folder=True, what="evaluation folder")
     rows, traces = run_trials(cfg, workers=workers, progress=progress)
@@ -475,7 +481,7 @@ def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, overwrite:
         writer.writerow(asdict(r))
     import json
 
-    worlds = world_set(cfg.worlds)
+    worlds = load_worlds(cfg.worlds)
     with atomic_output(out, folder=True) as tmp:
         (tmp / "trials.csv").write_text(buf.getvalue())
         (tmp / "summary.json").write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False))
