@@ -58,8 +58,8 @@ SEED = dict(min=0, help="Seed of every random draw (>= 0).")
 @guarded
 def make_world(
     out: Path = typer.Option(..., "--out", help="Output folder of the world set (written atomically)."),
-    set_name: Optional[str] = typer.Option(None, "--set", help="Named world set: train (98), test (30), smoke (3), "
-                                                                   "narrow (20 impassable) or sweep (18, 0.78-0.95 m)."),
+    set_name: Optional[str] = typer.Option(None, "--set", help="Named world set: train (98), test (30), smoke "
+                                                               "(3), narrow (20 impassable), sweep (18, 0.78-0.95 m)."),
     seed: int = typer.Option(0, min=0, help="Seed of a custom world (or of the first of --count custom worlds)."),
     count: int = typer.Option(1, min=1, help="Number of custom worlds, seeds seed..seed+count-1."),
     door_type: Optional[str] = typer.Option(None, help="Force a door type: plain, single, double, frame, threshold."),

@@ -14,7 +14,8 @@ heading) to m4, run by one *mode*'s τ:
 Every mode ends on success (m4 reached), on tipping over, after ``stall_s`` without progress (the
 distance to m4 not shrinking by ``progress_m``: the stack gives up) or at ``time_limit_s``. Seeds
 are paired: trial k of every mode starts from the same pose on the same world with the same sensor
-noise.
+noise. The gap behaviour runs under :class:`GapGuard`, which refuses a gap it cannot get through
+instead of wedging in it (``refuse_after_s`` None: bare, as in the paper).
 """
 from __future__ import annotations
 
@@ -260,7 +261,8 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
         obs, _, term, _, info = env.step(np.array([tau], np.float32))
         pose = env.sim.pose2d()
         names.append(info["behaviour"])
-        reasons.append(env.behaviour_stack.last.reason if info["behaviour"] != "gap_behaviour" else "")
+        last = getattr(env.behaviour_stack, "last", None) if info["behaviour"] != "gap_behaviour" else None
+        reasons.append(last.reason if last is not None else "")
         depth = _wall_depth(world, poses[-1])
         if arrived is None and depth > m2_depth - robot.MARKER_REACH_M:
             arrived = names[-1] == "gap_behaviour"  # whether the gap behaviour ran on arriving at the gap
@@ -407,8 +409,9 @@ def _rate(rows: list[Trial]) -> dict:
 
 
 def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
-    """``summary.json``: per mode the success rate (Wilson 95 % interval), the mean time of all
-    trials (as the paper gives it) and of the successes, operator actions, reaching m1, failure
+    """``summary.json``: per mode the success rate on the passable gaps (Wilson 95 % interval; all
+    trials where none is passable), the mean time of those trials (as the paper gives it) and of
+    the successes, operator actions, reaching m1, failure
     causes, time per behaviour; per door type and per width; on impassable gaps the refusals."""
     out = {"grid_source": cfg.grid_source, "worlds": cfg.worlds, "trials": cfg.trials, "seed": cfg.seed,
            "gap_policy": cfg.gap_policy_path or "scripted", "refuse_after_s": cfg.refuse_after_s,
