@@ -216,3 +216,24 @@ def test_the_gap_guard_refuses_a_gap_too_narrow_instead_of_wedging():
     x = trace.poses[:, 0]  # the wall's mid-plane is x = 0, travel +x
     assert x[-1] < x.max() - 0.5  # it backed out of the opening
     assert np.hypot(*(trace.poses[-1, :2] - trace.poses[-2, :2])) < 0.01  # and has nearly stopped
+
+
+def test_the_report_draws_every_cause():
+    """Every cause a trial can end with has its colour in the report's cause chart: a page with one
+    trial of each renders."""
+    from gapperc.evaluate.trial_report import CAUSE_COLOURS, report_html
+    from gapperc.evaluate.trials import CAUSES, Trace, Trial, summarise
+    from gapperc.world import make_world_set
+
+    assert set(CAUSE_COLOURS) == set(CAUSES)
+    world = make_world_set("smoke")[0]
+    rows = [Trial("auto", k, world.name, world.meta.door_type, world.meta.width, True, k, cause == "success",
+                  10.0 + k, cause, 1, 0, True, False, 0, 10.0, 0.0, 0.0, 0.0, False) for k, cause in enumerate(CAUSES)]
+    m = np.asarray(world.meta.markers)
+    poses = np.column_stack([m[:, 0], m[:, 1], np.zeros(4)]).astype(np.float32)
+    traces = [Trace(poses, np.zeros(3, np.uint8)) for _ in rows]
+    cfg = EvalConfig(modes=("auto",), grid_source="gt", trials=len(rows))
+    page = report_html(summarise(rows, cfg), rows, traces, [world])
+    assert page.count("data:image/png;base64,") == 4
+    for cause in CAUSES:
+        assert f"<th>{cause}</th>" in page

@@ -14,8 +14,10 @@ from gapperc.evaluate.trials import BEHAVIOURS, CAUSES, MODE_NAMES, PAPER, Trace
 
 COLOURS = {"path_follow": "#1f77b4", "decollide": "#d62728", "orientation_correction": "#9467bd",
            "gap_behaviour": "#2ca02c"}
-CAUSE_COLOURS = dict(zip(CAUSES, ["#2ca02c", "#8c564b", "#e377c2", "#ff7f0e", "#bcbd22", "#1f77b4", "#d62728",
-                                  "#7f7f7f", "#17becf"]))
+CAUSE_COLOURS = {"success": "#2ca02c", "tipped": "#8c564b", "refused": "#98df8a", "oscillation": "#e377c2",
+                 "switched_too_early": "#ff7f0e", "switched_too_late": "#bcbd22", "no_path": "#1f77b4",
+                 "collision": "#d62728", "stuck": "#7f7f7f", "timeout": "#17becf"}
+"""One colour per cause of :data:`CAUSES`, by name."""
 
 
 def _png(fig) -> str:
