@@ -56,6 +56,19 @@ def cloud_image(points_world: np.ndarray, pose: np.ndarray, *, scale: int = 4, z
     return img
 
 
+def figure_png(fig, **savefig) -> bytes:
+    """A matplotlib figure as PNG bytes (no software tag, so the same figure gives the same bytes),
+    the figure closed."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", metadata={"Software": None}, **savefig)
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def png_bytes(img: np.ndarray) -> bytes:
     """An image (H, W, 3) uint8 BGR encoded as PNG."""
     import cv2

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import base64
 import html
-import io
 
 import numpy as np
 
 from gapperc.evaluate.trials import BEHAVIOURS, CAUSES, MODE_NAMES, PAPER, Trace, Trial
+from gapperc.render import figure_png
 
 COLOURS = {"path_follow": "#1f77b4", "decollide": "#d62728", "orientation_correction": "#9467bd",
            "gap_behaviour": "#2ca02c"}
@@ -21,12 +21,8 @@ CAUSE_COLOURS = {"success": "#2ca02c", "tipped": "#8c564b", "refused": "#98df8a"
 
 
 def _png(fig) -> str:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
-    plt.close(fig)
-    return f'<img alt="figure" src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}">'
+    """The figure as an embedded ``<img>``."""
+    return f'<img alt="figure" src="data:image/png;base64,{base64.b64encode(figure_png(fig, dpi=90)).decode()}">'
 
 
 def _pct(v) -> str:
@@ -41,6 +37,13 @@ def _table(head: list[str], rows: list[list]) -> str:
     th = "".join(f"<th>{html.escape(str(h))}</th>" for h in head)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
     return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def _split_table(ms: dict, key: str, label: str) -> str:
+    """Success per value of ``summary["modes"][mode][key]`` (door type, width), a column per mode."""
+    values = sorted({v for s in ms.values() for v in s[key]})
+    return _table([label, *ms], [[v, *(f"{_pct(s[key][v]['success_rate'])} % of {s[key][v]['trials']}"
+                                       if v in s[key] else "–" for s in ms.values())] for v in values])
 
 
 def _success_figure(summary: dict) -> str:
@@ -159,19 +162,11 @@ def report_html(summary: dict, rows: list[Trial], traces: list[Trace], worlds: l
     behaviour = _table(["mode", *BEHAVIOURS, "switches", "contact steps"],
                        [[m, *(_num(s["behaviour_s"][b]) for b in BEHAVIOURS), _num(s["mean_switches"]),
                          _num(s["mean_contact_steps"])] for m, s in ms.items()])
-    doors = sorted({d for s in ms.values() for d in s["door_types"]})
-    door_table = _table(["door type", *modes],
-                        [[d, *(f"{_pct(ms[m]['door_types'][d]['success_rate'])} % of "
-                               f"{ms[m]['door_types'][d]['trials']}" if d in ms[m]["door_types"] else "–"
-                               for m in modes)] for d in doors])
-    widths = sorted({w for s in ms.values() for w in s["widths"]})
-    width_table = _table(["width (m)", *modes],
-                         [[w, *(f"{_pct(ms[m]['widths'][w]['success_rate'])} % of {ms[m]['widths'][w]['trials']}"
-                                if w in ms[m]["widths"] else "–" for m in modes)] for w in widths])
+    blocked = {m: s.get("impassable", {}) for m, s in ms.items()}
     refusals = _table(["mode", "impassable trials", "refusals", "wedges", "refusal %", "false refusals on passable %"],
-                      [[m, s.get("impassable", {}).get("trials", 0), s.get("impassable", {}).get("refusals", "–"),
-                        s.get("impassable", {}).get("wedges", "–"), _pct(s.get("impassable", {}).get("refusal_rate")),
-                        _pct(s.get("false_refusal_rate"))] for m, s in ms.items()])
+                      [[m, b.get("trials", 0), b.get("refusals", "–"), b.get("wedges", "–"),
+                        _pct(b.get("refusal_rate")), _pct(ms[m].get("false_refusal_rate"))]
+                       for m, b in blocked.items()])
     trial_rows = _table(["mode", "trial", "world", "door", "width", "success", "time", "cause", "actions", "switches",
                          "gap behaviour s", "decollide s", "contacts"],
                         [[r.mode, r.trial, r.world, r.door_type, f"{r.width:.3f}", r.success, r.time_s, r.cause,
@@ -192,8 +187,8 @@ selector <code>{html.escape(str(summary['selector']))}</code>.</p>
 <h2>Why trials ended</h2>{_cause_figure(summary)}
 {_table(["mode", *CAUSES], [[m, *(s["causes"].get(c, 0) for c in CAUSES)] for m, s in ms.items()])}
 <h2>Time in each behaviour (mean s per trial)</h2>{behaviour}
-<h2>Door types (passable gaps)</h2>{door_table}
-<h2>Gap width</h2>{width_table}
+<h2>Door types (passable gaps)</h2>{_split_table(ms, "door_types", "door type")}
+<h2>Gap width</h2>{_split_table(ms, "widths", "width (m)")}
 <h2>Gaps too narrow to pass</h2>{refusals}
 <h2>Trajectories</h2><p>Coloured by the behaviour that ran: """ + ", ".join(
         f'<span style="color:{c}">{b}</span>' for b, c in COLOURS.items()) + f""". Squares: starts; dots: m1..m4.</p>

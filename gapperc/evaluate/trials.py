@@ -28,11 +28,11 @@ import numpy as np
 from gapperc import robot
 from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY
-from gapperc.sim.labels import through_gap
+from gapperc.learn.policy_eval import GRID_SOURCES
+from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
 
 MODES = ("stack", "manual", "auto")
-GRID_SOURCES = ("gt", "gt+noise", "lidar")
 BEHAVIOURS = ("path_follow", "decollide", "orientation_correction", "gap_behaviour")
 CAUSES = ("success", "tipped", "refused", "oscillation", "switched_too_early", "switched_too_late", "no_path",
           "collision", "stuck", "timeout")
@@ -180,19 +180,6 @@ class Operator:
         return float(self.on)
 
 
-def _wall_depth(world, pose) -> float:
-    """Signed distance (m) of the robot's centre from the wall's mid-plane along the direction of travel."""
-    m = world.meta
-    return float((np.asarray(pose)[:2] - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2])
-
-
-def _in_wall(world, pose) -> bool:
-    """Whether part of the footprint lies within the wall's slab (in the opening)."""
-    m = world.meta
-    depth = (robot.footprint_corners(pose) - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2]
-    return bool(depth.min() < m.wall_thickness / 2 and depth.max() > -m.wall_thickness / 2)
-
-
 def failure_cause(*, success: bool, tipped: bool, names: list[str], early_switch: bool, late_switch: bool,
                   no_path_end: bool, wedged: bool, gave_up: bool, refused: bool = False) -> str:
     """The first rule that holds, in the order of :data:`CAUSES`: tipped; the gap guard refused the
@@ -248,7 +235,7 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     if guard is not None:
         guard.reset()
     world, m4 = env.world, np.asarray(env.world.meta.markers[3])[:2]
-    m2_depth = _wall_depth(world, world.meta.markers[GAP_ENTRY])
+    m2_depth = float(wall_depth(world, world.meta.markers[GAP_ENTRY]))
     poses, names, contacts = [env.sim.pose2d()], [], 0
     best, last_progress = float(np.hypot(*(poses[0][:2] - m4))), 0
     stall, limit = round(cfg.stall_s / CONTROL_DT), round(cfg.time_limit_s / CONTROL_DT)
@@ -263,7 +250,7 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
         names.append(info["behaviour"])
         last = getattr(env.behaviour_stack, "last", None) if info["behaviour"] != "gap_behaviour" else None
         reasons.append(last.reason if last is not None else "")
-        depth = _wall_depth(world, poses[-1])
+        depth = float(wall_depth(world, poses[-1]))
         if arrived is None and depth > m2_depth - robot.MARKER_REACH_M:
             arrived = names[-1] == "gap_behaviour"  # whether the gap behaviour ran on arriving at the gap
         late |= arrived is False and names[-1] == "gap_behaviour"
@@ -286,7 +273,7 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     early = early and not passed
     tail = reasons[-stall // 2:]
     no_path_end = names[-1] != "gap_behaviour" and sum(r == "no contact-free path" for r in tail) > len(tail) / 2
-    wedged = not success and (env.sim.contacts_with() > 0 or _in_wall(world, poses[-1]))
+    wedged = not success and (env.sim.contacts_with() > 0 or in_wall(world, poses[-1]))
     m = world.meta
     cause = failure_cause(success=success, tipped=term and not success, names=names, early_switch=early,
                           late_switch=late, no_path_end=no_path_end, wedged=wedged, gave_up=gave_up,
@@ -299,15 +286,11 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     return row, trace
 
 
-def trial_fields() -> list[str]:
-    return [f.name for f in fields(Trial)]
-
-
 _WORKER: dict = {}
 """Per process: the evaluation's env and selector, built once (:func:`_init`)."""
 
 
-def _init(cfg: EvalConfig) -> None:
+def _init(cfg: EvalConfig, worlds: list) -> None:
     import torch
 
     from gapperc.learn.policies import gap_behaviour, load_policy
@@ -317,7 +300,7 @@ def _init(cfg: EvalConfig) -> None:
     behaviour = gap_behaviour(cfg.gap_policy_path)
     if cfg.refuse_after_s is not None:
         behaviour = GapGuard(behaviour, cfg.refuse_after_s, cfg.progress_m)
-    env = BehaviourSelectionEnv(worlds=load_worlds(cfg.worlds), grid_source=cfg.grid_source, gap_behaviour=behaviour,
+    env = BehaviourSelectionEnv(worlds=worlds, grid_source=cfg.grid_source, gap_behaviour=behaviour,
                                 max_steps=round(cfg.time_limit_s / CONTROL_DT) + 1)
     selector = load_policy(cfg.selector_path)[0] if "auto" in cfg.modes else None
     _WORKER.update(cfg=cfg, env=env, selector=selector)
@@ -359,33 +342,31 @@ def check_inputs(cfg: EvalConfig) -> list:
     return worlds
 
 
-def run_trials(cfg: EvalConfig, *, workers: int = 1, progress=None) -> tuple[list[Trial], list[Trace]]:
-    """Every (mode, trial) pair of ``cfg``, spread over ``workers`` processes; rows in (mode, trial)
-    order, the same at any worker count. ``progress(n)`` is called as trials finish."""
-    check_inputs(cfg)
+def run_trials(cfg: EvalConfig, worlds: list, *, workers: int = 1, progress=None) -> tuple[list[Trial], list[Trace]]:
+    """Every (mode, trial) pair of ``cfg`` on ``worlds`` (:func:`check_inputs`'), spread over
+    ``workers`` processes; rows in (mode, trial) order, the same at any worker count.
+    ``progress(n)`` is called as trials finish."""
     pairs = [(mode, k) for mode in cfg.modes for k in range(cfg.trials)]
-    done: dict[tuple[str, int], tuple[Trial, Trace]] = {}
     n_proc = max(1, min(workers, len(pairs)))
     if n_proc == 1:
-        _init(cfg)
-        results = map(_one, pairs)
-        pool = None
+        _init(cfg, worlds)
+        results, pool = map(_one, pairs), None
     else:
         import multiprocessing as mp
 
-        pool = mp.get_context("fork").Pool(n_proc, initializer=_init, initargs=(cfg,))
-        results = pool.imap(_one, pairs)  # one trial a task: the bar moves and the load balances
+        pool = mp.get_context("fork").Pool(n_proc, initializer=_init, initargs=(cfg, worlds))
+        results = pool.imap(_one, pairs)  # in order, one trial a task: the bar moves and the load balances
+    done = []
     try:
-        for pair, res in zip(pairs, results):
-            done[pair] = res
+        for res in results:
+            done.append(res)
             if progress is not None:
                 progress(1)
     finally:
         if pool is not None:
             pool.terminate()
             pool.join()
-    ordered = [done[p] for p in pairs]
-    return [r for r, _ in ordered], [t for _, t in ordered]
+    return [r for r, _ in done], [t for _, t in done]
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float | None, float | None]:
@@ -411,8 +392,8 @@ def _rate(rows: list[Trial]) -> dict:
 def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
     """``summary.json``: per mode the success rate on the passable gaps (Wilson 95 % interval; all
     trials where none is passable), the mean time of those trials (as the paper gives it) and of
-    the successes, operator actions, reaching m1, failure
-    causes, time per behaviour; per door type and per width; on impassable gaps the refusals."""
+    the successes, operator actions, reaching m1, failure causes, time per behaviour; per door type
+    and per width; on impassable gaps the refusals."""
     out = {"grid_source": cfg.grid_source, "worlds": cfg.worlds, "trials": cfg.trials, "seed": cfg.seed,
            "gap_policy": cfg.gap_policy_path or "scripted", "refuse_after_s": cfg.refuse_after_s,
            "selector": cfg.selector_path if "auto" in cfg.modes else None, "time_limit_s": cfg.time_limit_s,
@@ -472,22 +453,20 @@ def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, overwrite:
     import io
 
     from gapperc.evaluate.trial_report import report_html
-    from gapperc.files import atomic_output, claim_output, strict_json
+    from gapperc.files import atomic_output, claim_output, write_json
 
     claim_output(out, overwrite=overwrite, folder=True, what="evaluation folder")
-    rows, traces = run_trials(cfg, workers=workers, progress=progress)
+    worlds = check_inputs(cfg)
+    rows, traces = run_trials(cfg, worlds, workers=workers, progress=progress)
     summary = summarise(rows, cfg)
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=trial_fields(), lineterminator="\n")
+    writer = csv.DictWriter(buf, fieldnames=[f.name for f in fields(Trial)], lineterminator="\n")
     writer.writeheader()
     for r in rows:
         writer.writerow(asdict(r))
-    import json
-
-    worlds = load_worlds(cfg.worlds)
     with atomic_output(out, folder=True) as tmp:
         (tmp / "trials.csv").write_text(buf.getvalue())
-        (tmp / "summary.json").write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False))
+        write_json(tmp / "summary.json", summary)
         (tmp / "table.md").write_text(table_md(summary))
         (tmp / "report.html").write_text(report_html(summary, rows, traces, worlds))
     return summary

@@ -3,12 +3,12 @@ curve ``STEM.png`` (success rate against steps), each written whole."""
 from __future__ import annotations
 
 import inspect
-import io
 import json
 from dataclasses import asdict
 
 from gapperc.files import write_bytes, write_json, write_text
 from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
+from gapperc.render import figure_png
 
 
 def curve_png(history: list[dict], curve: list[dict]) -> bytes:
@@ -39,10 +39,7 @@ def curve_png(history: list[dict], curve: list[dict]) -> bytes:
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", metadata={"Software": None})
-    plt.close(fig)
-    return buf.getvalue()
+    return figure_png(fig)
 
 
 def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command: str) -> None:

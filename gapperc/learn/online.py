@@ -29,12 +29,12 @@ from gapperc.learn import ppo
 from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import as_tensors, gap_behaviour, load_policy, save_policy
-from gapperc.learn.policy_eval import STACKS, derived_seed
+from gapperc.learn.policy_eval import GRID_SOURCES, STACKS, derived_seed
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = ("gt", "gt+noise", "lidar", "mix")
-MIX = ("gt", "gt+noise", "lidar")
-"""The members' grid sources under ``mix``, in turn."""
+MIX = GRID_SOURCES
+"""The members' grid sources under ``mix``, in turn (gt, gt+noise, lidar)."""
 RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sources")
 """Fields a resumed run may change: how long it runs, how often it saves and measures."""
 

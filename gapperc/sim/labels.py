@@ -27,11 +27,22 @@ def reached(world: World, pose: np.ndarray, marker: int) -> bool:
     return float(np.hypot(*d)) < robot.MARKER_REACH_M
 
 
+def wall_depth(world: World, xy: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of map points ``xy`` (..., 2) past the wall's mid-plane, along the
+    direction of travel (negative before it)."""
+    m = world.meta
+    return (np.asarray(xy)[..., :2] - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2]
+
+
 def through_gap(world: World, pose: np.ndarray) -> bool:
     """Whether the robot's whole footprint at ``pose`` (3,) lies past the wall's exit face."""
-    m = world.meta
-    ahead = (robot.footprint_corners(pose) - np.asarray(m.gap_centre)[:2]) @ np.asarray(m.normal)[:2]
-    return bool(ahead.min() > m.wall_thickness / 2)
+    return bool(wall_depth(world, robot.footprint_corners(pose)).min() > world.meta.wall_thickness / 2)
+
+
+def in_wall(world: World, pose: np.ndarray) -> bool:
+    """Whether part of the robot's footprint at ``pose`` (3,) lies within the wall's slab."""
+    depth, half = wall_depth(world, robot.footprint_corners(pose)), world.meta.wall_thickness / 2
+    return bool(depth.min() < half and depth.max() > -half)
 
 
 def passed_gap(world: World, pose: np.ndarray) -> bool:

@@ -92,6 +92,13 @@ class Footprint:
         return (hit & overlap).any(axis=1)
 
 
+def _nearest_cell(x, y) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) int indices of the cells under base_link points ``x``, ``y``, clamped to the grid."""
+    r, c = cell_of(x, y)
+    last = GRID_SIZE - 1
+    return np.clip(np.round(r).astype(int), 0, last), np.clip(np.round(c).astype(int), 0, last)
+
+
 def clearance(occ: np.ndarray) -> np.ndarray:
     """(80, 80) distance (m) from each cell centre to the nearest edge of an occupied cell or of the
     grid (the grid's border counts as blocked)."""
@@ -198,8 +205,7 @@ class HybridAStar:
         clear = clearance(occ)
 
         def heur(x, y):
-            r, c = cell_of(x, y)
-            r, c = np.clip(np.round(r).astype(int), 0, 79), np.clip(np.round(c).astype(int), 0, 79)
+            r, c = _nearest_cell(x, y)
             slack = cfg.goal_tolerance + GRID_RES * 0.71  # h is from cell centres to the goal cell
             return np.maximum(h[r, c] - slack,
                               np.hypot(np.asarray(x) - goal_xy[0], np.asarray(y) - goal_xy[1]) - cfg.goal_tolerance)
@@ -234,9 +240,7 @@ class HybridAStar:
             both = self.footprint.collides(occ, np.r_[xs, mid[:, 0]], np.r_[ys, mid[:, 1]], np.r_[ts, mid[:, 2]], clear)
             free = ~(both[:n_c] | both[n_c:])
             if unknown is not None:
-                r, c = cell_of(xs, ys)
-                r, c = np.clip(np.round(r).astype(int), 0, 79), np.clip(np.round(c).astype(int), 0, 79)
-                cs = cs + cfg.unknown_cost * cfg.step * unknown[r, c]
+                cs = cs + cfg.unknown_cost * cfg.step * unknown[_nearest_cell(xs, ys)]
             hs = heur(xs, ys)
             for i in np.flatnonzero(free & np.isfinite(hs)):
                 child = (float(xs[i]), float(ys[i]), float(ts[i]))

@@ -31,12 +31,15 @@ def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[W
     if name not in SETS:
         raise WorldError(f"unknown world set {name!r}; known: {', '.join(SETS)}")
     count, stream, types, widths = SETS[name]
-    if widths is not None:
-        even = np.linspace(*widths, count) if name in EVEN_WIDTHS else None
+    if widths is None:
+        configs = [config] * count
+    elif name in EVEN_WIDTHS:
+        configs = [config.replace(width=(w, w)) for w in np.linspace(*widths, count)]
+    else:
+        configs = [config.replace(width=widths)] * count
     return [
-        make_doorway(config if widths is None else config.replace(width=widths if even is None else (even[i],) * 2),
-                     seed=world_seed(stream, i), door_type=types[i] if types else None, name=f"{name}_{i:03d}")
-        for i in range(count)
+        make_doorway(cfg, seed=world_seed(stream, i), door_type=types[i] if types else None, name=f"{name}_{i:03d}")
+        for i, cfg in enumerate(configs)
     ]
 
 
