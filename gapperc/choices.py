@@ -7,6 +7,13 @@ from __future__ import annotations
 from enum import Enum
 
 
+class BackendKind(str, Enum):
+    """Where tasks (episodes, trials) run: local processes or a Ray cluster."""
+
+    local = "local"
+    ray = "ray"
+
+
 class CloudFormat(str, Enum):
     """How ``raycast-world`` writes its clouds."""
 

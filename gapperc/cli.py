@@ -11,7 +11,8 @@ from typing import Optional
 
 import typer
 
-from gapperc.choices import CloudFormat, CloudFrame, Distro, GridSource, PoseSource, Preset, ReturnMode, Storage
+from gapperc.choices import (BackendKind, CloudFormat, CloudFrame, Distro, GridSource, PoseSource, Preset, ReturnMode,
+                             Storage)
 
 app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robots that pass narrow gaps.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
@@ -52,6 +53,16 @@ def positive(value: Optional[float]) -> Optional[float]:
 
 
 SEED = dict(min=0, help="Seed of every random draw (>= 0).")
+BACKEND = dict(help="Where the tasks run: local processes, or Ray tasks (pip install 'gapperc[ray]'); the same "
+                    "bytes either way.")
+ADDRESS = dict(help="--backend ray: the cluster's address (host:port of `ray start --head`, or 'auto') [default: "
+                    "a local Ray cluster for this run].")
+
+
+def _backend(kind: BackendKind, workers: int, address: Optional[str]):
+    from gapperc.parallel import Backend
+
+    return Backend(kind.value, workers, address)
 
 
 @app.command("make-world")
@@ -300,7 +311,10 @@ def bag_to_grid(
 def build_dataset(
     spec: Path = typer.Argument(..., help="Dataset spec (TOML, see datasets/)."),
     out: Path = typer.Option(..., "--out", help="Output folder; a killed build resumes when rerun with the same spec."),
-    workers: int = typer.Option(1, min=1, help="Worker processes rolling out episodes."),
+    workers: int = typer.Option(1, min=1, help="Worker processes rolling out episodes (with --backend ray and no "
+                                               "--address: the local Ray cluster's CPUs)."),
+    backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
+    address: Optional[str] = typer.Option(None, **ADDRESS),
 ) -> None:
     """Roll out a spec's episodes and write the dataset (zarr arrays, manifest)."""
     import time
@@ -320,7 +334,7 @@ def build_dataset(
             bar.update(k)
             bar.set_postfix(samples_per_s=f"{samples[0] / max(time.perf_counter() - t0, 1e-9):.0f}")
 
-        m = run(s, out, workers=workers, progress=progress)
+        m = run(s, out, backend=_backend(backend, workers, address), progress=progress)
     typer.echo(f"{m.episodes} episodes, {m.samples} samples -> {out}")
 
 
@@ -500,7 +514,10 @@ def evaluate(
     grid_source: GridSource = typer.Option(GridSource.lidar, help="Grids the stack and the policies see."),
     trials: int = typer.Option(30, min=1, help="Trials per mode (trial k on world k mod the set's size)."),
     seed: int = typer.Option(0, **SEED),
-    workers: int = typer.Option(1, min=1, help="Processes running trials."),
+    workers: int = typer.Option(1, min=1, help="Processes running trials (with --backend ray and no --address: "
+                                               "the local Ray cluster's CPUs)."),
+    backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
+    address: Optional[str] = typer.Option(None, **ADDRESS),
     gap_policy: Optional[str] = typer.Option(None, help="Gap policy checkpoint, or 'scripted' [default: the "
                                                         "committed one for the grid source]."),
     selector: Optional[Path] = typer.Option(None, help="Selector checkpoint for auto [default: the committed one "
@@ -529,7 +546,8 @@ def evaluate(
         bars[0].update(n)
 
     try:
-        summary = write_evaluation(cfg, out, workers=workers, overwrite=overwrite, progress=progress)
+        summary = write_evaluation(cfg, out, backend=_backend(backend, workers, address), overwrite=overwrite,
+                                   progress=progress)
     finally:
         for bar in bars:
             bar.close()

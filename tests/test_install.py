@@ -62,10 +62,10 @@ def test_every_command_runs_without_the_dev_extras(tmp_path):
 
 def test_stages_import_only_upstream():
     """ARCHITECTURE.md: nothing imports ``evaluate`` or the CLI, and the modules at the bottom of
-    the package (robot, grid, limits, files, render, errors, config) import no stage."""
+    the package (robot, grid, limits, files, render, errors, config, choices, parallel) import no stage."""
     import ast
 
-    bottom = {"robot", "grid", "limits", "files", "render", "errors", "config"}
+    bottom = {"robot", "grid", "limits", "files", "render", "errors", "config", "choices", "parallel"}
     for path in sorted((ROOT / "gapperc").rglob("*.py")):
         rel = path.relative_to(ROOT / "gapperc")
         stage = rel.parts[0].removesuffix(".py")

@@ -1,7 +1,8 @@
 """``gapperc build-dataset``: roll out a spec's episodes in parallel, store them in zarr.
 
-Layout of ``OUT/``: ``episodes/ep_NNNNN.npz`` (one finished episode each, written atomically:
-a killed build restarts from what is there and loses nothing), then ``data.zarr`` (one array
+Layout of ``OUT/``: ``episodes/ep_NNNNN.npz`` (one finished episode each, rolled out by a worker
+anywhere, local or on a Ray cluster, and written atomically here: a killed build restarts from what
+is there and loses nothing), then ``data.zarr`` (one array
 per field, all steps of all episodes in episode order, chunked by 256 steps, zstd-compressed)
 and ``manifest.json`` (spec, versions, counts, seeds, split, sha256 of every array). The split
 is by world: the spec's world set decides it, never the step.
@@ -21,6 +22,7 @@ from gapperc.dataset.episode import FIELDS, episode_seed, rollout
 from gapperc.dataset.spec import DatasetSpec
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, sweep_stale, write_json
+from gapperc.parallel import Backend, connected, run_tasks
 
 FORMAT = "gapperc-dataset-1"
 CHUNK = 256
@@ -32,19 +34,26 @@ def _worlds(spec: DatasetSpec):
     return make_world_set(spec.world_set) if spec.world_set in SETS else load_world_set(spec.world_set)
 
 
-def _episode_job(args):
-    spec_dict, index, out = args
-    spec = DatasetSpec(**spec_dict)
-    path = Path(out) / "episodes" / f"ep_{index:05d}.npz"
-    if path.exists():
-        n = _finished_length(path)
-        if n is not None:
-            return index, n
-        path.unlink()  # damaged (a disk error, a hand edit): roll the episode out again
-    ep = rollout(spec, index, _worlds(spec))
-    with atomic_output(path) as tmp, open(tmp, "wb") as f:
-        np.savez(f, **ep)
-    return index, len(ep["step"])
+_WORLDS: list = []
+"""Per worker: the spec's worlds, loaded once by the driver and handed over (:func:`_set_worlds`)."""
+
+
+def _set_worlds(worlds: list) -> None:
+    _WORLDS[:] = worlds
+
+
+def _episode_task(job: tuple[dict, int]) -> bytes:
+    """Episode ``index`` of the spec as the bytes of its ``.npz`` (the driver writes it)."""
+    import io
+
+    spec_dict, index = job
+    buf = io.BytesIO()
+    np.savez(buf, **rollout(DatasetSpec(**spec_dict), index, _WORLDS))
+    return buf.getvalue()
+
+
+def _episode_path(out: Path, index: int) -> Path:
+    return out / "episodes" / f"ep_{index:05d}.npz"
 
 
 def _finished_length(path: Path) -> int | None:
@@ -59,19 +68,6 @@ def _finished_length(path: Path) -> int | None:
         return n
     except Exception:  # noqa: BLE001  numpy and zipfile raise many types for a damaged file
         return None
-
-
-def _die_with_parent() -> None:
-    """Worker initializer: the kernel kills this worker when the build's main process dies, however
-    it dies (``kill -9`` included), so no worker outlives its build."""
-    import ctypes
-    import signal
-
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
 
 
 def _check_out(out: Path, spec: DatasetSpec) -> None:
@@ -101,37 +97,47 @@ class BuiltDataset:
     manifest: dict
 
 
-def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1, progress=None) -> BuiltDataset:
-    """Build (or finish) the dataset of ``spec`` in ``out``."""
-    import multiprocessing as mp
-
-    import zarr
-    from zarr.codecs import BloscCodec
-
-    if workers < 1:
-        raise ConfigError(f"workers must be >= 1, got {workers}")
-    out = Path(out)
-    _check_out(out, spec)
-    _worlds(spec)  # a world set that does not load fails before anything is written
+def _roll_out(spec: DatasetSpec, out: Path, worlds: list, backend: Backend, progress) -> dict[int, int]:
+    """Every episode of ``spec`` on disk in ``out/episodes``: those already there kept, the others
+    run on ``backend`` and written as they arrive. Returns the steps of each, by index."""
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     for i in range(spec.episodes):  # what killed runs left: their temporaries
-        sweep_stale(out / "episodes" / f"ep_{i:05d}.npz")
+        sweep_stale(_episode_path(out, i))
     write_json(out / "spec.json", spec.to_dict())
-    jobs = [(spec.to_dict(), i, str(out)) for i in range(spec.episodes)]
     lengths = {}
-    if workers > 1:
-        # a Pool, not an executor: leaving the block (an error, Ctrl-C, SIGTERM) terminates the workers
-        with mp.get_context("fork").Pool(workers, initializer=_die_with_parent) as pool:
-            for i, n in pool.imap(_episode_job, jobs, chunksize=1):
-                lengths[i] = n
-                if progress is not None:
-                    progress(1, n)
-    else:
-        for job in jobs:
-            i, n = _episode_job(job)
+    for i in range(spec.episodes):
+        n = _finished_length(_episode_path(out, i))
+        if n is not None:
             lengths[i] = n
             if progress is not None:
                 progress(1, n)
+    todo = [i for i in range(spec.episodes) if i not in lengths]
+    tasks = run_tasks(_episode_task, [(spec.to_dict(), i) for i in todo], backend,
+                      init=_set_worlds, init_args=(worlds,))
+    for k, data in tasks:
+        i = todo[k]
+        with atomic_output(_episode_path(out, i)) as tmp:  # a damaged file (a disk error, a hand edit) is replaced
+            tmp.write_bytes(data)
+        lengths[i] = _finished_length(_episode_path(out, i))
+        if progress is not None:
+            progress(1, lengths[i])
+    return lengths
+
+
+def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1, backend: Backend | None = None,
+                  progress=None) -> BuiltDataset:
+    """Build (or finish) the dataset of ``spec`` in ``out``: the episodes not yet on disk run on
+    ``backend`` (default: ``workers`` local processes) and are written here as they arrive, so a
+    build interrupted on any backend resumes on any other to the same bytes."""
+    import zarr
+    from zarr.codecs import BloscCodec
+
+    backend = backend or Backend("local", workers)
+    out = Path(out)
+    _check_out(out, spec)
+    worlds = _worlds(spec)  # a world set that does not load fails before anything is written
+    with connected(backend):  # and so does a cluster that is not there
+        lengths = _roll_out(spec, out, worlds, backend, progress)
     # consolidate, in episode order, into a fresh store renamed into place
     shutil.rmtree(out / ".data.zarr.tmp", ignore_errors=True)  # an earlier version's temporary
     total = sum(lengths.values())
@@ -144,7 +150,7 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
                   for k, (shape, dtype) in FIELDS.items()}
         start = 0
         for i in range(spec.episodes):
-            with np.load(out / "episodes" / f"ep_{i:05d}.npz") as ep:
+            with np.load(_episode_path(out, i)) as ep:
                 n = ep["step"].shape[0]
                 for k in FIELDS:
                     arrays[k][start:start + n] = ep[k]

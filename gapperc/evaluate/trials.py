@@ -29,6 +29,7 @@ from gapperc import robot
 from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY
 from gapperc.learn.policy_eval import GRID_SOURCES
+from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
 
@@ -286,24 +287,35 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     return row, trace
 
 
+@dataclass(frozen=True, eq=False)
+class Inputs:
+    """What every trial shares, loaded and checked once by the driver (:func:`check_inputs`): the
+    worlds and the networks, handed to the workers whole, so a cluster's nodes need none of the
+    files. ``gap_net`` None: the scripted gap behaviour; ``selector`` None: no ``auto`` mode."""
+
+    worlds: list
+    gap_net: object | None
+    selector: object | None
+
+
 _WORKER: dict = {}
 """Per process: the evaluation's env and selector, built once (:func:`_init`)."""
 
 
-def _init(cfg: EvalConfig, worlds: list) -> None:
+def _init(cfg: EvalConfig, inputs: Inputs) -> None:
     import torch
 
-    from gapperc.learn.policies import gap_behaviour, load_policy
+    from gapperc.learn.policies import PolicyController
     from gapperc.sim.envs import BehaviourSelectionEnv
+    from gapperc.sim.scripted import scripted_gap
 
     torch.set_num_threads(1)
-    behaviour = gap_behaviour(cfg.gap_policy_path)
+    behaviour = scripted_gap if inputs.gap_net is None else PolicyController(inputs.gap_net)
     if cfg.refuse_after_s is not None:
         behaviour = GapGuard(behaviour, cfg.refuse_after_s, cfg.progress_m)
-    env = BehaviourSelectionEnv(worlds=worlds, grid_source=cfg.grid_source, gap_behaviour=behaviour,
+    env = BehaviourSelectionEnv(worlds=inputs.worlds, grid_source=cfg.grid_source, gap_behaviour=behaviour,
                                 max_steps=round(cfg.time_limit_s / CONTROL_DT) + 1)
-    selector = load_policy(cfg.selector_path)[0] if "auto" in cfg.modes else None
-    _WORKER.update(cfg=cfg, env=env, selector=selector)
+    _WORKER.update(cfg=cfg, env=env, selector=inputs.selector)
 
 
 def _one(pair: tuple[str, int]) -> tuple[Trial, Trace]:
@@ -321,9 +333,9 @@ def load_worlds(spec: str) -> list:
     return [w for part in spec.split(",") if part.strip() for w in world_set(part.strip())]
 
 
-def check_inputs(cfg: EvalConfig) -> list:
+def check_inputs(cfg: EvalConfig) -> Inputs:
     """Refuse what would fail later, before any trial runs: the worlds (and, for ``auto``, that one
-    of them has a passable gap), the checkpoints and their kinds. Returns the worlds."""
+    of them has a passable gap), the checkpoints and their kinds. Returns them loaded."""
     from gapperc.learn.policies import load_policy
 
     worlds = load_worlds(cfg.worlds)
@@ -332,40 +344,28 @@ def check_inputs(cfg: EvalConfig) -> list:
     if "auto" in cfg.modes and not any(w.meta.passable for w in worlds):
         raise ConfigError(f"world set {cfg.worlds!r} has no passable gap: the auto mode's selector has nothing to "
                           f"select; run stack and manual on it")
+    gap_net = selector = None
     if cfg.gap_policy_path is not None:
-        load_policy(cfg.gap_policy_path, "gap_policy")
+        gap_net = load_policy(cfg.gap_policy_path, "gap_policy")[0]
     if "auto" in cfg.modes:
-        _, ck = load_policy(cfg.selector_path)
+        selector, ck = load_policy(cfg.selector_path)
         if ck["kind"] == "gap_policy":
             raise ConfigError(f"{cfg.selector_path}: a gap_policy checkpoint, expected a selector "
                               f"(selector_rl or selector_supervised)")
-    return worlds
+    return Inputs(worlds, gap_net, selector)
 
 
-def run_trials(cfg: EvalConfig, worlds: list, *, workers: int = 1, progress=None) -> tuple[list[Trial], list[Trace]]:
-    """Every (mode, trial) pair of ``cfg`` on ``worlds`` (:func:`check_inputs`'), spread over
-    ``workers`` processes; rows in (mode, trial) order, the same at any worker count.
-    ``progress(n)`` is called as trials finish."""
+def run_trials(cfg: EvalConfig, inputs: Inputs, *, workers: int = 1, backend: Backend | None = None,
+               progress=None) -> tuple[list[Trial], list[Trace]]:
+    """Every (mode, trial) pair of ``cfg`` with ``inputs`` (:func:`check_inputs`'), one task each on
+    ``backend`` (default: ``workers`` local processes); rows in (mode, trial) order, the same on
+    any backend. ``progress(n)`` is called as trials finish."""
     pairs = [(mode, k) for mode in cfg.modes for k in range(cfg.trials)]
-    n_proc = max(1, min(workers, len(pairs)))
-    if n_proc == 1:
-        _init(cfg, worlds)
-        results, pool = map(_one, pairs), None
-    else:
-        import multiprocessing as mp
-
-        pool = mp.get_context("fork").Pool(n_proc, initializer=_init, initargs=(cfg, worlds))
-        results = pool.imap(_one, pairs)  # in order, one trial a task: the bar moves and the load balances
-    done = []
-    try:
-        for res in results:
-            done.append(res)
-            if progress is not None:
-                progress(1)
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+    done = [None] * len(pairs)
+    for i, res in run_tasks(_one, pairs, backend or Backend("local", workers), init=_init, init_args=(cfg, inputs)):
+        done[i] = res
+        if progress is not None:
+            progress(1)
     return [r for r, _ in done], [t for _, t in done]
 
 
@@ -445,8 +445,8 @@ def table_md(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, overwrite: bool = False,
-                     progress=None) -> dict:
+def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, backend: Backend | None = None,
+                     overwrite: bool = False, progress=None) -> dict:
     """Run the trials and write ``out``/ ``trials.csv``, ``summary.json``, ``table.md`` and
     ``report.html``, whole or not at all. Returns the summary."""
     import csv
@@ -456,8 +456,8 @@ def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, overwrite:
     from gapperc.files import atomic_output, claim_output, write_json
 
     claim_output(out, overwrite=overwrite, folder=True, what="evaluation folder")
-    worlds = check_inputs(cfg)
-    rows, traces = run_trials(cfg, worlds, workers=workers, progress=progress)
+    inputs = check_inputs(cfg)
+    rows, traces = run_trials(cfg, inputs, workers=workers, backend=backend, progress=progress)
     summary = summarise(rows, cfg)
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=[f.name for f in fields(Trial)], lineterminator="\n")
@@ -468,7 +468,7 @@ def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, overwrite:
         (tmp / "trials.csv").write_text(buf.getvalue())
         write_json(tmp / "summary.json", summary)
         (tmp / "table.md").write_text(table_md(summary))
-        (tmp / "report.html").write_text(report_html(summary, rows, traces, worlds))
+        (tmp / "report.html").write_text(report_html(summary, rows, traces, inputs.worlds))
     return summary
 
 

@@ -1,0 +1,195 @@
+"""Where pure tasks run: in this process, on a local process pool, or on a Ray cluster.
+
+Episodes, trials and sweep points are pure functions of (shared inputs, item), so the backend
+decides only where and how fast they run, never what they return. The shared, heavy inputs
+(worlds, checkpoints, configs) go to ``init(*init_args)``, which runs once in every process that
+runs tasks: they travel once per worker (fork) or once per cluster (Ray's object store), never
+once per task. Results stream back as tasks finish; callers that write files write them in the
+driver, so a cluster needs no storage shared with it.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from gapperc.choices import BackendKind
+from gapperc.errors import ConfigError, GapperError
+
+BACKENDS = tuple(k.value for k in BackendKind)
+RAY_RETRIES = 3
+"""Times Ray re-runs a task whose worker process died (killed, out of memory, node lost)."""
+INSTALL_RAY = "--backend ray needs Ray: pip install 'gapperc[ray]'"
+
+
+class ClusterError(GapperError):
+    """A task that the cluster could not run to its end."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """``kind`` "local": ``workers`` processes forked from this one (1: this process itself).
+    ``kind`` "ray": Ray tasks on the cluster at ``address`` ("auto": the one running on this
+    machine) or, without one, on a local Ray cluster of ``workers`` CPUs that lives as long as the
+    run."""
+
+    kind: str = "local"
+    workers: int = 1
+    address: str | None = None
+
+    def __post_init__(self):
+        if self.kind not in BACKENDS:
+            raise ConfigError(f"unknown backend {self.kind!r}; known: {', '.join(BACKENDS)}")
+        if self.workers < 1:
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
+        if self.address is not None and self.kind != "ray":
+            raise ConfigError("--address is the address of a Ray cluster; it needs --backend ray")
+
+
+def run_tasks(fn: Callable[[Any], Any], items: Iterable, backend: Backend, *,
+              init: Callable[..., None] | None = None, init_args: tuple = ()) -> Iterator[tuple[int, Any]]:
+    """Yield ``(position, fn(item))`` for every item, in the order tasks finish. ``fn`` and
+    ``init`` are module-level functions (a cluster imports them by name). Leaving the loop early
+    (an error, Ctrl-C, SIGTERM) stops the tasks still running."""
+    items = list(items)
+    if not items:
+        return
+    if backend.kind == "ray":
+        yield from _run_ray(fn, items, backend, init, init_args)
+    elif backend.workers == 1 or len(items) == 1:
+        if init is not None:
+            init(*init_args)
+        yield from enumerate(map(fn, items))
+    else:
+        yield from _run_pool(fn, items, min(backend.workers, len(items)), init, init_args)
+
+
+def _call(fn, pair):
+    i, item = pair
+    return i, fn(item)
+
+
+def _pool_init(init, init_args) -> None:
+    """Worker initializer: the kernel kills the worker when the driver dies, however it dies
+    (``kill -9`` included), so no worker outlives its run; Ctrl-C is the driver's to handle."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if init is not None:
+        init(*init_args)
+
+
+def _run_pool(fn, items, workers, init, init_args):
+    import multiprocessing as mp
+
+    # a Pool, not an executor: leaving the block terminates the workers
+    with mp.get_context("fork").Pool(workers, initializer=_pool_init, initargs=(init, init_args)) as pool:
+        yield from pool.imap_unordered(functools.partial(_call, fn), enumerate(items))
+
+
+_RAY_INIT: dict = {}
+"""Per Ray worker process: the token of the run whose ``init`` last ran here."""
+
+
+def _ray_task(fn, init, token, init_args, item):
+    if init is not None and _RAY_INIT.get("token") != token:
+        init(*init_args)
+        _RAY_INIT["token"] = token
+    return fn(item)
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(INSTALL_RAY) from None
+    return ray
+
+
+def _reachable(address: str) -> None:
+    """A cluster address ``[ray://]host:port`` that nothing answers on fails here in seconds;
+    ``ray.init`` would retry it for minutes."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if address == "auto" or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as err:
+        raise ClusterError(f"no Ray cluster answers at {address} ({err.strerror or err}); start one with "
+                           f"`ray start --head` there, or leave out --address for a local one") from None
+
+
+def _connect(ray, backend: Backend) -> bool:
+    """Join the cluster (or start a local one); True when this call started Ray here."""
+    if ray.is_initialized():
+        return False
+    if backend.address is not None:
+        _reachable(backend.address)
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # a cluster of ours reports to nobody unless asked
+    options = dict(include_dashboard=False, logging_level="WARNING")
+    try:
+        if backend.address is not None:
+            ray.init(address=backend.address, **options)
+        else:
+            ray.init(address="local", num_cpus=backend.workers, **options)  # never a cluster found running here
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        where = f"the Ray cluster at {backend.address}" if backend.address else "a local Ray cluster"
+        raise ClusterError(f"cannot start or reach {where}: {str(err).splitlines()[0] if str(err) else err}") \
+            from None
+    return True
+
+
+@contextmanager
+def connected(backend: Backend):
+    """Join (or start) the Ray cluster of ``backend`` for the block, so that a cluster that is not
+    there fails before the caller writes anything; for a local backend, nothing."""
+    if backend.kind != "ray":
+        yield
+        return
+    ray = _import_ray()
+    started = _connect(ray, backend)
+    try:
+        yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run_ray(fn, items, backend, init, init_args):
+    ray = _import_ray()
+    with connected(backend):
+        task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES, retry_exceptions=False)(_ray_task).options(
+            name=f"gapperc.{fn.__name__}")  # the worker's process title while it runs: ray::gapperc._episode_task
+        shared = ray.put(init_args)
+        token = f"{os.getpid()}-{uuid.uuid4().hex}"
+        where = {task.remote(fn, init, token, shared, item): i for i, item in enumerate(items)}
+        pending = list(where)
+        try:
+            while pending:
+                (ref,), pending = ray.wait(pending, num_returns=1)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayTaskError as err:
+                    cause = getattr(err, "cause", None)
+                    if isinstance(cause, Exception):
+                        raise cause from None
+                    raise ClusterError(f"task {where[ref]} failed on the cluster: {err}") from None
+                except ray.exceptions.RayError as err:
+                    raise ClusterError(f"task {where[ref]} could not finish on the cluster after {RAY_RETRIES} "
+                                       f"retries ({type(err).__name__}); the Ray logs are in "
+                                       f"/tmp/ray/session_latest/logs") from None
+                yield where[ref], result
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)

@@ -1,0 +1,180 @@
+"""--backend ray against a real Ray cluster (``ray start --head``, as the README runs one): the same
+bytes as the local process pool, a killed worker's episode re-run, interrupted builds resumed on the
+other backend, and clear refusals."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gapperc.dataset import DatasetSpec, build_dataset
+
+SPEC = DatasetSpec(world_set="smoke", episodes=4, grid_sources=("gt", "lidar"), max_steps=40, seed=11)
+TASK_TITLE = b"ray::gapperc._episode_task"
+ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+def tree_bytes(folder: Path) -> dict:
+    files = sorted([*(folder / "data.zarr").rglob("*"), folder / "manifest.json"])
+    return {str(p.relative_to(folder)): p.read_bytes() for p in files if p.is_file()}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def gapperc(*args) -> list[str]:
+    return [sys.executable, "-m", "gapperc.cli", *map(str, args)]
+
+
+@pytest.fixture(scope="module")
+def spec_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("spec") / "spec.toml"
+    path.write_text("[dataset]\n" + "\n".join(
+        f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in SPEC.to_dict().items()))
+    return path
+
+
+@pytest.fixture(scope="module")
+def local(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("local") / "ds"
+    build_dataset(SPEC, out, workers=2)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A one-node Ray cluster of 2 CPUs on the loopback address, killed with its process group (a
+    graceful ``ray stop`` takes half a minute)."""
+    ray = Path(sys.executable).parent / "ray"
+    port = free_port()
+    head = subprocess.Popen([str(ray), "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
+                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV, start_new_session=True)
+    address = f"127.0.0.1:{port}"
+    try:
+        for _ in range(600):
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert head.poll() is None, "ray start --head exited"
+                time.sleep(0.1)
+        yield address
+    finally:
+        os.killpg(head.pid, signal.SIGKILL)
+        head.wait(60)
+
+
+def wait_for(predicate, what: str, seconds: float = 300.0):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        found = predicate()
+        if found:
+            return found
+        time.sleep(0.02)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def running_episode_tasks() -> list[int]:
+    """PIDs of Ray workers running an episode now (Ray titles a busy worker with its task's name)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and (d / "cmdline").read_bytes().startswith(TASK_TITLE):
+                pids.append(int(d.name))
+        except OSError:
+            pass
+    return pids
+
+
+def test_a_build_on_ray_equals_the_local_build(local, spec_file, cluster, tmp_path):
+    out = tmp_path / "ray"
+    r = subprocess.run(gapperc("build-dataset", spec_file, "--out", out, "--backend", "ray", "--address", cluster),
+                       capture_output=True, text=True, env=ENV)
+    assert r.returncode == 0, r.stderr
+    assert tree_bytes(out) == tree_bytes(local)
+    assert len(tree_bytes(local)) > 10
+
+
+def test_a_killed_ray_worker_has_its_episode_rerun_to_the_same_bytes(local, spec_file, cluster, tmp_path):
+    out = tmp_path / "ray"
+    p = subprocess.Popen(gapperc("build-dataset", spec_file, "--out", out, "--backend", "ray", "--address", cluster),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)
+    victim = wait_for(running_episode_tasks, "a Ray worker running an episode")[0]
+    os.kill(victim, signal.SIGKILL)
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err
+    assert not Path(f"/proc/{victim}").exists()
+    assert tree_bytes(out) == tree_bytes(local)
+
+
+def _kill_after_first_episode(cmd, out: Path) -> None:
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    wait_for(lambda: (out / "episodes").is_dir() and list((out / "episodes").glob("ep_*.npz")), "a first episode")
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not (out / "manifest.json").exists()
+
+
+def test_interrupted_on_ray_resumed_locally_and_the_other_way(local, spec_file, cluster, tmp_path):
+    a = tmp_path / "ray_then_local"
+    _kill_after_first_episode(gapperc("build-dataset", spec_file, "--out", a, "--backend", "ray", "--address",
+                                      cluster), a)
+    done_on_ray = len(list((a / "episodes").glob("ep_*.npz")))
+    assert 1 <= done_on_ray < SPEC.episodes
+    build_dataset(SPEC, a, workers=2)
+    assert tree_bytes(a) == tree_bytes(local)
+
+    b = tmp_path / "local_then_ray"
+    _kill_after_first_episode(gapperc("build-dataset", spec_file, "--out", b, "--workers", 2), b)
+    r = subprocess.run(gapperc("build-dataset", spec_file, "--out", b, "--backend", "ray", "--address", cluster),
+                       capture_output=True, text=True, env=ENV)
+    assert r.returncode == 0, r.stderr
+    assert tree_bytes(b) == tree_bytes(local)
+
+
+def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
+    args = ["evaluate", "--worlds", "smoke", "--modes", "manual,auto", "--trials", "2", "--time-limit", "40"]
+    r = subprocess.run(gapperc(*args, "--out", tmp_path / "local", "--workers", 2), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(gapperc(*args, "--out", tmp_path / "ray", "--backend", "ray", "--address", cluster),
+                       capture_output=True, text=True, env=ENV)
+    assert r.returncode == 0, r.stderr
+    for name in ("trials.csv", "summary.json", "report.html"):
+        assert (tmp_path / "ray" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
+
+
+def test_a_local_ray_cluster_is_started_when_no_address_is_given(local, spec_file, tmp_path):
+    out = tmp_path / "ray"
+    r = subprocess.run(gapperc("build-dataset", spec_file, "--out", out, "--backend", "ray", "--workers", 2),
+                       capture_output=True, text=True, env={k: v for k, v in ENV.items() if k != "RAY_ADDRESS"})
+    assert r.returncode == 0, r.stderr
+    assert tree_bytes(out) == tree_bytes(local)
+
+
+@pytest.mark.parametrize("case", ["no ray", "nobody at the address", "address without ray"])
+def test_refusals_are_one_line_and_write_nothing(spec_file, tmp_path, case):
+    out = tmp_path / "ds"
+    args = ["build-dataset", spec_file, "--out", out]
+    if case == "no ray":  # the plain install: importing ray fails
+        cmd = [sys.executable, "-c", "import sys; sys.modules['ray'] = None; from gapperc.cli import main; "
+               f"sys.exit(main({[str(a) for a in args] + ['--backend', 'ray']!r}))"]
+        expect = "pip install 'gapperc[ray]'"
+    elif case == "nobody at the address":
+        cmd, expect = gapperc(*args, "--backend", "ray", "--address", f"127.0.0.1:{free_port()}"), "no Ray cluster"
+    else:
+        cmd, expect = gapperc(*args, "--address", "127.0.0.1:6379"), "needs --backend ray"
+    r = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert expect in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not out.exists()
