@@ -11,6 +11,9 @@ from __future__ import annotations
 
 import functools
 import os
+import signal
+import threading
+import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -23,6 +26,8 @@ from gapperc.errors import ConfigError, GapperError
 BACKENDS = tuple(k.value for k in BackendKind)
 RAY_RETRIES = 3
 """Times Ray re-runs a task whose worker process died (killed, out of memory, node lost)."""
+POLL_S = 0.02
+"""How often the driver looks for finished Ray tasks."""
 INSTALL_RAY = "--backend ray needs Ray: pip install 'gapperc[ray]'"
 
 
@@ -138,6 +143,8 @@ def _connect(ray, backend: Backend) -> bool:
         _reachable(backend.address)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # a cluster of ours reports to nobody unless asked
     options = dict(include_dashboard=False, logging_level="WARNING")
+    main_thread = threading.current_thread() is threading.main_thread()
+    on_term = signal.getsignal(signal.SIGTERM) if main_thread else None
     try:
         if backend.address is not None:
             ray.init(address=backend.address, **options)
@@ -147,6 +154,8 @@ def _connect(ray, backend: Backend) -> bool:
         where = f"the Ray cluster at {backend.address}" if backend.address else "a local Ray cluster"
         raise ClusterError(f"cannot start or reach {where}: {str(err).splitlines()[0] if str(err) else err}") \
             from None
+    if callable(on_term):  # Ray's crash handler took SIGTERM over; the caller's clean-up gets it back
+        signal.signal(signal.SIGTERM, on_term)
     return True
 
 
@@ -177,7 +186,13 @@ def _run_ray(fn, items, backend, init, init_args):
         pending = list(where)
         try:
             while pending:
-                (ref,), pending = ray.wait(pending, num_returns=1)
+                # poll rather than block in Ray: a signal that lands inside ray.wait comes out as
+                # SystemExit(1), losing the caller's clean-up and exit status
+                ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0)
+                if not ready:
+                    time.sleep(POLL_S)
+                    continue
+                ref, pending = ready[0], ready[1:] + pending
                 try:
                     result = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:

@@ -118,25 +118,28 @@ def test_a_killed_ray_worker_has_its_episode_rerun_to_the_same_bytes(local, spec
     assert tree_bytes(out) == tree_bytes(local)
 
 
-def _kill_after_first_episode(cmd, out: Path) -> None:
-    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+def _stop_after_first_episode(cmd, out: Path, sig: int) -> None:
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)
     wait_for(lambda: (out / "episodes").is_dir() and list((out / "episodes").glob("ep_*.npz")), "a first episode")
-    p.send_signal(signal.SIGKILL)
-    p.wait()
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    if sig == signal.SIGTERM:  # the clean-up path: its exit status, one line, no temporaries
+        assert p.returncode == 128 + sig and "Traceback" not in err, err
+        assert not [f for f in (out / "episodes").iterdir() if f.name.startswith(".")]
     assert not (out / "manifest.json").exists()
 
 
 def test_interrupted_on_ray_resumed_locally_and_the_other_way(local, spec_file, cluster, tmp_path):
     a = tmp_path / "ray_then_local"
-    _kill_after_first_episode(gapperc("build-dataset", spec_file, "--out", a, "--backend", "ray", "--address",
-                                      cluster), a)
+    _stop_after_first_episode(gapperc("build-dataset", spec_file, "--out", a, "--backend", "ray", "--address",
+                                      cluster), a, signal.SIGTERM)
     done_on_ray = len(list((a / "episodes").glob("ep_*.npz")))
     assert 1 <= done_on_ray < SPEC.episodes
     build_dataset(SPEC, a, workers=2)
     assert tree_bytes(a) == tree_bytes(local)
 
     b = tmp_path / "local_then_ray"
-    _kill_after_first_episode(gapperc("build-dataset", spec_file, "--out", b, "--workers", 2), b)
+    _stop_after_first_episode(gapperc("build-dataset", spec_file, "--out", b, "--workers", 2), b, signal.SIGKILL)
     r = subprocess.run(gapperc("build-dataset", spec_file, "--out", b, "--backend", "ray", "--address", cluster),
                        capture_output=True, text=True, env=ENV)
     assert r.returncode == 0, r.stderr
