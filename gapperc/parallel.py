@@ -10,6 +10,7 @@ driver, so a cluster needs no storage shared with it.
 from __future__ import annotations
 
 import functools
+import logging
 import os
 import signal
 import threading
@@ -55,12 +56,21 @@ class Backend:
             raise ConfigError("--address is the address of a Ray cluster; it needs --backend ray")
 
 
+@contextmanager
 def run_tasks(fn: Callable[[Any], Any], items: Iterable, backend: Backend, *,
-              init: Callable[..., None] | None = None, init_args: tuple = ()) -> Iterator[tuple[int, Any]]:
-    """Yield ``(position, fn(item))`` for every item, in the order tasks finish. ``fn`` and
-    ``init`` are module-level functions (a cluster imports them by name). Leaving the loop early
-    (an error, Ctrl-C, SIGTERM) stops the tasks still running."""
-    items = list(items)
+              init: Callable[..., None] | None = None, init_args: tuple = ()) -> Iterator[Iterator[tuple[int, Any]]]:
+    """``with run_tasks(...) as results``: ``results`` yields ``(position, fn(item))`` for every
+    item, in the order tasks finish. ``fn`` and ``init`` are module-level functions (a cluster
+    imports them by name). Leaving the block, however (an error, Ctrl-C, SIGTERM), stops the
+    tasks still running, there and then."""
+    results = _results(fn, list(items), backend, init, init_args)
+    try:
+        yield results
+    finally:
+        results.close()
+
+
+def _results(fn, items, backend, init, init_args):
     if not items:
         return
     if backend.kind == "ray":
@@ -105,9 +115,13 @@ _RAY_INIT: dict = {}
 """Per Ray worker process: the token of the run whose ``init`` last ran here."""
 
 
-def _ray_task(fn, init, token, init_args, item):
+def _ray_task(fn, init, token, shared: list, item):
+    """``shared`` holds the reference to ``init_args`` inside a list, so Ray does not fetch and
+    unpickle them for every task, only where ``init`` has not run yet."""
     if init is not None and _RAY_INIT.get("token") != token:
-        init(*init_args)
+        import ray
+
+        init(*ray.get(shared[0]))
         _RAY_INIT["token"] = token
     return fn(item)
 
@@ -142,6 +156,7 @@ def _connect(ray, backend: Backend) -> bool:
     if backend.address is not None:
         _reachable(backend.address)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # a cluster of ours reports to nobody unless asked
+    logging.getLogger("ray").setLevel(logging.WARNING)  # its "connecting / connected" lines too
     options = dict(include_dashboard=False, logging_level="WARNING")
     main_thread = threading.current_thread() is threading.main_thread()
     on_term = signal.getsignal(signal.SIGTERM) if main_thread else None
@@ -180,7 +195,7 @@ def _run_ray(fn, items, backend, init, init_args):
     with connected(backend):
         task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES, retry_exceptions=False)(_ray_task).options(
             name=f"gapperc.{fn.__name__}")  # the worker's process title while it runs: ray::gapperc._episode_task
-        shared = ray.put(init_args)
+        shared = [ray.put(init_args)]
         token = f"{os.getpid()}-{uuid.uuid4().hex}"
         where = {task.remote(fn, init, token, shared, item): i for i, item in enumerate(items)}
         pending = list(where)
@@ -206,5 +221,6 @@ def _run_ray(fn, items, backend, init, init_args):
                                        f"/tmp/ray/session_latest/logs") from None
                 yield where[ref], result
         finally:
-            for ref in pending:
-                ray.cancel(ref, force=True)
+            if ray.is_initialized():
+                for ref in pending:
+                    ray.cancel(ref, force=True)

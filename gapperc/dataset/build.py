@@ -112,15 +112,15 @@ def _roll_out(spec: DatasetSpec, out: Path, worlds: list, backend: Backend, prog
             if progress is not None:
                 progress(1, n)
     todo = [i for i in range(spec.episodes) if i not in lengths]
-    tasks = run_tasks(_episode_task, [(spec.to_dict(), i) for i in todo], backend,
-                      init=_set_worlds, init_args=(worlds,))
-    for k, data in tasks:
-        i = todo[k]
-        with atomic_output(_episode_path(out, i)) as tmp:  # a damaged file (a disk error, a hand edit) is replaced
-            tmp.write_bytes(data)
-        lengths[i] = _finished_length(_episode_path(out, i))
-        if progress is not None:
-            progress(1, lengths[i])
+    with run_tasks(_episode_task, [(spec.to_dict(), i) for i in todo], backend, init=_set_worlds,
+                   init_args=(worlds,)) as results:
+        for k, data in results:
+            i = todo[k]
+            with atomic_output(_episode_path(out, i)) as tmp:  # a damaged file (a disk error, a hand edit) is replaced
+                tmp.write_bytes(data)
+            lengths[i] = _finished_length(_episode_path(out, i))
+            if progress is not None:
+                progress(1, lengths[i])
     return lengths
 
 

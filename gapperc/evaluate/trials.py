@@ -362,10 +362,11 @@ def run_trials(cfg: EvalConfig, inputs: Inputs, *, workers: int = 1, backend: Ba
     any backend. ``progress(n)`` is called as trials finish."""
     pairs = [(mode, k) for mode in cfg.modes for k in range(cfg.trials)]
     done = [None] * len(pairs)
-    for i, res in run_tasks(_one, pairs, backend or Backend("local", workers), init=_init, init_args=(cfg, inputs)):
-        done[i] = res
-        if progress is not None:
-            progress(1)
+    with run_tasks(_one, pairs, backend or Backend("local", workers), init=_init, init_args=(cfg, inputs)) as results:
+        for i, res in results:
+            done[i] = res
+            if progress is not None:
+                progress(1)
     return [r for r, _ in done], [t for _, t in done]
 
 
