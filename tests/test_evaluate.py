@@ -218,6 +218,22 @@ def test_the_gap_guard_refuses_a_gap_too_narrow_instead_of_wedging():
     assert np.hypot(*(trace.poses[-1, :2] - trace.poses[-2, :2])) < 0.01  # and has nearly stopped
 
 
+def test_auto_gets_past_the_open_leaf_where_decollide_and_path_follow_took_turns():
+    """Trial 5 of Table I on lidar (a double-leaf door): the selector hands back just past the gap,
+    beside an open leaf. Pure pursuit once turned on the spot there towards a target behind the
+    plan's own turn, decollide turned it back, and the two took turns until the trial stalled
+    (80 switches); the stack now drives the plan and reaches m4."""
+    from gapperc.evaluate.trials import BEHAVIOURS, OSCILLATION_SWITCHES, _init, _one, check_inputs
+
+    cfg = EvalConfig(modes=("auto",), worlds="test", grid_source="lidar", trials=30)
+    _init(cfg, check_inputs(cfg))
+    row, trace = _one(("auto", 5))
+    assert row.world == "test_005" and row.door_type == "double" and row.through_gap
+    assert row.success and row.cause == "success"
+    into_decollide = np.diff((trace.behaviours == BEHAVIOURS.index("decollide")).astype(int)) == 1
+    assert into_decollide.sum() < OSCILLATION_SWITCHES
+
+
 def test_the_report_draws_every_cause():
     """Every cause a trial can end with has its colour in the report's cause chart: a page with one
     trial of each renders."""

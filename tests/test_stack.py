@@ -130,3 +130,21 @@ def test_arbiter_priorities():
     assert Teleoperation().decide(Situation(free)).admissible is False
     assert GapBehaviourSlot().decide(Situation(free, tau=0.9)).admissible is False
     assert PathFollow().decide(Situation(free)).admissible is False
+
+
+def test_pursuit_drives_the_plan_up_to_its_first_turn_on_the_spot():
+    """A plan that arcs 0.2 m, turns on the spot, then arcs on (the kind Hybrid A* gives beside a
+    door leaf): pure pursuit drives the first arc instead of spinning towards a target behind the
+    turn, which sweeps the robot through cells the plan never checked."""
+    from gapperc.sim.behaviours import pursuit
+
+    arc_then_spin = np.array([[0, 0, 0], [0.2, -0.03, -0.3], [0.2, -0.03, -0.56], [0.35, -0.16, -0.86],
+                              [0.45, -0.33, -1.16], [0.5, -0.52, -1.46]])
+    v, w = pursuit(arc_then_spin, 0.5)
+    bearing = np.arctan2(-0.03, 0.2)  # of the last pose before the turn
+    assert v > 0.5 and w == pytest.approx(2 * bearing)
+    v, w = pursuit(arc_then_spin[1:] - [0.2, -0.03, 0], 0.5)  # at the turn: turn, do not drive
+    assert v == 0 and w < 0
+    straight = np.column_stack([np.linspace(0, 1, 6), np.zeros(6), np.zeros(6)])
+    assert pursuit(straight, 0.5) == (pytest.approx(0.6), 0.0)
+    assert pursuit(straight * [-1, 1, 1], 0.5)[0] < 0  # a reversing plan reverses

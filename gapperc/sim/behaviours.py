@@ -160,14 +160,30 @@ class PathFollow:
         if not self.plan.found:
             return Decision(self.name, True, "no contact-free path", np.zeros(2))
         p = self.plan.poses
-        if len(p) > 1 and np.hypot(*p[1, :2]) < 1e-6:  # the path starts with a turn on the spot
-            return Decision(self.name, True, "turn on the spot", np.array([0.0, math.copysign(0.8, p[1, 2])]))
-        s_along = np.cumsum(np.r_[0, np.hypot(*np.diff(p[:, :2], axis=0).T)])
-        tx, ty, _ = p[min(int(np.searchsorted(s_along, self.lookahead)), len(p) - 1)]
-        backward = len(p) > 1 and p[1, 0] < 0
-        ang = math.atan2(ty, tx) if not backward else math.atan2(-ty, -tx)
-        v = 0.0 if abs(ang) > 0.6 else (0.6 if not backward else -0.4) * math.cos(ang)
-        return Decision(self.name, True, f"following a {len(p)}-pose path", np.clip(np.array([v, 2.0 * ang]), -1, 1))
+        spin = len(p) > 1 and np.hypot(*p[1, :2]) < 1e-6
+        return Decision(self.name, True, "turn on the spot" if spin else f"following a {len(p)}-pose path",
+                        np.array(pursuit(p, self.lookahead)))
+
+
+def pursuit(path: np.ndarray, lookahead: float) -> tuple[float, float]:
+    """Pure pursuit of ``path`` (n, 3) poses (x, y, yaw) in base_link, starting at the robot: the
+    normalised [v, w] towards the pose ``lookahead`` m along it, turning on the spot where the
+    path does. The target stays short of the path's first turn on the spot: cutting across one
+    would sweep the robot through cells the plan never checked."""
+    p = np.asarray(path, float)
+    if len(p) < 2:
+        return 0.0, 0.0
+    step = np.hypot(*np.diff(p[:, :2], axis=0).T)
+    if step[0] < 1e-6:  # the path starts with a turn on the spot
+        return 0.0, math.copysign(0.8, p[1, 2])
+    s_along = np.cumsum(np.r_[0, step])
+    spins = np.flatnonzero(step < 1e-6)
+    end = spins[0] if len(spins) else len(p) - 1
+    tx, ty, _ = p[min(int(np.searchsorted(s_along, lookahead)), end)]
+    backward = p[1, 0] < 0
+    ang = math.atan2(ty, tx) if not backward else math.atan2(-ty, -tx)
+    v = 0.0 if abs(ang) > 0.6 else (0.6 if not backward else -0.4) * math.cos(ang)
+    return float(np.clip(v, -1, 1)), float(np.clip(2.0 * ang, -1, 1))
 
 
 class Arbiter:
