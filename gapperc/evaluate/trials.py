@@ -390,14 +390,23 @@ def _rate(rows: list[Trial]) -> dict:
             "mean_time_success_s": float(np.mean(ok)) if ok else None}
 
 
+def _shown(path: str | None) -> str | None:
+    """A checkpoint as the outputs name it: a committed one relative to the repository
+    (``policies/NAME``), so the same evaluation gives the same bytes in any checkout."""
+    if path is None:
+        return None
+    p = Path(path)
+    return f"policies/{p.name}" if p.is_absolute() and p.parent == POLICIES_DIR else path
+
+
 def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
     """``summary.json``: per mode the success rate on the passable gaps (Wilson 95 % interval; all
     trials where none is passable), the mean time of those trials (as the paper gives it) and of
     the successes, operator actions, reaching m1, failure causes, time per behaviour; per door type
     and per width; on impassable gaps the refusals."""
     out = {"grid_source": cfg.grid_source, "worlds": cfg.worlds, "trials": cfg.trials, "seed": cfg.seed,
-           "gap_policy": cfg.gap_policy_path or "scripted", "refuse_after_s": cfg.refuse_after_s,
-           "selector": cfg.selector_path if "auto" in cfg.modes else None, "time_limit_s": cfg.time_limit_s,
+           "gap_policy": _shown(cfg.gap_policy_path) or "scripted", "refuse_after_s": cfg.refuse_after_s,
+           "selector": _shown(cfg.selector_path) if "auto" in cfg.modes else None, "time_limit_s": cfg.time_limit_s,
            "stall_s": cfg.stall_s, "modes": {}}
     for mode in cfg.modes:
         mine = [r for r in rows if r.mode == mode]
