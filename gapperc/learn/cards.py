@@ -42,6 +42,15 @@ def curve_png(history: list[dict], curve: list[dict]) -> bytes:
     return figure_png(fig)
 
 
+METRICS_HEADING = "## Metrics (test doorways)"
+
+
+def metrics_lines(test: dict) -> list[str]:
+    """The card's lines of test figures, one per grid source of ``test`` (metrics.json's "test")."""
+    return [f"- `{src}` grids: success {m['success_rate']:.1%}, mean time {m['mean_time_s'] or 0:.1f} s, "
+            f"failures {m['failures'] or 'none'}" for src, m in test.items()]
+
+
 def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command: str) -> None:
     net_doc = inspect.cleandoc((GapActorCritic if cfg.task == "gap" else SelectorActorCritic).__doc__)
     write_json(paths["metrics"], metrics)
@@ -60,11 +69,7 @@ def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command:
              f"--episodes {cfg.eval_episodes} "
              f"--seed {cfg.eval_seed} --grid-source SOURCE`.", "", "## Network", "", net_doc, "",
              "## Training config", "", "```json", json.dumps(asdict(cfg), indent=1), "```", "",
-             "## Metrics (test doorways)", ""]
-    for src, m in metrics["test"].items():
-        rate = m["success_rate"]
-        lines.append(f"- `{src}` grids: success {rate:.1%}, mean time {m['mean_time_s'] or 0:.1f} s, "
-                     f"failures {m['failures'] or 'none'}")
+             METRICS_HEADING, "", *metrics_lines(metrics["test"])]
     if metrics.get("time_to_90"):
         lines += ["", "Time to 90 % test success: " + ", ".join(
             f"`{s}` {v['step']:,} steps / {v['wall_s']:.0f} s" for s, v in metrics["time_to_90"].items())]
