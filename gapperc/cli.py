@@ -446,7 +446,10 @@ def evaluate_policy(
     grid_source: str = typer.Option("gt", help="Grids the policy sees: gt, gt+noise or lidar."),
     episodes: int = typer.Option(30, min=1, help="Episodes (episode k on world k mod the set's size)."),
     seed: int = typer.Option(0, **SEED),
-    workers: int = typer.Option(1, min=1, help="Processes."),
+    workers: int = typer.Option(1, min=1, help="Processes (with --backend ray and no --address: the local Ray "
+                                               "cluster's CPUs)."),
+    backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
+    address: Optional[str] = typer.Option(None, **ADDRESS),
     gap_policy: Optional[Path] = typer.Option(None, help="Selector: the gap policy underneath (default: its own)."),
     stack: Optional[str] = typer.Option(None, help="Selector: the behaviour stack, stack or go_to_goal (default: "
                                                     "its own)."),
@@ -458,7 +461,8 @@ def evaluate_policy(
     from gapperc.world import world_set
 
     res = run(checkpoint, worlds=world_set(worlds), grid_source=grid_source, episodes=episodes, seed=seed,
-              workers=workers, gap_policy=str(gap_policy) if gap_policy else None, stack=stack)
+              backend=_backend(backend, workers, address), gap_policy=str(gap_policy) if gap_policy else None,
+              stack=stack)
     typer.echo(json.dumps(res, allow_nan=False))
 
 

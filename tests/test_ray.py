@@ -157,6 +157,17 @@ def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
         assert (tmp_path / "ray" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
 
 
+def test_evaluate_policy_on_ray_equals_the_local_one(cluster):
+    args = ["evaluate-policy", "policies/selector_rl.pt", "--worlds", "smoke", "--episodes", "2",
+            "--grid-source", "gt"]
+    local = subprocess.run(gapperc(*args), capture_output=True, text=True)
+    assert local.returncode == 0, local.stderr
+    ray = subprocess.run(gapperc(*args, "--backend", "ray", "--address", cluster), capture_output=True, text=True,
+                         env=ENV)
+    assert ray.returncode == 0, ray.stderr
+    assert json.loads(ray.stdout) == json.loads(local.stdout) and len(json.loads(local.stdout)["episodes"]) == 2
+
+
 def test_a_local_ray_cluster_is_started_when_no_address_is_given(local, spec_file, tmp_path):
     out = tmp_path / "ray"
     r = subprocess.run(gapperc("build-dataset", spec_file, "--out", out, "--backend", "ray", "--workers", 2),

@@ -80,11 +80,13 @@ class PolicyController:
         return greedy_action(self.net, obs)
 
 
-def gap_behaviour(gap_policy: str | None):
-    """The selection env's gap behaviour: the trained gap policy in checkpoint ``gap_policy``, or the
-    scripted one when None."""
-    if not gap_policy:
+def gap_behaviour(gap_policy):
+    """The selection env's gap behaviour: the trained gap policy in checkpoint ``gap_policy`` (a
+    path, or the network already loaded), or the scripted one when None."""
+    if gap_policy is None or isinstance(gap_policy, str | os.PathLike) and not str(gap_policy):
         from gapperc.sim.scripted import scripted_gap
 
         return scripted_gap
-    return PolicyController(load_policy(gap_policy, "gap_policy")[0])
+    if isinstance(gap_policy, str | os.PathLike):
+        gap_policy = load_policy(gap_policy, "gap_policy")[0]
+    return PolicyController(gap_policy)

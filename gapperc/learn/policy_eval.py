@@ -13,6 +13,7 @@ import numpy as np
 
 from gapperc.errors import ConfigError
 from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy
+from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.physics import CONTROL_DT
 
 GRID_SOURCES = ("gt", "gt+noise", "lidar")
@@ -54,9 +55,9 @@ def check_env(kind: str, grid_source: str, stack: str | None) -> None:
         raise ConfigError(f"unknown behaviour stack {stack!r}; known: {', '.join(STACKS)}")
 
 
-def make_env(kind: str, worlds, grid_source: str, *, gap_policy: str | None = None, stack: str = "stack"):
-    """The environment a policy of ``kind`` is measured in; a selector's runs over the gap policy in
-    checkpoint ``gap_policy`` (None: the scripted gap behaviour) and ``stack``."""
+def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str = "stack"):
+    """The environment a policy of ``kind`` is measured in; a selector's runs over the gap policy
+    ``gap_policy`` (a checkpoint or its loaded network; None: the scripted gap behaviour) and ``stack``."""
     from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
 
     check_env(kind, grid_source, stack)
@@ -100,22 +101,29 @@ def summarise(results: list[EpisodeResult]) -> dict:
             "failures": causes}
 
 
-def _job(args):
-    path, kind, worlds, grid_source, episodes, seed, gap_policy, stack = args
+_EVAL: dict = {}
+"""Per process: the measured network, its env and the run's seed (:func:`_init_eval`)."""
+
+
+def _init_eval(net, kind: str, worlds, grid_source: str, gap_net, stack, seed: int) -> None:
     import torch
 
     torch.set_num_threads(1)
-    net, _ = load_policy(path, kind)
-    env = make_env(kind, worlds, grid_source, gap_policy=gap_policy, stack=stack)
-    return [run_episode(net, env, e, seed) for e in episodes]
+    _EVAL.update(net=net, seed=seed, env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack))
+
+
+def _episode(e: int) -> EpisodeResult:
+    return run_episode(_EVAL["net"], _EVAL["env"], e, _EVAL["seed"])
 
 
 def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30, seed: int = 0, workers: int = 1,
-                    gap_policy=None, stack: str | None = None, progress=None) -> dict:
+                    gap_policy=None, stack: str | None = None, backend: Backend | None = None,
+                    progress=None) -> dict:
     """Roll the policy in checkpoint ``path`` out for ``episodes`` episodes (episode k on world
     k mod len(worlds), seed from (``seed``, k)), deterministic actions. A selector runs over the
     gap policy in ``gap_policy`` and the behaviour ``stack`` (default: those its training used; no
-    gap policy there: the scripted one).
+    gap policy there: the scripted one). One task an episode, on ``backend`` (default: ``workers``
+    local processes); the networks travel with the tasks, so a cluster needs none of the files.
     Returns the summary with every episode under ``"episodes"``."""
     net, ck = load_policy(path)
     if episodes < 1:
@@ -124,19 +132,14 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
         gap_policy = gap_policy or ck["train"].get("gap_policy") or None
         stack = stack or ck["train"].get("stack", "stack")
     check_env(ck["kind"], grid_source, stack)  # before any worker starts
-    chunks = [list(c) for c in np.array_split(np.arange(episodes), max(1, min(workers, episodes))) if len(c)]
-    jobs = [(str(path), ck["kind"], worlds, grid_source, [int(e) for e in c], seed, gap_policy, stack) for c in chunks]
-    results: list[EpisodeResult] = []
-    if len(jobs) == 1:
-        results = _job(jobs[0])
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("fork").Pool(len(jobs)) as pool:
-            for part in pool.imap(_job, jobs):
-                results.extend(part)
-                if progress is not None:
-                    progress(len(part))
+    gap_net = load_policy(gap_policy, "gap_policy")[0] if ck["kind"] != "gap_policy" and gap_policy else None
+    results: list = [None] * episodes
+    with run_tasks(_episode, range(episodes), backend or Backend("local", workers), init=_init_eval,
+                   init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed)) as done:
+        for e, r in done:
+            results[e] = r
+            if progress is not None:
+                progress(1)
     out = {"checkpoint": str(path), "kind": ck["kind"], "grid_source": grid_source, "seed": seed,
            **summarise(results), "episodes": [asdict(r) for r in results]}
     return out
