@@ -15,7 +15,7 @@ from gapperc.choices import (BackendKind, CloudFormat, CloudFrame, Distro, GridS
                              Storage)
 
 app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robots that pass narrow gaps.",
-                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False, rich_markup_mode=None)
 
 
 def guarded(fn):

@@ -91,3 +91,21 @@ def test_choices_match_what_the_stages_accept():
     assert values(Preset) == tuple(PRESETS) == tuple(ODOMETRY_PRESETS)
     assert set(values(Distro)) == set(DISTROS) - {"noetic"}
     assert set(values(ReturnMode)) == set(RETURN_MODES) | {"single"}
+
+
+def test_help_text_keeps_its_brackets():
+    """Option help is printed as written: rich markup once ate every ``[...]`` in it (the install
+    hint ``gapperc[ray]`` and each ``[default: ...]``)."""
+    import os
+    import re
+    import subprocess
+    import sys
+
+    for cmd, needles in ((["build-dataset"], ["pip install 'gapperc[ray]'", "[default: a local Ray"]),
+                         (["evaluate"], ["[default: the committed one"])):
+        r = subprocess.run([sys.executable, "-m", "gapperc.cli", *cmd, "--help"], capture_output=True, text=True,
+                           env={**os.environ, "COLUMNS": "200"})
+        assert r.returncode == 0, r.stderr
+        text = re.sub(r"\s+", " ", r.stdout)
+        for needle in needles:
+            assert needle in text, (needle, r.stdout)
