@@ -4,7 +4,7 @@ of ``--ray-episodes`` episodes on the local process pool against the same build 
 cluster of as many CPUs (``--backend ray``; cluster start timed apart, as a user's cluster is up
 before a build; ``cold``: the build that starts the Ray workers, ``warm``: the later ones).
 
-    .venv/bin/python tools/bench_dataset.py [--episodes 4] [--steps 80] [--ray-episodes 32] [--no-ray]
+    .venv/bin/python tools/bench_dataset.py [--episodes 4] [--steps 80] [--ray-episodes 32] [--rounds 3] [--no-ray]
 """
 from __future__ import annotations
 
@@ -62,6 +62,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--steps", type=int, default=80)
     ap.add_argument("--ray-episodes", type=int, default=32)
+    ap.add_argument("--rounds", type=int, default=3, help="pool / Ray alternations (medians)")
     ap.add_argument("--no-ray", action="store_true", help="skip the Ray comparison (Ray not installed)")
     args = ap.parse_args()
     out = {"bench": "dataset"}
@@ -74,7 +75,7 @@ def main() -> None:
     out["ratio_lidar_vs_gt_w1"] = round(out["lidar_w1_samples_per_s"] / out["gt_w1_samples_per_s"], 3)
     out["speedup_2_workers_lidar"] = round(out["lidar_w2_samples_per_s"] / out["lidar_w1_samples_per_s"], 2)
     if not args.no_ray:
-        out.update(bench_ray(args.ray_episodes, args.steps))
+        out.update(bench_ray(args.ray_episodes, args.steps, rounds=args.rounds))
     print(json.dumps(out))
 
 
