@@ -42,14 +42,15 @@ def _set_worlds(worlds: list) -> None:
     _WORLDS[:] = worlds
 
 
-def _episode_task(job: tuple[dict, int]) -> bytes:
-    """Episode ``index`` of the spec as the bytes of its ``.npz`` (the driver writes it)."""
+def _episode_task(job: tuple[dict, int]) -> tuple[int, bytes]:
+    """Episode ``index`` of the spec: its steps and the bytes of its ``.npz`` (the driver writes it)."""
     import io
 
     spec_dict, index = job
+    ep = rollout(DatasetSpec(**spec_dict), index, _WORLDS)
     buf = io.BytesIO()
-    np.savez(buf, **rollout(DatasetSpec(**spec_dict), index, _WORLDS))
-    return buf.getvalue()
+    np.savez(buf, **ep)
+    return len(ep["step"]), buf.getvalue()
 
 
 def _episode_path(out: Path, index: int) -> Path:
@@ -114,13 +115,13 @@ def _roll_out(spec: DatasetSpec, out: Path, worlds: list, backend: Backend, prog
     todo = [i for i in range(spec.episodes) if i not in lengths]
     with run_tasks(_episode_task, [(spec.to_dict(), i) for i in todo], backend, init=_set_worlds,
                    init_args=(worlds,)) as results:
-        for k, data in results:
+        for k, (n, data) in results:
             i = todo[k]
             with atomic_output(_episode_path(out, i)) as tmp:  # a damaged file (a disk error, a hand edit) is replaced
                 tmp.write_bytes(data)
-            lengths[i] = _finished_length(_episode_path(out, i))
+            lengths[i] = n
             if progress is not None:
-                progress(1, lengths[i])
+                progress(1, n)
     return lengths
 
 
