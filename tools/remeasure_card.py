@@ -11,15 +11,14 @@ import argparse
 import datetime
 import json
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 from gapperc.files import write_json, write_text
 from gapperc.learn.cards import METRICS_HEADING, metrics_lines
+from gapperc.learn.online import OnlineConfig, measure_saved
 from gapperc.learn.policies import load_policy
-from gapperc.learn.policy_eval import evaluate_policy
 from gapperc.world import world_set
-
-KEYS = ("n_episodes", "success_rate", "mean_time_s", "mean_contact_steps", "failures")
 
 
 def main() -> None:
@@ -28,28 +27,23 @@ def main() -> None:
     ap.add_argument("--why", required=True)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    _, ck = load_policy(args.policy)
-    train = ck["train"]
+    cfg = replace(OnlineConfig(**load_policy(args.policy)[1]["train"]), workers=args.workers)
     metrics_path, card_path = args.policy.with_suffix(".metrics.json"), args.policy.with_suffix(".md")
     metrics = json.loads(metrics_path.read_text())
-    worlds = world_set(train["eval_worlds"])
-    test = {}
-    for src in metrics["test"]:
-        res = evaluate_policy(args.policy, worlds=worlds, grid_source=src, episodes=train["eval_episodes"],
-                              seed=10_000 + train["seed"], workers=args.workers)
-        test[src] = {k: res[k] for k in KEYS}
-        print(f"{args.policy.stem} {src}: {metrics['test'][src]['success_rate']:.1%} -> {res['success_rate']:.1%}")
+    test = measure_saved(args.policy, cfg, world_set(cfg.eval_worlds), 0, 0, 0.0)["test"]
+    for src, m in test.items():
+        before = metrics["test"].get(src, {}).get("success_rate")
+        print(f"{args.policy.stem} {src}: {before if before is None else f'{before:.1%}'} -> {m['success_rate']:.1%}")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     metrics["test"] = test
     metrics["remeasured"] = {"date": datetime.date.today().isoformat(), "commit": commit, "why": args.why}
-    card = card_path.read_text()
-    head, _, rest = card.partition(METRICS_HEADING + "\n\n")
-    tail = rest.split("\n\n", 1)[1] if "\n\n" in rest else ""
+    # the card's Metrics section: its figure lines replaced, an earlier re-measure note dropped, the rest kept
+    head, _, rest = card_path.read_text().partition(METRICS_HEADING + "\n\n")
+    kept = [p for p in rest.rstrip("\n").split("\n\n")[1:] if not p.startswith("Re-measured")]
     note = f"Re-measured on {metrics['remeasured']['date']} at commit {commit}: {args.why}"
-    card = head + METRICS_HEADING + "\n\n" + "\n".join(metrics_lines(test)) + "\n\n" + note + "\n" + \
-        ("\n" + tail if tail.strip() and not tail.startswith("Re-measured") else "")
     write_json(metrics_path, metrics)
-    write_text(card_path, card)
+    write_text(card_path, head + METRICS_HEADING + "\n\n" + "\n\n".join(["\n".join(metrics_lines(test)), note, *kept])
+               + "\n")
 
 
 if __name__ == "__main__":

@@ -383,7 +383,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
         env.close()
         writer.close()
     save_policy(net, paths["policy"], train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
-    final = _measure_saved(paths["policy"], cfg, test_worlds, it, step, wall_s)
+    final = measure_saved(paths["policy"], cfg, test_worlds, it, step, wall_s)
     metrics = {"task": cfg.task, "kind": cfg.kind, "steps": step, "iterations": it, "train_wall_s": round(wall_s, 1),
                "train": {"success_rate_last_200": float(np.mean(recent)) if recent else None},
                "test": final["test"], "curve": [_curve_point(e) for e in evals + [final]],
@@ -394,7 +394,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     return metrics
 
 
-def _measure_saved(policy: Path, cfg, worlds, it, step, wall_s) -> dict:
+def measure_saved(policy: Path, cfg, worlds, it, step, wall_s) -> dict:
     """The final measurement, of the saved policy, on every grid source, over ``cfg.workers`` processes
     (the same episodes as :func:`_measure`'s: each is a pure function of policy, world and seed)."""
     from gapperc.learn.policy_eval import evaluate_policy
@@ -413,10 +413,11 @@ def _measure(net, cfg, worlds, it, step, wall_s, sources) -> dict:
     """Deterministic success on the test doorways, per grid source (policy_eval's episodes)."""
     from gapperc.learn.policy_eval import make_env, run_episode, summarise
 
+    gap = load_policy(cfg.gap_policy, "gap_policy")[0] if cfg.task == "selector" and cfg.gap_policy else None
     net.eval()
     test = {}
     for src in sources:
-        env = make_env(cfg.kind, worlds, src, gap_policy=cfg.gap_policy or None, stack=cfg.stack)
+        env = make_env(cfg.kind, worlds, src, gap_policy=gap, stack=cfg.stack)
         res = [run_episode(net, env, e, cfg.eval_seed) for e in range(cfg.eval_episodes)]
         test[src] = summarise(res)
         env.close()
