@@ -59,6 +59,11 @@ ADDRESS = dict(help="--backend ray: the cluster's address (host:port of `ray sta
                     "a local Ray cluster for this run].")
 
 
+def _workers(what: str):
+    """The ``--workers`` option of a command that takes ``--backend``."""
+    return typer.Option(1, min=1, help=f"{what} (with --backend ray and no --address: the local Ray cluster's CPUs).")
+
+
 def _backend(kind: BackendKind, workers: int, address: Optional[str]):
     from gapperc.parallel import Backend
 
@@ -311,8 +316,7 @@ def bag_to_grid(
 def build_dataset(
     spec: Path = typer.Argument(..., help="Dataset spec (TOML, see datasets/)."),
     out: Path = typer.Option(..., "--out", help="Output folder; a killed build resumes when rerun with the same spec."),
-    workers: int = typer.Option(1, min=1, help="Worker processes rolling out episodes (with --backend ray and no "
-                                               "--address: the local Ray cluster's CPUs)."),
+    workers: int = _workers("Worker processes rolling out episodes"),
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
 ) -> None:
@@ -446,8 +450,7 @@ def evaluate_policy(
     grid_source: str = typer.Option("gt", help="Grids the policy sees: gt, gt+noise or lidar."),
     episodes: int = typer.Option(30, min=1, help="Episodes (episode k on world k mod the set's size)."),
     seed: int = typer.Option(0, **SEED),
-    workers: int = typer.Option(1, min=1, help="Processes (with --backend ray and no --address: the local Ray "
-                                               "cluster's CPUs)."),
+    workers: int = _workers("Processes"),
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
     gap_policy: Optional[Path] = typer.Option(None, help="Selector: the gap policy underneath (default: its own)."),
@@ -518,8 +521,7 @@ def evaluate(
     grid_source: GridSource = typer.Option(GridSource.lidar, help="Grids the stack and the policies see."),
     trials: int = typer.Option(30, min=1, help="Trials per mode (trial k on world k mod the set's size)."),
     seed: int = typer.Option(0, **SEED),
-    workers: int = typer.Option(1, min=1, help="Processes running trials (with --backend ray and no --address: "
-                                               "the local Ray cluster's CPUs)."),
+    workers: int = _workers("Processes running trials"),
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
     gap_policy: Optional[str] = typer.Option(None, help="Gap policy checkpoint, or 'scripted' [default: the "

@@ -92,7 +92,6 @@ def _pool_init(init, init_args) -> None:
     """Worker initializer: the kernel kills the worker when the driver dies, however it dies
     (``kill -9`` included), so no worker outlives its run; Ctrl-C is the driver's to handle."""
     import ctypes
-    import signal
 
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
