@@ -596,8 +596,8 @@ def main(argv: list[str] | None = None) -> int:
     def terminate(signum, frame):
         raise SystemExit(128 + signum)
 
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, terminate)
+    main_thread = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGTERM, terminate) if main_thread else None
     _ARGV[:] = sys.argv[1:] if argv is None else [str(a) for a in argv]
     try:
         code = app(args=argv, standalone_mode=False, prog_name="gapperc")
@@ -608,6 +608,9 @@ def main(argv: list[str] | None = None) -> int:
         return getattr(err, "exit_code", 2) or 2
     except (KeyboardInterrupt, typer.Abort):
         code = 130
+    finally:
+        if main_thread:  # a caller that runs main() in its own process keeps its own SIGTERM
+            signal.signal(signal.SIGTERM, before)
     if code == 130:  # typer turns Ctrl-C into exit status 130
         typer.echo("gapperc: interrupted", err=True)
     return code if isinstance(code, int) else 0

@@ -9,7 +9,6 @@ driver, so a cluster needs no storage shared with it.
 """
 from __future__ import annotations
 
-import functools
 import logging
 import os
 import signal
@@ -83,14 +82,11 @@ def _results(fn, items, backend, init, init_args):
         yield from _run_pool(fn, items, min(backend.workers, len(items)), init, init_args)
 
 
-def _call(fn, pair):
-    i, item = pair
-    return i, fn(item)
-
-
-def _pool_init(init, init_args) -> None:
-    """Worker initializer: the kernel kills the worker when the driver dies, however it dies
-    (``kill -9`` included), so no worker outlives its run; Ctrl-C is the driver's to handle."""
+def _pool_worker(conn, fn, init, init_args) -> None:
+    """A forked worker: runs ``init`` once, then ``fn`` on each ``(position, item)`` it is sent,
+    and sends back ``(position, ok, result or exception)``. The kernel kills it when the driver
+    dies, however it dies (``kill -9`` included), so no worker outlives its run; Ctrl-C and
+    SIGTERM are the driver's to handle."""
     import ctypes
 
     try:
@@ -98,16 +94,64 @@ def _pool_init(init, init_args) -> None:
     except (OSError, AttributeError):
         pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if init is not None:
         init(*init_args)
+    while True:
+        try:
+            i, item = conn.recv()
+        except EOFError:
+            return
+        try:
+            conn.send((i, True, fn(item)))
+        except Exception as err:  # noqa: BLE001 - the driver re-raises it
+            conn.send((i, False, err))
 
 
 def _run_pool(fn, items, workers, init, init_args):
+    """One pipe per forked worker, each sent its next item when it returns one. Not a
+    ``multiprocessing.Pool``: its ``terminate()`` sends the workers SIGTERM and joins them, and a
+    worker whose exit waits (on a thread of its own, on a lock the signal caught it holding) hangs
+    the driver for ever. Here leaving kills the workers outright; tasks are pure, so nothing of
+    theirs is lost."""
     import multiprocessing as mp
+    from multiprocessing.connection import wait
 
-    # a Pool, not an executor: leaving the block terminates the workers
-    with mp.get_context("fork").Pool(workers, initializer=_pool_init, initargs=(init, init_args)) as pool:
-        yield from pool.imap_unordered(functools.partial(_call, fn), enumerate(items))
+    ctx = mp.get_context("fork")
+    todo = iter(enumerate(items))
+    procs, busy = {}, {}
+    try:
+        for _ in range(workers):
+            conn, child = ctx.Pipe()
+            p = ctx.Process(target=_pool_worker, args=(child, fn, init, init_args), daemon=True)
+            p.start()
+            child.close()
+            procs[conn] = p
+        for conn in procs:
+            busy[conn] = next(todo)
+            conn.send(busy[conn])
+        while busy:
+            for conn in wait(list(busy)):
+                try:
+                    i, ok, value = conn.recv()
+                except EOFError:
+                    procs[conn].join(1)
+                    raise ClusterError(f"a worker process died (exit status {procs[conn].exitcode}) while it "
+                                       f"ran task {busy[conn][0]}; out of memory?") from None
+                del busy[conn]
+                if not ok:
+                    raise value
+                pair = next(todo, None)
+                if pair is not None:
+                    busy[conn] = pair
+                    conn.send(pair)
+                yield i, value
+    finally:
+        for p in procs.values():
+            p.kill()
+        for conn, p in procs.items():
+            p.join()
+            conn.close()
 
 
 _RAY_INIT: dict = {}

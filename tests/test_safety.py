@@ -270,6 +270,40 @@ def test_killed_build_leaves_no_workers(sig, tmp_path):
     assert not (out / "manifest.json").exists()
 
 
+def test_leaving_a_pool_stops_workers_that_would_not_stop_themselves():
+    """Leaving a local pool (an error, Ctrl-C, SIGTERM) ends its workers there and then, even
+    workers whose own exit would wait (here on a thread of theirs that runs ten more minutes, as an
+    open3d or executor thread can): ``multiprocessing.Pool`` sends them SIGTERM, which in a worker
+    forked from the CLI raises SystemExit, and then joins them for ever. The child gets two minutes."""
+    code = ("import signal, threading, time\n"
+            "from gapperc.parallel import Backend, run_tasks\n"
+            "def task(s):\n"
+            "    threading.Thread(target=time.sleep, args=(s,)).start()\n"
+            "    time.sleep(s)\n"
+            "def term(signum, frame):\n"
+            "    raise SystemExit(128 + signum)\n"
+            "def alarm(signum, frame):\n"
+            "    raise TimeoutError\n"
+            "signal.signal(signal.SIGTERM, term)\n"
+            "signal.signal(signal.SIGALRM, alarm)\n"
+            "signal.alarm(2)\n"
+            "try:\n"
+            "    with run_tasks(task, [600.0, 600.0], Backend(workers=2)) as results:\n"
+            "        list(results)\n"
+            "except TimeoutError:\n"
+            "    print('left')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.split() == ["left"], r.stderr
+
+
+def test_main_gives_back_the_callers_sigterm_handler():
+    from gapperc.cli import main
+
+    before = signal.getsignal(signal.SIGTERM)
+    assert main(["--help"]) == 0
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 def test_damaged_episode_is_rolled_out_again(tmp_path):
     from gapperc.dataset import DatasetSpec, build_dataset
 
