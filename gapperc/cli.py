@@ -319,8 +319,12 @@ def build_dataset(
     workers: int = _workers("Worker processes rolling out episodes"),
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
+    noise_model: Optional[str] = typer.Option(None, help="The gt+noise grids' corruption: default (the fitted "
+                                              "model shipped with gapperc), handset, or a `gapperc fit-noise` "
+                                              "model file [default: the spec's noise_model]."),
 ) -> None:
     """Roll out a spec's episodes and write the dataset (zarr arrays, manifest)."""
+    import dataclasses
     import time
 
     from tqdm import tqdm
@@ -329,6 +333,8 @@ def build_dataset(
     from gapperc.dataset import load_spec
 
     s = load_spec(spec)
+    if noise_model is not None:
+        s = dataclasses.replace(s, noise_model=noise_model)
     t0 = time.perf_counter()
     with tqdm(total=s.episodes, desc="episodes", unit="ep", disable=None) as bar:
         samples = [0]
@@ -340,6 +346,48 @@ def build_dataset(
 
         m = run(s, out, backend=_backend(backend, workers, address), progress=progress)
     typer.echo(f"{m.episodes} episodes, {m.samples} samples -> {out}")
+
+
+@app.command("fit-noise")
+@guarded
+def fit_noise(
+    dataset: Path = typer.Argument(..., help="A dataset built with lidar grids (three_state = true also fits "
+                                   "which not-free cells are unknown)."),
+    out: Path = typer.Option(..., "--out", help="The model, JSON (for --noise-model)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing model file."),
+) -> None:
+    """Fit the calibrated gt+noise model from a dataset's paired GT and lidar grids."""
+    from gapperc.dataset.noise_fit import fit_dataset_noise
+    from gapperc.files import claim_output, write_json
+
+    claim_output(out, inputs=[dataset], overwrite=overwrite)
+    model = fit_dataset_noise(dataset)
+    write_json(out, model.to_json(), indent=None)
+    src = model.source
+    typer.echo(f"fitted on {src['samples']} grids of {src['episodes']} episodes: blind radius "
+               f"{model.reach_inner_m:g} m, expected per-cell disagreement with the lidar "
+               f"{src['expected_disagreement']:.3f} -> {out}")
+
+
+@app.command("noise-report")
+@guarded
+def noise_report(
+    out: Path = typer.Option(..., "--out", help="Report folder: report.html, report.json, episodes.npz."),
+    worlds: str = typer.Option("test", help="World set (train, test, smoke) or a world-set folder."),
+    episodes: Optional[int] = typer.Option(None, min=1, help="Scripted episodes [default: one per world]."),
+    max_steps: int = typer.Option(150, min=1, help="Steps per episode."),
+    seed: int = typer.Option(3, **SEED),
+    workers: int = _workers("Worker processes rolling out episodes"),
+    backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
+    address: Optional[str] = typer.Option(None, **ADDRESS),
+    overwrite: bool = typer.Option(False, help="Replace an earlier report folder."),
+) -> None:
+    """The perception gap: every grid source against ground truth on the same episodes."""
+    from gapperc.evaluate.noise_report import run_noise_report
+
+    path = run_noise_report(worlds, out, episodes=episodes, max_steps=max_steps, seed=seed,
+                            backend=_backend(backend, workers, address), overwrite=overwrite)
+    typer.echo(f"wrote {path / 'report.html'}")
 
 
 train_app = typer.Typer(help="Training: the regressor and supervised selector offline, the policies online (PPO).",

@@ -60,10 +60,12 @@ def main() -> None:
         steps = args.steps if source != "lidar" else 10
         out[f"vector{k}_w{workers}_{source}_steps_per_s"] = rate(lambda: venv.step(acts), steps) * k
         venv.close()
+    out["ratio_vector_gt_noise_vs_gt"] = out["vector32_w2_gt+noise_steps_per_s"] / out["vector32_w2_gt_steps_per_s"]
     for k, v in out.items():
         if k != "bench":
             print(f"{k:38s} {v:12,.0f}")
-    print(json.dumps({k: (round(v) if isinstance(v, float) else v) for k, v in out.items()}))
+    print(json.dumps({k: (round(v, 3) if k.startswith("ratio") else round(v) if isinstance(v, float) else v)
+                      for k, v in out.items()}))
 
 
 if __name__ == "__main__":

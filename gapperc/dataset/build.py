@@ -23,6 +23,7 @@ from gapperc.dataset.spec import DatasetSpec
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, sweep_stale, write_json
 from gapperc.parallel import Backend, connected, run_tasks
+from gapperc.sim.grid_source import make_noise_model
 
 FORMAT = "gapperc-dataset-1"
 CHUNK = 256
@@ -137,6 +138,8 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
     out = Path(out)
     _check_out(out, spec)
     worlds = _worlds(spec)  # a world set that does not load fails before anything is written
+    if "gt+noise" in spec.grid_sources:  # and so does a noise model
+        make_noise_model(spec.noise_model)
     with connected(backend):  # and so does a cluster that is not there
         lengths = _roll_out(spec, out, worlds, backend, progress)
     # consolidate, in episode order, into a fresh store renamed into place

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from gapperc.dataset.spec import DatasetSpec
-from gapperc.grid import GRID_SIZE, tau_label
+from gapperc.grid import FREE, GRID_SIZE, tau_label
 from gapperc.perception import ground_truth_grids
 from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
-from gapperc.sim.grid_source import LidarGridSource, NoisyGroundTruthSource
+from gapperc.sim.grid_source import LidarGridSource, make_noise_model
 from gapperc.sim.labels import aux_labels
 from gapperc.sim.scripted import Context, scripted_gap
 
@@ -51,7 +51,7 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
     else:
         env = GapBehaviourEnv(worlds=worlds, grid_source=source, max_steps=spec.max_steps)
     obs, info = env.reset(seed=seed, options={"world_index": wi})
-    noisy = NoisyGroundTruthSource() if "gt+noise" in spec.grid_sources else None
+    noisy = make_noise_model(spec.noise_model).episode(env.sim.pose2d()) if "gt+noise" in spec.grid_sources else None
     rows: dict[str, list] = {k: [] for k in FIELDS}
     for step in range(spec.max_steps):
         pose = env.sim.pose2d()
@@ -67,7 +67,7 @@ def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
             tau, goal = 1.0, np.zeros(2, np.float32)
         rows["grid_gt"].append(np.packbits(gt, axis=-1))
         rows["grid_lidar"].append(np.packbits(obs["grid"][0], axis=-1) if lidar else np.zeros(PACKED, np.uint8))
-        rows["grid_noise"].append(np.packbits(noisy.corrupt(gt, rng), axis=-1) if noisy
+        rows["grid_noise"].append(np.packbits(noisy.draw(gt, pose, step, rng) != FREE, axis=-1) if noisy
                                   else np.zeros(PACKED, np.uint8))
         rows["states3"].append(env.source.states_at(pose) if spec.three_state
                                else np.zeros((GRID_SIZE, GRID_SIZE), np.uint8))

@@ -35,6 +35,9 @@ class DatasetSpec:
     noise: str = "default"
     """Lidar noise preset of the lidar grids."""
     odometry: str = "none"
+    noise_model: str = "default"
+    """The ``gt+noise`` grids' corruption: ``default`` (the fitted model shipped with gapperc),
+    ``handset`` (the first, hand-set one) or the path of a ``gapperc fit-noise`` model."""
     max_steps: int = 150
     seed: int = 0
     bags: bool = False

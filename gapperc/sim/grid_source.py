@@ -3,14 +3,16 @@ simulated VLP-16 and perception stack) or ``gt+noise`` (ground truth corrupted t
 grids are wrong). All follow one protocol, so an environment takes any of them."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
 from gapperc.errors import ConfigError
-from gapperc.grid import CELL_X, CELL_Y, FREE, GRID_CENTRE, GRID_SIZE, OCCUPIED, UNKNOWN
+from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
 from gapperc.perception.ground_truth import ground_truth_grids
+from gapperc.sim.noise_model import NoiseModel, default_noise_model, draw_many, load_noise_model, shadowed
 from gapperc.sim.physics import CONTROL_DT, RobotSim
 from gapperc.world.doorway import swing_leaves
 from gapperc.world.world import World
@@ -165,38 +167,23 @@ class LidarGridSource(_LeafTracking):
         return self.stack.states(np.asarray(pose, float)[None])[0]
 
 
-class NoisyGroundTruthSource(GroundTruthSource):
-    """Ground truth corrupted as lidar grids are (measured by ``perception.metrics`` on the smoke
-    worlds): cells the sensor cannot see from the robot are unknown (shadows behind obstacles,
-    beyond ``view_m``); mixed pixels grow obstacle edges into free space (``p_dilate`` per free
-    neighbour of an obstacle cell); scattered false obstacles (``p_speckle``) and holes in thin
-    obstacles (``p_hole``); the whole crop shifted by up to ``shift_cells`` (pose error)."""
+class HandSetCorruption:
+    """The first, hand-set ``gt+noise`` (kept for comparison: ``noise_model="handset"``): cells the
+    sensor cannot see from the robot are unknown (shadows behind obstacles, beyond ``view_m``);
+    mixed pixels grow obstacle edges into free space (``p_dilate`` per free neighbour of an
+    obstacle cell); scattered false obstacles (``p_speckle``) and holes in thin obstacles
+    (``p_hole``); the whole crop shifted by up to ``shift_cells`` (pose error). Stateless."""
 
     def __init__(self, p_dilate=0.3, p_speckle=0.002, p_hole=0.03, shift_cells=1, view_m=5.5):
         self.p_dilate, self.p_speckle, self.p_hole = p_dilate, p_speckle, p_hole
         self.shift_cells, self.view_m = shift_cells, view_m
-        # sample points along the line from the robot to every cell, for the shadow test
-        s = np.linspace(0.05, 0.95, 12)
-        k = GRID_CENTRE - np.arange(GRID_SIZE)
-        c, last = GRID_CENTRE, GRID_SIZE - 1
-        self._ri = np.clip(np.round(c - s[:, None, None] * k[None, :, None]), 0, last).astype(int)
-        self._ci = np.clip(np.round(c - s[:, None, None] * k[None, None, :]), 0, last).astype(int)
         self._dist = np.hypot(CELL_X[:, None], CELL_Y[None, :])
 
-    def reset(self, world, sim, rng):
-        super().reset(world, sim, rng)
-        self.rng = rng
+    def episode(self, pose: np.ndarray) -> "HandSetCorruption":
+        return self
 
-    def observe(self, sim):
-        self._states = self.corrupt_states(super().observe(sim), self.rng)
-        return (self._states != FREE).astype(np.uint8)
-
-    def corrupt(self, g: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """A ground-truth grid (80, 80) with this source's lidar-like errors, drawn from ``rng``."""
-        return (self.corrupt_states(g, rng) != FREE).astype(np.uint8)
-
-    def corrupt_states(self, g: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """:meth:`corrupt` as three states: the cells it hides (shadows, out of view) UNKNOWN."""
+    def draw(self, g: np.ndarray, pose: np.ndarray, step: int, rng: np.random.Generator) -> np.ndarray:
+        """Three-state grid (80, 80) of ground truth ``g`` with this source's errors."""
         occ = g.astype(bool)
         k = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
         j = int(rng.integers(-self.shift_cells, self.shift_cells + 1)) if self.shift_cells else 0
@@ -209,9 +196,57 @@ class NoisyGroundTruthSource(GroundTruthSource):
         grow = edge & ~occ & (rng.random(occ.shape) < self.p_dilate)
         holes = occ & (rng.random(occ.shape) < self.p_hole)
         out = (occ | grow | (rng.random(occ.shape) < self.p_speckle)) & ~holes
-        shadow = occ[self._ri, self._ci].any(axis=0) & ~occ  # an obstacle between the robot and the cell
-        hidden = (shadow | (self._dist > self.view_m)) & ~out
+        hidden = (shadowed(occ) | (self._dist > self.view_m)) & ~out
         return np.where(out, OCCUPIED, np.where(hidden, UNKNOWN, FREE)).astype(np.uint8)
+
+
+def make_noise_model(name: str | os.PathLike | NoiseModel = "default"):
+    """A ``gt+noise`` corruption: ``default`` (the fitted model shipped with gapperc), ``handset``
+    (:class:`HandSetCorruption`), the path of a ``gapperc fit-noise`` model, or a model itself."""
+    if isinstance(name, (NoiseModel, HandSetCorruption)):
+        return name
+    if str(name) == "default":
+        return default_noise_model()
+    if str(name) == "handset":
+        return HandSetCorruption()
+    return load_noise_model(name)
+
+
+class NoisyGroundTruthSource(GroundTruthSource):
+    """Ground truth corrupted the way lidar grids are wrong: by default the fitted
+    :class:`~gapperc.sim.noise_model.NoiseModel` (``gapperc fit-noise``), drawn per cell from what
+    ground truth shows around it, the episode's step and what the lidar has had in view so far."""
+
+    def __init__(self, noise_model: str | os.PathLike | NoiseModel = "default"):
+        self.model = make_noise_model(noise_model)
+
+    def reset(self, world, sim, rng):
+        super().reset(world, sim, rng)
+        self.rng = rng
+        self.episode = self.model.episode(sim.pose2d())
+        self.step = 0
+
+    def observe(self, sim):
+        pose = sim.pose2d()
+        self._states = self.episode.draw(super().observe(sim), pose, self.step, self.rng)
+        self.step += 1
+        return (self._states != FREE).astype(np.uint8)
+
+    @staticmethod
+    def observe_many(sources: list[NoisyGroundTruthSource], sims: list[RobotSim]) -> list[np.ndarray]:
+        """:meth:`observe` of many (source, sim) pairs: one crop per world, one batch of draws
+        (members of one fitted model; others draw each in turn)."""
+        truth = GroundTruthSource.observe_many(sources, sims)
+        if not all(s.model is sources[0].model and isinstance(s.model, NoiseModel) for s in sources):
+            states = [s.episode.draw(g, m.pose2d(), s.step, s.rng) for s, g, m in zip(sources, truth, sims)]
+        else:
+            states = draw_many([s.episode for s in sources], np.stack(truth), np.stack([m.pose2d() for m in sims]),
+                               [s.step for s in sources], [s.rng for s in sources])
+        out = []
+        for s, st in zip(sources, states):
+            s._states, s.step = st, s.step + 1
+            out.append((st != FREE).astype(np.uint8))
+        return out
 
 
 def make_grid_source(name: str, **kw) -> GridSource:

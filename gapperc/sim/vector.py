@@ -13,7 +13,8 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from gapperc.sim.envs import GapBehaviourEnv, _worlds
-from gapperc.sim.grid_source import GroundTruthSource
+BATCHED = ("gt", "gt+noise")
+"""Grid sources whose members a vector env observes in one batch."""
 
 
 def _objarray(values: list) -> np.ndarray:
@@ -47,7 +48,7 @@ class GapVectorEnv(gym.vector.VectorEnv):
     def __init__(self, num_envs: int, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
         worlds = _worlds(worlds)
         sources = member_sources(env_kwargs.pop("grid_source", "gt"), num_envs)
-        self._batched = [s == "gt" for s in sources]  # plain ground truth: cropped for all at once
+        self._batched = [s in BATCHED for s in sources]  # cropped (and corrupted) for all at once
         self.envs = [env_cls(worlds=worlds, grid_provided=b, grid_source=s, **env_kwargs)
                      for s, b in zip(sources, self._batched)]
         self.num_envs = num_envs
@@ -86,12 +87,11 @@ class GapVectorEnv(gym.vector.VectorEnv):
 
     def _batch_grids(self, stepped) -> None:
         """Ground-truth grids of the envs whose grids are provided, one crop per world they share."""
-        idx = [i for i, b in enumerate(self._batched) if b]
-        if not idx:
-            return
-        grids = GroundTruthSource.observe_many([self.envs[i].source for i in idx], [self.envs[i].sim for i in idx])
-        for i, g in zip(idx, grids):
-            stepped[i][0].update(self.envs[i].provide_grid(g))
+        for kind in set(map(type, (e.source for e, b in zip(self.envs, self._batched) if b))):
+            idx = [i for i, b in enumerate(self._batched) if b and type(self.envs[i].source) is kind]
+            grids = kind.observe_many([self.envs[i].source for i in idx], [self.envs[i].sim for i in idx])
+            for i, g in zip(idx, grids):
+                stepped[i][0].update(self.envs[i].provide_grid(g))
 
     @staticmethod
     def _infos(infos: list[dict]) -> dict:

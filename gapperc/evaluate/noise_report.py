@@ -1,0 +1,277 @@
+"""``gapperc noise-report``: the perception gap measured where it arises. The same scripted
+episodes (a privileged driver, so every grid source sees the same poses) are rolled out under each
+lidar preset, and ground truth along them is corrupted by the calibrated and the hand-set
+``gt+noise``. Every source is scored against ground truth at the true pose, pooled over all steps:
+by distance band, by region, per cell (heatmaps), against the default lidar itself, and by what
+the gap looks like to the policy (``read_gap``).
+
+``OUT/`` holds ``report.html`` (one self-contained page), ``report.json`` and ``episodes.npz``
+(every source's three-state grids, ground truth, poses, worlds, steps: the report's numbers
+recompute from it).
+"""
+from __future__ import annotations
+
+import base64
+import html
+import math
+from pathlib import Path
+
+import numpy as np
+
+from gapperc.dataset.episode import episode_seed, rollout
+from gapperc.dataset.spec import DatasetSpec
+from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
+from gapperc.parallel import Backend, run_tasks
+from gapperc.perception.metrics import BANDS_M, read_gap
+from gapperc.render import figure_png
+from gapperc.sim.grid_source import HandSetCorruption
+from gapperc.sim.noise_model import default_noise_model
+
+LIDAR_VARIANTS = {"lidar": ("default", "default"), "lidar (no noise)": ("none", "none"),
+                  "lidar (harsh)": ("harsh", "harsh")}
+"""Lidar sources: (noise preset, odometry preset). ``lidar`` is the reference the others are held to."""
+REFERENCE = "lidar"
+GAP_BANDS_M = (0.0, 1.0, 2.0, 3.0, 4.0, math.inf)
+"""Bands of distance from the robot's centre to the gap's centre, m."""
+_BX, _BY = np.meshgrid(CELL_X, CELL_Y, indexing="ij")
+_DIST = np.hypot(_BX, _BY)
+REGIONS = {"ahead": (_BX > 0) & (np.abs(_BY) <= 1.0), "sides": np.abs(_BY) > 1.0,
+           "behind": (_BX <= 0) & (np.abs(_BY) <= 1.0)}
+"""Fixed robot-frame regions (the gap's channel moves with the gap: :func:`channel_mask`)."""
+
+_WORLDS: list = []
+
+
+def _set_worlds(worlds: list) -> None:
+    _WORLDS[:] = worlds
+
+
+def _episode_task(job: tuple[dict, int]) -> dict:
+    """One lidar variant's episode: three states at the true pose, ground truth, poses, steps."""
+    spec, index = job
+    ep = rollout(DatasetSpec(**spec), index, _WORLDS)
+    return {"states": ep["states3"], "gt": np.unpackbits(ep["grid_gt"], axis=-1), "pose": ep["pose"],
+            "world": ep["world"], "step": ep["step"]}
+
+
+def channel_mask(pose: np.ndarray, meta) -> np.ndarray:
+    """(80, 80) bool: the cells of the grid at ``pose`` (3,) within 0.5 m of the wall's slab and
+    within the gap's width plus 0.5 m of its axis: where a policy reads the gap."""
+    x, y, yaw = (float(v) for v in pose)
+    c, s = math.cos(yaw), math.sin(yaw)
+    wx, wy = x + c * _BX - s * _BY, y + s * _BX + c * _BY
+    n, t = np.asarray(meta.normal)[:2], meta.tangent[:2]
+    rx, ry = wx - meta.gap_centre[0], wy - meta.gap_centre[1]
+    u, v = rx * n[0] + ry * n[1], rx * t[0] + ry * t[1]
+    return (np.abs(u) <= meta.wall_thickness / 2 + 0.5) & (np.abs(v) <= meta.width / 2 + 0.5)
+
+
+def _div(a, b):
+    return float(a / b) if b else None
+
+
+def fidelity(states: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict:
+    """Pooled scores of three-state grids ``states`` (N, 80, 80) against ground truth ``gt``
+    (N, 80, 80) over the cells of ``mask`` (N, 80, 80) or (80, 80) bool; occupied and free scores
+    on observed (not unknown) cells. None where a score is undefined."""
+    mask = np.broadcast_to(mask, states.shape)
+    known = mask & (states != UNKNOWN)
+    out = {}
+    for name, pred, truth in (("occupied", states == OCCUPIED, gt == 1), ("free", states == FREE, gt == 0)):
+        tp, fp = int((pred & truth & known).sum()), int((pred & ~truth & known).sum())
+        fn = int((~pred & truth & known).sum())
+        out[f"{name}_iou"], out[f"{name}_precision"] = _div(tp, tp + fp + fn), _div(tp, tp + fp)
+        out[f"{name}_recall"] = _div(tp, tp + fn)
+    out["unknown_fraction"] = _div(int((mask & (states == UNKNOWN)).sum()), int(mask.sum()))
+    out["disagreement_vs_gt"] = _div(int((mask & ((states != FREE) != (gt == 1))).sum()), int(mask.sum()))
+    return out
+
+
+def gap_visibility(states: np.ndarray, poses: np.ndarray, metas: list) -> dict:
+    """By distance to the gap's centre: the fraction of steps on which ``read_gap`` finds the gap
+    open in the grid's known-free cells, and its mean absolute width error, m (where it reads a
+    finite width)."""
+    dist, opened, err = [], [], []
+    for s, p, m in zip(states, poses, metas):
+        g = read_gap(s == FREE, p, m)
+        dist.append(float(np.hypot(p[0] - m.gap_centre[0], p[1] - m.gap_centre[1])))
+        opened.append(g.open)
+        err.append(abs(g.width_m - m.width) if math.isfinite(g.width_m) else math.nan)
+    dist, opened, err = np.array(dist), np.array(opened), np.array(err)
+    out = {}
+    for lo, hi in zip(GAP_BANDS_M[:-1], GAP_BANDS_M[1:]):
+        k = (dist >= lo) & (dist < hi)
+        e = err[k & np.isfinite(err)]
+        out[f"{lo:g}-{hi:g} m"] = {"steps": int(k.sum()), "open_fraction": _div(int(opened[k].sum()), int(k.sum())),
+                                   "width_error_m": float(e.mean()) if len(e) else None}
+    finite = err[np.isfinite(err)]
+    out["all"] = {"steps": len(dist), "open_fraction": _div(int(opened.sum()), len(dist)),
+                  "width_error_m": float(finite.mean()) if len(finite) else None}
+    return out
+
+
+def score_sources(sources: dict[str, np.ndarray], gt: np.ndarray, poses: np.ndarray, metas: list) -> dict:
+    """Every source's figures (the ``sources`` section of report.json)."""
+    channel = np.stack([channel_mask(p, m) for p, m in zip(poses, metas)])
+    ref = sources[REFERENCE] != FREE
+    out = {}
+    for name, states in sources.items():
+        r = fidelity(states, gt, np.ones(states.shape[1:], bool))
+        r["disagreement_vs_lidar"] = float(((states != FREE) != ref).mean())
+        r["by_band"] = {f"{lo:g}-{hi:g} m": fidelity(states, gt, (_DIST >= lo) & (_DIST < hi))
+                        for lo, hi in zip(BANDS_M[:-1], BANDS_M[1:])}
+        r["by_region"] = {k: fidelity(states, gt, m) for k, m in REGIONS.items()}
+        r["by_region"]["gap channel"] = fidelity(states, gt, channel)
+        r["gap"] = gap_visibility(states, poses, metas)
+        out[name] = r
+    return out
+
+
+def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed: int, backend: Backend) -> dict:
+    """Roll out the episodes under every lidar variant and draw the gt+noise sources along them:
+    ``{"sources": {name: (N, 80, 80) states}, "gt", "pose", "world", "step"}``."""
+    rolled: dict[str, list] = {}
+    for name, (noise, odometry) in LIDAR_VARIANTS.items():
+        spec = DatasetSpec(world_set=str(worlds_name), episodes=episodes, grid_sources=("gt", "lidar"),
+                           three_state=True, noise=noise, odometry=odometry, max_steps=max_steps, seed=seed)
+        eps: list = [None] * episodes
+        with run_tasks(_episode_task, [(spec.to_dict(), i) for i in range(episodes)], backend, init=_set_worlds,
+                       init_args=(worlds,)) as results:
+            for i, ep in results:
+                eps[i] = ep
+        rolled[name] = eps
+    ref = rolled[REFERENCE]
+    for name, eps in rolled.items():  # a privileged driver: the grids never move the robot
+        if any(not np.array_equal(a["pose"], b["pose"]) for a, b in zip(eps, ref)):
+            raise RuntimeError(f"{name}: its episodes took other poses than {REFERENCE}'s")
+    model, handset = default_noise_model(), HandSetCorruption()
+    calibrated, hand = [], []
+    for i, ep in enumerate(ref):
+        rng = np.random.default_rng([seed, i, 1])
+        draw = model.episode(ep["pose"][0].astype(float))
+        calibrated.append(np.stack([draw.draw(g, p.astype(float), int(s), rng)
+                                    for g, p, s in zip(ep["gt"], ep["pose"], ep["step"])]))
+        hand.append(np.stack([handset.draw(g, p, int(s), rng) for g, p, s in zip(ep["gt"], ep["pose"], ep["step"])]))
+    cat = {k: np.concatenate([ep[k] for ep in ref]) for k in ("gt", "pose", "world", "step")}
+    sources = {name: np.concatenate([ep["states"] for ep in eps]) for name, eps in rolled.items()}
+    sources["gt+noise (calibrated)"] = np.concatenate(calibrated)
+    sources["gt+noise (hand-set)"] = np.concatenate(hand)
+    sources["gt"] = cat["gt"].astype(np.uint8)  # ground truth as a source: the gap a clean-trained policy meets
+    return {"sources": sources, **cat}
+
+
+def _png(fig) -> str:
+    return f'<img alt="figure" src="data:image/png;base64,{base64.b64encode(figure_png(fig, dpi=80)).decode()}">'
+
+
+def _heatmaps(sources: dict, gt: np.ndarray) -> str:
+    """Per-cell disagreement (binary grids) with ground truth, and of each gt+noise with the lidar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ref = sources[REFERENCE] != FREE
+    maps = [(f"{n} vs gt", ((s != FREE) != (gt == 1)).mean(axis=0)) for n, s in sources.items() if n != "gt"]
+    maps += [(f"{n} vs lidar", ((s != FREE) != ref).mean(axis=0)) for n, s in sources.items()
+             if n.startswith("gt")]
+    cols = 4
+    rows = math.ceil(len(maps) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.3 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (title, m) in zip(axes.ravel(), maps):
+        im = ax.imshow(m, vmin=0, vmax=1, cmap="magma", extent=(4, -4, -4, 4))  # x up, y left: the robot frame
+        ax.set_title(title, fontsize=8)
+        ax.plot([0], [0], "c+")
+    fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.6, label="fraction of steps the cell disagrees")
+    return _png(fig)
+
+
+def _fmt(v, pct=False) -> str:
+    if v is None:
+        return "–"
+    return f"{100 * v:.1f}" if pct else f"{v:.3f}"
+
+
+def _table(head, rows) -> str:
+    th = "".join(f"<th>{html.escape(str(h))}</th>" for h in head)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def report_html(report: dict, sources: dict, gt: np.ndarray) -> str:
+    """The self-contained page."""
+    s = report["sources"]
+    keys = ("occupied_iou", "occupied_precision", "occupied_recall", "free_iou", "unknown_fraction",
+            "disagreement_vs_gt", "disagreement_vs_lidar")
+    main = _table(["source", *keys], [[n, *(_fmt(r[k]) for k in keys)] for n, r in s.items()])
+    bands = list(next(iter(s.values()))["by_band"])
+    regions = list(next(iter(s.values()))["by_region"])
+    band = _table(["source", *[f"occ IoU {b}" for b in bands]],
+                  [[n, *(_fmt(r["by_band"][b]["occupied_iou"]) for b in bands)] for n, r in s.items()])
+    unk = _table(["source", *[f"unknown {b}" for b in bands]],
+                 [[n, *(_fmt(r["by_band"][b]["unknown_fraction"]) for b in bands)] for n, r in s.items()])
+    region = _table(["source", *[f"{g}: occ IoU / disagreement" for g in regions]],
+                    [[n, *(f"{_fmt(r['by_region'][g]['occupied_iou'])} / "
+                           f"{_fmt(r['by_region'][g]['disagreement_vs_gt'])}" for g in regions)] for n, r in s.items()])
+    gaps = list(next(iter(s.values()))["gap"])
+    gap = _table(["source", *[f"{g}: open % / width err m" for g in gaps]],
+                 [[n, *(f"{_fmt(r['gap'][g]['open_fraction'], True)} / {_fmt(r['gap'][g]['width_error_m'])}"
+                        for g in gaps)] for n, r in s.items()])
+    m = report["meta"]
+    goal = report["goal"]
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>gapperc noise report</title>
+<style>body{{font-family:sans-serif;margin:2em;max-width:1400px}}table{{border-collapse:collapse;margin:1em 0}}
+td,th{{border:1px solid #ccc;padding:3px 7px;font-size:13px}}th{{background:#eee}}</style></head><body>
+<h1>The perception gap</h1>
+<p>{m['episodes']} scripted episodes ({m['steps']} steps) on the {html.escape(str(m['worlds']))} doorways;
+every source scored against ground truth at the true pose, pooled over all steps. Lidar presets: noise and
+odometry. Binary grids: unknown counts as not free, as the policies see it.</p>
+<p><b>Calibrated gt+noise against the lidar:</b> per-cell disagreement {_fmt(goal['calibrated_vs_lidar'])},
+against {_fmt(goal['gt_vs_lidar'])} for plain ground truth (ratio {_fmt(goal['ratio'])}; the goal is at most
+0.5).</p>
+<h2>Grid fidelity</h2>{main}
+<h2>By distance band</h2>{band}{unk}
+<h2>By region</h2>{region}
+<h2>The gap as the policy sees it</h2><p>read_gap on the known-free cells, by distance to the gap's centre.</p>{gap}
+<h2>Per-cell disagreement</h2><p>Robot frame: ahead is up, left is left; the cross is the robot's centre.</p>
+{_heatmaps(sources, gt)}
+<h2>Real recording</h2><p>Not filled yet: the real-data issue (a digital twin of the real VLP-16 recording)
+fills this panel.</p>
+</body></html>"""
+
+
+def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None = None, max_steps: int = 150,
+                     seed: int = 3, backend: Backend | None = None, overwrite: bool = False) -> Path:
+    """Roll out, score and write ``out/`` (report.html, report.json, episodes.npz)."""
+    from gapperc.errors import ConfigError
+    from gapperc.files import atomic_output, claim_output, write_json, write_text
+    from gapperc.world import SETS, load_world_set, make_world_set
+
+    out = claim_output(out, overwrite=overwrite, folder=True, what="report folder")
+    if max_steps < 1 or (episodes is not None and episodes < 1):
+        raise ConfigError("episodes and max steps must be >= 1")
+    worlds = make_world_set(worlds_name) if worlds_name in SETS else load_world_set(worlds_name)
+    episodes = episodes or len(worlds)
+    data = collect(worlds_name, worlds, episodes, max_steps, seed, backend or Backend())
+    metas = [worlds[int(w)].meta for w in data["world"]]
+    sources, gt, poses = data["sources"], data["gt"], data["pose"].astype(float)
+    scored = score_sources(sources, gt, poses, metas)
+    plain = scored["gt"]["disagreement_vs_lidar"]
+    cal = scored["gt+noise (calibrated)"]["disagreement_vs_lidar"]
+    seeds = [episode_seed(DatasetSpec(seed=seed), i) for i in range(episodes)]
+    report = {"meta": {"worlds": worlds_name, "episodes": episodes, "steps": int(len(gt)), "max_steps": max_steps,
+                       "seed": seed, "episode_seeds": seeds,
+                       "lidar_variants": {k: {"noise": v[0], "odometry": v[1]} for k, v in LIDAR_VARIANTS.items()},
+                       "noise_model": default_noise_model().source},
+              "goal": {"gt_vs_lidar": plain, "calibrated_vs_lidar": cal, "ratio": _div(cal, plain)},
+              "sources": scored, "real": None}
+    with atomic_output(out, folder=True) as tmp:
+        write_json(tmp / "report.json", report)
+        write_text(tmp / "report.html", report_html(report, sources, gt))
+        names = list(sources)
+        with open(tmp / "episodes.npz", "wb") as f:
+            np.savez_compressed(f, names=np.array(names), states=np.stack([sources[n] for n in names]), gt=gt,
+                                pose=data["pose"], world=data["world"], step=data["step"])
+    return out
