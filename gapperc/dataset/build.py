@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gapperc.dataset.episode import FIELDS, episode_seed, rollout
+from gapperc.dataset.episode import FIELDS, episode_seed, rollout_task, set_worlds
 from gapperc.dataset.spec import DatasetSpec
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, sweep_stale, write_json
@@ -35,20 +35,11 @@ def _worlds(spec: DatasetSpec):
     return make_world_set(spec.world_set) if spec.world_set in SETS else load_world_set(spec.world_set)
 
 
-_WORLDS: list = []
-"""Per worker: the spec's worlds, loaded once by the driver and handed over (:func:`_set_worlds`)."""
-
-
-def _set_worlds(worlds: list) -> None:
-    _WORLDS[:] = worlds
-
-
 def _episode_task(job: tuple[dict, int]) -> tuple[int, bytes]:
     """Episode ``index`` of the spec: its steps and the bytes of its ``.npz`` (the driver writes it)."""
     import io
 
-    spec_dict, index = job
-    ep = rollout(DatasetSpec(**spec_dict), index, _WORLDS)
+    ep = rollout_task(job)
     buf = io.BytesIO()
     np.savez(buf, **ep)
     return len(ep["step"]), buf.getvalue()
@@ -114,7 +105,7 @@ def _roll_out(spec: DatasetSpec, out: Path, worlds: list, backend: Backend, prog
             if progress is not None:
                 progress(1, n)
     todo = [i for i in range(spec.episodes) if i not in lengths]
-    with run_tasks(_episode_task, [(spec.to_dict(), i) for i in todo], backend, init=_set_worlds,
+    with run_tasks(_episode_task, [(spec.to_dict(), i) for i in todo], backend, init=set_worlds,
                    init_args=(worlds,)) as results:
         for k, (n, data) in results:
             i = todo[k]

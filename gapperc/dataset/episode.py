@@ -38,6 +38,21 @@ def episode_seed(spec: DatasetSpec, index: int) -> int:
     return int(np.random.SeedSequence(spec.seed, spawn_key=(index,)).generate_state(1)[0])
 
 
+_WORLDS: list = []
+"""Per worker process: the worlds :func:`rollout_task` rolls out in, loaded once by the driver and
+handed over (:func:`set_worlds`, a ``parallel.run_tasks`` initializer)."""
+
+
+def set_worlds(worlds: list) -> None:
+    _WORLDS[:] = worlds
+
+
+def rollout_task(job: tuple[dict, int]) -> dict[str, np.ndarray]:
+    """:func:`rollout` of ``(spec as a dict, index)`` in the worlds :func:`set_worlds` handed this process."""
+    spec, index = job
+    return rollout(DatasetSpec(**spec), index, _WORLDS)
+
+
 def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
     """Roll out episode ``index``: the world is ``index % len(worlds)``; returns per-step arrays."""
     seed = episode_seed(spec, index)

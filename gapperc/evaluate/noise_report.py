@@ -11,19 +11,18 @@ recompute from it).
 """
 from __future__ import annotations
 
-import base64
 import html
 import math
 from pathlib import Path
 
 import numpy as np
 
-from gapperc.dataset.episode import episode_seed, rollout
+from gapperc.dataset.episode import episode_seed, rollout_task, set_worlds
 from gapperc.dataset.spec import DatasetSpec
 from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
 from gapperc.parallel import Backend, run_tasks
-from gapperc.perception.metrics import BANDS_M, read_gap
-from gapperc.render import figure_png
+from gapperc.perception.metrics import BANDS_M, gap_coordinates, read_gap, scores
+from gapperc.evaluate.page import html_table, png_img
 from gapperc.sim.grid_source import HandSetCorruption
 from gapperc.sim.noise_model import default_noise_model
 
@@ -39,17 +38,9 @@ REGIONS = {"ahead": (_BX > 0) & (np.abs(_BY) <= 1.0), "sides": np.abs(_BY) > 1.0
            "behind": (_BX <= 0) & (np.abs(_BY) <= 1.0)}
 """Fixed robot-frame regions (the gap's channel moves with the gap: :func:`channel_mask`)."""
 
-_WORLDS: list = []
-
-
-def _set_worlds(worlds: list) -> None:
-    _WORLDS[:] = worlds
-
-
 def _episode_task(job: tuple[dict, int]) -> dict:
     """One lidar variant's episode: three states at the true pose, ground truth, poses, steps."""
-    spec, index = job
-    ep = rollout(DatasetSpec(**spec), index, _WORLDS)
+    ep = rollout_task(job)
     return {"states": ep["states3"], "gt": np.unpackbits(ep["grid_gt"], axis=-1), "pose": ep["pose"],
             "world": ep["world"], "step": ep["step"]}
 
@@ -57,12 +48,7 @@ def _episode_task(job: tuple[dict, int]) -> dict:
 def channel_mask(pose: np.ndarray, meta) -> np.ndarray:
     """(80, 80) bool: the cells of the grid at ``pose`` (3,) within 0.5 m of the wall's slab and
     within the gap's width plus 0.5 m of its axis: where a policy reads the gap."""
-    x, y, yaw = (float(v) for v in pose)
-    c, s = math.cos(yaw), math.sin(yaw)
-    wx, wy = x + c * _BX - s * _BY, y + s * _BX + c * _BY
-    n, t = np.asarray(meta.normal)[:2], meta.tangent[:2]
-    rx, ry = wx - meta.gap_centre[0], wy - meta.gap_centre[1]
-    u, v = rx * n[0] + ry * n[1], rx * t[0] + ry * t[1]
+    u, v = gap_coordinates(pose, meta)
     return (np.abs(u) <= meta.wall_thickness / 2 + 0.5) & (np.abs(v) <= meta.width / 2 + 0.5)
 
 
@@ -78,10 +64,10 @@ def fidelity(states: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict:
     known = mask & (states != UNKNOWN)
     out = {}
     for name, pred, truth in (("occupied", states == OCCUPIED, gt == 1), ("free", states == FREE, gt == 0)):
-        tp, fp = int((pred & truth & known).sum()), int((pred & ~truth & known).sum())
-        fn = int((~pred & truth & known).sum())
-        out[f"{name}_iou"], out[f"{name}_precision"] = _div(tp, tp + fp + fn), _div(tp, tp + fp)
-        out[f"{name}_recall"] = _div(tp, tp + fn)
+        sc = scores(pred & known, truth & known)
+        for k in ("iou", "precision", "recall"):
+            v = getattr(sc, k)
+            out[f"{name}_{k}"] = None if math.isnan(v) else v
     out["unknown_fraction"] = _div(int((mask & (states == UNKNOWN)).sum()), int(mask.sum()))
     out["disagreement_vs_gt"] = _div(int((mask & ((states != FREE) != (gt == 1))).sum()), int(mask.sum()))
     return out
@@ -135,7 +121,7 @@ def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed:
         spec = DatasetSpec(world_set=str(worlds_name), episodes=episodes, grid_sources=("gt", "lidar"),
                            three_state=True, noise=noise, odometry=odometry, max_steps=max_steps, seed=seed)
         eps: list = [None] * episodes
-        with run_tasks(_episode_task, [(spec.to_dict(), i) for i in range(episodes)], backend, init=_set_worlds,
+        with run_tasks(_episode_task, [(spec.to_dict(), i) for i in range(episodes)], backend, init=set_worlds,
                        init_args=(worlds,)) as results:
             for i, ep in results:
                 eps[i] = ep
@@ -160,10 +146,6 @@ def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed:
     return {"sources": sources, **cat}
 
 
-def _png(fig) -> str:
-    return f'<img alt="figure" src="data:image/png;base64,{base64.b64encode(figure_png(fig, dpi=80)).decode()}">'
-
-
 def _heatmaps(sources: dict, gt: np.ndarray) -> str:
     """Per-cell disagreement (binary grids) with ground truth, and of each gt+noise with the lidar."""
     import matplotlib
@@ -185,7 +167,7 @@ def _heatmaps(sources: dict, gt: np.ndarray) -> str:
         ax.set_title(title, fontsize=8)
         ax.plot([0], [0], "c+")
     fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.6, label="fraction of steps the cell disagrees")
-    return _png(fig)
+    return png_img(fig, dpi=80)
 
 
 def _fmt(v, pct=False) -> str:
@@ -194,29 +176,23 @@ def _fmt(v, pct=False) -> str:
     return f"{100 * v:.1f}" if pct else f"{v:.3f}"
 
 
-def _table(head, rows) -> str:
-    th = "".join(f"<th>{html.escape(str(h))}</th>" for h in head)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><tr>{th}</tr>{body}</table>"
-
-
 def report_html(report: dict, sources: dict, gt: np.ndarray) -> str:
     """The self-contained page."""
     s = report["sources"]
     keys = ("occupied_iou", "occupied_precision", "occupied_recall", "free_iou", "unknown_fraction",
             "disagreement_vs_gt", "disagreement_vs_lidar")
-    main = _table(["source", *keys], [[n, *(_fmt(r[k]) for k in keys)] for n, r in s.items()])
+    main = html_table(["source", *keys], [[n, *(_fmt(r[k]) for k in keys)] for n, r in s.items()])
     bands = list(next(iter(s.values()))["by_band"])
     regions = list(next(iter(s.values()))["by_region"])
-    band = _table(["source", *[f"occ IoU {b}" for b in bands]],
+    band = html_table(["source", *[f"occ IoU {b}" for b in bands]],
                   [[n, *(_fmt(r["by_band"][b]["occupied_iou"]) for b in bands)] for n, r in s.items()])
-    unk = _table(["source", *[f"unknown {b}" for b in bands]],
+    unk = html_table(["source", *[f"unknown {b}" for b in bands]],
                  [[n, *(_fmt(r["by_band"][b]["unknown_fraction"]) for b in bands)] for n, r in s.items()])
-    region = _table(["source", *[f"{g}: occ IoU / disagreement" for g in regions]],
+    region = html_table(["source", *[f"{g}: occ IoU / disagreement" for g in regions]],
                     [[n, *(f"{_fmt(r['by_region'][g]['occupied_iou'])} / "
                            f"{_fmt(r['by_region'][g]['disagreement_vs_gt'])}" for g in regions)] for n, r in s.items()])
     gaps = list(next(iter(s.values()))["gap"])
-    gap = _table(["source", *[f"{g}: open % / width err m" for g in gaps]],
+    gap = html_table(["source", *[f"{g}: open % / width err m" for g in gaps]],
                  [[n, *(f"{_fmt(r['gap'][g]['open_fraction'], True)} / {_fmt(r['gap'][g]['width_error_m'])}"
                         for g in gaps)] for n, r in s.items()])
     m = report["meta"]

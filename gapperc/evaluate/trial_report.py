@@ -4,13 +4,13 @@ trajectory over its world's map coloured by the behaviour that ran, and the door
 refusal tables."""
 from __future__ import annotations
 
-import base64
 import html
 
 import numpy as np
 
+from gapperc.evaluate.page import html_table as _table
+from gapperc.evaluate.page import png_img as _png
 from gapperc.evaluate.trials import BEHAVIOURS, CAUSES, MODE_NAMES, PAPER, Trace, Trial
-from gapperc.render import figure_png
 
 COLOURS = {"path_follow": "#1f77b4", "decollide": "#d62728", "orientation_correction": "#9467bd",
            "gap_behaviour": "#2ca02c"}
@@ -20,23 +20,12 @@ CAUSE_COLOURS = {"success": "#2ca02c", "tipped": "#8c564b", "refused": "#98df8a"
 """One colour per cause of :data:`CAUSES`, by name."""
 
 
-def _png(fig) -> str:
-    """The figure as an embedded ``<img>``."""
-    return f'<img alt="figure" src="data:image/png;base64,{base64.b64encode(figure_png(fig, dpi=90)).decode()}">'
-
-
 def _pct(v) -> str:
     return "–" if v is None else f"{100 * v:.1f}"
 
 
 def _num(v, fmt=".1f") -> str:
     return "–" if v is None else format(v, fmt)
-
-
-def _table(head: list[str], rows: list[list]) -> str:
-    th = "".join(f"<th>{html.escape(str(h))}</th>" for h in head)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><tr>{th}</tr>{body}</table>"
 
 
 def _split_table(ms: dict, key: str, label: str) -> str:

@@ -72,19 +72,25 @@ class GapReading:
     cells_short: int
 
 
-def read_gap(free: np.ndarray, pose: np.ndarray, meta: DoorwayMeta, res: float = GRID_RES) -> GapReading:
-    """Measure the gap's free channel in a grid at ``pose`` (3,). ``free`` (80, 80) bool: known free.
-
-    Cells whose centres lie within the wall's slab (half thickness plus half a cell) are projected
-    on the wall's tangent; the channel is bounded by the nearest non-free slab cell on each side
-    of the gap's centre line (edges, not centres: one cell width is subtracted)."""
+def gap_coordinates(pose: np.ndarray, meta: DoorwayMeta) -> tuple[np.ndarray, np.ndarray]:
+    """Every cell centre of the grid at ``pose`` (3,) in the gap's frame, m, (80, 80) each: ``u``
+    along the wall's normal from its mid-plane, ``v`` along the wall from the gap's centre."""
     x, y, yaw = pose
     bx, by = np.meshgrid(CELL_X, CELL_Y, indexing="ij")
     c, s = np.cos(yaw), np.sin(yaw)
     wx, wy = x + c * bx - s * by, y + s * bx + c * by
     n, t = np.asarray(meta.normal)[:2], meta.tangent[:2]
     rel_x, rel_y = wx - meta.gap_centre[0], wy - meta.gap_centre[1]
-    u, v = rel_x * n[0] + rel_y * n[1], rel_x * t[0] + rel_y * t[1]
+    return rel_x * n[0] + rel_y * n[1], rel_x * t[0] + rel_y * t[1]
+
+
+def read_gap(free: np.ndarray, pose: np.ndarray, meta: DoorwayMeta, res: float = GRID_RES) -> GapReading:
+    """Measure the gap's free channel in a grid at ``pose`` (3,). ``free`` (80, 80) bool: known free.
+
+    Cells whose centres lie within the wall's slab (half thickness plus half a cell) are projected
+    on the wall's tangent; the channel is bounded by the nearest non-free slab cell on each side
+    of the gap's centre line (edges, not centres: one cell width is subtracted)."""
+    u, v = gap_coordinates(pose, meta)
     slab = np.abs(u) <= meta.wall_thickness / 2 + res / 2
     block = slab & ~free
     left = v[block & (v > 0)]

@@ -71,9 +71,6 @@ def _parents() -> tuple[np.ndarray, ...]:
 _UP = _parents()
 
 
-_SQUARE = np.ones((3, 3), np.uint8)
-
-
 def _grow(occ: np.ndarray) -> np.ndarray:
     """``occ`` (..., 80, 80) bool dilated by one cell in the 8-neighbourhood."""
     out = occ.copy()
@@ -87,15 +84,8 @@ def _grow(occ: np.ndarray) -> np.ndarray:
 
 def edge_class(occ: np.ndarray) -> np.ndarray:
     """(..., 80, 80) int64 edge class of every cell of ground-truth occupancy ``occ`` (bool)."""
-    if occ.ndim == 2:  # one grid, as an environment steps: OpenCV's dilation
-        import cv2
-
-        u8 = occ.astype(np.uint8)
-        d1 = cv2.dilate(u8, _SQUARE).astype(bool)
-        d2 = cv2.dilate(u8, _SQUARE, iterations=2).astype(bool)
-    else:
-        d1 = _grow(occ)
-        d2 = _grow(d1)
+    d1 = _grow(occ)
+    d2 = _grow(d1)
     return np.where(occ, 0, np.where(d1, 1, np.where(d2, 2, 3))).astype(np.int64)
 
 
@@ -118,13 +108,6 @@ def table_index(edge: np.ndarray, shadow: np.ndarray, step, seen: np.ndarray) ->
     """Flat table index (B, 80, 80) int64 from the features of B grids; ``step`` (B,)."""
     b = step_bucket(step).reshape(-1, 1, 1)
     return (((_BLOCK_OF * EDGE_CLASSES + edge) * 2 + shadow) * len(STEP_EDGES) + b) * 2 + seen
-
-
-def _cells_in_world(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World x, y (80, 80) of every cell's centre of the grid at ``pose`` (3,)."""
-    x, y, yaw = (float(v) for v in pose)
-    c, s = math.cos(yaw), math.sin(yaw)
-    return x + c * _BX - s * _BY, y + s * _BX + c * _BY
 
 
 _BX, _BY = np.meshgrid(CELL_X, CELL_Y, indexing="ij")
@@ -217,10 +200,15 @@ class NoiseEpisode:
 
     def index(self, gt: np.ndarray, pose: np.ndarray, step: int) -> np.ndarray:
         """Table index (80, 80) of ground truth ``gt`` (80, 80) at ``pose`` (3,) and ``step``."""
+        return self.indices(np.asarray(gt)[None], np.asarray(pose)[None], [step])[0]
+
+    def indices(self, gt: np.ndarray, poses: np.ndarray, steps) -> np.ndarray:
+        """:meth:`index` of T consecutive steps (T, 80, 80): the shadow and edge tests as one
+        batch, the memory of seen cells updated step by step in order."""
         occ = np.asarray(gt).astype(bool)
         shadow, edge = shadowed(occ), edge_class(occ)
-        seen = self.memory.update(pose, shadow)
-        return table_index(edge[None], shadow[None], np.array([step]), seen[None])[0]
+        seen = np.stack([self.memory.update(p, sh) for p, sh in zip(poses, shadow)])
+        return table_index(edge, shadow, np.asarray(steps), seen)
 
     def draw(self, gt: np.ndarray, pose: np.ndarray, step: int, rng: np.random.Generator) -> np.ndarray:
         """Three-state grid (80, 80) uint8 drawn for ground truth ``gt`` at ``pose`` and ``step``."""
@@ -262,8 +250,7 @@ def _counts(episodes, reach_inner_m: float):
     n, nonfree, n_states, unknown = (np.zeros(size) for _ in range(4))
     model = NoiseModel(np.zeros(SHAPE), np.zeros(SHAPE), reach_inner_m, {})
     for gt, lidar, steps, poses, states in episodes():
-        ep = model.episode(poses[0])
-        f = np.stack([ep.index(g, p, int(s)) for g, p, s in zip(gt, poses, steps)]).ravel()
+        f = model.episode(poses[0]).indices(gt, poses, steps).ravel()
         n += np.bincount(f, minlength=size)
         nonfree += np.bincount(f, weights=np.asarray(lidar).astype(bool).ravel(), minlength=size)
         if states is not None:
