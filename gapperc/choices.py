@@ -56,6 +56,15 @@ class Preset(str, Enum):
     harsh = "harsh"
 
 
+class LidarPreset(str, Enum):
+    """Lidar noise presets: hand-set, and fitted from a real recording."""
+
+    none = "none"
+    default = "default"
+    harsh = "harsh"
+    real_vlp16 = "real-vlp16"
+
+
 class ReturnMode(str, Enum):
     strongest = "strongest"
     single = "single"

@@ -11,8 +11,8 @@ from typing import Optional
 
 import typer
 
-from gapperc.choices import (BackendKind, CloudFormat, CloudFrame, Distro, GridSource, PoseSource, Preset, ReturnMode,
-                             Storage)
+from gapperc.choices import (BackendKind, CloudFormat, CloudFrame, Distro, GridSource, LidarPreset, PoseSource, Preset,
+                             ReturnMode, Storage)
 
 app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robots that pass narrow gaps.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False, rich_markup_mode=None)
@@ -155,7 +155,7 @@ def raycast_world(
                                                          "(default: straight through the gap at 0.5 m/s)."),
     duration: Optional[float] = typer.Option(None, callback=positive,
                                              help="Seconds to simulate (default: the whole trajectory)."),
-    noise: Preset = typer.Option(Preset.default, help="Lidar noise preset."),
+    noise: LidarPreset = typer.Option(LidarPreset.default, help="Lidar noise preset."),
     odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of the believed poses."),
     rpm: float = typer.Option(600.0, callback=finite, help="Puck spin, 300-1200 RPM."),
     return_mode: ReturnMode = typer.Option(ReturnMode.strongest, help="Returns per beam (single = strongest)."),
@@ -257,7 +257,7 @@ def record(
     storage: Storage = typer.Option(Storage.mcap, help="Bag storage: mcap or sqlite3 (ROS 2), or ros1."),
     distro: Distro = typer.Option(Distro.humble, help="ROS 2 distribution of the type store."),
     seconds: float = typer.Option(15.0, callback=positive, help="Episode length after 0.5 s of standing still, s."),
-    noise: Preset = typer.Option(Preset.default, help="Lidar noise preset."),
+    noise: LidarPreset = typer.Option(LidarPreset.default, help="Lidar noise preset."),
     odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of /odom."),
     seed: int = typer.Option(0, **SEED),
 ) -> None:

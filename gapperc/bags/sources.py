@@ -11,7 +11,9 @@ from typing import Protocol
 import numpy as np
 
 from gapperc.bags.convert import cloud_points, header_s
-from gapperc.bags.types import BagError
+from gapperc.bags.types import BagError, LidarModelError
+from gapperc.errors import SensorError
+from gapperc.sensors.models import LidarModel, detect_from_packet
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 
 
@@ -21,6 +23,19 @@ class LidarMessageSource(Protocol):
     msgtype: str
 
     def scan(self, msg, t_ns: int) -> Scan: ...
+
+
+def cloud_model(scans: list[Scan]) -> LidarModel | None:
+    """The model a recording of clouds came from, by rings and elevations; ``None`` where the clouds
+    carry no rings that a model in the table explains."""
+    from gapperc.sensors.models import detect_from_cloud
+
+    xyz = np.concatenate([s.xyz for s in scans[:5]]).astype(np.float64)
+    ring = np.concatenate([s.points["ring"] for s in scans[:5]])
+    try:
+        return detect_from_cloud(xyz, ring)
+    except SensorError:
+        return None
 
 
 class PointCloud2Source:
@@ -33,15 +48,30 @@ class PointCloud2Source:
 
 
 class VelodyneScanSource:
-    """Raw VLP-16 packets. ``time`` of each point is made relative to the scan's first firing."""
+    """Raw Velodyne packets, of the model their factory bytes name (a model outside
+    :data:`gapperc.sensors.models.MODELS` is refused). ``time`` of each point is made relative to
+    the scan's first firing."""
 
     msgtype = "velodyne_msgs/msg/VelodyneScan"
 
-    def __init__(self, model: str = "VLP16"):
+    def __init__(self):
         import velodyne_decoder as vd
 
         self.vd = vd
-        self.decoder = vd.ScanDecoder(vd.Config(model=getattr(vd.Model, model)))
+        self.model: LidarModel | None = None
+        self.return_mode: str | None = None
+        self.decoder = None
+
+    def _detect(self, packet: bytes) -> None:
+        try:
+            model, mode = detect_from_packet(packet)
+        except SensorError as err:
+            raise LidarModelError(str(err)) from err
+        if self.model is None:
+            self.model, self.return_mode = model, mode
+            self.decoder = self.vd.ScanDecoder(self.vd.Config(model=getattr(self.vd.Model, model.decoder_model)))
+        elif model is not self.model:
+            raise BagError(f"packets of a {model.name} among those of a {self.model.name}")
 
     def scan(self, msg, t_ns: int) -> Scan:
         vd = self.vd
@@ -50,7 +80,10 @@ class VelodyneScanSource:
             data = np.asarray(p.data, np.uint8)
             if data.size != vd.PACKET_SIZE:
                 raise BagError(f"Velodyne packet of {data.size} bytes, expected {vd.PACKET_SIZE}")
-            pv.append(vd.VelodynePacket(p.stamp.sec + p.stamp.nanosec * 1e-9, data.tobytes()))
+            raw = data.tobytes()
+            if not len(pv):
+                self._detect(raw)
+            pv.append(vd.VelodynePacket(p.stamp.sec + p.stamp.nanosec * 1e-9, raw))
         if not len(pv):
             raise BagError("VelodyneScan without packets")
         try:

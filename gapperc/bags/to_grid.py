@@ -10,20 +10,21 @@ clouds and a preview.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from gapperc.bags import convert as C
 from gapperc.bags.reader import BagSet
-from gapperc.bags.sources import LIDAR_SOURCES
-from gapperc.bags.types import BagError
+from gapperc.bags.sources import LIDAR_SOURCES, VelodyneScanSource, cloud_model
+from gapperc.bags.types import BagError, LidarModelError
 from gapperc.choices import PoseSource, values
 from gapperc.grid import FREE
 from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_POINT_RANGE_M, MAX_TIME_S
 from gapperc.perception import PerceptionStack
 from gapperc.sensors.mount import SensorConfig
+from gapperc.sensors.vlp16 import RPM_RANGE
 from gapperc.sensors.scan import Scan
 from gapperc.sensors.trajectory import Trajectory, quat_to_rpy
 
@@ -42,6 +43,10 @@ class BagSummary:
     notes: list = field(default_factory=list)
     lidar_topic: str = ""
     pose_source: str = ""
+    lidar_model: str = ""
+    """The model detected from the packets' factory bytes or the clouds' rings; "" where unknown."""
+    return_mode: str = ""
+    """strongest, last or dual, as the packets say; "" for clouds."""
 
     def skip(self, topic: str, index: int, why: str) -> None:
         self.skipped.setdefault((topic, why), []).append(index)
@@ -216,9 +221,16 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
                 gimbal_t.append(t)
                 gimbal.append(a)
                 gimbal_k.append(k)
+        except LidarModelError:
+            raise
         except (BagError, ValueError, TypeError, IndexError, KeyError, AttributeError, OverflowError) as err:
             summary.skip(conn.topic, k, str(err) if isinstance(err, BagError) else f"malformed ({type(err).__name__})")
     scans = [s for s, ok in zip(scans, _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)) if ok]
+    if isinstance(source, VelodyneScanSource) and source.model is not None:
+        summary.lidar_model, summary.return_mode = source.model.name, source.return_mode
+    elif scans:
+        model = cloud_model(scans)
+        summary.lidar_model = model.name if model is not None else ""
     keep = _in_span(pose_t, pose_k, pose_topic_name, summary)
     keep[keep] &= _no_spikes(np.asarray(pose_t)[keep], np.asarray(poses).reshape(-1, 6)[keep, :3],
                              np.asarray(pose_k, int)[keep], pose_topic_name, summary)
@@ -243,6 +255,7 @@ def _assemble(scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar
     if sensor_height is not None and len(gimbal) >= 2:
         summary.warn(f"--sensor-height {sensor_height} m is the gimbal's height above base_link here")
     sensor = _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static=pose_topic_name is None)
+    sensor = replace(sensor, **_recorded_sensor(scans, summary))
     if pose_topic_name is None:
         traj = Trajectory.static((0.0, 0.0, 0.0))
     else:
@@ -368,6 +381,21 @@ def _pick_pose(conns, topic, kind) -> tuple[str | None, str]:
     if kind != "auto":
         raise BagError(f"the bag has no {kind} pose source")
     return None, "none"
+
+
+def _recorded_sensor(scans: list[Scan], summary: BagSummary) -> dict:
+    """SensorConfig fields the recording itself gives: model, return mode, and the spin rate from
+    the revolutions' stamps (one scan a revolution)."""
+    out = {}
+    if summary.lidar_model:
+        out["model"] = summary.lidar_model
+    if summary.return_mode:
+        out["return_mode"] = summary.return_mode
+    if len(scans) >= 2:
+        rpm = 60.0 / float(np.median(np.diff([s.stamp for s in scans])))
+        if RPM_RANGE[0] <= rpm <= RPM_RANGE[1]:
+            out["rpm"] = round(rpm, 1)
+    return out
 
 
 def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static) -> SensorConfig:

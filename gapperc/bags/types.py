@@ -14,6 +14,10 @@ class BagError(GapperError):
     """A bag that cannot be written or read as asked."""
 
 
+class LidarModelError(BagError):
+    """A recording from a lidar model gapperc's sensor table lacks: fatal for the whole bag."""
+
+
 LABELS_TYPE = "gapperc_msgs/msg/Labels"
 LABELS_MSG = """std_msgs/Header header
 float32 tau

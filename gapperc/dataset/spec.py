@@ -7,7 +7,7 @@ from pathlib import Path
 from gapperc.choices import GridSource, values
 from gapperc.config import build_config, check_fields
 from gapperc.errors import ConfigError
-from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESETS
+from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESET_NAMES
 
 DRIVERS = ("scripted", "stack", "go_to_goal", "random")
 ENVS = ("selection", "gap")
@@ -54,8 +54,8 @@ class DatasetSpec:
         bad = set(self.grid_sources) - set(GRID_SOURCES)
         if bad:
             raise ConfigError(f"unknown grid source(s) {sorted(bad)}; known: {', '.join(GRID_SOURCES)}")
-        if self.noise not in PRESETS or self.odometry not in ODOMETRY_PRESETS:
-            raise ConfigError(f"noise must be one of {', '.join(PRESETS)} and odometry one of "
+        if self.noise not in PRESET_NAMES or self.odometry not in ODOMETRY_PRESETS:
+            raise ConfigError(f"noise must be one of {', '.join(PRESET_NAMES)} and odometry one of "
                               f"{', '.join(ODOMETRY_PRESETS)}, got {self.noise!r} and {self.odometry!r}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")

@@ -1,4 +1,4 @@
-"""The simulated VLP-16 on its spinning mount, raycast against a world with open3d (Embree).
+"""The simulated Velodyne (VLP-16 by default) on its spinning mount, raycast against a world with open3d (Embree).
 
 Per firing: the laser's direction in the ``velodyne`` frame (with jitter and divergence sub-rays),
 the velodyne frame at that instant from the gimbal angle and the interpolated robot pose, one
@@ -18,7 +18,6 @@ import open3d as o3d
 
 from gapperc import robot
 from gapperc.errors import SensorError
-from gapperc.sensors import vlp16
 from gapperc.sensors.kernels import (NO_OFFSET, Knots, body_hits, central_returns, fill_clouds, fire, frames,
                                      merge_hits, split_at_body)
 from gapperc.sensors.mount import SensorConfig
@@ -65,14 +64,22 @@ class LidarSimulator:
         self.threads = threads if threads is not None else (os.cpu_count() or 1)
         self.seed = seed
         rng = np.random.default_rng([seed, 0])
-        self.bias = rng.normal(0.0, noise.range_bias_sigma, 16) if noise.range_bias_sigma > 0 else np.zeros(16)
+        self.model = sensor.lidar
+        n_lasers = self.model.lasers
+        self.bias = rng.normal(0.0, noise.range_bias_sigma, n_lasers) if noise.range_bias_sigma > 0 \
+            else np.zeros(n_lasers)
+        if noise.range_bias:
+            if len(noise.range_bias) != n_lasers:
+                raise SensorError(f"noise range_bias has {len(noise.range_bias)} values, the {self.model.name} "
+                                  f"has {n_lasers} lasers")
+            self.bias = self.bias + np.asarray(noise.range_bias, np.float64)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
                                  o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
         self.face_reflectivity = np.append(world.face_reflectivity, ROBOT_REFLECTIVITY).astype(np.float32)
         self._tilt = sensor.kernel_params.tilt
         self._tables: dict = {}
-        self._elev = np.deg2rad(vlp16.ELEVATION_DEG)
+        self._elev = np.deg2rad(self.model.elevation_deg)
         h, v = noise.divergence
         n = noise.subrays if noise.n_subrays > 1 else 1
         g = (np.arange(n) - (n - 1) / 2) / n if n > 1 else np.zeros(1)
@@ -90,12 +97,13 @@ class LidarSimulator:
         azimuth, so the table is computed once per window."""
         key = round(window, 9)
         if key not in self._tables:
-            rel, laser = vlp16.firing_times(0.0, window)
+            m = self.model
+            rel, laser = m.firing_times(0.0, window)
             el = self._elev[laser]
-            az = self.sensor.puck_azimuth(rel)
+            az = self.sensor.puck_azimuth(rel) + np.deg2rad(m.azimuth_offset_deg)[laser]
             ce = np.cos(el)
             dv = np.column_stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)])
-            self._tables[key] = (rel, laser, dv, dv @ self._tilt.T, vlp16.VERTICAL_OFFSET_M[laser], vlp16.RING[laser])
+            self._tables[key] = (rel, laser, dv, dv @ self._tilt.T, m.vertical_offset_m[laser], m.ring[laser])
         return self._tables[key]
 
     def _rng(self, t0: float) -> np.random.Generator:
@@ -222,16 +230,17 @@ class LidarSimulator:
             # the footprint (3 mrad) is about one azimuth step wide and far narrower than the 2° between
             # lasers, so an edge inside it shows as a range jump to the same laser's next firing
             r = np.where(hit, t_hit, np.float32(1e6))
-            a, c = r[:-16], r[16:]
+            L = self.model.lasers
+            a, c = r[:-L], r[L:]
             jump = np.abs(a - c) > nz.edge_threshold * np.minimum(a, c)
             edge = np.zeros(n_beams, bool)
-            edge[:-16] |= jump
-            edge[16:] |= jump
-            if n_beams >= 32:  # a revolution's first and last cycles are neighbours in azimuth
-                a, c = r[:16], r[-16:]
+            edge[:-L] |= jump
+            edge[L:] |= jump
+            if n_beams >= 2 * L:  # a revolution's first and last cycles are neighbours in azimuth
+                a, c = r[:L], r[-L:]
                 wrap = np.abs(a - c) > nz.edge_threshold * np.minimum(a, c)
-                edge[:16] |= wrap
-                edge[-16:] |= wrap
+                edge[:L] |= wrap
+                edge[-L:] |= wrap
             sel = np.flatnonzero(edge)
         else:
             sel = np.arange(n_beams)

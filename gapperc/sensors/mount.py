@@ -9,13 +9,16 @@ import numpy as np
 from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.sensors.kernels import Mount
+from gapperc.sensors.models import LidarModel, lidar_model
 from gapperc.sensors.vlp16 import RETURN_MODES, RPM_RANGE
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """The VLP-16 on its gimbal. Every default in one place."""
+    """A Velodyne (the VLP-16 unless ``model`` says otherwise) on its gimbal. Every default in one place."""
 
+    model: str = "VLP-16"
+    """A model of :data:`gapperc.sensors.models.MODELS`: its laser table and firing timing."""
     rpm: float = 600.0
     """Puck spin, 300-1200 RPM; sets the azimuth step (0.2° at 600)."""
     return_mode: str = "strongest"
@@ -35,6 +38,7 @@ class SensorConfig:
 
     def __post_init__(self):
         check_fields(self)
+        object.__setattr__(self, "model", lidar_model(self.model).name)
         if self.return_mode == "single":
             object.__setattr__(self, "return_mode", "strongest")
         if self.return_mode not in RETURN_MODES:
@@ -52,6 +56,10 @@ class SensorConfig:
             raise ConfigError(f"mount_xyz must lie within 10 m of base_link, got {self.mount_xyz}")
         if self.range_max > 1000:
             raise ConfigError(f"range_max must be <= 1000 m, got {self.range_max}")
+
+    @property
+    def lidar(self) -> LidarModel:
+        return lidar_model(self.model)
 
     @property
     def revolution_s(self) -> float:

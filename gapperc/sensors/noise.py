@@ -1,7 +1,9 @@
 """Lidar noise and artefacts (each switchable, all seeded) and odometry error for the mapper."""
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -18,6 +20,8 @@ class NoiseConfig:
     """Gaussian range noise along the ray, m (the datasheet's accuracy is ±3 cm)."""
     range_bias_sigma: float = 0.0
     """Spread of the constant per-laser range bias, m (one draw per laser and simulator)."""
+    range_bias: tuple[float, ...] = ()
+    """A known constant range bias per laser id, m (a fitted preset's), added to any drawn one."""
     angle_sigma: float = 0.0
     """Angular jitter of each beam's direction, rad, per axis."""
     divergence: tuple[float, float] = (0.0, 0.0)
@@ -45,6 +49,8 @@ class NoiseConfig:
 
     def __post_init__(self):
         check_fields(self)
+        if not all(np.isfinite(b) and abs(b) <= 1.0 for b in self.range_bias):
+            raise ConfigError("range_bias must be finite and within ±1 m per laser")
         vals = [self.range_sigma, self.range_bias_sigma, self.angle_sigma, *self.divergence, self.drop_grazing,
                 self.merge_distance, self.edge_threshold]
         if any((not np.isfinite(v)) or v < 0 for v in vals) or self.subrays < 1 or not 0 <= self.drop_rate <= 1:
@@ -55,8 +61,8 @@ class NoiseConfig:
     @property
     def random(self) -> bool:
         """Whether a revolution draws random numbers."""
-        return (self.range_sigma > 0 or self.range_bias_sigma > 0 or self.angle_sigma > 0 or self.drop_rate > 0
-                or np.isfinite(self.drop_range) or self.drop_grazing > 0)
+        return (self.range_sigma > 0 or self.range_bias_sigma > 0 or bool(self.range_bias) or self.angle_sigma > 0
+                or self.drop_rate > 0 or np.isfinite(self.drop_range) or self.drop_grazing > 0)
 
     @property
     def n_subrays(self) -> int:
@@ -75,10 +81,31 @@ PRESETS = {
 }
 
 
+FITTED_PRESETS = {"real-vlp16": "real_vlp16.json"}
+"""Presets fitted from real recordings (``gapperc noise-report --real``), packaged beside this module."""
+
+
+PRESET_NAMES = (*PRESETS, *FITTED_PRESETS)
+
+
 def preset(name: str) -> NoiseConfig:
+    if name in FITTED_PRESETS:
+        return load_fitted_preset(Path(__file__).with_name(FITTED_PRESETS[name]))
     if name not in PRESETS:
-        raise ConfigError(f"unknown noise preset {name!r}; known: {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown noise preset {name!r}; known: {', '.join(PRESET_NAMES)}")
     return PRESETS[name]
+
+
+def load_fitted_preset(path: Path) -> NoiseConfig:
+    """The NoiseConfig of a fitted preset file (``{"noise": {...}, "uncertainty": {...}, ...}``)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        kw = dict(doc["noise"])
+        kw["divergence"] = tuple(kw.get("divergence", (0.0, 0.0)))
+        kw["range_bias"] = tuple(kw.get("range_bias", ()))
+        return NoiseConfig(**kw)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"{path}: not a fitted noise preset ({err})") from err
 
 
 @dataclass(frozen=True)

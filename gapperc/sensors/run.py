@@ -18,7 +18,6 @@ from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig, OdometryNoise, believed_trajectory
 from gapperc.sensors.scan import POINT_DTYPE, Scan, save_scans_npz, write_cloud
 from gapperc.sensors.trajectory import Trajectory
-from gapperc.sensors.vlp16 import CYCLE_S
 from gapperc.world.world import World
 
 FORMATS = values(CloudFormat)
@@ -29,7 +28,7 @@ MEMORY_SHARE = 0.8
 
 def clouds_bytes(duration: float, sensor: SensorConfig) -> int:
     """Memory the clouds of ``duration`` seconds take (every beam a return, both in dual mode)."""
-    beams = duration / CYCLE_S * 16
+    beams = duration / sensor.lidar.cycle_s * sensor.lidar.lasers
     per_beam = (POINT_DTYPE.itemsize + 12) * (2 if sensor.return_mode == "dual" else 1)
     return int(beams * per_beam)
 
