@@ -23,7 +23,7 @@ from gapperc.errors import WorldError
 from gapperc.files import MARK, OutputError, atomic_output, claim_output, safe_name, write_text
 from gapperc.limits import MAX_COORD_M
 from gapperc.world.measure import measure_width
-from gapperc.world.world import DoorwayMeta, Part, World
+from gapperc.world.world import NO_DOORWAY, DoorwayMeta, Part, World
 
 SIDECAR_VERSION = 1
 WIDTH_TOLERANCE_M = 0.01
@@ -46,7 +46,8 @@ def world_to_json(world: World, mesh_file: str) -> dict:
         "mesh": mesh_file,
         "mesh_sha256": mesh_digest(world.mesh),
         "faces": int(len(world.mesh.faces)),
-        "gap": {"centre": list(m.gap_centre), "normal": list(m.normal), "width": m.width},
+        "gap": None if m.door_type == NO_DOORWAY else {"centre": list(m.gap_centre), "normal": list(m.normal),
+                                                       "width": m.width},
         "markers": [list(p) for p in m.markers],
         "door_type": m.door_type,
         "seed": m.seed,
@@ -131,6 +132,10 @@ def load_world(path: str | os.PathLike) -> World:
         raise WorldError(f"{side}: mesh {mesh_path.name} is not the mesh this sidecar describes (sha256 differs)")
 
     gap = doc["gap"]
+    if gap is None:
+        return _scene(doc, side, mesh)
+    if not isinstance(gap, dict):
+        raise WorldError(f"{side}: sidecar key 'gap' must be an object, or null for a scene without a doorway")
     centre = _vec(gap, "centre", 3, side)
     normal = _vec(gap, "normal", 3, side)
     normal[2] = 0.0
@@ -166,18 +171,27 @@ def load_world(path: str | os.PathLike) -> World:
         passable=bool(doc.get("passable", width > robot.WIDTH_M)), wall_thickness=t,
         bounds=tuple(map(tuple, bounds)), params=dict(doc.get("params", {})),
     )
-    if "parts" in doc:
-        parts = tuple(_part(p, side) for p in doc["parts"])
-    else:
-        parts = (Part("mesh", "mesh", None, tuple(map(tuple, np.eye(4))), (0, len(mesh.faces))),)
-    world = World(str(doc.get("name", side.stem)), mesh, parts, meta)
+    world = World(str(doc.get("name", side.stem)), mesh, _parts(doc, side, mesh), meta)
     measured = measure_width(world)
     if not abs(measured - width) <= WIDTH_TOLERANCE_M:
         raise WorldError(f"{side}: sidecar says the gap is {width:.3f} m wide, the mesh measures {measured:.3f} m")
     return world
 
 
-_SIDECAR_TYPES = {"mesh": str, "gap": dict, "name": str, "door_type": str, "passable": bool, "params": dict,
+def _scene(doc: dict, side: Path, mesh: trimesh.Trimesh) -> World:
+    """A world without a doorway (``"gap": null``), such as a recording's twin: its gap fields say
+    so (width inf, door type ``none``, every marker at the floor's centre)."""
+    lo, hi = mesh.bounds
+    centre = ((lo + hi) / 2 * [1, 1, 0]).tolist()
+    meta = DoorwayMeta(gap_centre=tuple(centre), normal=(1.0, 0.0, 0.0), width=float("inf"),
+                       markers=(tuple(centre),) * 4, door_type=NO_DOORWAY, seed=doc.get("seed"), passable=False,
+                       wall_thickness=float(doc.get("wall_thickness", 0.2)),
+                       bounds=((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))),
+                       params=dict(doc.get("params", {})))
+    return World(str(doc.get("name", side.stem)), mesh, _parts(doc, side, mesh), meta)
+
+
+_SIDECAR_TYPES = {"mesh": str, "name": str, "door_type": str, "passable": bool, "params": dict,
                   "parts": list, "markers": list, "bounds": list, "wall_thickness": (int, float), "faces": int,
                   "mesh_sha256": str}
 
@@ -195,6 +209,12 @@ def _check_types(doc: dict, side: Path) -> None:
     wt = doc.get("wall_thickness", 0.2)
     if not (np.isfinite(wt) and 0 < wt < 10):
         raise WorldError(f"{side}: wall_thickness must be in (0, 10) m, got {wt!r}")
+
+
+def _parts(doc: dict, side: Path, mesh: trimesh.Trimesh) -> tuple[Part, ...]:
+    if "parts" in doc:
+        return tuple(_part(p, side) for p in doc["parts"])
+    return (Part("mesh", "mesh", None, tuple(map(tuple, np.eye(4))), (0, len(mesh.faces))),)
 
 
 def _part(p: dict, side: Path) -> Part:

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
+NO_DOORWAY = "none"
+"""The door type of a world without a doorway (a scene, such as a recording's twin)."""
 DOOR_TYPES = ("plain", "single", "double", "frame", "threshold")
 """Door types the generator knows. ``frame``: jambs protrude into the opening; ``threshold``: a
 floor bump across it; ``single``/``double``: hinged leaves open at an angle."""
