@@ -304,7 +304,8 @@ def bag_to_grid(
                 sensor_height=sensor_height, clouds_out=clouds_out, bag_out=bag_out, storage=storage.value,
                 preview=preview, overwrite=overwrite, progress=bar.update)
     s = r.summary
-    typer.echo(f"read {s.messages} messages from {s.lidar_topic} (poses: {s.pose_source}), fused {s.scans} scans")
+    typer.echo(f"read {s.messages} messages from {s.lidar_topic} ({s.lidar_model or 'unknown lidar model'}; poses: "
+               f"{s.pose_source}), fused {s.scans} scans")
     for line in s.lines():
         typer.echo(f"warning: {line}", err=True)
     for p in r.written[:3]:
@@ -380,14 +381,33 @@ def noise_report(
     workers: int = _workers("Worker processes rolling out episodes"),
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
+    real: Optional[list[Path]] = typer.Option(None, "--real", help="A real recording (bag folder or file; repeat "
+                                              "for split bags): its twin, compared and fitted (real-vlp16.json)."),
     overwrite: bool = typer.Option(False, help="Replace an earlier report folder."),
 ) -> None:
-    """The perception gap: every grid source against ground truth on the same episodes."""
+    """The perception gap: every grid source against ground truth on the same episodes, and a real
+    recording against its simulated twin."""
     from gapperc.evaluate.noise_report import run_noise_report
 
     path = run_noise_report(worlds, out, episodes=episodes, max_steps=max_steps, seed=seed,
-                            backend=_backend(backend, workers, address), overwrite=overwrite)
+                            backend=_backend(backend, workers, address), real=real, overwrite=overwrite)
     typer.echo(f"wrote {path / 'report.html'}")
+
+
+@app.command()
+@guarded
+def twin(
+    bags: list[Path] = typer.Argument(..., help="The recording: bag folder(s) or file(s)."),
+    out: Path = typer.Option(..., "--out", help="World folder to write (twin.ply, twin.json)."),
+    lidar_topic: Optional[str] = typer.Option(None, help="Lidar topic [default: the first of the usual ones]."),
+    pose_topic: Optional[str] = typer.Option(None, help="Pose topic of a moving recording."),
+    overwrite: bool = typer.Option(False, help="Replace an earlier world folder."),
+) -> None:
+    """Rebuild a recording's scene as a gapperc world (its digital twin)."""
+    from gapperc.evaluate.twin import twin as make_twin, twin_summary
+
+    world, side = make_twin(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, overwrite=overwrite)
+    typer.echo(f"wrote {side}: {twin_summary(world)}")
 
 
 train_app = typer.Typer(help="Training: the regressor and supervised selector offline, the policies online (PPO).",

@@ -12,6 +12,7 @@ recompute from it).
 from __future__ import annotations
 
 import html
+import json
 import math
 from pathlib import Path
 
@@ -23,11 +24,12 @@ from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
 from gapperc.parallel import Backend, run_tasks
 from gapperc.perception.metrics import BANDS_M, gap_coordinates, read_gap, scores
 from gapperc.evaluate.page import html_table, png_img
+from gapperc.evaluate.sim_to_real import RANGE_BANDS_M
 from gapperc.sim.grid_source import HandSetCorruption
 from gapperc.sim.noise_model import default_noise_model
 
 LIDAR_VARIANTS = {"lidar": ("default", "default"), "lidar (no noise)": ("none", "none"),
-                  "lidar (harsh)": ("harsh", "harsh")}
+                  "lidar (harsh)": ("harsh", "harsh"), "lidar (real-vlp16)": ("real-vlp16", "default")}
 """Lidar sources: (noise preset, odometry preset). ``lidar`` is the reference the others are held to."""
 REFERENCE = "lidar"
 GAP_BANDS_M = (0.0, 1.0, 2.0, 3.0, 4.0, math.inf)
@@ -213,21 +215,75 @@ against {_fmt(goal['gt_vs_lidar'])} for plain ground truth (ratio {_fmt(goal['ra
 <h2>The gap as the policy sees it</h2><p>read_gap on the known-free cells, by distance to the gap's centre.</p>{gap}
 <h2>Per-cell disagreement</h2><p>Robot frame: ahead is up, left is left; the cross is the robot's centre.</p>
 {_heatmaps(sources, gt)}
-<h2>Real recording</h2><p>Not filled yet: the real-data issue (a digital twin of the real VLP-16 recording)
-fills this panel.</p>
+<h2>Real recording</h2>{real_panel(report["real"])}
 </body></html>"""
 
 
+def real_panel(real: dict | None) -> str:
+    """The real-recording panel: the twin's simulation against the recording, before and after the fit."""
+    if real is None:
+        return "<p>No recording given: <code>gapperc noise-report --real BAG</code> fills this panel.</p>"
+    import matplotlib.pyplot as plt
+
+    keys = ("return_rate_error_pts", "range_sigma_real_m", "range_sigma_sim_m", "residual_sigma_real_m",
+            "residual_sigma_sim_m", "chamfer_real_real_m", "chamfer_sim_real_m", "second_return_fraction_real",
+            "second_return_fraction_sim",
+            "intensity_quantile_error", "grid_occupied_iou", "grid_free_iou")
+    table = html_table(["figure", "before the fit", "after the fit"],
+                       [[k, _fmt(real[k]["before"]), _fmt(real[k]["after"])] for k in keys])
+    goals = html_table(["goal (after the fit)", "met"], [[k, "yes" if v else "no"] for k, v in real["goals"].items()])
+    noise = real["fitted"]["noise"]
+    unc = real["fitted"]["uncertainty"]
+    fit = html_table(["parameter", "fitted", "standard error"],
+                     [[k, json.dumps(v), json.dumps(unc.get(k))] for k, v in sorted(noise.items())])
+    fig, ax = plt.subplots(1, 3, figsize=(15, 3.6))
+    rings = np.arange(len(real["real"]["return_fraction_by_ring"]))
+    ax[0].plot(rings, real["real"]["return_fraction_by_ring"], "k-o", label="real")
+    for name, style in (("before", "C0--"), ("after", "C1-")):
+        ax[0].plot(rings, real[name]["sim"]["return_fraction_by_ring"], style, label=f"sim {name}")
+    ax[0].set(xlabel="ring", ylabel="return fraction", title="returns per ring")
+    q = np.arange(1, 100)
+    ax[1].plot(q, real["real"]["intensity_percentiles"], "k-", label="real")
+    for name, style in (("before", "C0--"), ("after", "C1-")):
+        ax[1].plot(q, real[name]["sim"]["intensity_percentiles"], style, label=f"sim {name}")
+    ax[1].set(xlabel="percentile", ylabel="intensity", title="intensity distribution")
+    bands = [f"{a:g}-{b:g}" for a, b in zip(RANGE_BANDS_M[:-1], RANGE_BANDS_M[1:])]
+    x = np.arange(len(bands))
+    ax[2].bar(x - 0.27, real["real"]["points_by_range_band"], 0.27, color="k", label="real")
+    for i, name in enumerate(("before", "after")):
+        ax[2].bar(x + 0.27 * i, real[name]["sim"]["points_by_range_band"], 0.27, label=f"sim {name}")
+    ax[2].set_xticks(x, bands)
+    ax[2].set(xlabel="range band, m", ylabel="points per revolution", title="point density")
+    for a in ax:
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    return (f"<p>{html.escape(real['bag'])}: {real['lidar_model']}, {real['return_mode']} returns, "
+            f"{real['rpm']:.0f} RPM, {real['revolutions']} revolutions, {'static' if real['static'] else 'moving'}; "
+            f"twin of {real['twin_faces']} faces. The same sensor fired from the same place in the twin, paired "
+            "with the real beams by ring and azimuth. Range σ is revolution against revolution (the sensor's own "
+            "noise); the residual is to the twin's surface, which was built from the same returns and so "
+            "absorbs any per-laser bias.</p>"
+            f"{table}{goals}<h3>Fitted preset (real-vlp16)</h3>{fit}{png_img(fig)}")
+
+
 def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None = None, max_steps: int = 150,
-                     seed: int = 3, backend: Backend | None = None, overwrite: bool = False) -> Path:
-    """Roll out, score and write ``out/`` (report.html, report.json, episodes.npz)."""
+                     seed: int = 3, backend: Backend | None = None, real=None, overwrite: bool = False) -> Path:
+    """Roll out, score and write ``out/`` (report.html, report.json, episodes.npz). With ``real`` (a
+    recording's bag paths) the recording's twin and the fitted preset are compared and written too
+    (``out/twin/``, ``out/real-vlp16.json``)."""
     from gapperc.errors import ConfigError
     from gapperc.files import atomic_output, claim_output, write_json, write_text
     from gapperc.world import SETS, load_world_set, make_world_set
 
-    out = claim_output(out, overwrite=overwrite, folder=True, what="report folder")
+    real = [Path(p) for p in real] if real else None
+    out = claim_output(out, inputs=real or (), overwrite=overwrite, folder=True, what="report folder")
     if max_steps < 1 or (episodes is not None and episodes < 1):
         raise ConfigError("episodes and max steps must be >= 1")
+    real_section = twin = None
+    if real:
+        from gapperc.evaluate.sim_to_real import real_comparison
+
+        real_section, _, twin = real_comparison(real)
     worlds = make_world_set(worlds_name) if worlds_name in SETS else load_world_set(worlds_name)
     episodes = episodes or len(worlds)
     data = collect(worlds_name, worlds, episodes, max_steps, seed, backend or Backend())
@@ -242,9 +298,15 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
                        "lidar_variants": {k: {"noise": v[0], "odometry": v[1]} for k, v in LIDAR_VARIANTS.items()},
                        "noise_model": default_noise_model().source},
               "goal": {"gt_vs_lidar": plain, "calibrated_vs_lidar": cal, "ratio": _div(cal, plain)},
-              "sources": scored, "real": None}
+              "sources": scored, "real": real_section}
     with atomic_output(out, folder=True) as tmp:
         write_json(tmp / "report.json", report)
+        if real_section is not None:
+            from gapperc.world.io import save_world
+
+            write_json(tmp / "real-vlp16.json", real_section["fitted"])
+            (tmp / "twin").mkdir()
+            save_world(twin, tmp / "twin")
         write_text(tmp / "report.html", report_html(report, sources, gt))
         names = list(sources)
         with open(tmp / "episodes.npz", "wb") as f:
