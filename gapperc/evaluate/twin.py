@@ -100,13 +100,21 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def pixels(points: np.ndarray, model: LidarModel, rpm: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """Range-image pixel of each return (n,) POINT_DTYPE in the sensor frame: ring (n,) and azimuth
-    bin (n,) of one firing cycle's width (the laser's azimuth offset taken out), and the bins a turn."""
+    """Range-image pixel of each return (n,) POINT_DTYPE of one revolution, in the sensor frame:
+    ring (n,) and azimuth bin (n,) one firing cycle wide, and the bins a turn. The laser's azimuth
+    offset is taken out, and each ring's bins are centred on its firings (their phase, the circular
+    mean; lasers fire at different instants of a cycle): a firing on a bin's edge would fall either
+    side with the slightest jitter."""
     n_bins = int(round(360.0 / model.azimuth_step_deg(rpm)))
     laser = np.argsort(model.ring)[points["ring"].astype(np.int64) % model.lasers]
     az = np.arctan2(points["y"], points["x"]).astype(np.float64) - np.deg2rad(model.azimuth_offset_deg[laser])
-    b = np.floor((az % (2 * np.pi)) / (2 * np.pi) * n_bins).astype(np.int64) % n_bins
-    return points["ring"].astype(np.int64), b, n_bins
+    u = (az % (2 * np.pi)) / (2 * np.pi) * n_bins
+    ring = points["ring"].astype(np.int64) % model.lasers
+    z = np.exp(2j * np.pi * u)
+    mean = np.bincount(ring, z.real, model.lasers) + 1j * np.bincount(ring, z.imag, model.lasers)
+    phase = np.angle(mean) / (2 * np.pi)
+    b = np.floor(u - phase[ring] + 0.5).astype(np.int64) % n_bins
+    return ring, b, n_bins
 
 
 def _squares(centres: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
