@@ -15,9 +15,12 @@ from test_evaluate import screenshot
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
+    from conftest import REAL_DATA
+
     out = tmp_path_factory.mktemp("nr") / "report"
+    real = REAL_DATA / "vlp16_packets"
     r = cli("noise-report", "--worlds", "smoke", "--episodes", "2", "--max-steps", "25", "--out", out,
-            "--workers", "2")
+            "--workers", "2", *(("--real", real) if real.is_dir() else ()))
     assert r.returncode == 0, r.stderr
     return out
 
@@ -45,7 +48,32 @@ def test_numbers_recompute_from_the_reports_own_episodes(report):
     # ground truth reads every gap at its width, within the one cell the grid rule takes
     assert g["gap"]["all"]["width_error_m"] < 0.1
     assert rep["goal"]["gt_vs_lidar"] == pytest.approx(g["disagreement_vs_lidar"])
-    assert rep["real"] is None
+    assert "lidar (real-vlp16)" in rep["sources"]
+
+
+def test_the_real_recording_runs_end_to_end(report, real_packets_bag):
+    """The real panel's figures against an independent chamfer (open3d's) of the decoded clouds, its
+    twin a loadable world, its fitted preset the NoiseConfig the report says, the goals met."""
+    import open3d as o3d
+
+    from gapperc.bags.to_grid import read_bag
+    from gapperc.sensors.noise import load_fitted_preset
+    from gapperc.world.io import load_world
+
+    real = json.loads((report / "report.json").read_text())["real"]
+    assert real["lidar_model"] == "VLP-16" and real["return_mode"] == "dual" and real["static"]
+    clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(s.xyz.astype(np.float64)))
+              for s in read_bag([real["bag_path"]]).scans]
+    rr = np.mean([(np.mean(a.compute_point_cloud_distance(b)) + np.mean(b.compute_point_cloud_distance(a))) / 2
+                  for a, b in zip(clouds[:-1], clouds[1:])])
+    assert real["chamfer_real_real_m"]["after"] == pytest.approx(rr, rel=1e-3)
+    for k in ("return_rate_error_pts", "range_sigma_real_m", "range_sigma_sim_m", "chamfer_sim_real_m"):
+        assert set(real[k]) == {"before", "after"} and all(np.isfinite(v) for v in real[k].values()), k
+    assert all(real["goals"].values()), real["goals"]
+    twin = load_world(report / "twin" / "twin.json")
+    assert len(twin.mesh.faces) == real["twin_faces"]
+    fitted = load_fitted_preset(report / "real-vlp16.json")
+    assert fitted.range_sigma == pytest.approx(real["fitted"]["noise"]["range_sigma"])
 
 
 def test_the_page_renders_with_its_heatmaps(report, tmp_path):

@@ -308,7 +308,7 @@ def real_comparison(paths, *, config: TwinConfig = TwinConfig(), before: str = "
             "intensity_quantile_error", "grid_occupied_iou", "grid_free_iou")
     section = {k: {"before": out["before"][k], "after": out["after"][k]} for k in keys}
     section.update({
-        "bag": ", ".join(p.name for p in paths),
+        "bag": section_bag(paths), "bag_path": str(paths[0]),
         "lidar_model": rec.data.summary.lidar_model, "return_mode": rec.data.summary.return_mode,
         "rpm": sensor.rpm, "revolutions": len(rec.points), "static": rec.static,
         "twin_faces": int(len(world.mesh.faces)),
