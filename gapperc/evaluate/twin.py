@@ -2,7 +2,7 @@
 
 Each revolution is a range image (ring x azimuth bin); neighbouring pixels on one surface are
 joined by triangles (an organised-cloud mesh, which bridges the gaps between rings on walls and
-floors), pixels on no surface of their neighbours become small squares. A static recording's
+floors), and every pixel gets a small square about its point (lone returns, the mesh's rim). A static recording's
 revolutions are merged pixel by pixel first. Every face carries the reflectivity its points'
 intensity implies. The world is in ``map`` of the recording
 (its ``base_link`` for a static one) and its sidecar says how it was recorded, so
@@ -154,8 +154,8 @@ def _revolution_image(rec: Recording, k: int, model: LidarModel, rpm: float):
 def reconstruct(rec: Recording, config: TwinConfig = TwinConfig()) -> World:
     """The twin world of a recording: each revolution's range image (ring x azimuth bin, nearest
     return) meshed between neighbouring pixels on one surface, a static recording's revolutions
-    first merged pixel by pixel (the median range, the mean of the points near it). Pixels no
-    triangle uses become small squares facing the sensor."""
+    first merged pixel by pixel (the median range, the mean of the points near it); every pixel
+    also a small square about its point."""
     model, rpm = rec.data.sensor.lidar, rec.data.sensor.rpm
     n_bins = int(round(360.0 / model.azimuth_step_deg(rpm)))
     shape = (model.lasers, n_bins)
