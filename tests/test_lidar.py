@@ -329,3 +329,13 @@ def test_world_in_front_of_the_body_is_seen(plank):
     expect = embree_ranges(trimesh.util.concatenate([w.mesh, body_mesh()]), b.rays[:, :3], b.rays[:, 3:])
     np.testing.assert_array_equal(np.isfinite(t_hit), np.isfinite(expect))
     np.testing.assert_allclose(t_hit[np.isfinite(t_hit)], expect[np.isfinite(expect)], atol=1e-4)
+
+
+def test_a_fixed_per_laser_bias_alone_moves_each_lasers_ranges_by_it(wall):
+    bias = tuple(0.01 * (k % 4) for k in range(16))
+    scans = [LidarSimulator(wall, FIXED, NoiseConfig(range_bias=b), self_occlusion=False).scan(
+        Trajectory.static((0, 0, 0)), 0.0) for b in ((), bias)]
+    (r0, _), (r1, _) = (ranges(s) for s in scans)
+    laser = np.argsort(vlp16.RING)[scans[1].points["ring"]]
+    assert len(r0) == len(r1)
+    np.testing.assert_allclose(r1 - r0, np.asarray(bias)[laser], atol=1e-5)

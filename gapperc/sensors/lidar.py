@@ -200,7 +200,7 @@ class LidarSimulator:
         else:
             beam_idx, ranges, inten = central_returns(t_hit, refl, cos_inc, r_max)
         # range noise: along the ray, per laser bias plus Gaussian
-        if nz.range_sigma > 0 or nz.range_bias_sigma > 0:
+        if nz.range_sigma > 0 or nz.range_bias_sigma > 0 or nz.range_bias:
             ranges = ranges + self.bias[b.laser[beam_idx]] + rng.normal(0.0, nz.range_sigma, len(ranges))
         # drop: random, with range and grazing incidence (per beam: all its returns go together)
         ok = (ranges >= r_min) & (ranges <= r_max)
