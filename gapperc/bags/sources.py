@@ -13,7 +13,7 @@ import numpy as np
 from gapperc.bags.convert import cloud_points, header_s
 from gapperc.bags.types import BagError, LidarModelError
 from gapperc.errors import SensorError
-from gapperc.sensors.models import LidarModel, detect_from_packet
+from gapperc.sensors.models import LidarModel, detect_from_cloud, detect_from_packet
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 
 
@@ -28,8 +28,6 @@ class LidarMessageSource(Protocol):
 def cloud_model(scans: list[Scan]) -> LidarModel | None:
     """The model a recording of clouds came from, by rings and elevations; ``None`` where the clouds
     carry no rings that a model in the table explains."""
-    from gapperc.sensors.models import detect_from_cloud
-
     xyz = np.concatenate([s.xyz for s in scans[:5]]).astype(np.float64)
     ring = np.concatenate([s.points["ring"] for s in scans[:5]])
     try:

@@ -9,13 +9,12 @@ intensity, point density, chamfer distance, and the grids both give.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from gapperc.evaluate.twin import Recording, TwinConfig, chamfer, load_recording, pixels, reconstruct
-from gapperc.perception.deskew import deskew
+from gapperc.evaluate.twin import Recording, Revolutions, TwinConfig, chamfer, load_recording, reconstruct
 from gapperc.sensors.lidar import LidarSimulator
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig, preset
@@ -30,47 +29,6 @@ DROP_RANGES_M = (np.inf, 300.0, 150.0, 80.0, 40.0, 20.0)
 DROP_GRAZING = (0.0, 0.02, 0.05, 0.1, 0.2, 0.4)
 DIVERGENCE_SCALES = (0.25, 0.5, 1.0, 2.0)
 MERGE_DISTANCES_M = (0.6, 1.0, 1.5, 2.0)
-
-
-@dataclass(frozen=True, eq=False)
-class Revolutions:
-    """Returns of several revolutions, pixel-indexed: per revolution the flat pixel (n,), the range
-    from the sensor origin (n,) m, the intensity (n,), the map point (n, 3) and origin (n, 3)."""
-
-    n_lasers: int
-    n_bins: int
-    pix: list[np.ndarray]
-    rng: list[np.ndarray]
-    intensity: list[np.ndarray]
-    xyz: list[np.ndarray]
-    org: list[np.ndarray]
-
-    @classmethod
-    def of_recording(cls, rec: Recording) -> "Revolutions":
-        return cls.of_scans(rec.data.scans, rec.data.trajectory, rec.data.sensor)
-
-    @classmethod
-    def of_scans(cls, scans, trajectory, sensor: SensorConfig) -> "Revolutions":
-        out = {k: [] for k in ("pix", "rng", "intensity", "xyz", "org")}
-        n_bins = 0
-        for s in scans:
-            x, o, _, _ = deskew(s, trajectory, sensor)
-            ok = np.isfinite(x).all(1)
-            ring, b, n_bins = pixels(s.points[ok], sensor.lidar, sensor.rpm)
-            out["pix"].append(ring * n_bins + b)
-            out["rng"].append(np.linalg.norm(x[ok] - o[ok], axis=1))
-            out["intensity"].append(s.points["intensity"][ok].astype(np.float64))
-            out["xyz"].append(x[ok])
-            out["org"].append(o[ok])
-        return cls(sensor.lidar.lasers, n_bins, **out)
-
-    def first(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Revolution k's range image (L * B,) of nearest returns (NaN: none) and its count of returns per pixel."""
-        img = np.full(self.n_lasers * self.n_bins, np.inf)
-        np.minimum.at(img, self.pix[k], self.rng[k])
-        count = np.bincount(self.pix[k], minlength=len(img))
-        img[count == 0] = np.nan
-        return img, count
 
 
 def _robust_sigma(x: np.ndarray) -> float:
@@ -101,8 +59,7 @@ def measure(revs: Revolutions, world: World) -> dict:
     L, B, n = revs.n_lasers, revs.n_bins, len(revs.pix)
     images = [revs.first(k) for k in range(n)]
     returned = np.array([(c > 0).reshape(L, B).mean(1) for _, c in images])  # (n, L)
-    returning = [(c > 0).sum() for _, c in images]
-    second = np.array([(c > 1).sum() / max(r, 1) for (_, c), r in zip(images, returning)])
+    second = revs.second_return_fraction()
     diffs = []
     for k in range(n - 1):
         a, b = images[k][0], images[k + 1][0]
@@ -142,11 +99,11 @@ def compare(real: Revolutions, real_m: dict, sim: Revolutions, sim_m: dict, grid
     sr = [chamfer(sim.xyz[k % len(sim.xyz)], real.xyz[k]) for k in range(len(real.xyz))]
     ret = np.abs(np.subtract(sim_m["return_fraction_by_ring"], real_m["return_fraction_by_ring"]))
     q = np.abs(np.subtract(sim_m["intensity_percentiles"], real_m["intensity_percentiles"]))
-    from gapperc.grid import FREE, OCCUPIED
+    from gapperc.grid import FREE, OCCUPIED, UNKNOWN
     from gapperc.perception.metrics import scores
 
     g_real, g_sim = grids
-    known = (g_real != 2) | (g_sim != 2)
+    known = (g_real != UNKNOWN) | (g_sim != UNKNOWN)
     return {
         "return_rate_error_pts": float(100 * ret.mean()),
         "return_rate_error_by_ring_pts": (100 * ret).tolist(),
@@ -194,15 +151,14 @@ def fit_noise(rec: Recording, world: World, real_m: dict, base: NoiseConfig) -> 
     revolutions (or pairs of them): range σ from revolution against revolution, drop against range
     and incidence by maximum likelihood on the beams the twin says meet a surface, and beam
     divergence with the merge distance by matching the share of second returns."""
-    sensor = rec.data.sensor
-    revs = Revolutions.of_recording(rec)
+    sensor, revs = rec.data.sensor, rec.revs
     sig = real_m["range_sigma_rev_each_m"]
     fitted = {"range_sigma": float(np.mean(sig)), "range_bias_sigma": 0.0}
     unc = {"range_sigma": float(np.std(sig) / np.sqrt(max(len(sig), 1)))}
     # drop: each pixel's central ray in the twin; the beams that meet it, returned or not, per revolution
     m = sensor.lidar
-    L, B = revs.n_lasers, revs.n_bins
-    laser = np.argsort(m.ring)[np.arange(L)]
+    B = revs.n_bins
+    laser = m.laser_of_ring
     el = np.deg2rad(m.elevation_deg[laser])[:, None]
     az = (np.arange(B) + 0.5) / B * 2 * np.pi + np.deg2rad(m.azimuth_offset_deg[laser])[:, None]
     dv = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.broadcast_to(np.sin(el), az.shape)], -1)
@@ -210,9 +166,10 @@ def fit_noise(rec: Recording, world: World, real_m: dict, base: NoiseConfig) -> 
     dirs = (dv.reshape(-1, 3) @ rot[0].T)
     t_hit, cos = _cast(world, np.broadcast_to(origin[0], dirs.shape), dirs)
     meets = np.isfinite(t_hit) & (t_hit <= sensor.range_max) & (t_hit >= sensor.range_min)
-    per_rev = [_fit_drop(t_hit[meets], cos[meets], (revs.first(k)[1] > 0)[meets]) for k in range(len(revs.pix))]
-    allrev = _fit_drop(np.tile(t_hit[meets], len(revs.pix)), np.tile(cos[meets], len(revs.pix)),
-                       np.concatenate([(revs.first(k)[1] > 0)[meets] for k in range(len(revs.pix))]))
+    returned = [(revs.nearest(k)[1] > 0)[meets] for k in range(len(revs.pix))]
+    per_rev = [_fit_drop(t_hit[meets], cos[meets], y) for y in returned]
+    allrev = _fit_drop(np.tile(t_hit[meets], len(returned)), np.tile(cos[meets], len(returned)),
+                       np.concatenate(returned))
     for j, key in enumerate(("drop_rate", "drop_range", "drop_grazing")):
         fitted[key] = allrev[j]
         vals = np.array([p[j] for p in per_rev], float)
@@ -230,7 +187,7 @@ def fit_noise(rec: Recording, world: World, real_m: dict, base: NoiseConfig) -> 
                                    merge_distance=md)
                 one = LidarSimulator(world, sensor, cfg, seed=0, self_occlusion=False).simulate(
                     rec.data.trajectory, sensor.revolution_s)
-                frac = measure_second(Revolutions.of_scans(one, rec.data.trajectory, sensor))
+                frac = float(Revolutions.of_scans(one, rec.data.trajectory, sensor).second_return_fraction().mean())
                 err = abs(frac - target)
                 if best is None or err < best[0] - 1e-12:
                     best = (err, scale, md)
@@ -239,14 +196,6 @@ def fit_noise(rec: Recording, world: World, real_m: dict, base: NoiseConfig) -> 
         unc["divergence_scale_grid"] = list(DIVERGENCE_SCALES)
         unc["merge_distance_grid_m"] = list(MERGE_DISTANCES_M)
     return base.replace(**fitted), unc
-
-
-def measure_second(revs: Revolutions) -> float:
-    fr = []
-    for k in range(len(revs.pix)):
-        c = revs.first(k)[1]
-        fr.append((c > 1).sum() / max((c > 0).sum(), 1))
-    return float(np.mean(fr))
 
 
 def _fit_drop(t: np.ndarray, cos: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
@@ -274,7 +223,7 @@ def _preset_doc(noise: NoiseConfig, unc: dict, rec: Recording, bag: str) -> dict
     d["drop_range"] = None if not np.isfinite(d["drop_range"]) else d["drop_range"]
     return {"noise": {k: v for k, v in d.items() if v is not None}, "uncertainty": unc,
             "source": {"bag": bag, "lidar_model": rec.data.summary.lidar_model,
-                       "return_mode": rec.data.summary.return_mode, "revolutions": len(rec.points)},
+                       "return_mode": rec.data.summary.return_mode, "revolutions": len(rec.revs.pix)},
             "fitted_by": "gapperc noise-report --real"}
 
 
@@ -287,7 +236,7 @@ def real_comparison(paths, *, config: TwinConfig = TwinConfig(), before: str = "
     rec = load_recording(paths, config=config)
     world = reconstruct(rec, config)
     sensor, traj = rec.data.sensor, rec.data.trajectory
-    real = Revolutions.of_recording(rec)
+    real = rec.revs
     real_m = measure(real, world)
     g_real = last_grid(rec.data.scans, traj, sensor)
     base = preset(before)
@@ -307,13 +256,14 @@ def real_comparison(paths, *, config: TwinConfig = TwinConfig(), before: str = "
             "second_return_fraction_sim",
             "intensity_quantile_error", "grid_occupied_iou", "grid_free_iou")
     section = {k: {"before": out["before"][k], "after": out["after"][k]} for k in keys}
+    bag = section_bag(paths)
     section.update({
-        "bag": section_bag(paths), "bag_path": str(paths[0]),
+        "bag": bag, "bag_path": str(paths[0]),
         "lidar_model": rec.data.summary.lidar_model, "return_mode": rec.data.summary.return_mode,
-        "rpm": sensor.rpm, "revolutions": len(rec.points), "static": rec.static,
+        "rpm": sensor.rpm, "revolutions": len(real.pix), "static": rec.static,
         "twin_faces": int(len(world.mesh.faces)),
         "real": real_m, "before": out["before"], "after": out["after"],
-        "fitted": _preset_doc(fitted, unc, rec, section_bag(paths)),
+        "fitted": _preset_doc(fitted, unc, rec, bag),
         "goals": goals(out["after"]),
     })
     return section, section["fitted"], world

@@ -22,7 +22,7 @@ from gapperc.bags.to_grid import BagData, read_bag
 from gapperc.bags.types import BagError
 from gapperc.perception.deskew import deskew
 from gapperc.sensors.models import LidarModel
-from gapperc.world.world import NO_DOORWAY, DoorwayMeta, Part, World
+from gapperc.world.world import Part, World, scene_meta
 
 REFLECTIVITY_LEVELS = 32
 """Faces are grouped into parts by reflectivity quantised to this many levels."""
@@ -44,16 +44,62 @@ class TwinConfig:
 
 
 @dataclass(frozen=True, eq=False)
+class Revolutions:
+    """Returns of several revolutions in ``map``, pixel-indexed: per revolution the flat pixel (n,)
+    (ring x azimuth bin, see :func:`pixels`), the range from the sensor origin (n,) m, the intensity
+    (n,), the point (n, 3) and the sensor origin at its firing (n, 3)."""
+
+    n_lasers: int
+    n_bins: int
+    pix: list[np.ndarray]
+    rng: list[np.ndarray]
+    intensity: list[np.ndarray]
+    xyz: list[np.ndarray]
+    org: list[np.ndarray]
+
+    @classmethod
+    def of_scans(cls, scans, trajectory, sensor) -> "Revolutions":
+        """Scans placed in ``map`` along ``trajectory`` (de-skewed); non-finite returns left out."""
+        out = {k: [] for k in ("pix", "rng", "intensity", "xyz", "org")}
+        n_bins = 0
+        for s in scans:
+            x, o, _, _ = deskew(s, trajectory, sensor)
+            ok = np.isfinite(x).all(1)
+            ring, b, n_bins = pixels(s.points[ok], sensor.lidar, sensor.rpm)
+            out["pix"].append(ring * n_bins + b)
+            out["rng"].append(np.linalg.norm(x[ok] - o[ok], axis=1))
+            out["intensity"].append(s.points["intensity"][ok].astype(np.float64))
+            out["xyz"].append(x[ok])
+            out["org"].append(o[ok])
+        return cls(sensor.lidar.lasers, n_bins, **out)
+
+    def nearest(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Revolution k's nearest return per pixel: their indices (m,), one per pixel that returned,
+        in pixel order, and the count of returns of every pixel (L * B,)."""
+        pix = self.pix[k]
+        order = np.lexsort((self.rng[k], pix))
+        first = order[np.concatenate([[True], np.diff(pix[order]) != 0])] if len(pix) else order
+        return first, np.bincount(pix, minlength=self.n_lasers * self.n_bins)
+
+    def first(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Revolution k's range image (L * B,) of nearest returns (NaN: none) and its count of returns per pixel."""
+        idx, count = self.nearest(k)
+        img = np.full(self.n_lasers * self.n_bins, np.nan)
+        img[self.pix[k][idx]] = self.rng[k][idx]
+        return img, count
+
+    def second_return_fraction(self) -> np.ndarray:
+        """(revolutions,) share of the pixels that returned with more than one return."""
+        counts = [self.nearest(k)[1] for k in range(len(self.pix))]
+        return np.array([(c > 1).sum() / max((c > 0).sum(), 1) for c in counts])
+
+
+@dataclass(frozen=True, eq=False)
 class Recording:
-    """A recording's returns in ``map``: per revolution the points (n, 3), the sensor origins (n, 3),
-    the intensities (n,) and the rings (n,), with the bag's data they came from."""
+    """A recording's returns in ``map`` (``revs``), with the bag's data they came from."""
 
     data: BagData
-    kept: list[np.ndarray]
-    points: list[np.ndarray]
-    origins: list[np.ndarray]
-    intensity: list[np.ndarray]
-    ring: list[np.ndarray]
+    revs: Revolutions
 
     @property
     def static(self) -> bool:
@@ -67,16 +113,8 @@ def load_recording(paths, *, config: TwinConfig = TwinConfig(), lidar_topic=None
     if not data.summary.lidar_model:
         raise BagError(f"{data.summary.lidar_topic}: unknown lidar model (no packets, and the clouds' rings match "
                        "no model of gapperc's sensor table)")
-    kept, pts, org, inten, ring = [], [], [], [], []
-    for s in data.scans:
-        p, o, _, _ = deskew(s, data.trajectory, data.sensor)
-        ok = np.isfinite(p).all(1)
-        kept.append(ok)
-        pts.append(p[ok])
-        org.append(o[ok])
-        inten.append(s.points["intensity"][ok].astype(np.float64))
-        ring.append(s.points["ring"][ok].astype(np.int64))
-    rec = Recording(data, kept, pts, org, inten, ring)
+    rec = Recording(data, Revolutions.of_scans(data.scans, data.trajectory, data.sensor))
+    pts = rec.revs.xyz
     total = sum(map(len, pts))
     if total < config.min_points:
         raise BagError(f"{data.summary.lidar_topic}: {total} returns, too few to rebuild a scene "
@@ -106,7 +144,7 @@ def pixels(points: np.ndarray, model: LidarModel, rpm: float) -> tuple[np.ndarra
     mean; lasers fire at different instants of a cycle): a firing on a bin's edge would fall either
     side with the slightest jitter."""
     n_bins = int(round(360.0 / model.azimuth_step_deg(rpm)))
-    laser = np.argsort(model.ring)[points["ring"].astype(np.int64) % model.lasers]
+    laser = model.laser_of_ring[points["ring"].astype(np.int64) % model.lasers]
     az = np.arctan2(points["y"], points["x"]).astype(np.float64) - np.deg2rad(model.azimuth_offset_deg[laser])
     u = (az % (2 * np.pi)) / (2 * np.pi) * n_bins
     ring = points["ring"].astype(np.int64) % model.lasers
@@ -140,31 +178,19 @@ def _reflectivity(intensity: np.ndarray, cos_inc: np.ndarray) -> np.ndarray:
     return np.clip(intensity / 255.0 / np.maximum(cos_inc, 0.3), 0.01, 1.0)
 
 
-def _revolution_image(rec: Recording, k: int, model: LidarModel, rpm: float):
-    """The nearest return of every pixel of revolution k: flat pixel index (m,), map point (m, 3),
-    origin (m, 3), range (m,) and intensity (m,)."""
-    ring, b, n_bins = pixels(rec.data.scans[k].points[rec.kept[k]], model, rpm)
-    pix = ring * n_bins + b
-    r = np.linalg.norm(rec.points[k] - rec.origins[k], axis=1)
-    order = np.lexsort((r, pix))
-    first = order[np.concatenate([[True], np.diff(pix[order]) != 0])]
-    return pix[first], rec.points[k][first], rec.origins[k][first], r[first], rec.intensity[k][first]
-
-
 def reconstruct(rec: Recording, config: TwinConfig = TwinConfig()) -> World:
     """The twin world of a recording: each revolution's range image (ring x azimuth bin, nearest
     return) meshed between neighbouring pixels on one surface, a static recording's revolutions
     first merged pixel by pixel (the median range, the mean of the points near it); every pixel
     also a small square about its point."""
-    model, rpm = rec.data.sensor.lidar, rec.data.sensor.rpm
-    n_bins = int(round(360.0 / model.azimuth_step_deg(rpm)))
-    shape = (model.lasers, n_bins)
-    images = [_revolution_image(rec, k, model, rpm) for k in range(len(rec.points))]
+    revs = rec.revs
+    images = []
+    for k in range(len(revs.pix)):
+        i = revs.nearest(k)[0]
+        images.append((revs.pix[k][i], revs.xyz[k][i], revs.org[k][i], revs.rng[k][i], revs.intensity[k][i]))
     if rec.static:
         images = [_merged(images)]
-    pieces = []
-    for pix, x, o, r, inten in images:
-        pieces.append(_mesh_image(pix, x, o, r, inten, shape, config))
+    pieces = [_mesh_image(*image, (revs.n_lasers, revs.n_bins), config) for image in images]
     return _world(pieces, rec, config)
 
 
@@ -253,17 +279,12 @@ def _world(pieces, rec: Recording, config: TwinConfig) -> World:
         parts.append(Part(f"reflectivity_{lv:02d}", "mesh", None, tuple(map(tuple, np.eye(4))), (start, count),
                           float((lv + 0.5) / REFLECTIVITY_LEVELS)))
         start += count
-    lo, hi = mesh.bounds
-    centre = ((lo + hi) / 2 * [1, 1, 0]).tolist()
     s, d = rec.data.sensor, rec.data.summary
-    meta = DoorwayMeta(gap_centre=tuple(centre), normal=(1.0, 0.0, 0.0), width=float("inf"),
-                       markers=(tuple(centre),) * 4, door_type=NO_DOORWAY, seed=None, passable=False,
-                       wall_thickness=0.2, bounds=((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))),
-                       params={"twin": {"lidar_topic": d.lidar_topic, "lidar_model": d.lidar_model,
-                                        "return_mode": d.return_mode, "static": rec.static,
-                                        "sensor": asdict(s), "config": asdict(config),
-                                        "revolutions": len(rec.points),
-                                        "returns": int(sum(map(len, rec.points)))}})
+    meta = scene_meta(mesh, params={"twin": {"lidar_topic": d.lidar_topic, "lidar_model": d.lidar_model,
+                                             "return_mode": d.return_mode, "static": rec.static,
+                                             "sensor": asdict(s), "config": asdict(config),
+                                             "revolutions": len(rec.revs.pix),
+                                             "returns": int(sum(map(len, rec.revs.pix)))}})
     return World("twin", mesh, tuple(parts), meta)
 
 
@@ -281,15 +302,6 @@ def twin(paths, out: str | os.PathLike, *, config: TwinConfig = TwinConfig(), li
     with atomic_output(out, folder=True) as folder:
         save_world(world, folder)
     return world, out / "twin.json"
-
-
-def twin_sensor(world: World):
-    """The SensorConfig a twin world was recorded with."""
-    from gapperc.sensors.mount import SensorConfig
-
-    kw = dict(world.meta.params["twin"]["sensor"])
-    kw["mount_xyz"] = tuple(kw["mount_xyz"])
-    return SensorConfig(**kw)
 
 
 def twin_summary(world: World) -> str:

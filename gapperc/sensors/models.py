@@ -43,6 +43,11 @@ class LidarModel:
         """(L,) uint16 ROS driver ring of each laser id: 0 is the lowest beam."""
         return np.argsort(np.argsort(self.elevation_deg, kind="stable"), kind="stable").astype(np.uint16)
 
+    @cached_property
+    def laser_of_ring(self) -> np.ndarray:
+        """(L,) int laser id of each ring."""
+        return np.argsort(self.ring)
+
     def firing_times(self, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
         """Every firing in [t0, t1): times (K,) float64 s and laser ids (K,) int, cycle by cycle in
         laser-id order. Cycles are aligned to multiples of ``cycle_s`` from time 0."""

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -90,10 +91,16 @@ PRESET_NAMES = (*PRESETS, *FITTED_PRESETS)
 
 def preset(name: str) -> NoiseConfig:
     if name in FITTED_PRESETS:
-        return load_fitted_preset(Path(__file__).with_name(FITTED_PRESETS[name]))
+        return _fitted_preset(name)
     if name not in PRESETS:
         raise ConfigError(f"unknown noise preset {name!r}; known: {', '.join(PRESET_NAMES)}")
     return PRESETS[name]
+
+
+@lru_cache(maxsize=None)
+def _fitted_preset(name: str) -> NoiseConfig:
+    """A packaged fitted preset, read once (every lidar grid source asks for its preset)."""
+    return load_fitted_preset(Path(__file__).with_name(FITTED_PRESETS[name]))
 
 
 def load_fitted_preset(path: Path) -> NoiseConfig:

@@ -27,12 +27,3 @@ def points_per_revolution(rpm: float) -> float:
     """Firings per full turn of the puck (single return): 16 lasers x cycles per turn."""
     return 16 * (60.0 / rpm) / CYCLE_S
 
-
-def firing_times(t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
-    """Every firing in [t0, t1): times (K,) float64 s and laser ids (K,) int. Cycles are aligned to
-    multiples of ``CYCLE_S`` from time 0, so consecutive calls tile time without gaps."""
-    c0, c1 = int(np.ceil(t0 / CYCLE_S - 1e-9)), int(np.ceil(t1 / CYCLE_S - 1e-9))
-    cycles = np.arange(c0, c1, dtype=np.float64)
-    t = (cycles[:, None] * CYCLE_S + np.arange(16) * FIRING_DT_S).reshape(-1)
-    laser = np.tile(np.arange(16), len(cycles))
-    return t, laser

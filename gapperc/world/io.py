@@ -23,7 +23,7 @@ from gapperc.errors import WorldError
 from gapperc.files import MARK, OutputError, atomic_output, claim_output, safe_name, write_text
 from gapperc.limits import MAX_COORD_M
 from gapperc.world.measure import measure_width
-from gapperc.world.world import NO_DOORWAY, DoorwayMeta, Part, World
+from gapperc.world.world import NO_DOORWAY, DoorwayMeta, Part, World, scene_meta
 
 SIDECAR_VERSION = 1
 WIDTH_TOLERANCE_M = 0.01
@@ -179,15 +179,9 @@ def load_world(path: str | os.PathLike) -> World:
 
 
 def _scene(doc: dict, side: Path, mesh: trimesh.Trimesh) -> World:
-    """A world without a doorway (``"gap": null``), such as a recording's twin: its gap fields say
-    so (width inf, door type ``none``, every marker at the floor's centre)."""
-    lo, hi = mesh.bounds
-    centre = ((lo + hi) / 2 * [1, 1, 0]).tolist()
-    meta = DoorwayMeta(gap_centre=tuple(centre), normal=(1.0, 0.0, 0.0), width=float("inf"),
-                       markers=(tuple(centre),) * 4, door_type=NO_DOORWAY, seed=doc.get("seed"), passable=False,
-                       wall_thickness=float(doc.get("wall_thickness", 0.2)),
-                       bounds=((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))),
-                       params=dict(doc.get("params", {})))
+    """A world without a doorway (``"gap": null``), such as a recording's twin."""
+    meta = scene_meta(mesh, params=doc.get("params", {}), seed=doc.get("seed"),
+                      wall_thickness=doc.get("wall_thickness", 0.2))
     return World(str(doc.get("name", side.stem)), mesh, _parts(doc, side, mesh), meta)
 
 

@@ -61,6 +61,17 @@ class DoorwayMeta:
         return np.array([-n[1], n[0], 0.0])
 
 
+def scene_meta(mesh: trimesh.Trimesh, *, params: dict | None = None, seed: int | None = None,
+               wall_thickness: float = 0.2) -> DoorwayMeta:
+    """The meta of a world without a doorway (a scene, such as a recording's twin): width inf,
+    door type :data:`NO_DOORWAY`, every marker at the floor's centre, bounds the mesh's."""
+    lo, hi = mesh.bounds
+    centre = tuple(((lo + hi) / 2 * [1, 1, 0]).tolist())
+    return DoorwayMeta(gap_centre=centre, normal=(1.0, 0.0, 0.0), width=float("inf"), markers=(centre,) * 4,
+                       door_type=NO_DOORWAY, seed=seed, passable=False, wall_thickness=float(wall_thickness),
+                       bounds=((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))), params=dict(params or {}))
+
+
 @dataclass(frozen=True, eq=False)
 class World:
     """A doorway world: ``mesh`` (all triangles), ``parts`` (its pieces) and ``meta``."""
