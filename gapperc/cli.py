@@ -6,6 +6,7 @@ import math
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -383,14 +384,19 @@ def noise_report(
     address: Optional[str] = typer.Option(None, **ADDRESS),
     real: Optional[list[Path]] = typer.Option(None, "--real", help="A real recording (bag folder or file; repeat "
                                               "for split bags): its twin, compared and fitted (real-vlp16.json)."),
+    models: Optional[list[Path]] = typer.Option(None, "--models", help="A checkpoint (aux regressor, selector or "
+                                                "gap policy; repeat for more) to measure on each test grid source."),
+    ablation: bool = typer.Option(True, help="Roll out each lidar noise source alone and each one off."),
     overwrite: bool = typer.Option(False, help="Replace an earlier report folder."),
 ) -> None:
-    """The perception gap: every grid source against ground truth on the same episodes, and a real
-    recording against its simulated twin."""
+    """The perception gap: every grid source against ground truth on the same episodes, what each
+    noise source costs, what the gap costs the models given, and a real recording against its
+    simulated twin."""
     from gapperc.evaluate.noise_report import run_noise_report
 
     path = run_noise_report(worlds, out, episodes=episodes, max_steps=max_steps, seed=seed,
-                            backend=_backend(backend, workers, address), real=real, overwrite=overwrite)
+                            backend=_backend(backend, workers, address), real=real, models=models or (),
+                            ablation=ablation, overwrite=overwrite)
     typer.echo(f"wrote {path / 'report.html'}")
 
 
@@ -436,11 +442,14 @@ def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overw
     cfg = TrainConfig(mode=mode, grid_source=grid_source, epochs=epochs, seed=seed)
     ds = GapDataset(data, grid_source)
     GapDataset(test_data, "gt")
+    t0 = time.monotonic()
     model, losses = train(ds, cfg, progress=lambda e, loss: typer.echo(f"epoch {e + 1}/{epochs}: loss {loss:.4f}"))
+    wall_s = time.monotonic() - t0
     test = {src: evaluate(model, GapDataset(test_data, src)) for src in ("gt", "lidar")}
-    metrics = {"train_losses": losses, "train": evaluate(model, ds), "test": test}
+    metrics = {"train_losses": losses, "train_wall_s": round(wall_s, 1), "train": evaluate(model, ds), "test": test}
+    specs = {"train_spec": ds.manifest["spec"], "test_spec": GapDataset(test_data).manifest["spec"]}
     path = save_checkpoint(model, out, cfg=cfg, metrics=metrics, command=command,
-                           data={"train": str(data), "test": str(test_data), "train_samples": len(ds)})
+                           data={"train": str(data), "test": str(test_data), "train_samples": len(ds), **specs})
     for src, m in test.items():
         typer.echo(f"test {src}: width {m['width_error_cm']:.2f} cm, distance {m['marker_distance_error_m']:.3f} m, "
                    f"angle {m['marker_angle_error_deg']:.1f} deg, tau accuracy {m['tau_accuracy']:.3f}")

@@ -47,19 +47,23 @@ def set_worlds(worlds: list) -> None:
     _WORLDS[:] = worlds
 
 
-def rollout_task(job: tuple[dict, int]) -> dict[str, np.ndarray]:
-    """:func:`rollout` of ``(spec as a dict, index)`` in the worlds :func:`set_worlds` handed this process."""
-    spec, index = job
-    return rollout(DatasetSpec(**spec), index, _WORLDS)
+def rollout_task(job: tuple) -> dict[str, np.ndarray]:
+    """:func:`rollout` of ``(spec as a dict, index[, lidar_setup])`` in the worlds :func:`set_worlds`
+    handed this process."""
+    spec, index, *setup = job
+    return rollout(DatasetSpec(**spec), index, _WORLDS, *setup)
 
 
-def rollout(spec: DatasetSpec, index: int, worlds) -> dict[str, np.ndarray]:
-    """Roll out episode ``index``: the world is ``index % len(worlds)``; returns per-step arrays."""
+def rollout(spec: DatasetSpec, index: int, worlds, lidar_setup: dict | None = None) -> dict[str, np.ndarray]:
+    """Roll out episode ``index``: the world is ``index % len(worlds)``; returns per-step arrays.
+    ``lidar_setup``: :class:`LidarGridSource` arguments that replace the spec's noise and odometry
+    presets (configs, sensor, self-occlusion: ``noise-report``'s ablation)."""
     seed = episode_seed(spec, index)
     rng = np.random.default_rng(seed)
     wi = index % len(worlds)
     lidar = "lidar" in spec.grid_sources or spec.three_state
-    source = LidarGridSource(noise=spec.noise, odometry=spec.odometry, seed=seed) if lidar else "gt"
+    setup = {"noise": spec.noise, "odometry": spec.odometry, **(lidar_setup or {})}
+    source = LidarGridSource(**setup, seed=seed) if lidar else "gt"
     stack = "stack" if spec.driver == "stack" else "go_to_goal"
     if spec.env == "selection":
         env = BehaviourSelectionEnv(worlds=worlds, grid_source=source, behaviour_stack=stack, max_steps=spec.max_steps)

@@ -14,17 +14,20 @@ from __future__ import annotations
 import html
 import json
 import math
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from gapperc.dataset.episode import episode_seed, rollout_task, set_worlds
 from gapperc.dataset.spec import DatasetSpec
+from gapperc.errors import ConfigError
 from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
 from gapperc.parallel import Backend, run_tasks
 from gapperc.perception.metrics import BANDS_M, gap_coordinates, read_gap, scores
 from gapperc.evaluate.page import html_table, png_img
 from gapperc.evaluate.sim_to_real import RANGE_BANDS_M
+from gapperc.sensors import NoiseConfig, OdometryNoise, SensorConfig, odometry_preset, preset
 from gapperc.sim.grid_source import HandSetCorruption
 from gapperc.sim.noise_model import default_noise_model
 
@@ -32,6 +35,7 @@ LIDAR_VARIANTS = {"lidar": ("default", "default"), "lidar (no noise)": ("none", 
                   "lidar (harsh)": ("harsh", "harsh"), "lidar (real-vlp16)": ("real-vlp16", "default")}
 """Lidar sources: (noise preset, odometry preset). ``lidar`` is the reference the others are held to."""
 REFERENCE = "lidar"
+CALIBRATED, HANDSET = "gt+noise (calibrated)", "gt+noise (hand-set)"
 GAP_BANDS_M = (0.0, 1.0, 2.0, 3.0, 4.0, math.inf)
 """Bands of distance from the robot's centre to the gap's centre, m."""
 _BX, _BY = np.meshgrid(CELL_X, CELL_Y, indexing="ij")
@@ -40,11 +44,81 @@ REGIONS = {"ahead": (_BX > 0) & (np.abs(_BY) <= 1.0), "sides": np.abs(_BY) > 1.0
            "behind": (_BX <= 0) & (np.abs(_BY) <= 1.0)}
 """Fixed robot-frame regions (the gap's channel moves with the gap: :func:`channel_mask`)."""
 
-def _episode_task(job: tuple[dict, int]) -> dict:
-    """One lidar variant's episode: three states at the true pose, ground truth, poses, steps."""
+@dataclass(frozen=True)
+class LidarSetup:
+    """What a lidar source is made of: its noise, its odometry, the sensor, and whether the robot's
+    body blocks beams (the blind zone around it)."""
+
+    noise: NoiseConfig
+    odometry: OdometryNoise
+    sensor: SensorConfig = SensorConfig()
+    self_occlusion: bool = True
+
+    @classmethod
+    def of_presets(cls, noise: str, odometry: str) -> LidarSetup:
+        return cls(preset(noise), odometry_preset(odometry))
+
+    def source_args(self) -> dict:
+        """:class:`~gapperc.sim.grid_source.LidarGridSource` arguments."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+NOISE_PARTS = {"range noise": ("range_sigma", "range_bias_sigma", "range_bias"), "angular jitter": ("angle_sigma",),
+               "mixed pixels": ("divergence", "subrays"), "dropout": ("drop_rate", "drop_range", "drop_grazing")}
+"""The lidar's noise sources, as the :class:`NoiseConfig` fields each one sets."""
+FACTORS = (*NOISE_PARTS, "odometry drift", "body blind zone")
+"""What the ablation switches off one at a time, and on one at a time."""
+SETTINGS = {"gimbal phase +90°": {"gimbal_phase": math.pi / 2}, "gimbal phase +180°": {"gimbal_phase": math.pi},
+            "return mode last": {"return_mode": "last"}, "return mode dual": {"return_mode": "dual"}}
+"""Sensor settings that have no "off": each is the reference with that one setting changed."""
+ABLATION_FIGURES = ("occupied_iou", "free_iou", "unknown_fraction", "disagreement_vs_gt", "gap_open_fraction",
+                    "gap_width_error_m")
+
+
+def ablation_setups(ref: LidarSetup) -> dict[str, LidarSetup]:
+    """The ablation's lidar sources: ``all on`` (``ref``), ``all off`` (no noise, no drift, no body),
+    each factor of :data:`FACTORS` ``off`` (``ref`` without it) and ``alone`` (``all off`` with
+    it), and each setting of :data:`SETTINGS` (``ref`` with it)."""
+    clean, still = NoiseConfig(), OdometryNoise()
+    none = LidarSetup(clean, still, ref.sensor, self_occlusion=False)
+    out = {"all on": ref, "all off": none}
+    for name, parts in NOISE_PARTS.items():
+        out[f"{name} off"] = replace(ref, noise=replace(ref.noise, **{f: getattr(clean, f) for f in parts}))
+        out[f"{name} alone"] = replace(none, noise=replace(clean, **{f: getattr(ref.noise, f) for f in parts}))
+    out["odometry drift off"] = replace(ref, odometry=still)
+    out["odometry drift alone"] = replace(none, odometry=ref.odometry)
+    out["body blind zone off"] = replace(ref, self_occlusion=False)
+    out["body blind zone alone"] = replace(none, self_occlusion=True)
+    for name, kw in SETTINGS.items():
+        out[name] = replace(ref, sensor=replace(ref.sensor, **kw))
+    return out
+
+
+COST_FIGURES = {"occupied_iou": 1, "disagreement_vs_gt": -1, "gap_open_fraction": 1}
+"""The figures a cost is given in, with their sign: +1 where higher is better."""
+
+
+def ablation_costs(figures: dict[str, dict]) -> dict:
+    """What each factor costs (positive: it makes the grid worse) in occupied IoU, per-cell
+    disagreement with ground truth and gap visibility (open fraction): ``removed``, the gain from
+    switching it off in the full lidar (off against all on), and ``alone``, the loss it causes on
+    its own (alone against all off); a setting's ``vs_reference`` is the loss it causes against
+    the reference."""
+    def loss(worse, better):
+        return {k: None if figures[worse][k] is None or figures[better][k] is None
+                else sign * (figures[better][k] - figures[worse][k]) for k, sign in COST_FIGURES.items()}
+
+    out = {f: {"removed": loss("all on", f"{f} off"), "alone": loss(f"{f} alone", "all off")} for f in FACTORS}
+    out.update({n: {"vs_reference": loss(n, "all on")} for n in SETTINGS})
+    return out
+
+
+def _episode_task(job: tuple[dict, int, dict]) -> dict:
+    """One lidar source's episode: three states at the true pose, the grid the policy sees (packed),
+    ground truth, poses and what the offline models take (state, goal, labels)."""
     ep = rollout_task(job)
-    return {"states": ep["states3"], "gt": np.unpackbits(ep["grid_gt"], axis=-1), "pose": ep["pose"],
-            "world": ep["world"], "step": ep["step"]}
+    return {"states": ep["states3"], "grid": ep["grid_lidar"], "gt": np.unpackbits(ep["grid_gt"], axis=-1),
+            **{k: ep[k] for k in ("pose", "world", "step", "state", "goal", "aux", "tau_label", "episode")}}
 
 
 def channel_mask(pose: np.ndarray, meta) -> np.ndarray:
@@ -115,23 +189,37 @@ def score_sources(sources: dict[str, np.ndarray], gt: np.ndarray, poses: np.ndar
     return out
 
 
-def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed: int, backend: Backend) -> dict:
-    """Roll out the episodes under every lidar variant and draw the gt+noise sources along them:
-    ``{"sources": {name: (N, 80, 80) states}, "gt", "pose", "world", "step"}``."""
-    rolled: dict[str, list] = {}
-    for name, (noise, odometry) in LIDAR_VARIANTS.items():
-        spec = DatasetSpec(world_set=str(worlds_name), episodes=episodes, grid_sources=("gt", "lidar"),
-                           three_state=True, noise=noise, odometry=odometry, max_steps=max_steps, seed=seed)
+def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed: int, backend: Backend,
+            ablation: bool = True) -> dict:
+    """Roll the episodes out under every lidar variant (and, with ``ablation``, every source of
+    :func:`ablation_setups`; a setup two names share is rolled out once) and draw the gt+noise
+    sources along them: ``{"sources": {name: (N, 80, 80) states}, "ablation": {name: states},
+    "seen": {name: (N, 80, 80) uint8 binary grid the policy gets}, "gt", "pose", "world", "step",
+    "state", "goal", "aux", "tau_label", "episode"}``."""
+    variants = {name: LidarSetup.of_presets(*v) for name, v in LIDAR_VARIANTS.items()}
+    studied = ablation_setups(variants[REFERENCE]) if ablation else {}
+    unique: list[LidarSetup] = []
+    for setup in (*variants.values(), *studied.values()):
+        if setup not in unique:
+            unique.append(setup)
+    spec = DatasetSpec(world_set=str(worlds_name), episodes=episodes, grid_sources=("gt", "lidar"), three_state=True,
+                       max_steps=max_steps, seed=seed)
+    rolled = []
+    for setup in unique:
         eps: list = [None] * episodes
-        with run_tasks(_episode_task, [(spec.to_dict(), i) for i in range(episodes)], backend, init=set_worlds,
-                       init_args=(worlds,)) as results:
+        with run_tasks(_episode_task, [(spec.to_dict(), i, setup.source_args()) for i in range(episodes)], backend,
+                       init=set_worlds, init_args=(worlds,)) as results:
             for i, ep in results:
                 eps[i] = ep
-        rolled[name] = eps
-    ref = rolled[REFERENCE]
-    for name, eps in rolled.items():  # a privileged driver: the grids never move the robot
+        rolled.append(eps)
+    ref = rolled[unique.index(variants[REFERENCE])]
+    for setup, eps in zip(unique, rolled):  # a privileged driver: the grids never move the robot
         if any(not np.array_equal(a["pose"], b["pose"]) for a, b in zip(eps, ref)):
-            raise RuntimeError(f"{name}: its episodes took other poses than {REFERENCE}'s")
+            raise RuntimeError(f"{setup}: its episodes took other poses than {REFERENCE}'s")
+
+    def of(setup: LidarSetup, key: str) -> np.ndarray:
+        return np.concatenate([ep[key] for ep in rolled[unique.index(setup)]])
+
     model, handset = default_noise_model(), HandSetCorruption()
     calibrated, hand = [], []
     for i, ep in enumerate(ref):
@@ -140,12 +228,97 @@ def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed:
         calibrated.append(np.stack([draw.draw(g, p.astype(float), int(s), rng)
                                     for g, p, s in zip(ep["gt"], ep["pose"], ep["step"])]))
         hand.append(np.stack([handset.draw(g, p, int(s), rng) for g, p, s in zip(ep["gt"], ep["pose"], ep["step"])]))
-    cat = {k: np.concatenate([ep[k] for ep in ref]) for k in ("gt", "pose", "world", "step")}
-    sources = {name: np.concatenate([ep["states"] for ep in eps]) for name, eps in rolled.items()}
-    sources["gt+noise (calibrated)"] = np.concatenate(calibrated)
-    sources["gt+noise (hand-set)"] = np.concatenate(hand)
+    cat = {k: np.concatenate([ep[k] for ep in ref])
+           for k in ("gt", "pose", "world", "step", "state", "goal", "aux", "tau_label", "episode")}
+    sources = {name: of(setup, "states") for name, setup in variants.items()}
+    sources[CALIBRATED] = np.concatenate(calibrated)
+    sources[HANDSET] = np.concatenate(hand)
     sources["gt"] = cat["gt"].astype(np.uint8)  # ground truth as a source: the gap a clean-trained policy meets
-    return {"sources": sources, **cat}
+    seen = {name: np.unpackbits(of(setup, "grid"), axis=-1) for name, setup in variants.items()}
+    seen.update({name: (sources[name] != FREE).astype(np.uint8) for name in (CALIBRATED, HANDSET)})
+    seen["gt"] = sources["gt"]
+    return {"sources": sources, "ablation": {name: of(setup, "states") for name, setup in studied.items()},
+            "setups": studied, "seen": seen, **cat}
+
+
+def score_ablation(states: dict[str, np.ndarray], gt: np.ndarray, poses: np.ndarray, metas: list) -> dict:
+    """The ablation's figures per source (:data:`ABLATION_FIGURES`) and :func:`ablation_costs`."""
+    figures = {}
+    for name, st in states.items():
+        f = fidelity(st, gt, np.ones(st.shape[1:], bool))
+        g = gap_visibility(st, poses, metas)["all"]
+        figures[name] = {**{k: f[k] for k in ABLATION_FIGURES[:4]}, "gap_open_fraction": g["open_fraction"],
+                         "gap_width_error_m": g["width_error_m"]}
+    return {"figures": figures, "costs": ablation_costs(figures)}
+
+
+class _Steps:
+    """The report's steps as an evaluation set for the offline models (a ``GapDataset``'s ``arrays``)."""
+
+    def __init__(self, grid: np.ndarray, data: dict):
+        self.grid, self.data = grid, data
+
+    def arrays(self, grid: bool = True) -> dict[str, np.ndarray]:
+        out = {k: self.data[k] for k in ("state", "goal", "aux", "tau_label", "episode")}
+        if grid:
+            out["grid"] = self.grid[:, None].astype(np.float32)
+        return out
+
+
+POLICY_SOURCES = {"gt": "gt", "gt+noise": CALIBRATED, "lidar": REFERENCE}
+"""The environments' grid sources a policy is rolled out on, by the report's name for each."""
+
+
+def load_models(paths: list) -> list[dict]:
+    """``{"path", "kind", "trained_on", "model"}`` of each checkpoint: an offline model (aux
+    regressor, supervised selector; ``model`` loaded) or a PPO policy (``model`` None: its
+    episodes load it). ConfigError for a file that is neither, before anything is rolled out."""
+    import torch
+
+    from gapperc.learn.networks import ARCH
+    from gapperc.learn.offline import load_checkpoint
+    from gapperc.learn.policies import load_policy
+
+    out = []
+    for path in map(str, paths):
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=False)
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such checkpoint") from None
+        except Exception as err:  # torch raises many types for a bad file
+            raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
+        train = ck.get("train", {}) if isinstance(ck, dict) else {}
+        if isinstance(ck, dict) and ck.get("arch") == ARCH:
+            kind = "aux_regressor" if train.get("mode") == "aux" else "selector_supervised"
+            out.append({"path": path, "kind": kind, "trained_on": train.get("grid_source"),
+                        "model": load_checkpoint(path)})
+        else:
+            kind = load_policy(path)[1]["kind"]
+            out.append({"path": path, "kind": kind, "trained_on": train.get("grid_source"), "model": None})
+    return out
+
+
+def model_table(models: list[dict], data: dict, worlds, episodes: int, backend: Backend) -> dict:
+    """Each model of :func:`load_models` on each test grid source. An offline model is scored on the
+    report's own steps, with the grid each source gives the policy (τ accuracy, width error, ...);
+    a PPO policy is rolled out ``episodes`` times on each of the environments' grid sources
+    (``evaluate-policy``, seed 0)."""
+    from gapperc.learn.offline import evaluate
+    from gapperc.learn.policy_eval import evaluate_policy
+
+    out = {}
+    for m in models:
+        if m["model"] is not None:
+            test = {name: evaluate(m["model"], _Steps(g, data)) for name, g in data["seen"].items()}
+        else:
+            test = {}
+            for env_source, name in POLICY_SOURCES.items():
+                res = evaluate_policy(m["path"], worlds=worlds, grid_source=env_source, episodes=episodes,
+                                      backend=backend)
+                test[name] = {k: v for k, v in res.items()
+                              if k not in ("episodes", "checkpoint", "grid_source", "kind")}
+        out[m["path"]] = {"kind": m["kind"], "trained_on": m["trained_on"], "test": test}
+    return out
 
 
 def _heatmaps(sources: dict, gt: np.ndarray) -> str:
@@ -215,8 +388,53 @@ against {_fmt(goal['gt_vs_lidar'])} for plain ground truth (ratio {_fmt(goal['ra
 <h2>The gap as the policy sees it</h2><p>read_gap on the known-free cells, by distance to the gap's centre.</p>{gap}
 <h2>Per-cell disagreement</h2><p>Robot frame: ahead is up, left is left; the cross is the robot's centre.</p>
 {_heatmaps(sources, gt)}
+<h2>Ablation by source</h2>{ablation_panel(report["ablation"])}
+<h2>What it costs the models</h2>{models_panel(report["models"])}
 <h2>Real recording</h2>{real_panel(report["real"])}
 </body></html>"""
+
+
+def ablation_panel(ablation: dict | None) -> str:
+    """Each ablation source's figures, and what each factor costs."""
+    if ablation is None:
+        return "<p>Not run (<code>--no-ablation</code>).</p>"
+    fig = ablation["figures"]
+    table = html_table(["lidar source", *ABLATION_FIGURES],
+                       [[n, *(_fmt(r[k]) for k in ABLATION_FIGURES)] for n, r in fig.items()])
+    rows = []
+    for name, c in ablation["costs"].items():
+        cells = [c.get("removed"), c.get("alone"), c.get("vs_reference")]
+        rows.append([name, *(" / ".join(_fmt(x[k], k == "gap_open_fraction") for k in COST_FIGURES) if x else "–"
+                             for x in cells)])
+    costs = html_table(["factor (occupied IoU / disagreement / gap open, pts)", "removed from the full lidar: gain",
+                        "alone on a clean lidar: loss", "setting against the reference: loss"], rows)
+    return ("<p>The reference lidar (<code>all on</code>) with each noise source switched off, and a clean "
+            "lidar (<code>all off</code>: no range noise, jitter, mixed pixels, dropout or drift, and beams that "
+            "pass through the robot's body) with each switched on alone; the gimbal's phase and the return mode "
+            "changed one at a time. A positive cost means the factor makes the grid worse: a lower occupied IoU "
+            "against ground truth, more cells that disagree with it (unknown counts as not free), or fewer steps on "
+            "which the gap reads open.</p>" + costs + table)
+
+
+def models_panel(models: dict) -> str:
+    """One row per checkpoint, one column per test grid source: τ accuracy and width error for the
+    offline models, success for the policies."""
+    if not models:
+        return "<p>No checkpoints given: <code>--models policies/…</code> fills this table.</p>"
+    names = list(dict.fromkeys(n for m in models.values() for n in m["test"]))
+
+    def cell(r):
+        if r is None:
+            return "–"
+        if "success_rate" in r:
+            return f"success {_fmt(r['success_rate'], True)} %"
+        return f"τ {_fmt(r['tau_accuracy'])}, w {r['width_error_cm']:.1f} cm"
+
+    rows = [[html.escape(Path(p).stem), m["kind"], m["trained_on"] or "–", *(cell(m["test"].get(n)) for n in names)]
+            for p, m in models.items()]
+    return ("<p>A model trained on one grid source (row) and tested on another (column). Offline models are scored "
+            "on this report's steps with the grid each source gives the policy; policies are rolled out in the "
+            "environments (deterministic actions).</p>" + html_table(["model", "kind", "trained on", *names], rows))
 
 
 def real_panel(real: dict | None) -> str:
@@ -267,18 +485,21 @@ def real_panel(real: dict | None) -> str:
 
 
 def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None = None, max_steps: int = 150,
-                     seed: int = 3, backend: Backend | None = None, real=None, overwrite: bool = False) -> Path:
+                     seed: int = 3, backend: Backend | None = None, real=None, models=(), ablation: bool = True,
+                     overwrite: bool = False) -> Path:
     """Roll out, score and write ``out/`` (report.html, report.json, episodes.npz). With ``real`` (a
     recording's bag paths) the recording's twin and the fitted preset are compared and written too
-    (``out/twin/``, ``out/real-vlp16.json``)."""
-    from gapperc.errors import ConfigError
+    (``out/twin/``, ``out/real-vlp16.json``); ``models`` (checkpoints) fill the model table;
+    ``ablation`` rolls out each noise source alone and each one off."""
     from gapperc.files import atomic_output, claim_output, write_json, write_text
     from gapperc.world import SETS, load_world_set, make_world_set
 
     real = [Path(p) for p in real] if real else None
-    out = claim_output(out, inputs=real or (), overwrite=overwrite, folder=True, what="report folder")
+    out = claim_output(out, inputs=[*(real or ()), *map(Path, models)], overwrite=overwrite, folder=True,
+                       what="report folder")
     if max_steps < 1 or (episodes is not None and episodes < 1):
         raise ConfigError("episodes and max steps must be >= 1")
+    loaded = load_models(list(models))
     real_section = twin = None
     if real:
         from gapperc.evaluate.sim_to_real import real_comparison
@@ -286,19 +507,24 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
         real_section, _, twin = real_comparison(real)
     worlds = make_world_set(worlds_name) if worlds_name in SETS else load_world_set(worlds_name)
     episodes = episodes or len(worlds)
-    data = collect(worlds_name, worlds, episodes, max_steps, seed, backend or Backend())
+    backend = backend or Backend()
+    data = collect(worlds_name, worlds, episodes, max_steps, seed, backend, ablation=ablation)
     metas = [worlds[int(w)].meta for w in data["world"]]
     sources, gt, poses = data["sources"], data["gt"], data["pose"].astype(float)
     scored = score_sources(sources, gt, poses, metas)
     plain = scored["gt"]["disagreement_vs_lidar"]
-    cal = scored["gt+noise (calibrated)"]["disagreement_vs_lidar"]
+    cal = scored[CALIBRATED]["disagreement_vs_lidar"]
     seeds = [episode_seed(DatasetSpec(seed=seed), i) for i in range(episodes)]
     report = {"meta": {"worlds": worlds_name, "episodes": episodes, "steps": int(len(gt)), "max_steps": max_steps,
                        "seed": seed, "episode_seeds": seeds,
                        "lidar_variants": {k: {"noise": v[0], "odometry": v[1]} for k, v in LIDAR_VARIANTS.items()},
                        "noise_model": default_noise_model().source},
               "goal": {"gt_vs_lidar": plain, "calibrated_vs_lidar": cal, "ratio": _div(cal, plain)},
-              "sources": scored, "real": real_section}
+              "sources": scored,
+              "ablation": ({**score_ablation(data["ablation"], gt, poses, metas),
+                            "setups": {k: asdict(v) for k, v in data["setups"].items()}} if ablation else None),
+              "models": model_table(loaded, data, worlds, episodes, backend),
+              "real": real_section}
     with atomic_output(out, folder=True) as tmp:
         write_json(tmp / "report.json", report)
         if real_section is not None:
@@ -308,8 +534,11 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
             (tmp / "twin").mkdir()
             save_world(twin, tmp / "twin")
         write_text(tmp / "report.html", report_html(report, sources, gt))
-        names = list(sources)
+        names, studied = list(sources), list(data["ablation"])
         with open(tmp / "episodes.npz", "wb") as f:
             np.savez_compressed(f, names=np.array(names), states=np.stack([sources[n] for n in names]), gt=gt,
+                                ablation_names=np.array(studied, dtype=str),
+                                ablation_states=np.stack([data["ablation"][n] for n in studied])
+                                if studied else np.zeros((0, *gt.shape), np.uint8),
                                 pose=data["pose"], world=data["world"], step=data["step"])
     return out

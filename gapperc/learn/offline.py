@@ -160,9 +160,13 @@ def save_checkpoint(model, out: str | Path, *, cfg: TrainConfig, metrics: dict, 
         torch.save({"arch": ARCH, "net": model.config, "train": asdict(cfg), "state_dict": model.state_dict()}, tmp)
     write_json(js, metrics)
     n_par = sum(p.numel() for p in model.parameters())
-    lines = [f"# {out.name}", "", f"Made by: `{command}`", "", "## Architecture", "", SelectorNet.__doc__.strip(),
-             "", f"{n_par:,} parameters.", "", "## Data", "", json.dumps(data, indent=1), "", "## Training config", "",
-             json.dumps(asdict(cfg), indent=1), "", "## Metrics (test worlds)", ""]
+    wall = metrics.get("train_wall_s")
+    took = [f"Trained in {wall:.0f} s ({cfg.epochs} epochs over {data.get('train_samples', '?')} samples) on "
+            f"{torch.get_num_threads()} CPU thread(s). The datasets are `gapperc build-dataset` of the specs below "
+            "(`datasets/*.toml`); rerunning the command on them reproduces the figures.", ""] if wall else []
+    lines = [f"# {out.name}", "", f"Made by: `{command}`", "", *took, "## Architecture", "",
+             SelectorNet.__doc__.strip(), "", f"{n_par:,} parameters.", "", "## Data", "", json.dumps(data, indent=1),
+             "", "## Training config", "", json.dumps(asdict(cfg), indent=1), "", "## Metrics (test worlds)", ""]
     for src, m in metrics["test"].items():
         lines.append(f"- {src} grids: width {m['width_error_cm']:.2f} cm, "
                      f"marker distance {m['marker_distance_error_m']:.3f} m, "

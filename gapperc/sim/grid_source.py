@@ -18,7 +18,7 @@ from gapperc.world.doorway import swing_leaves
 from gapperc.world.world import World
 
 if TYPE_CHECKING:  # the sensors stage is imported when a lidar source is made
-    from gapperc.sensors import Scan, Trajectory
+    from gapperc.sensors import NoiseConfig, OdometryNoise, Scan, SensorConfig, Trajectory
 
 LEAF_RESYNC_RAD = np.deg2rad(2.0)
 """A leaf that swung further than this is moved in the lidar's and ground truth's world too."""
@@ -103,24 +103,35 @@ class LidarGridSource(_LeafTracking):
     ``on_revolution`` (optional) gets every :class:`Revolution`, warm-up ones included: what a
     recorder writes."""
 
-    def __init__(self, noise: str = "default", odometry: str = "none", warmup: int = 5, seed: int = 0,
-                 on_revolution: Callable[[Revolution], None] | None = None):
+    def __init__(self, noise: str | NoiseConfig = "default", odometry: str | OdometryNoise = "none", warmup: int = 5,
+                 seed: int = 0, on_revolution: Callable[[Revolution], None] | None = None,
+                 sensor: SensorConfig | None = None, self_occlusion: bool = True):
+        """``noise`` and ``odometry``: a preset's name or the config itself; ``sensor`` (default
+        :class:`SensorConfig`) and ``self_occlusion`` (the robot's body blocks beams) as in
+        :class:`LidarSimulator`: what ``noise-report``'s ablation varies."""
         from gapperc.sensors import SensorConfig, odometry_preset, preset
 
-        self.sensor = SensorConfig()
-        self.noise = preset(noise)
-        self.odometry = odometry_preset(odometry)
+        self.sensor = sensor or SensorConfig()
+        self.noise = preset(noise) if isinstance(noise, str) else noise
+        self.odometry = odometry_preset(odometry) if isinstance(odometry, str) else odometry
+        self.self_occlusion = self_occlusion
         self.warmup, self.seed = warmup, seed
         self.on_revolution = on_revolution
 
+    def _simulator(self):
+        from gapperc.sensors import LidarSimulator
+
+        return LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, self_occlusion=self.self_occlusion,
+                              threads=1)
+
     def reset(self, world, sim, rng):
         from gapperc.perception import PerceptionStack
-        from gapperc.sensors import LidarSimulator, Trajectory
+        from gapperc.sensors import Trajectory
 
         self._base_world = self.world = world
         self._angles = np.zeros(len(sim.leaf_joints))
         self._seed = int(rng.integers(2**31))
-        self.lidar = LidarSimulator(world, self.sensor, self.noise, seed=self._seed, threads=1)
+        self.lidar = self._simulator()
         self.stack = PerceptionStack(sensor=self.sensor)
         self._drift = np.zeros(3)
         self._drift_dir = rng.uniform(-np.pi, np.pi)
@@ -143,10 +154,10 @@ class LidarGridSource(_LeafTracking):
         return drifted(pose6, self.odometry, self._odo, self._drift_dir)
 
     def observe(self, sim):
-        from gapperc.sensors import LidarSimulator, Trajectory
+        from gapperc.sensors import Trajectory
 
         if self.sync(sim):
-            self.lidar = LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, threads=1)
+            self.lidar = self._simulator()
         now = sim.pose6()
         t0, t1 = self._t0 + sim.time - CONTROL_DT, self._t0 + sim.time
         true = Trajectory(np.array([t0, t1]), np.stack([self._last, now]))
