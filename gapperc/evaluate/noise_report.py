@@ -348,7 +348,8 @@ def _heatmaps(sources: dict, gt: np.ndarray) -> str:
 def _fmt(v, pct=False) -> str:
     if v is None:
         return "–"
-    return f"{100 * v:.1f}" if pct else f"{v:.3f}"
+    text = f"{100 * v:.1f}" if pct else f"{v:.3f}"
+    return text[1:] if text.startswith("-") and not text.strip("-0.") else text  # no "-0.000"
 
 
 def report_html(report: dict, sources: dict, gt: np.ndarray) -> str:
