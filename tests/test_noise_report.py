@@ -116,6 +116,7 @@ def test_the_model_table_matches_a_dataset_and_evaluate_policy(report, tmp_path)
     """The offline model's cells equal its scores on a dataset built from the report's spec (zarr,
     another code path); the policy's cells equal ``evaluate-policy``'s."""
     from gapperc.dataset.torch_dataset import GapDataset
+    from gapperc.evaluate.noise_report import POLICY_SEED
     from gapperc.learn.offline import evaluate, load_checkpoint
 
     models = json.loads((report / "report.json").read_text())["models"]
@@ -131,7 +132,8 @@ def test_the_model_table_matches_a_dataset_and_evaluate_policy(report, tmp_path)
         got = models[OFFLINE]["test"][source]
         for k in ("tau_accuracy", "width_error_cm", "marker_angle_error_deg"):
             assert got[k] == pytest.approx(want[k], rel=1e-5), (source, k)
-    r = cli("evaluate-policy", POLICY, "--worlds", "smoke", "--episodes", "2", "--grid-source", "lidar")
+    r = cli("evaluate-policy", POLICY, "--worlds", "smoke", "--episodes", "2", "--grid-source", "lidar",
+            "--seed", str(POLICY_SEED))
     assert r.returncode == 0, r.stderr
     assert models[POLICY]["test"]["lidar"]["success_rate"] == json.loads(r.stdout)["success_rate"]
     assert set(models[POLICY]["test"]) == {"gt", "gt+noise (calibrated)", "lidar"}

@@ -3,7 +3,7 @@ figures of its ``STEM.metrics.json`` and ``STEM.md``: for when code downstream o
 behaviour stack under a selector, a grid source) has changed since it was trained. The weights and
 the training record stay as they were; the metrics gain a ``remeasured`` note of when and why.
 
-    .venv/bin/python tools/remeasure_card.py policies/selector_lidar.pt --why "..." [--workers 2]
+    .venv/bin/python tools/remeasure_card.py policies/selector_lidar.pt --why "..." [--workers 2] [--sources gt+noise]
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 from gapperc.files import write_json, write_text
 from gapperc.learn.cards import METRICS_HEADING, metrics_lines
-from gapperc.learn.online import OnlineConfig, measure_saved
+from gapperc.learn.online import MIX, OnlineConfig, measure_saved
 from gapperc.learn.policies import load_policy
 from gapperc.world import world_set
 
@@ -26,12 +26,15 @@ def main() -> None:
     ap.add_argument("policy", type=Path)
     ap.add_argument("--why", required=True)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--sources", nargs="+", choices=MIX, default=list(MIX),
+                    help="grid sources to measure again; the others keep their figures")
     args = ap.parse_args()
     cfg = replace(OnlineConfig(**load_policy(args.policy)[1]["train"]), workers=args.workers)
     metrics_path, card_path = args.policy.with_suffix(".metrics.json"), args.policy.with_suffix(".md")
     metrics = json.loads(metrics_path.read_text())
-    test = measure_saved(args.policy, cfg, world_set(cfg.eval_worlds), 0, 0, 0.0)["test"]
-    for src, m in test.items():
+    fresh = measure_saved(args.policy, cfg, world_set(cfg.eval_worlds), 0, 0, 0.0, args.sources)["test"]
+    test = {src: fresh.get(src, metrics["test"].get(src)) for src in MIX if src in fresh or src in metrics["test"]}
+    for src, m in fresh.items():
         before = metrics["test"].get(src, {}).get("success_rate")
         print(f"{args.policy.stem} {src}: {before if before is None else f'{before:.1%}'} -> {m['success_rate']:.1%}")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()

@@ -268,6 +268,10 @@ class _Steps:
 POLICY_SOURCES = {"gt": "gt", "gt+noise": CALIBRATED, "lidar": REFERENCE}
 """The environments' grid sources a policy is rolled out on, by the report's name for each."""
 
+POLICY_SEED = 10_000
+"""``evaluate-policy --seed`` of the policies' episodes: the one their model cards use (``TrainConfig.eval_seed``
+of a seed-0 run), so a cell reproduces its card."""
+
 
 def load_models(paths: list) -> list[dict]:
     """``{"path", "kind", "trained_on", "model"}`` of each checkpoint: an offline model (aux
@@ -302,7 +306,7 @@ def model_table(models: list[dict], data: dict, worlds, episodes: int, backend: 
     """Each model of :func:`load_models` on each test grid source. An offline model is scored on the
     report's own steps, with the grid each source gives the policy (τ accuracy, width error, ...);
     a PPO policy is rolled out ``episodes`` times on each of the environments' grid sources
-    (``evaluate-policy``, seed 0)."""
+    (``evaluate-policy --seed`` :data:`POLICY_SEED`)."""
     from gapperc.learn.offline import evaluate
     from gapperc.learn.policy_eval import evaluate_policy
 
@@ -314,7 +318,7 @@ def model_table(models: list[dict], data: dict, worlds, episodes: int, backend: 
             test = {}
             for env_source, name in POLICY_SOURCES.items():
                 res = evaluate_policy(m["path"], worlds=worlds, grid_source=env_source, episodes=episodes,
-                                      backend=backend)
+                                      seed=POLICY_SEED, backend=backend)
                 test[name] = {k: v for k, v in res.items()
                               if k not in ("episodes", "checkpoint", "grid_source", "kind")}
         out[m["path"]] = {"kind": m["kind"], "trained_on": m["trained_on"], "test": test}
@@ -419,19 +423,23 @@ def ablation_panel(ablation: dict | None) -> str:
 
 def models_panel(models: dict) -> str:
     """One row per checkpoint, one column per test grid source: τ accuracy and width error for the
-    offline models, success for the policies."""
+    supervised selectors, width and marker distance error for the aux regressors (whose τ head is
+    not trained), success for the policies."""
     if not models:
         return "<p>No checkpoints given: <code>--models policies/…</code> fills this table.</p>"
     names = list(dict.fromkeys(n for m in models.values() for n in m["test"]))
 
-    def cell(r):
+    def cell(r, kind):
         if r is None:
             return "–"
         if "success_rate" in r:
             return f"success {_fmt(r['success_rate'], True)} %"
+        if kind == "aux_regressor":
+            return f"w {r['width_error_cm']:.1f} cm, marker {r['marker_distance_error_m']:.2f} m"
         return f"τ {_fmt(r['tau_accuracy'])}, w {r['width_error_cm']:.1f} cm"
 
-    rows = [[html.escape(Path(p).stem), m["kind"], m["trained_on"] or "–", *(cell(m["test"].get(n)) for n in names)]
+    rows = [[html.escape(Path(p).stem), m["kind"], m["trained_on"] or "–",
+             *(cell(m["test"].get(n), m["kind"]) for n in names)]
             for p, m in models.items()]
     return ("<p>A model trained on one grid source (row) and tested on another (column). Offline models are scored "
             "on this report's steps with the grid each source gives the policy; policies are rolled out in the "
@@ -517,7 +525,7 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     cal = scored[CALIBRATED]["disagreement_vs_lidar"]
     seeds = [episode_seed(DatasetSpec(seed=seed), i) for i in range(episodes)]
     report = {"meta": {"worlds": worlds_name, "episodes": episodes, "steps": int(len(gt)), "max_steps": max_steps,
-                       "seed": seed, "episode_seeds": seeds,
+                       "seed": seed, "episode_seeds": seeds, "policy_seed": POLICY_SEED,
                        "lidar_variants": {k: {"noise": v[0], "odometry": v[1]} for k, v in LIDAR_VARIANTS.items()},
                        "noise_model": default_noise_model().source},
               "goal": {"gt_vs_lidar": plain, "calibrated_vs_lidar": cal, "ratio": _div(cal, plain)},

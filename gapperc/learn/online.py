@@ -394,13 +394,13 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     return metrics
 
 
-def measure_saved(policy: Path, cfg, worlds, it, step, wall_s) -> dict:
-    """The final measurement, of the saved policy, on every grid source, over ``cfg.workers`` processes
+def measure_saved(policy: Path, cfg, worlds, it, step, wall_s, sources=MIX) -> dict:
+    """The final measurement, of the saved policy, on each grid source, over ``cfg.workers`` processes
     (the same episodes as :func:`_measure`'s: each is a pure function of policy, world and seed)."""
     from gapperc.learn.policy_eval import evaluate_policy
 
     test = {}
-    for src in MIX:
+    for src in sources:
         res = evaluate_policy(policy, worlds=worlds, grid_source=src, episodes=cfg.eval_episodes,
                               seed=cfg.eval_seed, workers=cfg.workers, gap_policy=cfg.gap_policy or None,
                               stack=cfg.stack)
