@@ -1,7 +1,7 @@
 """Measure a committed PPO checkpoint again, on the episodes its card names, and rewrite the test
 figures of its ``STEM.metrics.json`` and ``STEM.md``: for when code downstream of the network (the
 behaviour stack under a selector, a grid source) has changed since it was trained. The weights and
-the training record stay as they were; the metrics gain a ``remeasured`` note of when and why.
+the training record stay as they were; the metrics gain a ``remeasured`` note of when, what and why, after any earlier ones.
 
     .venv/bin/python tools/remeasure_card.py policies/selector_lidar.pt --why "..." [--workers 2] [--sources gt+noise]
 """
@@ -39,13 +39,17 @@ def main() -> None:
         print(f"{args.policy.stem} {src}: {before if before is None else f'{before:.1%}'} -> {m['success_rate']:.1%}")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     metrics["test"] = test
-    metrics["remeasured"] = {"date": datetime.date.today().isoformat(), "commit": commit, "why": args.why}
-    # the card's Metrics section: its figure lines replaced, an earlier re-measure note dropped, the rest kept
+    earlier = metrics.get("remeasured", [])
+    earlier = [earlier] if isinstance(earlier, dict) else earlier
+    metrics["remeasured"] = [*earlier, {"date": datetime.date.today().isoformat(), "commit": commit,
+                                        "sources": sorted(fresh), "why": args.why}]
+    # the card's Metrics section: its figure lines replaced, one note per re-measure (oldest first), the rest kept
     head, _, rest = card_path.read_text().partition(METRICS_HEADING + "\n\n")
     kept = [p for p in rest.rstrip("\n").split("\n\n")[1:] if not p.startswith("Re-measured")]
-    note = f"Re-measured on {metrics['remeasured']['date']} at commit {commit}: {args.why}"
+    notes = [f"Re-measured on {r['date']} at commit {r['commit']} ({', '.join(r.get('sources', MIX))}): {r['why']}"
+             for r in metrics["remeasured"]]
     write_json(metrics_path, metrics)
-    write_text(card_path, head + METRICS_HEADING + "\n\n" + "\n\n".join(["\n".join(metrics_lines(test)), note, *kept])
+    write_text(card_path, head + METRICS_HEADING + "\n\n" + "\n\n".join(["\n".join(metrics_lines(test)), *notes, *kept])
                + "\n")
 
 

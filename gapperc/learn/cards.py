@@ -47,7 +47,10 @@ METRICS_HEADING = "## Metrics (test doorways)"
 
 def metrics_lines(test: dict) -> list[str]:
     """The card's lines of test figures, one per grid source of ``test`` (metrics.json's "test")."""
-    return [f"- `{src}` grids: success {m['success_rate']:.1%}, mean time {m['mean_time_s'] or 0:.1f} s, "
+    def mean_time(t):
+        return "– (no success)" if t is None else f"{t:.1f} s"
+
+    return [f"- `{src}` grids: success {m['success_rate']:.1%}, mean time {mean_time(m['mean_time_s'])}, "
             f"failures {m['failures'] or 'none'}" for src, m in test.items()]
 
 
