@@ -1,7 +1,8 @@
 """Measure a committed PPO checkpoint again, on the episodes its card names, and rewrite the test
 figures of its ``STEM.metrics.json`` and ``STEM.md``: for when code downstream of the network (the
 behaviour stack under a selector, a grid source) has changed since it was trained. The weights and
-the training record stay as they were; the metrics gain a ``remeasured`` note of when, what and why, after any earlier ones.
+the training record stay as they were; the metrics gain a ``remeasured`` note of when, what and why,
+after any earlier ones.
 
     .venv/bin/python tools/remeasure_card.py policies/selector_lidar.pt --why "..." [--workers 2] [--sources gt+noise]
 """
