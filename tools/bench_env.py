@@ -63,7 +63,7 @@ def main() -> None:
     out["ratio_vector_gt_noise_vs_gt"] = out["vector32_w2_gt+noise_steps_per_s"] / out["vector32_w2_gt_steps_per_s"]
     for k, v in out.items():
         if k != "bench":
-            print(f"{k:38s} {v:12,.0f}")
+            print(f"{k:38s} {v:12.3f}" if k.startswith("ratio") else f"{k:38s} {v:12,.0f}")
     print(json.dumps({k: (round(v, 3) if k.startswith("ratio") else round(v) if isinstance(v, float) else v)
                       for k, v in out.items()}))
 
