@@ -533,8 +533,10 @@ def evaluate_policy(
     gap_policy: Optional[Path] = typer.Option(None, help="Selector: the gap policy underneath (default: its own)."),
     stack: Optional[str] = typer.Option(None, help="Selector: the behaviour stack, stack or go_to_goal (default: "
                                                     "its own)."),
+    sampled: bool = typer.Option(False, "--sampled", help="Actions drawn from the policy (seeded per episode) "
+                                                         "instead of its mean or most likely τ."),
 ) -> None:
-    """Roll a trained policy out with deterministic actions; print one JSON line of its success."""
+    """Roll a trained policy out (deterministic actions unless --sampled); print one JSON line of its success."""
     import json
 
     from gapperc.learn.policy_eval import evaluate_policy as run
@@ -542,7 +544,7 @@ def evaluate_policy(
 
     res = run(checkpoint, worlds=world_set(worlds), grid_source=grid_source, episodes=episodes, seed=seed,
               backend=_backend(backend, workers, address), gap_policy=str(gap_policy) if gap_policy else None,
-              stack=stack)
+              stack=stack, sampled=sampled)
     typer.echo(json.dumps(res, allow_nan=False))
 
 

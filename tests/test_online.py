@@ -183,6 +183,34 @@ def test_evaluate_policy_prints_one_json_line_that_replays(tiny_policy):
     assert json.loads(b.stdout) == res  # the same episodes in any worker count
 
 
+def test_sampled_actions_replay_and_collapse_to_the_mean_when_the_spread_does(tiny_policy, tmp_path):
+    """``--sampled`` draws actions from the policy, the same draws for the same seed; with the
+    policy's spread shrunk to nothing its episodes are the deterministic ones, step for step, while
+    with the trained spread they are not."""
+    import torch
+    from helpers import cli
+
+    from gapperc.learn.policies import load_policy, save_policy
+
+    def run(path, *extra):
+        r = cli("evaluate-policy", path, "--worlds", "smoke", "--episodes", "2", "--seed", "4", *extra)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)
+
+    def trace(res):
+        return [(e["steps"], round(e["episode_return"], 6), e["contact_steps"]) for e in res["episodes"]]
+
+    pt = tiny_policy.with_suffix(".pt")
+    sampled = run(pt, "--sampled")
+    assert sampled["actions"] == "sampled" and run(pt, "--sampled") == sampled
+    assert trace(sampled) != trace(run(pt))
+    net, ck = load_policy(pt)
+    with torch.no_grad():
+        net.log_std.fill_(-30.0)
+    narrow = save_policy(net, tmp_path / "narrow.pt", train=ck["train"], info=ck["info"])
+    assert trace(run(narrow, "--sampled")) == trace(run(narrow))
+
+
 def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
     from helpers import cli, digest, refused
 

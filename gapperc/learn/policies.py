@@ -64,6 +64,18 @@ def greedy_action(net, obs: dict) -> np.ndarray:
     return net.greedy(dist)[0].numpy().astype(np.float32).reshape(-1)
 
 
+@torch.no_grad()
+def sampled_action(net, obs: dict, gen) -> np.ndarray:
+    """An action drawn from ``net``'s distribution with the torch generator ``gen`` (reproducible
+    per seed): the gap policy's Gaussian [v, w] clipped to [-1, 1], or the selector's τ ~ Bernoulli."""
+    dist, _, _ = net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "goal") if k in obs}, batched=False))
+    if isinstance(dist, torch.distributions.Normal):
+        a = (dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)).clamp(-1, 1)
+    else:
+        a = (torch.rand(dist.probs.shape, generator=gen) < dist.probs).float()
+    return a[0].numpy().astype(np.float32).reshape(-1)
+
+
 class PolicyController:
     """A trained gap policy as the selection env's gap behaviour: ``f(obs, ctx) -> [v, w]``, from the
     grid and state alone (``ctx`` is privileged and ignored). In a worker process of a vector env it

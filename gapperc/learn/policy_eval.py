@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from gapperc.errors import ConfigError
-from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy
+from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy, sampled_action
 from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.physics import CONTROL_DT
 
@@ -67,15 +67,20 @@ def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str
                                  behaviour_stack=stack)
 
 
-def run_episode(net, env, episode: int, seed: int) -> EpisodeResult:
-    """One deterministic episode of ``net`` in ``env`` on world ``episode % len(env.worlds)``."""
+def run_episode(net, env, episode: int, seed: int, sampled: bool = False) -> EpisodeResult:
+    """One episode of ``net`` in ``env`` on world ``episode % len(env.worlds)``: deterministic
+    actions, or with ``sampled`` actions drawn from the policy with a generator seeded by the
+    episode's seed (the same seed, the same draws)."""
+    import torch
+
     s = derived_seed(seed, episode)
+    gen = torch.Generator().manual_seed(s) if sampled else None
     wi = episode % len(env.worlds)
     obs, info = env.reset(seed=s, options={"world_index": wi})
     trail, contacts, ret, gap_steps = [env.sim.pose2d()[:2]], 0, 0.0, 0
     term = trunc = False
     while not (term or trunc):
-        obs, r, term, trunc, info = env.step(greedy_action(net, obs))
+        obs, r, term, trunc, info = env.step(sampled_action(net, obs, gen) if sampled else greedy_action(net, obs))
         ret += float(r)
         contacts += env.sim.contacts_with() > 0
         gap_steps += bool(info.get("gap_behaviour", net.kind == "gap_policy"))
@@ -105,22 +110,24 @@ _EVAL: dict = {}
 """Per process: the measured network, its env and the run's seed (:func:`_init_eval`)."""
 
 
-def _init_eval(net, kind: str, worlds, grid_source: str, gap_net, stack, seed: int) -> None:
+def _init_eval(net, kind: str, worlds, grid_source: str, gap_net, stack, seed: int, sampled: bool) -> None:
     import torch
 
     torch.set_num_threads(1)
-    _EVAL.update(net=net, seed=seed, env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack))
+    _EVAL.update(net=net, seed=seed, sampled=sampled,
+                 env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack))
 
 
 def _episode(e: int) -> EpisodeResult:
-    return run_episode(_EVAL["net"], _EVAL["env"], e, _EVAL["seed"])
+    return run_episode(_EVAL["net"], _EVAL["env"], e, _EVAL["seed"], _EVAL["sampled"])
 
 
 def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30, seed: int = 0, workers: int = 1,
                     gap_policy=None, stack: str | None = None, backend: Backend | None = None,
-                    progress=None) -> dict:
+                    progress=None, sampled: bool = False) -> dict:
     """Roll the policy in checkpoint ``path`` out for ``episodes`` episodes (episode k on world
-    k mod len(worlds), seed from (``seed``, k)), deterministic actions. A selector runs over the
+    k mod len(worlds), seed from (``seed``, k)), deterministic actions (``sampled``: drawn from the
+    policy, reproducibly per seed; a selector's gap policy stays deterministic). A selector runs over the
     gap policy in ``gap_policy`` and the behaviour ``stack`` (default: those its training used; no
     gap policy there: the scripted one). One task an episode, on ``backend`` (default: ``workers``
     local processes); the networks travel with the tasks, so a cluster needs none of the files.
@@ -135,11 +142,12 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
     gap_net = load_policy(gap_policy, "gap_policy")[0] if ck["kind"] != "gap_policy" and gap_policy else None
     results: list = [None] * episodes
     with run_tasks(_episode, range(episodes), backend or Backend("local", workers), init=_init_eval,
-                   init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed)) as done:
+                   init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed, sampled)) as done:
         for e, r in done:
             results[e] = r
             if progress is not None:
                 progress(1)
     out = {"checkpoint": str(path), "kind": ck["kind"], "grid_source": grid_source, "seed": seed,
+           "actions": "sampled" if sampled else "deterministic",
            **summarise(results), "episodes": [asdict(r) for r in results]}
     return out
