@@ -54,22 +54,32 @@ def local(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """A one-node Ray cluster of 2 CPUs on the loopback address, killed with its process group (a
-    graceful ``ray stop`` takes half a minute)."""
+    graceful ``ray stop`` takes half a minute). A head that exits while starting (it has, once, on a
+    fresh machine) is started again on another port, three tries; its log says why."""
     ray = Path(sys.executable).parent / "ray"
-    port = free_port()
-    head = subprocess.Popen([str(ray), "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
-                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV, start_new_session=True)
-    address = f"127.0.0.1:{port}"
-    try:
+    log = tmp_path_factory.mktemp("ray") / "head.log"
+    for _ in range(3):
+        port = free_port()
+        with log.open("ab") as sink:
+            head = subprocess.Popen([str(ray), "start", "--head", "--block", "--node-ip-address=127.0.0.1",
+                                     f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                                     "--disable-usage-stats"],
+                                    stdout=sink, stderr=sink, env=ENV, start_new_session=True)
         for _ in range(600):
             try:
                 socket.create_connection(("127.0.0.1", port), timeout=1).close()
                 break
             except OSError:
-                assert head.poll() is None, "ray start --head exited"
+                if head.poll() is not None:
+                    break
                 time.sleep(0.1)
-        yield address
+        if head.poll() is None:
+            break
+        time.sleep(2)
+    else:
+        pytest.fail("ray start --head exited three times: " + log.read_text()[-2000:])
+    try:
+        yield f"127.0.0.1:{port}"
     finally:
         os.killpg(head.pid, signal.SIGKILL)
         head.wait(60)
