@@ -269,7 +269,7 @@ POLICY_SOURCES = {"gt": "gt", "gt+noise": CALIBRATED, "lidar": REFERENCE}
 """The environments' grid sources a policy is rolled out on, by the report's name for each."""
 
 POLICY_SEED = 10_000
-"""``evaluate-policy --seed`` of the policies' episodes: the one their model cards use (``TrainConfig.eval_seed``
+"""``evaluate-policy --seed`` of the policies' episodes: the one their model cards use (``OnlineConfig.eval_seed``
 of a seed-0 run), so a cell reproduces its card."""
 
 

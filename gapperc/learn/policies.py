@@ -56,19 +56,23 @@ def as_tensors(obs: dict, batched: bool = True) -> dict:
     return {k: torch.from_numpy(np.ascontiguousarray(v if batched else np.asarray(v)[None])) for k, v in obs.items()}
 
 
+def _action_dist(net, obs: dict):
+    """``net``'s action distribution for one observation (batch of one)."""
+    return net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "goal") if k in obs}, batched=False))[0]
+
+
 @torch.no_grad()
 def greedy_action(net, obs: dict) -> np.ndarray:
     """The deterministic action of ``net`` for one observation: the gap policy's mean [v, w] clipped
     to [-1, 1], or the selector's τ ∈ {0, 1}."""
-    dist, _, _ = net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "goal") if k in obs}, batched=False))
-    return net.greedy(dist)[0].numpy().astype(np.float32).reshape(-1)
+    return net.greedy(_action_dist(net, obs))[0].numpy().astype(np.float32).reshape(-1)
 
 
 @torch.no_grad()
 def sampled_action(net, obs: dict, gen) -> np.ndarray:
     """An action drawn from ``net``'s distribution with the torch generator ``gen`` (reproducible
     per seed): the gap policy's Gaussian [v, w] clipped to [-1, 1], or the selector's τ ~ Bernoulli."""
-    dist, _, _ = net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "goal") if k in obs}, batched=False))
+    dist = _action_dist(net, obs)
     if isinstance(dist, torch.distributions.Normal):
         a = (dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)).clamp(-1, 1)
     else:
