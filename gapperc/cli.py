@@ -441,13 +441,13 @@ def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overw
         claim_output(path, inputs=[data, test_data], overwrite=overwrite, what="checkpoint")
     cfg = TrainConfig(mode=mode, grid_source=grid_source, epochs=epochs, seed=seed)
     ds = GapDataset(data, grid_source)
-    GapDataset(test_data, "gt")
+    test_ds = GapDataset(test_data, "gt")  # a bad test folder is refused before training
     t0 = time.monotonic()
     model, losses = train(ds, cfg, progress=lambda e, loss: typer.echo(f"epoch {e + 1}/{epochs}: loss {loss:.4f}"))
     wall_s = time.monotonic() - t0
     test = {src: evaluate(model, GapDataset(test_data, src)) for src in ("gt", "lidar")}
     metrics = {"train_losses": losses, "train_wall_s": round(wall_s, 1), "train": evaluate(model, ds), "test": test}
-    specs = {"train_spec": ds.manifest["spec"], "test_spec": GapDataset(test_data).manifest["spec"]}
+    specs = {"train_spec": ds.manifest["spec"], "test_spec": test_ds.manifest["spec"]}
     path = save_checkpoint(model, out, cfg=cfg, metrics=metrics, command=command,
                            data={"train": str(data), "test": str(test_data), "train_samples": len(ds), **specs})
     for src, m in test.items():

@@ -277,27 +277,20 @@ def load_models(paths: list) -> list[dict]:
     """``{"path", "kind", "trained_on", "model"}`` of each checkpoint: an offline model (aux
     regressor, supervised selector; ``model`` loaded) or a PPO policy (``model`` None: its
     episodes load it). ConfigError for a file that is neither, before anything is rolled out."""
-    import torch
-
     from gapperc.learn.networks import ARCH
-    from gapperc.learn.offline import load_checkpoint
-    from gapperc.learn.policies import load_policy
+    from gapperc.learn.offline import read_checkpoint, selector_from
+    from gapperc.learn.policies import policy_from
 
     out = []
     for path in map(str, paths):
-        try:
-            ck = torch.load(path, map_location="cpu", weights_only=False)
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such checkpoint") from None
-        except Exception as err:  # torch raises many types for a bad file
-            raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
+        ck = read_checkpoint(path)
         train = ck.get("train", {}) if isinstance(ck, dict) else {}
         if isinstance(ck, dict) and ck.get("arch") == ARCH:
             kind = "aux_regressor" if train.get("mode") == "aux" else "selector_supervised"
             out.append({"path": path, "kind": kind, "trained_on": train.get("grid_source"),
-                        "model": load_checkpoint(path)})
+                        "model": selector_from(ck, path)})
         else:
-            kind = load_policy(path)[1]["kind"]
+            kind = policy_from(ck, path)[1]["kind"]
             out.append({"path": path, "kind": kind, "trained_on": train.get("grid_source"), "model": None})
     return out
 
@@ -438,7 +431,7 @@ def models_panel(models: dict) -> str:
             return f"w {r['width_error_cm']:.1f} cm, marker {r['marker_distance_error_m']:.2f} m"
         return f"τ {_fmt(r['tau_accuracy'])}, w {r['width_error_cm']:.1f} cm"
 
-    rows = [[html.escape(Path(p).stem), m["kind"], m["trained_on"] or "–",
+    rows = [[Path(p).stem, m["kind"], m["trained_on"] or "–",
              *(cell(m["test"].get(n), m["kind"]) for n in names)]
             for p, m in models.items()]
     return ("<p>A model trained on one grid source (row) and tested on another (column). Offline models are scored "

@@ -176,14 +176,25 @@ def save_checkpoint(model, out: str | Path, *, cfg: TrainConfig, metrics: dict, 
     return pt
 
 
-def load_checkpoint(path: str | Path) -> SelectorNet:
+def read_checkpoint(path: str | Path):
+    """The object a ``.pt`` file holds (any gapperc checkpoint), or one ConfigError line."""
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such checkpoint") from None
     except Exception as err:  # torch raises many types for a bad file
         raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
+
+
+def selector_from(ck, path: str | Path) -> SelectorNet:
+    """The :class:`SelectorNet` (eval mode) of checkpoint ``ck`` read from ``path``."""
     if not isinstance(ck, dict) or ck.get("arch") != ARCH:
         arch = ck.get("arch") if isinstance(ck, dict) else "?"
         raise ConfigError(f"{path}: a checkpoint of another architecture ({arch}), expected {ARCH}")
     model = SelectorNet(**ck["net"])
     model.load_state_dict(ck["state_dict"])
     return model.eval()
+
+
+def load_checkpoint(path: str | Path) -> SelectorNet:
+    return selector_from(read_checkpoint(path), path)

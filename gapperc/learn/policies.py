@@ -11,7 +11,7 @@ import torch
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output
 from gapperc.learn.networks import ARCH, POLICIES, SupervisedSelector
-from gapperc.learn.offline import load_checkpoint
+from gapperc.learn.offline import read_checkpoint, selector_from
 
 FORMAT = "gapperc.policy/1"
 
@@ -30,16 +30,16 @@ def load_policy(path: str | Path, kind: str | None = None):
     policy, or the supervised selector (``train selector --supervised``) behind the same interface.
     ``kind`` (``gap_policy``, ``selector_rl``, ``selector_supervised``) refuses a checkpoint of
     another kind with a ConfigError."""
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such checkpoint") from None
-    except Exception as err:  # torch raises many types for a bad file
-        raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
+    return policy_from(read_checkpoint(path), path, kind)
+
+
+def policy_from(ck, path: str | Path, kind: str | None = None):
+    """:func:`load_policy` of checkpoint ``ck``, already read from ``path`` (its weights taken out)."""
     if isinstance(ck, dict) and ck.get("arch") == ARCH and ck.get("train", {}).get("mode") == "selector":
         if kind not in (None, SupervisedSelector.kind):
             raise ConfigError(f"{path}: a supervised selector checkpoint, expected a {kind}")
-        return SupervisedSelector(load_checkpoint(path)).eval(), {"kind": SupervisedSelector.kind, "train": ck["train"]}
+        net = SupervisedSelector(selector_from(ck, path)).eval()
+        return net, {"kind": SupervisedSelector.kind, "train": ck["train"]}
     if not isinstance(ck, dict) or ck.get("format") != FORMAT or ck.get("kind") not in POLICIES:
         what = ck.get("arch") or ck.get("kind") if isinstance(ck, dict) else None
         raise ConfigError(f"{path}: not a gapperc policy checkpoint ({what or 'unknown content'}); "
