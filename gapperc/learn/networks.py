@@ -6,6 +6,7 @@ policy (Bernoulli τ) and value, with the auxiliary head trained jointly (or wit
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 ARCH = "gapperc.SelectorNet/1"
@@ -69,6 +70,20 @@ def policy_trunk() -> nn.Sequential:
     )
 
 
+def pooled_grid(grid: torch.Tensor) -> torch.Tensor:
+    """(B, 1, 80, 80) grid in {0, 1} → (B, 1, 40, 40) float, :func:`policy_trunk`'s weightless first
+    step (2x2 mean), channels-last. The trainer computes it once per sample (key ``grid_pooled``)
+    rather than once per epoch."""
+    return F.avg_pool2d(grid.float(), 2).contiguous(memory_format=torch.channels_last)
+
+
+def trunk_features(trunk: nn.Sequential, obs: dict) -> torch.Tensor:
+    """:func:`policy_trunk` on ``obs["grid"]``, or on ``obs["grid_pooled"]`` (:func:`pooled_grid`)."""
+    if "grid_pooled" in obs:
+        return trunk[1:](obs["grid_pooled"])
+    return trunk(obs["grid"].float())
+
+
 class GapActorCritic(nn.Module):
     """The gap behaviour policy: grid (B, 1, 80, 80) uint8 in {0, 1} and state (B, 5, 7) → action
     mean (B, 2) (normalised [v, w], the env clips to [-1, 1]), a state-independent log std (2,), and
@@ -89,8 +104,7 @@ class GapActorCritic(nn.Module):
         self.config = {"width": width, "head": head, "log_std_init": log_std_init}
 
     def features(self, obs: dict) -> torch.Tensor:
-        grid = obs["grid"].float()
-        return torch.cat([self.grid_fc(self.trunk(grid)), obs["state"].flatten(1)], dim=1)
+        return torch.cat([self.grid_fc(trunk_features(self.trunk, obs)), obs["state"].flatten(1)], dim=1)
 
     def forward(self, obs: dict):
         """(mean (B, 2), log_std (2,), value (B,))."""
@@ -140,7 +154,7 @@ class SelectorActorCritic(nn.Module):
 
     def forward(self, obs: dict):
         """(τ logit (B,), value (B,), aux (B, 5) or None)."""
-        f = self.trunk(obs["grid"].float())
+        f = trunk_features(self.trunk, obs)
         extra = torch.cat([obs["state"].flatten(1), obs["goal"]], dim=1)
         h = self.joint(torch.cat([self.grid_fc(f), extra], dim=1))
         aux = self.aux_head(torch.cat([f, extra], dim=1)) if self.aux_head is not None else None

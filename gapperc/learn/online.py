@@ -26,7 +26,7 @@ from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_text
 from gapperc.learn import ppo
-from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
+from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_grid
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import as_tensors, gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import GRID_SOURCES, STACKS, derived_seed
@@ -71,6 +71,11 @@ class OnlineConfig:
     max_grad_norm: float = 0.5
     log_std_init: float = -0.5
     """Gap policy: initial log standard deviation of its actions (std 0.61 of the [-1, 1] range)."""
+    log_std_final: float | None = None
+    """Gap policy: a ceiling on the learned log std that falls linearly from ``log_std_init`` to this
+    over ``anneal_steps`` (or ``steps``), so that the mean action alone, deterministic, gets through:
+    a memoryless deterministic policy that jams holds its observation and so its action (None: no
+    ceiling)."""
     aux: bool = True
     """Selector: train the auxiliary head jointly (False: the ablation, no head)."""
     aux_weight: float = 1.0
@@ -104,6 +109,9 @@ class OnlineConfig:
             raise ConfigError(f"unknown evaluation grid source {bad[0]!r}; known: {', '.join(MIX)}")
         if self.stack not in STACKS:
             raise ConfigError(f"unknown behaviour stack {self.stack!r}; known: {', '.join(STACKS)}")
+        if self.log_std_final is not None and self.log_std_final > self.log_std_init:
+            raise ConfigError(f"log_std_final ({self.log_std_final}) must be at most log_std_init "
+                              f"({self.log_std_init}): it is a falling ceiling")
         if self.anneal_steps < 0:
             raise ConfigError(f"anneal_steps must be >= 0, got {self.anneal_steps}")
         if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
@@ -142,18 +150,29 @@ def run_paths(out: str | Path) -> dict[str, Path]:
 
 
 def make_net(cfg: OnlineConfig):
-    """Fresh weights from ``cfg.seed``, or those of ``cfg.init``."""
+    """Fresh weights from ``cfg.seed``, or those of ``cfg.init``, channels-last: oneDNN's convolution
+    backward is about a third faster so on this trunk (tools/bench_train.py). A policy saved from it
+    loads into the default layout; the two may differ in the last float bits."""
     torch.manual_seed(cfg.seed)
     if cfg.init:
-        net, _ = load_policy(cfg.init, cfg.kind)
-        return net.train()
-    return GapActorCritic(log_std_init=cfg.log_std_init) if cfg.task == "gap" else SelectorActorCritic(aux=cfg.aux)
+        net = load_policy(cfg.init, cfg.kind)[0].train()
+    else:
+        net = GapActorCritic(log_std_init=cfg.log_std_init) if cfg.task == "gap" else SelectorActorCritic(aux=cfg.aux)
+    return net.to(memory_format=torch.channels_last)
 
 
 def learning_rate(cfg: OnlineConfig, step: int) -> float:
     if not cfg.anneal_steps:
         return cfg.lr
     return cfg.lr * max(0.1, 1.0 - step / cfg.anneal_steps)
+
+
+def log_std_ceiling(cfg: OnlineConfig, step: int) -> float | None:
+    """The gap policy's log std ceiling after ``step`` steps (None: none)."""
+    if cfg.log_std_final is None or cfg.task != "gap":
+        return None
+    frac = min(1.0, step / (cfg.anneal_steps or cfg.steps))
+    return cfg.log_std_init + frac * (cfg.log_std_final - cfg.log_std_init)
 
 
 def make_train_env(cfg: OnlineConfig, worlds):
@@ -234,8 +253,10 @@ def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> Rol
 
 
 def flatten(buf: Rollout, adv: np.ndarray, ret: np.ndarray) -> dict:
+    """The rollout as one flat batch for ``ppo.update``, the grids pooled once (``grid_pooled``)."""
     T, N = buf.reward.shape
     out = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in buf.obs.items()}
+    out["grid_pooled"] = pooled_grid(out.pop("grid"))
     out.update(action=torch.from_numpy(buf.action.reshape(T * N, -1)), logp=torch.from_numpy(buf.logp.reshape(-1)),
                adv=torch.from_numpy(adv.reshape(-1)), ret=torch.from_numpy(ret.reshape(-1)),
                aux=torch.from_numpy(buf.aux.reshape(T * N, 5)))
@@ -354,10 +375,14 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
                                clip=cfg.clip, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
                                max_grad_norm=cfg.max_grad_norm, generator=gen, aux_loss=aux_fn,
                                aux_weight=cfg.aux_weight)
-            t2 = time.monotonic()
             it += 1
             n = cfg.envs * cfg.n_steps
             step += n
+            ceiling = log_std_ceiling(cfg, step)
+            if ceiling is not None:
+                with torch.no_grad():
+                    net.log_std.clamp_(max=ceiling)
+            t2 = time.monotonic()
             wall_s += t2 - t0
             recent = (recent + [e["success"] for e in buf.episodes])[-200:]
             row = {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "lr": opt.param_groups[0]["lr"],
