@@ -270,3 +270,37 @@ def test_worker_count_does_not_change_the_weights(tmp_path):
         claim_run(tmp_path / name, resume=False, overwrite=False)
         train_online(_tiny(tmp_path, steps=80, workers=workers), tmp_path / name)
     assert _weights(tmp_path / "one.pt") == _weights(tmp_path / "two.pt")
+
+
+def test_pooled_grid_and_channels_last_give_the_default_layouts_outputs():
+    from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_grid
+
+    gen = torch.Generator().manual_seed(3)
+    grid = (torch.rand(6, 1, 80, 80, generator=gen) < 0.3).to(torch.uint8)
+    obs = {"grid": grid, "state": torch.randn(6, 5, 7, generator=gen), "goal": torch.randn(6, 2, generator=gen)}
+    by_hand = grid.numpy().reshape(6, 1, 40, 2, 40, 2).mean(axis=(3, 5))
+    assert np.array_equal(pooled_grid(grid).numpy(), by_hand)
+    for cls in (GapActorCritic, SelectorActorCritic):
+        torch.manual_seed(0)
+        net = cls().eval()
+        fast = cls().eval()
+        fast.load_state_dict(net.state_dict())
+        fast = fast.to(memory_format=torch.channels_last)
+        with torch.no_grad():
+            ref = net(obs)
+            out = fast({**{k: v for k, v in obs.items() if k != "grid"}, "grid_pooled": pooled_grid(grid)})
+        for a, b in zip(ref, out):
+            if a is not None and a.ndim:
+                assert torch.allclose(a, b, atol=1e-5), cls.__name__
+
+
+def test_log_std_ceiling_falls_to_log_std_final(tmp_path):
+    from gapperc.learn.online import claim_run, log_std_ceiling, train_online
+
+    cfg = _tiny(tmp_path, log_std_init=0.0, log_std_final=-1.0, steps=120)
+    assert [log_std_ceiling(cfg, s) for s in (0, 60, 120, 240)] == [0.0, -0.5, -1.0, -1.0]
+    claim_run(tmp_path / "p", resume=False, overwrite=False)
+    train_online(cfg, tmp_path / "p")
+    ck = torch.load(tmp_path / "p.pt", map_location="cpu", weights_only=False)
+    # a few Adam steps from 0 move the learned log std by far less than 1: the ceiling holds it
+    assert ck["state_dict"]["log_std"].tolist() == [-1.0, -1.0]
