@@ -304,3 +304,12 @@ def test_log_std_ceiling_falls_to_log_std_final(tmp_path):
     ck = torch.load(tmp_path / "p.pt", map_location="cpu", weights_only=False)
     # a few Adam steps from 0 move the learned log std by far less than 1: the ceiling holds it
     assert ck["state_dict"]["log_std"].tolist() == [-1.0, -1.0]
+
+
+def test_a_committed_run_saved_before_the_newer_fields_still_resumes():
+    from gapperc.config import build_config
+    from gapperc.learn.online import OnlineConfig, load_state, run_paths
+
+    cfg = build_config(OnlineConfig, "policies/gap_policy_gt.toml")
+    state = load_state(run_paths("policies/gap_policy_gt")["state"], cfg)
+    assert "log_std_final" not in state["config"] and state["global_step"] == 501_120

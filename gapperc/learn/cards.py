@@ -54,6 +54,15 @@ def metrics_lines(test: dict) -> list[str]:
             f"failures {m['failures'] or 'none'}" for src, m in test.items()]
 
 
+def _ceiling_sentence(cfg) -> str:
+    if getattr(cfg, "log_std_final", None) is None:
+        return ""
+    end = cfg.anneal_steps or cfg.steps
+    return (f" Its action log std was held under a ceiling falling from {cfg.log_std_init} to {cfg.log_std_final} "
+            f"between steps {cfg.sharpen_from:,} and {end:,} (`log_std_final`), so that the mean action, which the "
+            f"deterministic policy runs, gets through alone.")
+
+
 def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command: str) -> None:
     net_doc = inspect.cleandoc((GapActorCritic if cfg.task == "gap" else SelectorActorCritic).__doc__)
     write_json(paths["metrics"], metrics)
@@ -64,7 +73,8 @@ def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command:
              f"{metrics['steps']:,} environment steps in {metrics['iterations']} iterations, "
              f"{metrics['train_wall_s']:.0f} s of training wall time (measurements excluded) on this machine "
              f"({cfg.workers} worker process(es), {cfg.threads} learner threads)."
-             + (f" Fine-tuned from `{cfg.init}` (see its card for how that was trained)." if cfg.init else ""), "",
+             + (f" Fine-tuned from `{cfg.init}` (see its card for how that was trained)." if cfg.init else "")
+             + _ceiling_sentence(cfg), "",
              f"![training curve]({paths['curve'].name})", "", "## Data", "",
              f"Trained on the `{cfg.worlds}` world set with `{cfg.grid_source}` grids; measured on the "
              f"`{cfg.eval_worlds}` doorways, deterministic actions, the episodes of "
@@ -75,5 +85,6 @@ def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command:
              METRICS_HEADING, "", *metrics_lines(metrics["test"])]
     if metrics.get("time_to_90"):
         lines += ["", "Time to 90 % test success: " + ", ".join(
-            f"`{s}` {v['step']:,} steps / {v['wall_s']:.0f} s" for s, v in metrics["time_to_90"].items())]
+            f"`{s}` {v['step']:,} steps / {v['wall_s']:.0f} s" for s, v in metrics["time_to_90"].items())
+            + (f" (of this fine-tune, after the training of `{cfg.init}`)" if cfg.init else "")]
     write_text(paths["card"], "\n".join(lines) + "\n")

@@ -38,6 +38,9 @@ MIX = GRID_SOURCES
 RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sources")
 """Fields a resumed run may change: how long it runs, how often it saves and measures."""
 
+NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0}
+"""Fields added after runs were saved, with the values that reproduce those runs: their checkpoints resume."""
+
 
 @dataclass(frozen=True)
 class OnlineConfig:
@@ -72,10 +75,12 @@ class OnlineConfig:
     log_std_init: float = -0.5
     """Gap policy: initial log standard deviation of its actions (std 0.61 of the [-1, 1] range)."""
     log_std_final: float | None = None
-    """Gap policy: a ceiling on the learned log std that falls linearly from ``log_std_init`` to this
-    over ``anneal_steps`` (or ``steps``), so that the mean action alone, deterministic, gets through:
-    a memoryless deterministic policy that jams holds its observation and so its action (None: no
-    ceiling)."""
+    """Gap policy: a ceiling on the learned log std that falls linearly from ``log_std_init`` (at
+    ``sharpen_from`` steps) to this (at ``anneal_steps``, or ``steps``), so that the mean action alone,
+    deterministic, gets through: a memoryless deterministic policy that jams holds its observation
+    and so its action (None: no ceiling)."""
+    sharpen_from: int = 0
+    """Steps before the log std ceiling starts to fall: exploration first, then precision."""
     aux: bool = True
     """Selector: train the auxiliary head jointly (False: the ablation, no head)."""
     aux_weight: float = 1.0
@@ -112,6 +117,8 @@ class OnlineConfig:
         if self.log_std_final is not None and self.log_std_final > self.log_std_init:
             raise ConfigError(f"log_std_final ({self.log_std_final}) must be at most log_std_init "
                               f"({self.log_std_init}): it is a falling ceiling")
+        if not 0 <= self.sharpen_from < (self.anneal_steps or self.steps):
+            raise ConfigError(f"sharpen_from must be >= 0 and before the ceiling's end, got {self.sharpen_from}")
         if self.anneal_steps < 0:
             raise ConfigError(f"anneal_steps must be >= 0, got {self.anneal_steps}")
         if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
@@ -171,7 +178,8 @@ def log_std_ceiling(cfg: OnlineConfig, step: int) -> float | None:
     """The gap policy's log std ceiling after ``step`` steps (None: none)."""
     if cfg.log_std_final is None or cfg.task != "gap":
         return None
-    frac = min(1.0, step / (cfg.anneal_steps or cfg.steps))
+    end = cfg.anneal_steps or cfg.steps
+    frac = min(1.0, max(0.0, (step - cfg.sharpen_from) / max(1, end - cfg.sharpen_from)))
     return cfg.log_std_init + frac * (cfg.log_std_final - cfg.log_std_init)
 
 
@@ -286,6 +294,7 @@ def load_state(path: Path, cfg: OnlineConfig) -> dict:
         saved = state["config"]
     except Exception as err:
         raise ConfigError(f"{path}: not a readable training checkpoint ({type(err).__name__})") from err
+    saved = {**NEW_FIELDS, **saved}
     saved["eval_sources"] = tuple(saved.get("eval_sources", ()))
     changed = _diff(asdict(cfg), saved)
     if changed:
