@@ -225,6 +225,9 @@ def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
     refused(cli("train", "gap-policy", "--out", tiny_policy, "--config", tiny_config, *TINY, "--seed", "3",
                 "--resume"), "another config: seed")
     refused(cli("train", "gap-policy", "--out", tmp_path / "y", "--resume", *TINY), "nothing to resume")
+    rising = tmp_path.parent / f"{tmp_path.name}_rising.toml"
+    rising.write_text("log_std_final = 0.5\n")
+    refused(cli("train", "gap-policy", "--out", tmp_path / "w", "--config", rising, *TINY), "falling ceiling")
     refused(cli("train", "selector", "--rl", "--out", tmp_path / "z", "--gap-policy",
                 "policies/selector_supervised.pt", *TINY), "expected a gap_policy")
     assert digest(tiny_policy.parent) == before

@@ -117,6 +117,8 @@ class OnlineConfig:
         if self.log_std_final is not None and self.log_std_final > self.log_std_init:
             raise ConfigError(f"log_std_final ({self.log_std_final}) must be at most log_std_init "
                               f"({self.log_std_init}): it is a falling ceiling")
+        if self.log_std_final is not None and self.task != "gap":
+            raise ConfigError("log_std_final is for the gap policy's Gaussian actions; the selector's τ is Bernoulli")
         if not 0 <= self.sharpen_from < (self.anneal_steps or self.steps):
             raise ConfigError(f"sharpen_from must be >= 0 and before the ceiling's end, got {self.sharpen_from}")
         if self.anneal_steps < 0:
@@ -157,9 +159,9 @@ def run_paths(out: str | Path) -> dict[str, Path]:
 
 
 def make_net(cfg: OnlineConfig):
-    """Fresh weights from ``cfg.seed``, or those of ``cfg.init``, channels-last: oneDNN's convolution
-    backward is about a third faster so on this trunk (tools/bench_train.py). A policy saved from it
-    loads into the default layout; the two may differ in the last float bits."""
+    """Fresh weights from ``cfg.seed``, or those of ``cfg.init``, in the channels-last layout, in which
+    oneDNN's convolution backward on this trunk is about a third faster (tools/bench_train.py). A
+    policy saved from it loads into the default layout; the two may differ in the last float bits."""
     torch.manual_seed(cfg.seed)
     if cfg.init:
         net = load_policy(cfg.init, cfg.kind)[0].train()
