@@ -54,6 +54,7 @@ def positive(value: Optional[float]) -> Optional[float]:
 
 
 SEED = dict(min=0, help="Seed of every random draw (>= 0).")
+CONFIG_SEED = dict(min=0, help="Seed of every random draw (>= 0) [default: --config's seed, else 0].")
 BACKEND = dict(help="Where the tasks run: local processes, or Ray tasks (pip install 'gapperc[ray]'); the same "
                     "bytes either way.")
 ADDRESS = dict(help="--backend ray: the cluster's address (host:port of `ray start --head`, or 'auto') [default: "
@@ -509,7 +510,7 @@ def train_gap_policy(
     steps: Optional[int] = typer.Option(None, min=1, help="Environment steps [default: 300000]."),
     envs: Optional[int] = typer.Option(None, min=1, help="Environments stepped together [default: 16]."),
     workers: Optional[int] = typer.Option(None, min=1, help="Processes stepping them [default: 2]."),
-    seed: int = typer.Option(0, **SEED),
+    seed: Optional[int] = typer.Option(None, **CONFIG_SEED),
     resume: bool = typer.Option(False, help="Continue the run of that stem from its last checkpoint."),
     config: Optional[Path] = typer.Option(None, help="TOML of OnlineConfig keys (gapperc/learn/online.py)."),
     overwrite: bool = typer.Option(False, help="Replace an existing checkpoint (and run) of that stem."),
@@ -559,7 +560,7 @@ def train_selector(
     grid_source: Optional[str] = typer.Option(None, help="Training grids: gt (default), gt+noise, lidar (--rl also: "
                                                           "mix)."),
     epochs: int = typer.Option(8, min=1, help="Epochs (--supervised)."),
-    seed: int = typer.Option(0, **SEED),
+    seed: Optional[int] = typer.Option(None, **CONFIG_SEED),
     aux: Optional[bool] = typer.Option(None, "--aux/--no-aux",
                                        help="--rl: train the auxiliary head jointly (default), or the ablation."),
     gap_policy: Optional[Path] = typer.Option(None, help="--rl: gap policy underneath (default: the scripted one)."),
@@ -588,7 +589,7 @@ def train_selector(
     grid_source = grid_source or "gt"
     if grid_source not in values(GridSource):
         raise ConfigError(f"unknown grid source {grid_source!r}; known: {', '.join(values(GridSource))}")
-    _train("selector", data, test_data, out, grid_source, epochs, seed, _command(), overwrite)
+    _train("selector", data, test_data, out, grid_source, epochs, 0 if seed is None else seed, _command(), overwrite)
 
 
 @app.command()

@@ -316,3 +316,13 @@ def test_a_committed_run_saved_before_the_newer_fields_still_resumes():
     cfg = build_config(OnlineConfig, "policies/gap_policy_gt.toml")
     state = load_state(run_paths("policies/gap_policy_gt")["state"], cfg)
     assert "log_std_final" not in state["config"] and state["global_step"] == 501_120
+
+
+def test_a_config_files_seed_is_not_overridden_by_the_command_lines_default(tiny_config, tmp_path):
+    from helpers import cli
+
+    seeded = tmp_path / "seeded.toml"
+    seeded.write_text(tiny_config.read_text() + "seed = 3\n")
+    r = cli("train", "gap-policy", "--out", tmp_path / "p", "--config", seeded, *TINY)
+    assert r.returncode == 0, r.stderr
+    assert torch.load(tmp_path / "p.pt", map_location="cpu", weights_only=False)["train"]["seed"] == 3
