@@ -55,12 +55,11 @@ def metrics_lines(test: dict) -> list[str]:
 
 
 def _ceiling_sentence(cfg) -> str:
-    if getattr(cfg, "log_std_final", None) is None:
+    if cfg.log_std_final is None:
         return ""
-    end = cfg.anneal_steps or cfg.steps
     return (f" Its action log std was held under a ceiling falling from {cfg.log_std_init} to {cfg.log_std_final} "
-            f"between steps {cfg.sharpen_from:,} and {end:,} (`log_std_final`), so that the mean action, which the "
-            f"deterministic policy runs, gets through alone.")
+            f"between steps {cfg.sharpen_from:,} and {cfg.ceiling_end:,} (`log_std_final`), so that the mean action, "
+            f"which the deterministic policy runs, gets through alone.")
 
 
 def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command: str) -> None:

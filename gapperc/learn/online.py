@@ -28,7 +28,7 @@ from gapperc.files import atomic_output, write_text
 from gapperc.learn import ppo
 from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_grid
 from gapperc.learn.offline import aux_loss
-from gapperc.learn.policies import as_tensors, gap_behaviour, load_policy, save_policy
+from gapperc.learn.policies import as_tensors, draw, gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import GRID_SOURCES, STACKS, derived_seed
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
@@ -119,7 +119,7 @@ class OnlineConfig:
                               f"({self.log_std_init}): it is a falling ceiling")
         if self.log_std_final is not None and self.task != "gap":
             raise ConfigError("log_std_final is for the gap policy's Gaussian actions; the selector's τ is Bernoulli")
-        if not 0 <= self.sharpen_from < (self.anneal_steps or self.steps):
+        if not 0 <= self.sharpen_from < self.ceiling_end:
             raise ConfigError(f"sharpen_from must be >= 0 and before the ceiling's end, got {self.sharpen_from}")
         if self.anneal_steps < 0:
             raise ConfigError(f"anneal_steps must be >= 0, got {self.anneal_steps}")
@@ -138,6 +138,11 @@ class OnlineConfig:
     def eval_seed(self) -> int:
         """Seed of the measurement episodes, apart from the training seeds."""
         return 10_000 + self.seed
+
+    @property
+    def ceiling_end(self) -> int:
+        """Step at which the log std ceiling reaches ``log_std_final``."""
+        return self.anneal_steps or self.steps
 
     @property
     def iterations(self) -> int:
@@ -178,10 +183,9 @@ def learning_rate(cfg: OnlineConfig, step: int) -> float:
 
 def log_std_ceiling(cfg: OnlineConfig, step: int) -> float | None:
     """The gap policy's log std ceiling after ``step`` steps (None: none)."""
-    if cfg.log_std_final is None or cfg.task != "gap":
+    if cfg.log_std_final is None:
         return None
-    end = cfg.anneal_steps or cfg.steps
-    frac = min(1.0, max(0.0, (step - cfg.sharpen_from) / max(1, end - cfg.sharpen_from)))
+    frac = min(1.0, max(0.0, (step - cfg.sharpen_from) / max(1, cfg.ceiling_end - cfg.sharpen_from)))
     return cfg.log_std_init + frac * (cfg.log_std_final - cfg.log_std_init)
 
 
@@ -195,13 +199,6 @@ def make_train_env(cfg: OnlineConfig, worlds):
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     return make_vector_env(cfg.envs, workers=cfg.workers, env_cls=env_cls, worlds=worlds, grid_source=cfg.sources(),
                            max_steps=cfg.n_steps if cfg.task == "gap" else None, **kw)
-
-
-def _sample(dist, gen: torch.Generator) -> torch.Tensor:
-    """An action drawn with ``gen`` (torch's own ``sample`` takes no generator)."""
-    if isinstance(dist, torch.distributions.Normal):
-        return dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)
-    return (torch.rand(dist.probs.shape, generator=gen) < dist.probs).float()
 
 
 class Rollout:
@@ -236,7 +233,7 @@ def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> Rol
         if aux is not None:
             buf.aux[t] = aux
         dist, value, _ = net.dist(as_tensors(obs))
-        action = _sample(dist, gen)
+        action = draw(dist, gen)
         buf.logp[t] = net.log_prob(dist, action).numpy()
         buf.value[t] = value.numpy()
         buf.action[t] = action.numpy().reshape(N, act_dim)

@@ -68,15 +68,19 @@ def greedy_action(net, obs: dict) -> np.ndarray:
     return net.greedy(_action_dist(net, obs))[0].numpy().astype(np.float32).reshape(-1)
 
 
+def draw(dist, gen: torch.Generator) -> torch.Tensor:
+    """An action drawn from a policy's Normal or Bernoulli ``dist`` with the torch generator ``gen``
+    (torch's own ``sample`` takes no generator), unclipped."""
+    if isinstance(dist, torch.distributions.Normal):
+        return dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)
+    return (torch.rand(dist.probs.shape, generator=gen) < dist.probs).float()
+
+
 @torch.no_grad()
 def sampled_action(net, obs: dict, gen) -> np.ndarray:
     """An action drawn from ``net``'s distribution with the torch generator ``gen`` (reproducible
     per seed): the gap policy's Gaussian [v, w] clipped to [-1, 1], or the selector's τ ~ Bernoulli."""
-    dist = _action_dist(net, obs)
-    if isinstance(dist, torch.distributions.Normal):
-        a = (dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)).clamp(-1, 1)
-    else:
-        a = (torch.rand(dist.probs.shape, generator=gen) < dist.probs).float()
+    a = draw(_action_dist(net, obs), gen).clamp(-1, 1)
     return a[0].numpy().astype(np.float32).reshape(-1)
 
 
