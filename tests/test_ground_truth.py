@@ -6,6 +6,8 @@ import pytest
 
 from gapperc.grid import CELL_X, CELL_Y
 from gapperc.perception import Raster, crop, ground_truth_grids, rasterize
+from gapperc.perception.crop import crop_many
+from gapperc.perception.ground_truth import ground_truth_grids_many
 from gapperc.world.doorway import DoorwayConfig, make_doorway
 from helpers import box_world
 
@@ -73,6 +75,16 @@ def test_batch_equals_one_by_one(smoke_worlds):
         np.testing.assert_array_equal(ground_truth_grids(w, p[None])[0], g)
 
 
+def _naive_cell(r: Raster, p: np.ndarray, i: int, j: int) -> int:
+    """The raster value under grid cell (i, j) at pose ``p``, one cell at a time."""
+    c, s = np.cos(p[2]), np.sin(p[2])
+    x = p[0] + c * CELL_X[i] - s * CELL_Y[j]
+    y = p[1] + s * CELL_X[i] + c * CELL_Y[j]
+    ix, iy = int(np.floor((x - r.origin[0]) / r.res)), int(np.floor((y - r.origin[1]) / r.res))
+    nx, ny = r.values.shape
+    return r.values[ix, iy] if 0 <= ix < nx and 0 <= iy < ny else r.fill
+
+
 def test_crop_matches_naive_reference():
     rng = np.random.default_rng(1)
     r = Raster(rng.integers(0, 2, (50, 60)).astype(np.uint8), (-2.0, -3.0), 0.1)
@@ -81,12 +93,34 @@ def test_crop_matches_naive_reference():
     for p, g in zip(poses, got):
         for i in range(0, 80, 7):
             for j in range(0, 80, 7):
-                c, s = np.cos(p[2]), np.sin(p[2])
-                x = p[0] + c * CELL_X[i] - s * CELL_Y[j]
-                y = p[1] + s * CELL_X[i] + c * CELL_Y[j]
-                ix, iy = int(np.floor((x + 2) / 0.1)), int(np.floor((y + 3) / 0.1))
-                want = r.values[ix, iy] if 0 <= ix < 50 and 0 <= iy < 60 else 1
-                assert g[i, j] == want
+                assert g[i, j] == _naive_cell(r, p, i, j)
+
+
+def test_crop_many_rasters_matches_naive_reference():
+    """Poses reading rasters of different shapes, origins and resolutions, in one call and in chunks."""
+    rng = np.random.default_rng(2)
+    rasters = [Raster(rng.integers(0, 2, (50, 60)).astype(np.uint8), (-2.0, -3.0), 0.1),
+               Raster(rng.integers(0, 2, (33, 21)).astype(np.uint8), (1.0, 0.5), 0.2),
+               Raster(rng.integers(0, 2, (90, 70)).astype(np.uint8), (-4.5, -1.0), 0.05, fill=0)]
+    which = rng.integers(0, 3, 40)
+    poses = np.column_stack([rng.uniform(-4, 5, 40), rng.uniform(-4, 5, 40), rng.uniform(-4, 4, 40)])
+    for chunk in (32, 7):
+        got = crop_many(rasters, poses, which, chunk=chunk)
+        for p, w, g in zip(poses, which, got):
+            for i in range(0, 80, 9):
+                for j in range(0, 80, 9):
+                    assert g[i, j] == _naive_cell(rasters[w], p, i, j)
+    with pytest.raises(ValueError):
+        crop_many(rasters, poses, np.full(40, 3))
+
+
+def test_ground_truth_grids_many_equals_world_by_world(smoke_worlds):
+    rng = np.random.default_rng(3)
+    worlds = [smoke_worlds[i] for i in rng.integers(0, len(smoke_worlds), 12)]
+    poses = np.column_stack([rng.uniform(-8, 6, 12), rng.uniform(-5, 5, 12), rng.uniform(-np.pi, np.pi, 12)])
+    got = ground_truth_grids_many(worlds, poses)
+    for w, p, g in zip(worlds, poses, got):
+        np.testing.assert_array_equal(ground_truth_grids(w, p[None])[0], g)
 
 
 def test_non_finite_pose_rejected(smoke_worlds):

@@ -44,23 +44,39 @@ def crop(raster: Raster, poses: np.ndarray, *, chunk: int = 32) -> np.ndarray:
     (r, c) is separable, p + x_r u + y_c v, so each raster index is a broadcast sum of an (N, 80, 1)
     and an (N, 1, 80) term; ``chunk`` poses at a time keep the temporaries in cache.
     """
+    return crop_many([raster], poses, chunk=chunk)
+
+
+def crop_many(rasters: list[Raster], poses: np.ndarray, which: np.ndarray | None = None, *,
+              chunk: int = 32) -> np.ndarray:
+    """:func:`crop` of ``rasters[which[i]]`` at ``poses[i]`` (N, 3) → (N, 80, 80), all poses in one
+    vectorised pass whatever raster each reads (``which`` (N,) int, default all 0): a vector env's
+    members, each in its own world, cropped at once. The same values as one :func:`crop` per raster."""
     poses = np.asarray(poses, np.float64).reshape(-1, 3)
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses must be finite")
-    res = raster.res
+    which = np.zeros(len(poses), np.intp) if which is None else np.asarray(which, np.intp).reshape(-1)
+    if len(which) != len(poses) or (len(which) and not 0 <= which.min() <= which.max() < len(rasters)):
+        raise ValueError(f"which must give one of the {len(rasters)} rasters for each of the {len(poses)} poses")
+    if len({r.values.dtype for r in rasters}) > 1:
+        raise ValueError("rasters cropped together must share a dtype")
+    padded = [r._padded_cache(int(np.ceil(_REACH / r.res + 1)) + 8) for r in rasters]
+    flat = [np.ascontiguousarray(p.values).reshape(-1) for p in padded]
+    meta = np.array([(*p.values.shape, *p.origin, p.res) for p in padded], np.float64)
+    nx, ny, ox, oy, res = meta[which].T
     reach = _REACH / res + 1
-    r = raster._padded_cache(int(np.ceil(reach)) + 8)
-    v = np.ascontiguousarray(r.values).reshape(-1)
-    nx, ny = r.values.shape
     cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    px = (poses[:, 0] - r.origin[0]) / res
-    py = (poses[:, 1] - r.origin[1]) / res
-    ax = (px[:, None] + cos[:, None] * CELL_X / res).astype(np.float32)[:, :, None]
-    bx = (-sin[:, None] * CELL_Y / res).astype(np.float32)[:, None, :]
-    ay = (py[:, None] + sin[:, None] * CELL_X / res).astype(np.float32)[:, :, None]
-    by = (cos[:, None] * CELL_Y / res).astype(np.float32)[:, None, :]
+    px = (poses[:, 0] - ox) / res
+    py = (poses[:, 1] - oy) / res
+    rc = res[:, None]
+    ax = (px[:, None] + cos[:, None] * CELL_X / rc).astype(np.float32)[:, :, None]
+    bx = (-sin[:, None] * CELL_Y / rc).astype(np.float32)[:, None, :]
+    ay = (py[:, None] + sin[:, None] * CELL_X / rc).astype(np.float32)[:, :, None]
+    by = (cos[:, None] * CELL_Y / rc).astype(np.float32)[:, None, :]
     inside = (px > reach) & (px < nx - reach) & (py > reach) & (py < ny - reach)
-    out = np.empty((len(poses), GRID_SIZE, GRID_SIZE), v.dtype)
+    hi_x, hi_y = (nx - 1).astype(np.float32)[:, None, None], (ny - 1).astype(np.float32)[:, None, None]
+    stride = ny.astype(np.int32)[:, None, None]
+    out = np.empty((len(poses), GRID_SIZE, GRID_SIZE), flat[0].dtype)
     chunk = max(1, min(chunk, len(poses)))
     gx = np.empty((chunk, GRID_SIZE, GRID_SIZE), np.float32)
     gy, ix, iy = np.empty_like(gx), np.empty(gx.shape, np.int32), np.empty(gx.shape, np.int32)
@@ -70,13 +86,18 @@ def crop(raster: Raster, poses: np.ndarray, *, chunk: int = 32) -> np.ndarray:
         np.add(ax[s:e], bx[s:e], out=gx[:k])
         np.add(ay[s:e], by[s:e], out=gy[:k])
         if not inside[s:e].all():
-            np.clip(gx[:k], 0, nx - 1, out=gx[:k])
-            np.clip(gy[:k], 0, ny - 1, out=gy[:k])
+            np.clip(gx[:k], 0, hi_x[s:e], out=gx[:k])
+            np.clip(gy[:k], 0, hi_y[s:e], out=gy[:k])
         ix[:k] = gx[:k]  # truncation is floor: every index is >= 0 in the padded raster
         iy[:k] = gy[:k]
-        ix[:k] *= ny
+        ix[:k] *= stride[s:e]
         ix[:k] += iy[:k]
-        np.take(v, ix[:k], out=out[s:e])
+        if len(rasters) == 1:
+            np.take(flat[0], ix[:k], out=out[s:e])
+            continue
+        for r in np.unique(which[s:e]):
+            sel = np.flatnonzero(which[s:e] == r)
+            out[s + sel] = np.take(flat[r], ix[sel])
     return out
 
 

@@ -20,7 +20,7 @@ import trimesh
 
 from gapperc import robot
 from gapperc.grid import GRID_RES
-from gapperc.perception.crop import Raster, crop
+from gapperc.perception.crop import Raster, crop, crop_many
 from gapperc.world.world import World
 
 Z_MIN_M = 0.10
@@ -85,3 +85,12 @@ def world_raster(world: World) -> Raster:
 def ground_truth_grids(world: World, poses: np.ndarray) -> np.ndarray:
     """Ground-truth grids at true poses (N, 3) → (N, 80, 80) uint8, 0 = free, 1 = occupied/outside."""
     return crop(world_raster(world), poses)
+
+
+def ground_truth_grids_many(worlds: list[World], poses: np.ndarray) -> np.ndarray:
+    """Ground-truth grids of ``worlds[i]`` at ``poses[i]`` (N, 3) → (N, 80, 80) uint8, in one crop
+    (:func:`crop_many`): the same grids as :func:`ground_truth_grids` world by world."""
+    index: dict[int, int] = {}
+    which = [index.setdefault(id(w), len(index)) for w in worlds]
+    first = {i: w for w, i in zip(worlds, which)}
+    return crop_many([world_raster(first[i]) for i in range(len(index))], poses, which)

@@ -11,7 +11,7 @@ import numpy as np
 
 from gapperc.errors import ConfigError
 from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
-from gapperc.perception.ground_truth import ground_truth_grids
+from gapperc.perception.ground_truth import ground_truth_grids, ground_truth_grids_many
 from gapperc.sim.noise_model import NoiseModel, default_noise_model, draw_many, load_noise_model, shadowed
 from gapperc.sim.physics import CONTROL_DT, RobotSim
 from gapperc.world.doorway import swing_leaves
@@ -71,17 +71,13 @@ class GroundTruthSource(_LeafTracking):
 
     @staticmethod
     def observe_many(sources: list[GroundTruthSource], sims: list[RobotSim]) -> list[np.ndarray]:
-        """:meth:`observe` of many (source, sim) pairs, one vectorised crop per world they share:
+        """:meth:`observe` of many (source, sim) pairs, one vectorised crop whatever their worlds:
         the same grids, for a vector env's ground-truth members at once."""
-        groups: dict[int, list[int]] = {}
-        for i, (src, sim) in enumerate(zip(sources, sims)):
+        for src, sim in zip(sources, sims):
             src.sync(sim)
-            groups.setdefault(id(src.world), []).append(i)
-        out: list[np.ndarray] = [np.empty(0)] * len(sources)
-        for idx in groups.values():
-            grids = ground_truth_grids(sources[idx[0]].world, np.stack([sims[i].pose2d() for i in idx]))
-            for i, g in zip(idx, grids):
-                out[i] = sources[i]._states = g
+        out = list(ground_truth_grids_many([s.world for s in sources], np.stack([m.pose2d() for m in sims])))
+        for src, g in zip(sources, out):
+            src._states = g
         return out
 
 

@@ -74,11 +74,10 @@ class RobotSim:
     def step(self, v: float, w: float) -> None:
         """Advance 0.1 s with the commands filtered (lag, acceleration and speed limits, noise)."""
         d = self.drive
-        cmd = np.clip([v, w], [-d.v_max, -d.w_max], [d.v_max, d.w_max])
+        cmd = (min(max(float(v), -d.v_max), d.v_max), min(max(float(w), -d.w_max), d.w_max))
         a = CONTROL_DT / (d.lag_s + CONTROL_DT)
-        step = np.clip(a * (cmd - self.ref), -np.array([d.accel_max, d.yaw_accel_max]) * CONTROL_DT,
-                       np.array([d.accel_max, d.yaw_accel_max]) * CONTROL_DT)
-        self.ref = self.ref + step
+        lim = (d.accel_max * CONTROL_DT, d.yaw_accel_max * CONTROL_DT)
+        self.ref = np.array([r + min(max(a * (c - r), -m), m) for c, r, m in zip(cmd, self.ref.tolist(), lim)])
         ref = self.ref * (1 + d.noise * self.rng.standard_normal(2)) if d.noise > 0 else self.ref
         half = robot.WIDTH_M / 2
         self.data.ctrl[:3] = [ref[0] - ref[1] * half, ref[0] + ref[1] * half, 0.0]
@@ -92,11 +91,14 @@ class RobotSim:
         if self._pose is None:
             q = self.data.qpos[self._qadr:self._qadr + 7]
             self._pose = np.concatenate([q[:3], quat_to_rpy(*q[3:])])
+            self._pose2d = self._pose[[0, 1, 5]]
         return self._pose.copy()
 
     def pose2d(self) -> np.ndarray:
-        p = self.pose6()
-        return p[[0, 1, 5]]
+        """(3,) x, y, yaw (cached with :meth:`pose6`)."""
+        if self._pose is None:
+            self.pose6()
+        return self._pose2d.copy()
 
     def robot_state(self) -> np.ndarray:
         """rs_t (7,) float32 by clipped finite differences over the last control step."""
