@@ -5,8 +5,10 @@ batch size and epochs.
 
     .venv/bin/python tools/bench_train.py [--envs 16] [--iterations 6]
 
-Prints env-steps/s of both (first iteration excluded: world loading and MuJoCo compiles), the
-rollout-only figure of gapperc's, and one JSON line.
+Both measure steady-state training: every world's ground-truth raster is built before either starts
+(SB3's forked workers inherit them), and each side's first iteration (MuJoCo compiles) is excluded.
+Without that, rasterising the 98 worlds (about 9 s here) lands inside the timed iterations of both.
+Prints env-steps/s of both, the rollout-only figure of gapperc's, and one JSON line.
 """
 from __future__ import annotations
 
@@ -19,13 +21,12 @@ import torch
 from torch import nn
 
 
-def bench_gapperc(cfg, iterations: int) -> dict:
+def bench_gapperc(cfg, worlds, iterations: int) -> dict:
     from gapperc.learn import ppo
     from gapperc.learn.online import collect, flatten, make_net, make_train_env
-    from gapperc.world import make_world_set
 
     torch.set_num_threads(cfg.threads)
-    env = make_train_env(cfg, make_world_set("train"))
+    env = make_train_env(cfg, worlds)
     net = make_net(cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
     gen = torch.Generator().manual_seed(0)
@@ -77,22 +78,22 @@ def _sb3_extractor_class():
     return Extractor
 
 
-def _make_single(seed):
+def _make_single(worlds):
     def make():
         from gapperc.learn.sb3 import ImageGrid
         from gapperc.sim.envs import GapBehaviourEnv
 
-        return ImageGrid(GapBehaviourEnv(worlds="train"))
+        return ImageGrid(GapBehaviourEnv(worlds=worlds))
 
     return make
 
 
-def bench_sb3(cfg, iterations: int) -> dict:
+def bench_sb3(cfg, worlds, iterations: int) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     torch.set_num_threads(cfg.threads)
-    venv = SubprocVecEnv([_make_single(i) for i in range(cfg.envs)], start_method="fork")
+    venv = SubprocVecEnv([_make_single(worlds) for _ in range(cfg.envs)], start_method="fork")
     model = PPO("MultiInputPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.minibatch, n_epochs=cfg.epochs,
                 learning_rate=cfg.lr, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip,
                 max_grad_norm=cfg.max_grad_norm, seed=0, device="cpu", verbose=0,
@@ -107,6 +108,17 @@ def bench_sb3(cfg, iterations: int) -> dict:
     return {"steps_per_s": iterations * per_iter / total_s}
 
 
+def warm_worlds() -> list:
+    """The train worlds with their ground-truth rasters built (cached on each World object)."""
+    from gapperc.perception.ground_truth import world_raster
+    from gapperc.world import make_world_set
+
+    worlds = make_world_set("train")
+    for w in worlds:
+        world_raster(w)
+    return worlds
+
+
 def main() -> None:
     from gapperc.learn.online import OnlineConfig
 
@@ -116,10 +128,11 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=6)
     args = ap.parse_args()
     cfg = OnlineConfig(envs=args.envs, workers=args.workers)
-    ours = bench_gapperc(cfg, args.iterations)
+    worlds = warm_worlds()
+    ours = bench_gapperc(cfg, worlds, args.iterations)
     print(f"gapperc PPO: {ours['steps_per_s']:.0f} env-steps/s end to end, rollout alone "
           f"{ours['rollout_steps_per_s']:.0f} steps/s ({cfg.envs} envs, {cfg.workers} worker process(es))")
-    sb3 = bench_sb3(cfg, args.iterations)
+    sb3 = bench_sb3(cfg, worlds, args.iterations)
     print(f"stable-baselines3 PPO (SubprocVecEnv of {cfg.envs} single envs): {sb3['steps_per_s']:.0f} env-steps/s")
     ratio = ours["steps_per_s"] / sb3["steps_per_s"]
     print(f"ratio vs SB3: {ratio:.2f}")
