@@ -3,7 +3,7 @@ stable-baselines3's PPO on its own SubprocVecEnv of single environments, in the 
 same network (gapperc's GapActorCritic layout as an SB3 features extractor and heads), n_steps,
 batch size and epochs.
 
-    .venv/bin/python tools/bench_train.py [--envs 16] [--iterations 6]
+    .venv/bin/python tools/bench_train.py [--envs 16] [--workers 2] [--iterations 6]
 
 Both measure steady-state training: every world's ground-truth raster is built before either starts
 (SB3's forked workers inherit them), and each side's first iteration (MuJoCo compiles) is excluded.
@@ -17,6 +17,8 @@ import json
 import time
 
 import numpy as np
+
+import gapperc  # noqa: F401  (before torch: its OpenMP wait policy, for both sides)
 import torch
 from torch import nn
 
@@ -124,7 +126,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", type=int, default=16)
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=OnlineConfig.workers)
     ap.add_argument("--iterations", type=int, default=6)
     args = ap.parse_args()
     cfg = OnlineConfig(envs=args.envs, workers=args.workers)
