@@ -90,7 +90,6 @@ def ground_truth_grids(world: World, poses: np.ndarray) -> np.ndarray:
 def ground_truth_grids_many(worlds: list[World], poses: np.ndarray) -> np.ndarray:
     """Ground-truth grids of ``worlds[i]`` at ``poses[i]`` (N, 3) → (N, 80, 80) uint8, in one crop
     (:func:`crop_many`): the same grids as :func:`ground_truth_grids` world by world."""
-    index: dict[int, int] = {}
-    which = [index.setdefault(id(w), len(index)) for w in worlds]
-    first = {i: w for w, i in zip(worlds, which)}
-    return crop_many([world_raster(first[i]) for i in range(len(index))], poses, which)
+    unique = list({id(w): w for w in worlds}.values())
+    index = {id(w): i for i, w in enumerate(unique)}
+    return crop_many([world_raster(w) for w in unique], poses, [index[id(w)] for w in worlds])
