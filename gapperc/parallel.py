@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 import uuid
@@ -192,6 +193,29 @@ def _reachable(address: str) -> None:
                            f"`ray start --head` there, or leave out --address for a local one") from None
 
 
+@contextmanager
+def _stderr_held():
+    """File descriptor 2 held in a temporary file for the block, written back if it succeeds and
+    dropped if it raises: Ray's C++ core logs a refused connection (a wrong token) straight to
+    stderr before the exception that becomes our one line."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    ok = False
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                os.write(2, held.read())
+
+
 def _connect(ray, backend: Backend) -> bool:
     """Join the cluster (or start a local one); True when this call started Ray here."""
     if ray.is_initialized():
@@ -205,7 +229,8 @@ def _connect(ray, backend: Backend) -> bool:
     on_term = signal.getsignal(signal.SIGTERM) if main_thread else None
     try:
         if backend.address is not None:
-            ray.init(address=backend.address, **options)
+            with _stderr_held():
+                ray.init(address=backend.address, **options)
         else:
             ray.init(address="local", num_cpus=backend.workers, **options)  # never a cluster found running here
     except (ConnectionError, RuntimeError, ValueError) as err:

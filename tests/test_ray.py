@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -57,7 +58,14 @@ def cluster(tmp_path_factory):
     graceful ``ray stop`` takes half a minute). A head that exits while starting (it has, once, on a
     fresh machine) is started again on another port, three tries; its log says why."""
     ray = Path(sys.executable).parent / "ray"
-    log = tmp_path_factory.mktemp("ray") / "head.log"
+    folder = tmp_path_factory.mktemp("ray")
+    log = folder / "head.log"
+    # Ray >= 2.5x starts a head with token authentication on, and needs the cluster's token first:
+    # made here as a user makes it on the head node and copies it to every node (older Rays ignore it)
+    token = folder / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    ENV["RAY_AUTH_TOKEN_PATH"] = str(token)
     for _ in range(3):
         port = free_port()
         with log.open("ab") as sink:
@@ -83,6 +91,7 @@ def cluster(tmp_path_factory):
     finally:
         os.killpg(head.pid, signal.SIGKILL)
         head.wait(60)
+        del ENV["RAY_AUTH_TOKEN_PATH"]
 
 
 def wait_for(predicate, what: str, seconds: float = 300.0):
@@ -184,6 +193,18 @@ def test_a_local_ray_cluster_is_started_when_no_address_is_given(local, spec_fil
                        capture_output=True, text=True, env={k: v for k, v in ENV.items() if k != "RAY_ADDRESS"})
     assert r.returncode == 0, r.stderr
     assert tree_bytes(out) == tree_bytes(local)
+
+
+def test_a_client_with_another_token_is_refused_in_one_line(cluster, tmp_path):
+    """A driver whose token is not the cluster's (a token-authenticated head) gets one line, exit 2."""
+    wrong = tmp_path / "auth_token"
+    wrong.write_text(secrets.token_hex(32))
+    args = ["evaluate-policy", "policies/selector_rl.pt", "--worlds", "smoke", "--episodes", "1"]
+    r = subprocess.run(gapperc(*args, "--backend", "ray", "--address", cluster), capture_output=True, text=True,
+                       env={**ENV, "RAY_AUTH_TOKEN_PATH": str(wrong)}, timeout=300)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "cannot start or reach the Ray cluster" in r.stderr, r.stderr
 
 
 @pytest.mark.parametrize("case", ["no ray", "nobody at the address", "address without ray"])
