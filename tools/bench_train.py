@@ -8,7 +8,9 @@ batch size and epochs.
 Both measure steady-state training: every world's ground-truth raster is built before either starts
 (SB3's forked workers inherit them), and each side's first iteration (MuJoCo compiles) is excluded.
 Without that, rasterising the 98 worlds (about 9 s here) lands inside the timed iterations of both.
-Prints env-steps/s of both, the rollout-only figure of gapperc's, and one JSON line.
+Prints env-steps/s of both, gapperc's rollout-only figure, both sides' update-only figures (env-steps
+per second of PPO update: what end-to-end training would reach with a rollout that cost nothing, so
+``ratio_cap_free_rollout`` bounds ``ratio_vs_sb3`` on this machine), and one JSON line.
 """
 from __future__ import annotations
 
@@ -46,7 +48,8 @@ def bench_gapperc(cfg, worlds, iterations: int) -> dict:
             total_s += t2 - t0
     env.close()
     n = iterations * cfg.envs * cfg.n_steps
-    return {"steps_per_s": n / total_s, "rollout_steps_per_s": n / rollout_s}
+    return {"steps_per_s": n / total_s, "rollout_steps_per_s": n / rollout_s,
+            "update_steps_per_s": n / (total_s - rollout_s)}
 
 
 class _Extractor(nn.Module):
@@ -103,11 +106,21 @@ def bench_sb3(cfg, worlds, iterations: int) -> dict:
                                vf=[64, 64]), "activation_fn": nn.Tanh, "share_features_extractor": True})
     per_iter = cfg.envs * cfg.n_steps
     model.learn(per_iter)  # warm-up iteration
+    update_s = [0.0]
+    train = model.train
+
+    def timed_train():
+        t = time.perf_counter()
+        train()
+        update_s[0] += time.perf_counter() - t
+
+    model.train = timed_train
     t0 = time.perf_counter()
     model.learn(iterations * per_iter, reset_num_timesteps=False)
     total_s = time.perf_counter() - t0
     venv.close()
-    return {"steps_per_s": iterations * per_iter / total_s}
+    n = iterations * per_iter
+    return {"steps_per_s": n / total_s, "update_steps_per_s": n / update_s[0]}
 
 
 def warm_worlds() -> list:
@@ -133,14 +146,20 @@ def main() -> None:
     worlds = warm_worlds()
     ours = bench_gapperc(cfg, worlds, args.iterations)
     print(f"gapperc PPO: {ours['steps_per_s']:.0f} env-steps/s end to end, rollout alone "
-          f"{ours['rollout_steps_per_s']:.0f} steps/s ({cfg.envs} envs, {cfg.workers} worker process(es))")
+          f"{ours['rollout_steps_per_s']:.0f} steps/s, update (GAE and PPO epochs) alone "
+          f"{ours['update_steps_per_s']:.0f} steps/s ({cfg.envs} envs, {cfg.workers} worker process(es))")
     sb3 = bench_sb3(cfg, worlds, args.iterations)
-    print(f"stable-baselines3 PPO (SubprocVecEnv of {cfg.envs} single envs): {sb3['steps_per_s']:.0f} env-steps/s")
+    print(f"stable-baselines3 PPO (SubprocVecEnv of {cfg.envs} single envs): {sb3['steps_per_s']:.0f} env-steps/s, "
+          f"update alone {sb3['update_steps_per_s']:.0f} steps/s")
     ratio = ours["steps_per_s"] / sb3["steps_per_s"]
-    print(f"ratio vs SB3: {ratio:.2f}")
+    cap = ours["update_steps_per_s"] / sb3["steps_per_s"]
+    print(f"ratio vs SB3: {ratio:.2f} (a rollout that cost nothing would leave the update alone: at most {cap:.2f})")
     print(json.dumps({"bench": "train", "steps_per_s": round(ours["steps_per_s"], 1),
                       "rollout_steps_per_s": round(ours["rollout_steps_per_s"], 1),
-                      "sb3_steps_per_s": round(sb3["steps_per_s"], 1), "ratio_vs_sb3": round(ratio, 2),
+                      "update_steps_per_s": round(ours["update_steps_per_s"], 1),
+                      "sb3_steps_per_s": round(sb3["steps_per_s"], 1),
+                      "sb3_update_steps_per_s": round(sb3["update_steps_per_s"], 1), "ratio_vs_sb3": round(ratio, 2),
+                      "ratio_cap_free_rollout": round(cap, 2),
                       "envs": cfg.envs, "n_steps": cfg.n_steps, "batch": cfg.minibatch, "epochs": cfg.epochs,
                       "threads": cfg.threads, "numpy": np.__version__}))
 
