@@ -297,6 +297,31 @@ def test_pooled_grid_and_channels_last_give_the_default_layouts_outputs():
                 assert torch.allclose(a, b, atol=1e-5), cls.__name__
 
 
+def test_the_command_input_reaches_the_heads_and_older_policies_load_without_it(tmp_path):
+    from gapperc.errors import ConfigError
+    from gapperc.learn.networks import GapActorCritic
+    from gapperc.learn.online import OnlineConfig, make_net
+    from gapperc.learn.policies import load_policy
+
+    gen = torch.Generator().manual_seed(1)
+    obs = {"grid": (torch.rand(3, 1, 80, 80, generator=gen) < 0.3).to(torch.uint8),
+           "state": torch.randn(3, 5, 7, generator=gen), "command": torch.zeros(3, 2)}
+    torch.manual_seed(0)
+    net = GapActorCritic(command=True).eval()
+    with torch.no_grad():
+        net.pi[-1].weight.normal_()  # the policy head's output layer starts near zero (gain 0.01)
+        rest, _, v_rest = net(obs)
+        pushing, _, v_push = net({**obs, "command": torch.tensor([[1.0, 0.0]] * 3)})
+    assert not torch.allclose(rest, pushing) and not torch.allclose(v_rest, v_push)
+    old, _ = load_policy("policies/gap_policy_gt_fast.pt", "gap_policy")  # written before the input
+    assert old.command is False and old.pi[0].in_features == 256 + 35
+    assert make_net(OnlineConfig(command_input=True)).pi[0].in_features == 256 + 37
+    with pytest.raises(ConfigError, match="command_input is for the gap policy"):
+        OnlineConfig(task="selector", command_input=True)
+    with pytest.raises(ConfigError, match="without the command input"):
+        make_net(OnlineConfig(init="policies/gap_policy_gt_fast.pt", command_input=True))
+
+
 def test_log_std_ceiling_falls_to_log_std_final(tmp_path):
     from gapperc.learn.online import claim_run, log_std_ceiling, train_online
 

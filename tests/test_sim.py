@@ -121,6 +121,24 @@ def test_start_distribution_and_target_switch(smoke_worlds):
     assert info["target"] == "m3"
 
 
+def test_command_observation_is_the_last_command_applied(smoke_worlds):
+    env = GapBehaviourEnv(worlds=smoke_worlds)
+    obs, _ = env.reset(seed=0)
+    assert obs["command"].tolist() == [0.0, 0.0]
+    obs, *_ = env.step([2.0, -0.25])  # v beyond the range: the drive gets 1.0
+    assert obs["command"].tolist() == [1.0, -0.25] and obs["command"].dtype == np.float32
+    assert env.observation_space.contains(obs)
+    obs, *_ = env.step([-0.5, 0.75])
+    assert obs["command"].tolist() == [-0.5, 0.75]
+    obs, _ = env.reset(seed=1)
+    assert obs["command"].tolist() == [0.0, 0.0]
+    # the selection env shows the command whichever behaviour gave it
+    sel = BehaviourSelectionEnv(worlds=smoke_worlds, behaviour_stack="go_to_goal")
+    sel.reset(seed=0)
+    obs, _, _, _, info = sel.step([0.0])
+    assert np.array_equal(obs["command"], info["command"]) and np.abs(info["command"]).max() > 0
+
+
 def _rear_past_wall(world, pose) -> bool:
     """The footprint's rearmost corner beyond the wall's exit face (the gap's normal is +x here)."""
     m = world.meta

@@ -90,22 +90,30 @@ class GapActorCritic(nn.Module):
     mean (B, 2) (normalised [v, w], the env clips to [-1, 1]), a state-independent log std (2,), and
     the value (B,).
 
-    Shared features: :func:`policy_trunk`, FC 800→256 ReLU, joined with the 35 state values; then a
-    policy and a value head of two 64-wide tanh layers each (stable-baselines3's MultiInputPolicy layout)."""
+    Shared features: :func:`policy_trunk`, FC 800→256 ReLU, joined with the 35 state values (with
+    ``command``, also the last command ``obs["command"]`` (B, 2)); then a policy and a value head of
+    two 64-wide tanh layers each (stable-baselines3's MultiInputPolicy layout)."""
 
     kind = "gap_policy"
 
-    def __init__(self, width: int = 256, head: int = 64, log_std_init: float = 0.0):
+    def __init__(self, width: int = 256, head: int = 64, log_std_init: float = 0.0, command: bool = False):
         super().__init__()
         self.trunk = policy_trunk()
         self.grid_fc = nn.Sequential(nn.Linear(POLICY_FEATURES, width), nn.ReLU())
-        self.pi = _mlp(width + 35, head, 2, 0.01)
-        self.vf = _mlp(width + 35, head, 1, 1.0)
+        n_in = width + 35 + (2 if command else 0)
+        self.pi = _mlp(n_in, head, 2, 0.01)
+        self.vf = _mlp(n_in, head, 1, 1.0)
         self.log_std = nn.Parameter(torch.full((2,), float(log_std_init)))
+        self.command = command
         self.config = {"width": width, "head": head, "log_std_init": log_std_init}
+        if command:  # absent from the checkpoints written before it, which load as they were
+            self.config["command"] = True
 
     def features(self, obs: dict) -> torch.Tensor:
-        return torch.cat([self.grid_fc(trunk_features(self.trunk, obs)), obs["state"].flatten(1)], dim=1)
+        parts = [self.grid_fc(trunk_features(self.trunk, obs)), obs["state"].flatten(1)]
+        if self.command:
+            parts.append(obs["command"])
+        return torch.cat(parts, dim=1)
 
     def forward(self, obs: dict):
         """(mean (B, 2), log_std (2,), value (B,))."""

@@ -38,7 +38,7 @@ MIX = GRID_SOURCES
 RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sources")
 """Fields a resumed run may change: how long it runs, how often it saves and measures."""
 
-NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0}
+NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0, "command_input": False}
 """Fields added after runs were saved, with the values that reproduce those runs: their checkpoints resume."""
 
 
@@ -81,6 +81,10 @@ class OnlineConfig:
     and so its action (None: no ceiling)."""
     sharpen_from: int = 0
     """Steps before the log std ceiling starts to fall: exploration first, then precision."""
+    command_input: bool = False
+    """Gap policy: the last command (observation ``command``) joins the robot state. The drive's lag
+    and acceleration limits hold state that the stacked rs_t do not show: a robot pressed against a
+    jamb looks the same pushing as resting."""
     aux: bool = True
     """Selector: train the auxiliary head jointly (False: the ablation, no head)."""
     aux_weight: float = 1.0
@@ -117,6 +121,8 @@ class OnlineConfig:
         if self.log_std_final is not None and self.log_std_final > self.log_std_init:
             raise ConfigError(f"log_std_final ({self.log_std_final}) must be at most log_std_init "
                               f"({self.log_std_init}): it is a falling ceiling")
+        if self.command_input and self.task != "gap":
+            raise ConfigError("command_input is for the gap policy; the selector's network takes grid, state and goal")
         if self.log_std_final is not None and self.task != "gap":
             raise ConfigError("log_std_final is for the gap policy's Gaussian actions; the selector's τ is Bernoulli")
         if not 0 <= self.sharpen_from < self.ceiling_end:
@@ -170,8 +176,13 @@ def make_net(cfg: OnlineConfig):
     torch.manual_seed(cfg.seed)
     if cfg.init:
         net = load_policy(cfg.init, cfg.kind)[0].train()
+        if cfg.task == "gap" and net.command != cfg.command_input:
+            raise ConfigError(f"{cfg.init}: a gap policy {'with' if net.command else 'without'} the command input, "
+                              f"but command_input is {cfg.command_input}")
+    elif cfg.task == "gap":
+        net = GapActorCritic(log_std_init=cfg.log_std_init, command=cfg.command_input)
     else:
-        net = GapActorCritic(log_std_init=cfg.log_std_init) if cfg.task == "gap" else SelectorActorCritic(aux=cfg.aux)
+        net = SelectorActorCritic(aux=cfg.aux)
     return net.to(memory_format=torch.channels_last)
 
 

@@ -58,7 +58,7 @@ def as_tensors(obs: dict, batched: bool = True) -> dict:
 
 def _action_dist(net, obs: dict):
     """``net``'s action distribution for one observation (batch of one)."""
-    return net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "goal") if k in obs}, batched=False))[0]
+    return net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "command", "goal") if k in obs}, batched=False))[0]
 
 
 @torch.no_grad()

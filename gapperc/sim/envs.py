@@ -1,7 +1,9 @@
 """The paper's two environments (gymnasium API).
 
-``GapBehaviourEnv`` — observation ``{"grid": (1, 80, 80) uint8, "state": (5, 7) float32}`` (robot
-state rs_t of the last 5 steps, newest first); action ``[v, w]`` in [-1, 1] scaled by
+``GapBehaviourEnv`` — observation ``{"grid": (1, 80, 80) uint8, "state": (5, 7) float32, "command": (2,)
+float32}`` (robot state rs_t of the last 5 steps, newest first; the last command applied, normalised
+[v, w], zeros after a reset: the drive's lag and acceleration limits keep state that rs_t does not
+show); action ``[v, w]`` in [-1, 1] scaled by
 ``DriveParams.v_max`` (1.0 m/s) and ``w_max`` (1.0 rad/s). It works from the gap's entrance to
 its exit, world m2 → m3 (the paper's m1 and m2). Start uniform in a 1.5 m disc centred 1.5 m
 before m2, heading within ±1.5 rad of the gap's normal. Target m2, then m3 once within 0.5 m of
@@ -72,6 +74,7 @@ class _Base(gym.Env):
         self.observation_space = spaces.Dict({
             "grid": spaces.Box(0, 1, (1, GRID_SIZE, GRID_SIZE), np.uint8),
             "state": spaces.Box(-np.inf, np.inf, (5, 7), np.float32),
+            "command": spaces.Box(-1.0, 1.0, (2,), np.float32),
         })
 
     def _sim(self, i: int) -> RobotSim:
@@ -94,12 +97,14 @@ class _Base(gym.Env):
         self.steps = 0
         self.target = 0
         self.prev_action = np.zeros(2, np.float32)
+        self.command = np.zeros(2, np.float32)
         self.grid = self.source.observe(self.sim)
 
     def _drive(self, action):
         a = np.clip(np.asarray(action, np.float64).reshape(2), -1, 1)
         prev_xy = self.sim.pose2d()[:2]
         self.sim.step(a[0] * self.drive.v_max, a[1] * self.drive.w_max)
+        self.command = a.astype(np.float32)
         self.steps += 1
         self.states[1:] = self.states[:-1].copy()
         self.states[0] = self.sim.robot_state()
@@ -113,7 +118,7 @@ class _Base(gym.Env):
         return self._obs()
 
     def _obs(self) -> dict:
-        return {"grid": self.grid[None].astype(np.uint8), "state": self.states.copy()}
+        return {"grid": self.grid[None].astype(np.uint8), "state": self.states.copy(), "command": self.command.copy()}
 
     def _reached(self, marker: int) -> bool:
         return reached(self.world, self.sim.pose2d(), marker)
