@@ -297,7 +297,7 @@ def test_pooled_grid_and_channels_last_give_the_default_layouts_outputs():
                 assert torch.allclose(a, b, atol=1e-5), cls.__name__
 
 
-def test_the_command_input_reaches_the_heads_and_older_policies_load_without_it(tmp_path):
+def test_the_command_input_reaches_the_heads_and_older_policies_load_or_widen_unchanged():
     from gapperc.errors import ConfigError
     from gapperc.learn.networks import GapActorCritic
     from gapperc.learn.online import OnlineConfig, make_net
@@ -318,8 +318,16 @@ def test_the_command_input_reaches_the_heads_and_older_policies_load_without_it(
     assert make_net(OnlineConfig(command_input=True)).pi[0].in_features == 256 + 37
     with pytest.raises(ConfigError, match="command_input is for the gap policy"):
         OnlineConfig(task="selector", command_input=True)
-    with pytest.raises(ConfigError, match="without the command input"):
-        make_net(OnlineConfig(init="policies/gap_policy_gt_fast.pt", command_input=True))
+    with pytest.raises(ConfigError, match="with the command input, but command_input is false"):
+        make_net(OnlineConfig(init="policies/gap_policy_gt_cmd.pt"))
+    # an older policy fine-tuned with the input starts out acting as it did, whatever the command
+    wide = make_net(OnlineConfig(init="policies/gap_policy_gt_fast.pt", command_input=True)).eval()
+    assert wide.command and wide.pi[0].in_features == 256 + 37
+    with torch.no_grad():
+        ref, _, v_ref = old(obs)
+        for cmd in (torch.zeros(3, 2), torch.tensor([[1.0, -1.0]] * 3)):
+            out, _, v_out = wide({**obs, "command": cmd})
+            assert torch.allclose(out, ref, atol=1e-6) and torch.allclose(v_out, v_ref, atol=1e-5)
 
 
 def test_log_std_ceiling_falls_to_log_std_final(tmp_path):

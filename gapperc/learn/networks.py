@@ -207,5 +207,17 @@ class SupervisedSelector(nn.Module):
         return (dist.probs > 0.5).float()
 
 
+def with_command_input(net: GapActorCritic) -> GapActorCritic:
+    """``net`` (without the command input) with it added, the heads' weights from the command zero:
+    the same actions and values as ``net`` until training moves them (fine-tuning a policy to use it)."""
+    wide = GapActorCritic(**{**net.config, "command": True})
+    state = net.state_dict()
+    for head in ("pi", "vf"):
+        w = state[f"{head}.0.weight"]
+        state[f"{head}.0.weight"] = torch.cat([w, w.new_zeros(w.shape[0], 2)], dim=1)
+    wide.load_state_dict(state)
+    return wide
+
+
 POLICIES = {c.kind: c for c in (GapActorCritic, SelectorActorCritic)}
 """Policy networks by the checkpoint kind that names them."""

@@ -26,7 +26,7 @@ from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_text
 from gapperc.learn import ppo
-from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_grid
+from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_grid, with_command_input
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import as_tensors, draw, gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import GRID_SOURCES, STACKS, derived_seed
@@ -84,7 +84,8 @@ class OnlineConfig:
     command_input: bool = False
     """Gap policy: the last command (observation ``command``) joins the robot state. The drive's lag
     and acceleration limits hold state that the stacked rs_t do not show: a robot pressed against a
-    jamb looks the same pushing as resting."""
+    jamb looks the same pushing as resting. An ``init`` policy without the input gets it, its
+    weights from the command zero (:func:`~gapperc.learn.networks.with_command_input`)."""
     aux: bool = True
     """Selector: train the auxiliary head jointly (False: the ablation, no head)."""
     aux_weight: float = 1.0
@@ -175,10 +176,12 @@ def make_net(cfg: OnlineConfig):
     policy saved from it loads into the default layout; the two may differ in the last float bits."""
     torch.manual_seed(cfg.seed)
     if cfg.init:
-        net = load_policy(cfg.init, cfg.kind)[0].train()
-        if cfg.task == "gap" and net.command != cfg.command_input:
-            raise ConfigError(f"{cfg.init}: a gap policy {'with' if net.command else 'without'} the command input, "
-                              f"but command_input is {cfg.command_input}")
+        net = load_policy(cfg.init, cfg.kind)[0]
+        if cfg.task == "gap" and net.command and not cfg.command_input:
+            raise ConfigError(f"{cfg.init}: a gap policy with the command input, but command_input is false")
+        if cfg.task == "gap" and cfg.command_input and not net.command:
+            net = with_command_input(net)
+        net = net.train()
     elif cfg.task == "gap":
         net = GapActorCritic(log_std_init=cfg.log_std_init, command=cfg.command_input)
     else:
