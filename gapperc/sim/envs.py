@@ -96,7 +96,6 @@ class _Base(gym.Env):
         self.states[0] = self.sim.robot_state()
         self.steps = 0
         self.target = 0
-        self.prev_action = np.zeros(2, np.float32)
         self.command = np.zeros(2, np.float32)
         self.grid = self.source.observe(self.sim)
 
@@ -158,14 +157,14 @@ class GapBehaviourEnv(_Base):
         return info
 
     def step(self, action):
+        prev_command = self.command
         a, prev_xy = self._drive(action)
         p = self.sim.pose6()
         if self.target == GAP_ENTRY and self._reached(GAP_ENTRY):
             self.target = GAP_EXIT
         tgt = np.asarray(self.world.meta.markers[self.target])[:2]
-        terms = gap_reward_terms(prev_xy, p[:2], p[5], tgt, self.states[0, 6], p[3], p[4], a, self.prev_action,
+        terms = gap_reward_terms(prev_xy, p[:2], p[5], tgt, self.states[0, 6], p[3], p[4], a, prev_command,
                                  self.states[0, 0])
-        self.prev_action = a.astype(np.float32)
         success = self.target == GAP_EXIT and passed_gap(self.world, self.sim.pose2d())
         terminated = bool(success or self._tipped())
         truncated = bool(not terminated and self.steps >= self.max_steps)
