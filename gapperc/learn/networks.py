@@ -12,6 +12,8 @@ from torch import nn
 ARCH = "gapperc.SelectorNet/1"
 TRUNK_FEATURES = 3200
 POLICY_FEATURES = 800
+OBS_KEYS = ("grid", "grid_pooled", "state", "command", "goal")
+"""The observation keys the policy networks read (``grid_pooled``: the trainer's pooled grids); others are left out."""
 
 
 def grid_trunk() -> nn.Sequential:

@@ -10,7 +10,7 @@ import torch
 
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output
-from gapperc.learn.networks import ARCH, POLICIES, SupervisedSelector
+from gapperc.learn.networks import ARCH, OBS_KEYS, POLICIES, SupervisedSelector
 from gapperc.learn.offline import read_checkpoint, selector_from
 
 FORMAT = "gapperc.policy/1"
@@ -58,7 +58,7 @@ def as_tensors(obs: dict, batched: bool = True) -> dict:
 
 def _action_dist(net, obs: dict):
     """``net``'s action distribution for one observation (batch of one)."""
-    return net.dist(as_tensors({k: obs[k] for k in ("grid", "state", "command", "goal") if k in obs}, batched=False))[0]
+    return net.dist(as_tensors({k: obs[k] for k in OBS_KEYS if k in obs}, batched=False))[0]
 
 
 @torch.no_grad()

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from gapperc.learn.networks import OBS_KEYS
+
 
 def gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, last_value: np.ndarray, *, gamma: float,
         lam: float) -> tuple[np.ndarray, np.ndarray]:
@@ -49,12 +51,12 @@ class UpdateStats:
 
 def update(net, opt, batch: dict, *, epochs: int, minibatch: int, clip: float, vf_coef: float, ent_coef: float,
            max_grad_norm: float, generator: torch.Generator, aux_loss=None, aux_weight: float = 0.0) -> UpdateStats:
-    """``epochs`` passes of minibatch SGD over ``batch`` (flat tensors: the observation keys (``grid`` or
-    ``grid_pooled``, ``state``, ``command``, ``goal``), ``action``,
+    """``epochs`` passes of minibatch SGD over ``batch`` (flat tensors: the observation keys
+    (``networks.OBS_KEYS`` present), ``action``,
     ``logp``, ``adv``, ``ret``, and ``aux`` for a net with an auxiliary head). Advantages are normalised
     per minibatch. ``aux_loss(pred, label)`` (the selector's auxiliary regression) is added, weighted."""
     n = len(batch["adv"])
-    obs_keys = [k for k in ("grid", "grid_pooled", "state", "command", "goal") if k in batch]
+    obs_keys = [k for k in OBS_KEYS if k in batch]
     sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0,
             "aux_loss": 0.0}
     count = 0
