@@ -13,6 +13,7 @@ import logging
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -198,8 +199,6 @@ def _stderr_held():
     """File descriptor 2 held in a temporary file for the block, written back if it succeeds and
     dropped if it raises: Ray's C++ core logs a refused connection (a wrong token) straight to
     stderr before the exception that becomes our one line."""
-    import tempfile
-
     sys.stderr.flush()
     saved = os.dup(2)
     ok = False
