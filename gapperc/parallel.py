@@ -257,26 +257,47 @@ def connected(backend: Backend):
             ray.shutdown()
 
 
+@contextmanager
+def _signals_held():
+    """SIGTERM and Ctrl-C recorded, not raised, while the driver is inside a Ray call, and delivered
+    to the handlers in place before it once the call returns. Ray checks signals inside its
+    blocking calls (``ray.get``, ``ray.wait``) and turns an exception raised by a handler there
+    into SystemExit(1), which loses the caller's clean-up and exit status."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = []
+    before = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+        if held:
+            signal.raise_signal(held[0])
+
+
 def _run_ray(fn, items, backend, init, init_args):
     ray = _import_ray()
     with connected(backend):
         task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES, retry_exceptions=False)(_ray_task).options(
             name=f"gapperc.{fn.__name__}")  # the worker's process title while it runs: ray::gapperc._episode_task
-        shared = [ray.put(init_args)]
         token = f"{os.getpid()}-{uuid.uuid4().hex}"
-        where = {task.remote(fn, init, token, shared, item): i for i, item in enumerate(items)}
+        with _signals_held():
+            shared = [ray.put(init_args)]
+            where = {task.remote(fn, init, token, shared, item): i for i, item in enumerate(items)}
         pending = list(where)
         try:
             while pending:
-                # poll rather than block in Ray: a signal that lands inside ray.wait comes out as
-                # SystemExit(1), losing the caller's clean-up and exit status
-                ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0)
+                with _signals_held():  # poll rather than block, so that a signal is not held for long
+                    ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0)
                 if not ready:
                     time.sleep(POLL_S)
                     continue
                 ref, pending = ready[0], ready[1:] + pending
                 try:
-                    result = ray.get(ref)
+                    with _signals_held():
+                        result = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:
                     cause = getattr(err, "cause", None)
                     if isinstance(cause, Exception):
@@ -289,5 +310,6 @@ def _run_ray(fn, items, backend, init, init_args):
                 yield where[ref], result
         finally:
             if ray.is_initialized():
-                for ref in pending:
-                    ray.cancel(ref, force=True)
+                with _signals_held():
+                    for ref in pending:
+                        ray.cancel(ref, force=True)

@@ -165,6 +165,34 @@ def test_interrupted_on_ray_resumed_locally_and_the_other_way(local, spec_file, 
     assert tree_bytes(b) == tree_bytes(local)
 
 
+SIGNAL_IN_RAY_GET = """
+import os, signal, sys, threading, time
+import ray
+from gapperc import parallel
+
+ray.init(address=sys.argv[1], logging_level="WARNING")
+signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))  # as gapperc.cli.main
+nap = ray.remote(num_cpus=1)(lambda: time.sleep(3) or "awake").remote()
+threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+with (parallel._signals_held() if sys.argv[2] == "held" else open(os.devnull)):
+    print(ray.get(nap), flush=True)
+print("after the block", flush=True)
+"""
+
+
+@pytest.mark.parametrize("held", ["held", "raw"])
+def test_a_sigterm_inside_a_blocking_ray_call_reaches_the_callers_handler(cluster, held):
+    """Ray turns a handler's SystemExit raised inside ray.get into exit status 1 (the raw case shows
+    it still does, or the held case proves nothing); held, the call finishes and the caller's handler
+    runs after it, with its own exit status."""
+    r = subprocess.run([sys.executable, "-c", SIGNAL_IN_RAY_GET, cluster, held], capture_output=True, text=True,
+                       env=ENV, timeout=120)
+    if held == "held":
+        assert (r.returncode, r.stdout) == (128 + signal.SIGTERM, "awake\n"), r.stderr
+    else:
+        assert r.returncode == 1 and "awake" not in r.stdout, (r.returncode, r.stdout, r.stderr)
+
+
 def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
     args = ["evaluate", "--worlds", "smoke", "--modes", "manual,auto", "--trials", "2", "--time-limit", "40"]
     r = subprocess.run(gapperc(*args, "--out", tmp_path / "local", "--workers", 2), capture_output=True, text=True)
