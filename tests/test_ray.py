@@ -166,7 +166,7 @@ def test_interrupted_on_ray_resumed_locally_and_the_other_way(local, spec_file, 
 
 
 SIGNAL_IN_RAY_GET = """
-import os, signal, sys, threading, time
+import contextlib, os, signal, sys, threading, time
 import ray
 from gapperc import parallel
 
@@ -174,7 +174,7 @@ ray.init(address=sys.argv[1], logging_level="WARNING")
 signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))  # as gapperc.cli.main
 nap = ray.remote(num_cpus=1)(lambda: time.sleep(3) or "awake").remote()
 threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
-with (parallel._signals_held() if sys.argv[2] == "held" else open(os.devnull)):
+with parallel._signals_held() if sys.argv[2] == "held" else contextlib.nullcontext():
     print(ray.get(nap), flush=True)
 print("after the block", flush=True)
 """
