@@ -20,6 +20,7 @@ from gapperc.bags.to_grid import bag_to_grid, read_bag
 from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, preset, vlp16
 from gapperc.sensors.run import default_trajectory
 from gapperc.sensors.scan import POINT_DTYPE
+from helpers import cli
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +150,8 @@ def test_real_vlp16_packets_decode_to_what_the_sensor_saw(real_packets_bag, tmp_
     assert len(list((tmp_path / "pcd").glob("*.pcd"))) == 4
 
 
-def cli(*args):
+def cli_process(*args):
+    """The real entry point in its own process: what a damaged file prints on the real stderr."""
     return subprocess.run([sys.executable, "-m", "gapperc.cli", *args], capture_output=True, text=True)
 
 
@@ -188,7 +190,7 @@ def test_fuzz_truncated_and_bit_flipped_bags(real_packets_bag, episode, tmp_path
     assert cases == 12
     # through the command line: one line, exit 2, nothing written
     bag = tmp_path / "fz0"
-    r = cli("bag-to-grid", str(bag), "--out", str(tmp_path / "cli.npz"))
+    r = cli_process("bag-to-grid", str(bag), "--out", str(tmp_path / "cli.npz"))
     if r.returncode:
         assert_clean_failure(r, tmp_path / "cli.npz")
 

@@ -16,6 +16,7 @@ from gapperc.dataset.torch_dataset import GapDataset
 from gapperc.errors import ConfigError
 from gapperc.perception import ground_truth_grids
 from gapperc.world import make_world_set
+from helpers import cli
 
 SPEC = DatasetSpec(world_set="smoke", episodes=3, grid_sources=("gt", "gt+noise"), max_steps=60, seed=5)
 
@@ -96,19 +97,18 @@ def test_short_training_lowers_loss_and_beats_the_mean(built):
 
 
 def test_bad_specs_outputs_and_checkpoints(built, tmp_path):
-    run = lambda *a: subprocess.run([sys.executable, "-m", "gapperc.cli", *a], capture_output=True, text=True)  # noqa: E731
     bad = tmp_path / "bad.toml"
     for text in ('[dataset]\nepisodes = 2\ncolour = "red"\n', "[dataset]\nepisodes = 0\n",
                  '[dataset]\ndriver = "autopilot"\n',
                  "[dataset\n"):
         bad.write_text(text)
-        r = run("build-dataset", str(bad), "--out", str(tmp_path / "x"))
+        r = cli("build-dataset", str(bad), "--out", str(tmp_path / "x"))
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists(), r.stderr
     # an output folder holding another dataset: refused, nothing overwritten
     before = (built / "manifest.json").read_bytes()
     good = tmp_path / "good.toml"
     good.write_text('[dataset]\nworld_set = "smoke"\nepisodes = 1\ngrid_sources = ["gt"]\nmax_steps = 5\n')
-    r = run("build-dataset", str(good), "--out", str(built))
+    r = cli("build-dataset", str(good), "--out", str(built))
     assert r.returncode == 2 and (built / "manifest.json").read_bytes() == before
     # a checkpoint of another architecture
     import torch

@@ -7,7 +7,7 @@ import trimesh
 
 from gapperc.sensors import LidarSimulator, NoiseConfig, SensorConfig, Trajectory, preset, vlp16
 from gapperc.sensors.noise import OdometryNoise, believed_trajectory
-from helpers import body_mesh, box_world, embree_ranges, sensor_frames
+from helpers import body_mesh, box_world, cli, embree_ranges, sensor_frames
 
 FIXED = SensorConfig(tilt_deg=0.0, gimbal_rev_s=0.0)
 WALL_X = 5.0
@@ -254,26 +254,23 @@ def test_threads_do_not_change_bytes(smoke_worlds):
 
 
 def test_cli_raycast_outputs_and_bad_input(tmp_path, smoke_worlds):
-    import subprocess
-    import sys
 
     from gapperc.sensors import load_scans_npz
     from gapperc.world import save_world_set
 
     save_world_set(smoke_worlds[:1], tmp_path / "w", info={})
     world = str(tmp_path / "w" / "smoke_000.json")
-    cli = lambda *a: subprocess.run([sys.executable, "-m", "gapperc.cli", "raycast-world", world, *a],  # noqa: E731
-                                    capture_output=True, text=True)
-    r = cli("--out", str(tmp_path / "c.npz"), "--duration", "0.3")
+    raycast = lambda *a: cli("raycast-world", world, *a)  # noqa: E731
+    r = raycast("--out", str(tmp_path / "c.npz"), "--duration", "0.3")
     assert r.returncode == 0, r.stderr
     scans, extra = load_scans_npz(tmp_path / "c.npz")
     assert len(scans) == 3 and len(scans[0]) > 1000 and extra["trajectory_poses"].shape[1] == 6
-    r = cli("--out", str(tmp_path / "p"), "--duration", "0.2", "--format", "ply")
+    r = raycast("--out", str(tmp_path / "p"), "--duration", "0.2", "--format", "ply")
     assert r.returncode == 0 and len(list((tmp_path / "p").glob("*.ply"))) == 2
     bad = tmp_path / "bad.csv"
     bad.write_text("0,0,0,0\n1,nan,0,0\n")
     for args in (["--rpm", "5000"], ["--trajectory", str(bad)], ["--noise", "loud"], ["--duration", "-1"]):
-        r = cli("--out", str(tmp_path / "bad.npz"), *args)
+        r = raycast("--out", str(tmp_path / "bad.npz"), *args)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
         assert not (tmp_path / "bad.npz").exists()
 

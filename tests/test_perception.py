@@ -1,9 +1,6 @@
 """The perception stack against ground truth and against known edits of the world."""
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
@@ -12,7 +9,7 @@ from gapperc.perception.deskew import deskew
 from gapperc.perception.run import fuse_scans
 from gapperc.sensors import LidarSimulator, SensorConfig, Trajectory, preset
 from gapperc.sensors.run import default_trajectory
-from helpers import box_world, sensor_frames
+from helpers import box_world, cli, sensor_frames
 
 
 def test_noise_off_matches_ground_truth_and_gap_open(smoke_worlds):
@@ -122,9 +119,8 @@ def test_cli_fuse(tmp_path, smoke_worlds):
 
     save_world_set(smoke_worlds[:1], tmp_path / "w", info={})
     world = str(tmp_path / "w" / "smoke_000.json")
-    run = lambda *a: subprocess.run([sys.executable, "-m", "gapperc.cli", *a], capture_output=True, text=True)  # noqa: E731
-    assert run("raycast-world", world, "--out", str(tmp_path / "c.npz"), "--duration", "1.0").returncode == 0
-    r = run("fuse", str(tmp_path / "c.npz"), "--out", str(tmp_path / "g.npz"), "--world", world)
+    assert cli("raycast-world", world, "--out", str(tmp_path / "c.npz"), "--duration", "1.0").returncode == 0
+    r = cli("fuse", str(tmp_path / "c.npz"), "--out", str(tmp_path / "g.npz"), "--world", world)
     assert r.returncode == 0, r.stderr
     for f in ("g.npz", "g.png", "g.mp4", "g.metrics.json"):
         assert (tmp_path / f).stat().st_size > 0
@@ -132,7 +128,7 @@ def test_cli_fuse(tmp_path, smoke_worlds):
         grids = np.unpackbits(f["grids"], axis=-1)
         assert grids.shape == (10, 80, 80) and set(np.unique(f["states"])) <= {FREE, OCCUPIED, UNKNOWN}
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    r = run("fuse", str(tmp_path / "junk.npz"), "--out", str(tmp_path / "x.npz"))
+    r = cli("fuse", str(tmp_path / "junk.npz"), "--out", str(tmp_path / "x.npz"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.npz").exists()
 
 

@@ -194,7 +194,8 @@ def test_a_sigterm_inside_a_blocking_ray_call_reaches_the_callers_handler(cluste
 
 
 def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
-    args = ["evaluate", "--worlds", "smoke", "--modes", "manual,auto", "--trials", "2", "--time-limit", "40"]
+    args = ["evaluate", "--worlds", "smoke", "--modes", "manual,auto", "--trials", "2", "--time-limit", "40",
+            "--grid-source", "gt"]  # lidar on Ray: test_a_build_on_ray_equals_the_local_build
     r = subprocess.run(gapperc(*args, "--out", tmp_path / "local", "--workers", 2), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     r = subprocess.run(gapperc(*args, "--out", tmp_path / "ray", "--backend", "ray", "--address", cluster),
@@ -205,7 +206,7 @@ def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
 
 
 def test_evaluate_policy_on_ray_equals_the_local_one(cluster):
-    args = ["evaluate-policy", "policies/selector_rl.pt", "--worlds", "smoke", "--episodes", "2",
+    args = ["evaluate-policy", "policies/gap_policy_gt.pt", "--worlds", "smoke", "--episodes", "2",
             "--grid-source", "gt"]
     local = subprocess.run(gapperc(*args), capture_output=True, text=True)
     assert local.returncode == 0, local.stderr

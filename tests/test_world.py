@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,6 +10,7 @@ import trimesh
 from gapperc import robot
 from gapperc.errors import ConfigError, WorldError
 from gapperc.world import DoorwayConfig, load_world, load_world_set, make_doorway, make_world_set, save_world_set
+from helpers import cli
 
 
 def independent_width(world) -> float:
@@ -128,28 +127,24 @@ def test_impossible_configs():
         make_doorway(seed=0, door_type="revolving")
 
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "gapperc.cli", *args], capture_output=True, text=True)
-
-
 def test_cli_bad_input_one_line_exit_2_no_files(tmp_path):
     for args in (["--set", "nope"], ["--width-min", "0.9", "--width-max", "0.8"],
                  ["--width-min", "0", "--width-max", "0"]):
-        r = run_cli("make-world", "--out", str(tmp_path / "o"), *args)
+        r = cli("make-world", "--out", str(tmp_path / "o"), *args)
         assert r.returncode == 2, r
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
         assert not (tmp_path / "o").exists()
     (tmp_path / "bad.ply").write_bytes(b"garbage")
     (tmp_path / "bad.json").write_text(json.dumps({"mesh": "bad.ply",
                                                    "gap": {"centre": [0, 0, 0], "normal": [1, 0, 0], "width": 1}}))
-    r = run_cli("render-grid", str(tmp_path / "bad.json"), "--out", str(tmp_path / "g.png"))
+    r = cli("render-grid", str(tmp_path / "bad.json"), "--out", str(tmp_path / "g.png"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "g.png").exists()
 
 
 def test_cli_make_world_set(tmp_path):
-    r = run_cli("make-world", "--set", "smoke", "--out", str(tmp_path / "w"))
+    r = cli("make-world", "--set", "smoke", "--out", str(tmp_path / "w"))
     assert r.returncode == 0, r.stderr
     assert len(load_world_set(tmp_path / "w")) == 3
-    r = run_cli("make-world", "--set", "smoke", "--out", str(tmp_path / "w"))
+    r = cli("make-world", "--set", "smoke", "--out", str(tmp_path / "w"))
     assert r.returncode == 2  # refuses to overwrite without --overwrite
