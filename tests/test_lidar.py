@@ -254,7 +254,6 @@ def test_threads_do_not_change_bytes(smoke_worlds):
 
 
 def test_cli_raycast_outputs_and_bad_input(tmp_path, smoke_worlds):
-
     from gapperc.sensors import load_scans_npz
     from gapperc.world import save_world_set
 
