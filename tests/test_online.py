@@ -266,13 +266,52 @@ def test_mix_gives_each_member_its_grid_source(smoke_worlds):
     assert near[2] > near[0] + 0.05 and near[0] == near[3] == 0
 
 
-def test_worker_count_does_not_change_the_weights(tmp_path):
+def test_worker_count_does_not_change_the_weights_when_the_learner_infers(tmp_path):
     from gapperc.learn.online import claim_run, train_online
 
     for name, workers in (("one", 1), ("two", 2)):
         claim_run(tmp_path / name, resume=False, overwrite=False)
-        train_online(_tiny(tmp_path, steps=80, workers=workers), tmp_path / name)
+        train_online(_tiny(tmp_path, steps=80, workers=workers, inference="learner"), tmp_path / name)
     assert _weights(tmp_path / "one.pt") == _weights(tmp_path / "two.pt")
+
+
+def test_rollout_workers_repeat_and_their_transitions_replay_in_a_plain_vector_env(smoke_worlds):
+    """Policy copies in 2 worker processes: the same rollout twice, and each member's recorded actions,
+    replayed from the same reset seeds in a single-process vector env, give the recorded observations,
+    rewards and ends (a truncation's reward less its bootstrap, γ V(final observation))."""
+    from gapperc.learn.online import OnlineConfig, make_net, make_sampler
+    from gapperc.learn.policies import as_tensors
+    from gapperc.sim.vector import make_vector_env
+
+    cfg = OnlineConfig(worlds="smoke", envs=4, workers=2, n_steps=60)
+    net = make_net(cfg)
+    sampler = make_sampler(cfg, smoke_worlds)
+    try:
+        buf, again = sampler.collect(net, 11), sampler.collect(net, 11)
+    finally:
+        sampler.close()
+    for k in buf.obs:
+        assert np.array_equal(buf.obs[k], again.obs[k])
+    assert np.array_equal(buf.action, again.action) and buf.episodes == again.episodes
+    assert len({buf.action[:, i].tobytes() for i in range(4)}) == 4  # each member draws its own actions
+
+    env = make_vector_env(4, worlds=smoke_worlds, max_steps=60)
+    obs, _ = env.reset(seed=11)
+    ends = []
+    for t in range(60):
+        for k, v in obs.items():
+            assert np.array_equal(buf.obs[k][t], v), (k, t)
+        obs, rew, term, trunc, info = env.step(buf.action[t])
+        assert np.array_equal(buf.done[t], (term | trunc).astype(np.float32))
+        expected = rew.copy()
+        for i in np.flatnonzero(trunc):
+            with torch.no_grad():
+                fo = {k: v[None] for k, v in info["final_obs"][i].items()}
+                expected[i] += cfg.gamma * net.dist(as_tensors(fo))[1].item()
+        np.testing.assert_allclose(buf.reward[t], expected, rtol=1e-5, atol=1e-6)
+        ends += [(t, int(i)) for i in np.flatnonzero(term | trunc)]
+    env.close()
+    assert [(e["t"], e["member"]) for e in buf.episodes] == ends and len(ends) >= 4
 
 
 def test_pooled_grid_and_channels_last_give_the_default_layouts_outputs():

@@ -27,17 +27,17 @@ from torch import nn
 
 def bench_gapperc(cfg, worlds, iterations: int) -> dict:
     from gapperc.learn import ppo
-    from gapperc.learn.online import collect, flatten, make_net, make_train_env
+    from gapperc.learn.online import flatten, make_net, make_sampler
 
     torch.set_num_threads(cfg.threads)
-    env = make_train_env(cfg, worlds)
+    sampler = make_sampler(cfg, worlds)
     net = make_net(cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
     gen = torch.Generator().manual_seed(0)
     rollout_s = total_s = 0.0
     for it in range(iterations + 1):
         t0 = time.perf_counter()
-        buf = collect(net, env, cfg, it, gen)
+        buf = sampler.collect(net, it, gen)
         t1 = time.perf_counter()
         adv, ret = ppo.gae(buf.reward, buf.value, buf.done, buf.last_value, gamma=cfg.gamma, lam=cfg.gae_lambda)
         ppo.update(net, opt, flatten(buf, adv, ret), epochs=cfg.epochs, minibatch=cfg.minibatch, clip=cfg.clip,
@@ -46,7 +46,7 @@ def bench_gapperc(cfg, worlds, iterations: int) -> dict:
         if it:
             rollout_s += t1 - t0
             total_s += t2 - t0
-    env.close()
+    sampler.close()
     n = iterations * cfg.envs * cfg.n_steps
     return {"steps_per_s": n / total_s, "rollout_steps_per_s": n / rollout_s,
             "update_steps_per_s": n / (total_s - rollout_s)}

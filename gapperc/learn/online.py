@@ -3,10 +3,10 @@
 
 Each iteration resets every member of the vector env from seeds of (``seed``, iteration), rolls
 ``n_steps`` steps (the gap env's 180-step episode, as the paper updates at the end of each
-episode), and runs one PPO update (``ppo.update``). Everything the next iteration depends on (weights,
-optimiser, the action-sampling and minibatch generator, counters, history) is saved at iteration
-boundaries, so a run resumed from its last checkpoint computes what an uninterrupted one would, to
-the byte, on the same machine and thread count.
+episode; :mod:`gapperc.learn.rollout`), and runs one PPO update (``ppo.update``). Everything the
+next iteration depends on (weights, optimiser, the learner's generator, counters, history) is saved
+at iteration boundaries, so a run resumed from its last checkpoint computes what an uninterrupted
+one would, to the byte, on the same machine, worker and thread count.
 
 A run with ``--out STEM`` writes ``STEM.run/`` (``state.pt``, the resumable checkpoint, written every
 ``checkpoint_s`` seconds and at the end; ``tb/``, TensorBoard logs; ``history.jsonl``), and at
@@ -28,17 +28,18 @@ from gapperc.files import atomic_output, write_text
 from gapperc.learn import ppo
 from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_grid, with_command_input
 from gapperc.learn.offline import aux_loss
-from gapperc.learn.policies import as_tensors, draw, gap_behaviour, load_policy, save_policy
+from gapperc.learn.policies import gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import GRID_SOURCES, STACKS, derived_seed
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = ("gt", "gt+noise", "lidar", "mix")
 MIX = GRID_SOURCES
 """The members' grid sources under ``mix``, in turn (gt, gt+noise, lidar)."""
+INFERENCE = ("workers", "learner")
 RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sources")
 """Fields a resumed run may change: how long it runs, how often it saves and measures."""
 
-NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0, "command_input": False}
+NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0, "command_input": False, "inference": "learner"}
 """Fields added after runs were saved, with the values that reproduce those runs: their checkpoints resume."""
 
 
@@ -86,6 +87,11 @@ class OnlineConfig:
     and acceleration limits hold state that the stacked rs_t do not show: a robot pressed against a
     jamb looks the same pushing as resting. An ``init`` policy without the input gets it, its
     weights from the command zero (:func:`~gapperc.learn.networks.with_command_input`)."""
+    inference: str = "workers"
+    """Where the policy runs during rollouts: ``workers`` (a copy in each worker process, next to its
+    members: no round trip per step, about 1.7 times faster on 2 cores) or ``learner`` (in the
+    learner process, all members' actions from one generator: how the policies committed before it
+    were trained). See :mod:`gapperc.learn.rollout`."""
     aux: bool = True
     """Selector: train the auxiliary head jointly (False: the ablation, no head)."""
     aux_weight: float = 1.0
@@ -117,6 +123,8 @@ class OnlineConfig:
         bad = [s for s in self.eval_sources if s not in MIX]
         if bad:
             raise ConfigError(f"unknown evaluation grid source {bad[0]!r}; known: {', '.join(MIX)}")
+        if self.inference not in INFERENCE:
+            raise ConfigError(f"unknown inference {self.inference!r}; known: {', '.join(INFERENCE)}")
         if self.stack not in STACKS:
             raise ConfigError(f"unknown behaviour stack {self.stack!r}; known: {', '.join(STACKS)}")
         if self.log_std_final is not None and self.log_std_final > self.log_std_init:
@@ -203,7 +211,10 @@ def log_std_ceiling(cfg: OnlineConfig, step: int) -> float | None:
     return cfg.log_std_init + frac * (cfg.log_std_final - cfg.log_std_init)
 
 
-def make_train_env(cfg: OnlineConfig, worlds):
+def make_sampler(cfg: OnlineConfig, worlds):
+    """The rollout sampler of ``cfg.inference`` over ``cfg.envs`` members of the task's env
+    (:mod:`gapperc.learn.rollout`)."""
+    from gapperc.learn.rollout import LearnerSampler, WorkerSampler
     from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
     from gapperc.sim.vector import make_vector_env
 
@@ -211,69 +222,16 @@ def make_train_env(cfg: OnlineConfig, worlds):
     if cfg.task == "selector":
         kw = {"gap_behaviour": gap_behaviour(cfg.gap_policy), "behaviour_stack": cfg.stack}
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
-    return make_vector_env(cfg.envs, workers=cfg.workers, env_cls=env_cls, worlds=worlds, grid_source=cfg.sources(),
-                           max_steps=cfg.n_steps if cfg.task == "gap" else None, **kw)
+    max_steps = cfg.n_steps if cfg.task == "gap" else None
+    if cfg.inference == "workers":
+        return WorkerSampler(cfg.envs, cfg.workers, cfg.n_steps, cfg.gamma, env_cls, worlds, cfg.sources(),
+                             max_steps=max_steps, **kw)
+    env = make_vector_env(cfg.envs, workers=cfg.workers, env_cls=env_cls, worlds=worlds, grid_source=cfg.sources(),
+                          max_steps=max_steps, **kw)
+    return LearnerSampler(env, cfg.n_steps, cfg.gamma)
 
 
-class Rollout:
-    """One iteration's (T, N, ...) buffers and the episodes that ended in it."""
-
-    def __init__(self, T: int, N: int, obs_space: dict, act_dim: int):
-        self.obs = {k: np.zeros((T, N, *v.shape[1:]), v.dtype) for k, v in obs_space.items()}
-        self.action = np.zeros((T, N, act_dim), np.float32)
-        self.logp = np.zeros((T, N), np.float32)
-        self.value = np.zeros((T, N), np.float32)
-        self.reward = np.zeros((T, N), np.float32)
-        self.done = np.zeros((T, N), np.float32)
-        self.aux = np.zeros((T, N, 5), np.float32)
-        self.last_value = np.zeros(N, np.float32)
-        """V of the observation after the last step."""
-        self.episodes: list[dict] = []
-
-
-@torch.no_grad()
-def collect(net, env, cfg: OnlineConfig, seed: int, gen: torch.Generator) -> Rollout:
-    """Reset every member from ``seed`` and roll ``cfg.n_steps`` steps with sampled actions. A truncated
-    episode's reward gets γ V(final observation) added (bootstrapping the time limit)."""
-    obs, info = env.reset(seed=seed)
-    T, N = cfg.n_steps, cfg.envs
-    act_dim = 2 if cfg.task == "gap" else 1
-    buf = Rollout(T, N, obs, act_dim)
-    ep_ret, ep_len = np.zeros(N), np.zeros(N, int)
-    aux = np.asarray(info["aux"], np.float32) if "aux" in info else None
-    for t in range(T):
-        for k, v in obs.items():
-            buf.obs[k][t] = v
-        if aux is not None:
-            buf.aux[t] = aux
-        dist, value, _ = net.dist(as_tensors(obs))
-        action = draw(dist, gen)
-        buf.logp[t] = net.log_prob(dist, action).numpy()
-        buf.value[t] = value.numpy()
-        buf.action[t] = action.numpy().reshape(N, act_dim)
-        obs, rew, term, trunc, info = env.step(buf.action[t])
-        rew = np.asarray(rew, np.float64)
-        ep_ret += rew
-        ep_len += 1
-        if trunc.any():
-            final = info["final_obs"]
-            idx = np.flatnonzero(trunc)
-            fo = {k: np.stack([final[i][k] for i in idx]) for k in obs}
-            rew[idx] += cfg.gamma * net.dist(as_tensors(fo))[1].numpy()
-        buf.reward[t] = rew
-        done = term | trunc
-        buf.done[t] = done
-        for i in np.flatnonzero(done):
-            fi = info["final_info"][i]
-            buf.episodes.append({"success": bool(fi["success"]), "return": float(ep_ret[i]), "length": int(ep_len[i])})
-            ep_ret[i], ep_len[i] = 0.0, 0
-        if "aux" in info:
-            aux = np.asarray(info["aux"], np.float32)
-    buf.last_value = net.dist(as_tensors(obs))[1].numpy()
-    return buf
-
-
-def flatten(buf: Rollout, adv: np.ndarray, ret: np.ndarray) -> dict:
+def flatten(buf, adv: np.ndarray, ret: np.ndarray) -> dict:
     """The rollout as one flat batch for ``ppo.update``, the grids pooled once (``grid_pooled``)."""
     T, N = buf.reward.shape
     out = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in buf.obs.items()}
@@ -375,12 +333,12 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
         gen.set_state(st["gen"])
         it, step, wall_s, history, evals, recent = (st[k] for k in ("iteration", "global_step", "wall_s", "history",
                                                                     "evals", "recent"))
-    env = make_train_env(cfg, worlds)  # a bad gap policy fails here, before the run folder is touched
+    sampler = make_sampler(cfg, worlds)  # a bad gap policy fails here, before the run folder is touched
     try:
         _open_run(paths, resume, history)
         writer = SummaryWriter(str(paths["tb"]), purge_step=step if resume else None)
     except BaseException:
-        env.close()
+        sampler.close()
         raise
     aux_fn = aux_loss if cfg.task == "selector" and cfg.aux else None
     last_save = time.monotonic()
@@ -390,7 +348,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
             seed = derived_seed(cfg.seed, it)
             for group in opt.param_groups:
                 group["lr"] = learning_rate(cfg, step)
-            buf = collect(net, env, cfg, seed, gen)
+            buf = sampler.collect(net, seed, gen)
             t1 = time.monotonic()
             adv, ret = ppo.gae(buf.reward, buf.value, buf.done, buf.last_value, gamma=cfg.gamma, lam=cfg.gae_lambda)
             stats = ppo.update(net, opt, flatten(buf, adv, ret), epochs=cfg.epochs, minibatch=cfg.minibatch,
@@ -427,7 +385,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
                 _save_state(paths["state"], _state(cfg, net, opt, gen, it, step, wall_s, history, evals, recent))
                 last_save = time.monotonic()
     finally:
-        env.close()
+        sampler.close()
         writer.close()
     save_policy(net, paths["policy"], train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
     final = measure_saved(paths["policy"], cfg, test_worlds, it, step, wall_s)
