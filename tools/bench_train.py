@@ -3,7 +3,7 @@ stable-baselines3's PPO on its own SubprocVecEnv of single environments, in the 
 same network (gapperc's GapActorCritic layout as an SB3 features extractor and heads), n_steps,
 batch size and epochs.
 
-    .venv/bin/python tools/bench_train.py [--envs 16] [--workers 2] [--iterations 6]
+    .venv/bin/python tools/bench_train.py [--envs 16] [--workers 2] [--iterations 6] [--inference workers|learner]
 
 Both measure steady-state training: every world's ground-truth raster is built before either starts
 (SB3's forked workers inherit them), and each side's first iteration (MuJoCo compiles) is excluded.
@@ -141,13 +141,15 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--workers", type=int, default=OnlineConfig.workers)
     ap.add_argument("--iterations", type=int, default=6)
+    ap.add_argument("--inference", default=OnlineConfig.inference, help="where gapperc's policy runs during rollouts")
     args = ap.parse_args()
-    cfg = OnlineConfig(envs=args.envs, workers=args.workers)
+    cfg = OnlineConfig(envs=args.envs, workers=args.workers, inference=args.inference)
     worlds = warm_worlds()
     ours = bench_gapperc(cfg, worlds, args.iterations)
     print(f"gapperc PPO: {ours['steps_per_s']:.0f} env-steps/s end to end, rollout alone "
           f"{ours['rollout_steps_per_s']:.0f} steps/s, update (GAE and PPO epochs) alone "
-          f"{ours['update_steps_per_s']:.0f} steps/s ({cfg.envs} envs, {cfg.workers} worker process(es))")
+          f"{ours['update_steps_per_s']:.0f} steps/s ({cfg.envs} envs, {cfg.workers} worker process(es), "
+          f"inference in the {cfg.inference})")
     sb3 = bench_sb3(cfg, worlds, args.iterations)
     print(f"stable-baselines3 PPO (SubprocVecEnv of {cfg.envs} single envs): {sb3['steps_per_s']:.0f} env-steps/s, "
           f"update alone {sb3['update_steps_per_s']:.0f} steps/s")
@@ -159,7 +161,7 @@ def main() -> None:
                       "update_steps_per_s": round(ours["update_steps_per_s"], 1),
                       "sb3_steps_per_s": round(sb3["steps_per_s"], 1),
                       "sb3_update_steps_per_s": round(sb3["update_steps_per_s"], 1), "ratio_vs_sb3": round(ratio, 2),
-                      "ratio_cap_free_rollout": round(cap, 2),
+                      "ratio_cap_free_rollout": round(cap, 2), "inference": cfg.inference,
                       "envs": cfg.envs, "n_steps": cfg.n_steps, "batch": cfg.minibatch, "epochs": cfg.epochs,
                       "threads": cfg.threads, "numpy": np.__version__}))
 

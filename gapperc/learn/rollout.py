@@ -8,8 +8,8 @@ Two samplers, one buffer (:class:`Rollout`):
 - :class:`WorkerSampler` (``inference = "workers"``): each worker process holds a copy of the policy
   next to its share of the members and rolls all ``n_steps`` without a round trip; the learner sends
   the weights once per iteration and gathers the buffers. Member ``i``'s actions are drawn from its
-  own generator, seeded from (iteration seed, ``i``). On 2 cores the rollout is about 1.7 times
-  faster (tools/bench_train.py): inference and stepping no longer wait on each other.
+  own generator, seeded from (iteration seed, ``i``). On 2 cores the rollout is about twice as
+  fast (tools/bench_train.py): inference and stepping no longer wait on each other.
 
 A truncated episode's reward gets γ V(final observation) added (bootstrapping the time limit), and
 ``last_value`` is V of the observation after the last step.
@@ -125,8 +125,14 @@ class LearnerSampler:
 
 
 def _worker(conn, members: range, env_cls, worlds, env_kwargs, n_steps: int, gamma: float) -> None:
+    """Roll ``members`` on request until told to close, or until the learner is gone. Ctrl-C and
+    SIGTERM are the learner's to handle: it closes the workers."""
+    import signal
+
     from gapperc.sim.vector import GapVectorEnv
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     torch.set_num_threads(1)
     net = None
     try:
@@ -134,7 +140,10 @@ def _worker(conn, members: range, env_cls, worlds, env_kwargs, n_steps: int, gam
     except Exception as err:  # reported at the first collect
         env, failed = None, f"{type(err).__name__}: {err}"
     while True:
-        cmd, arg = conn.recv()
+        try:
+            cmd, arg = conn.recv()
+        except EOFError:  # the learner died
+            cmd = "close"
         if cmd != "collect":
             if env is not None:
                 env.close()
@@ -212,3 +221,6 @@ class WorkerSampler:
                 pass
         for p in self.procs:
             p.join(timeout=5)
+            if p.is_alive():  # still rolling (a Ctrl-C mid-iteration): its rollout is not wanted
+                p.terminate()
+                p.join()

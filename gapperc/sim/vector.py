@@ -142,9 +142,18 @@ def _merge_infos(parts: list[dict], sizes: list[int]) -> dict:
 
 
 def _worker(conn, n, env_cls, worlds, env_kwargs):
+    """Step ``n`` members on request until told to close, or until the parent is gone (Ctrl-C and
+    SIGTERM are the parent's to handle: it closes the workers)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     env = GapVectorEnv(n, env_cls, worlds, **env_kwargs)
     while True:
-        cmd, arg = conn.recv()
+        try:
+            cmd, arg = conn.recv()
+        except EOFError:
+            cmd, arg = "close", None
         if cmd == "step":
             conn.send(env.step(arg))
         elif cmd == "reset":
