@@ -64,6 +64,7 @@ def member_draw(gens: list[torch.Generator]):
 
 
 def member_generators(seed: int, members: range) -> list[torch.Generator]:
+    """One action generator per member of ``members``, seeded from (iteration ``seed``, member index)."""
     return [torch.Generator().manual_seed(derived_seed(seed, i)) for i in members]
 
 
