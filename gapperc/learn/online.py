@@ -89,7 +89,7 @@ class OnlineConfig:
     weights from the command zero (:func:`~gapperc.learn.networks.with_command_input`)."""
     inference: str = "workers"
     """Where the policy runs during rollouts: ``workers`` (a copy in each worker process, next to its
-    members: no round trip per step, the rollout about twice as fast on 2 cores) or ``learner`` (in the
+    members: no round trip per step, the rollout about 1.5 times as fast on 2 cores) or ``learner`` (in the
     learner process, all members' actions from one generator: how the policies committed before it
     were trained). See :mod:`gapperc.learn.rollout`."""
     aux: bool = True

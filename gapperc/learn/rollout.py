@@ -8,7 +8,7 @@ Two samplers, one buffer (:class:`Rollout`):
 - :class:`WorkerSampler` (``inference = "workers"``): each worker process holds a copy of the policy
   next to its share of the members and rolls all ``n_steps`` without a round trip; the learner sends
   the weights once per iteration and gathers the buffers. Member ``i``'s actions are drawn from its
-  own generator, seeded from (iteration seed, ``i``). On 2 cores the rollout is about twice as
+  own generator, seeded from (iteration seed, ``i``). On 2 cores the rollout is about 1.5 times as
   fast (tools/bench_train.py): inference and stepping no longer wait on each other.
 
 A truncated episode's reward gets γ V(final observation) added (bootstrapping the time limit), and
