@@ -126,30 +126,16 @@ class LearnerSampler:
 
 
 def _worker(conn, members: range, env_cls, worlds, env_kwargs, n_steps: int, gamma: float) -> None:
-    """Roll ``members`` on request until told to close, or until the learner is gone. Ctrl-C and
-    SIGTERM are the learner's to handle: it closes the workers."""
-    import signal
+    """Roll ``members`` on request (``sim.vector.start_workers``)."""
+    from gapperc.sim.vector import GapVectorEnv, requests
 
-    from gapperc.sim.vector import GapVectorEnv
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     torch.set_num_threads(1)
     net = None
     try:
         env = GapVectorEnv(len(members), env_cls, worlds, **env_kwargs)
     except Exception as err:  # reported at the first collect
         env, failed = None, f"{type(err).__name__}: {err}"
-    while True:
-        try:
-            cmd, arg = conn.recv()
-        except EOFError:  # the learner died
-            cmd = "close"
-        if cmd != "collect":
-            if env is not None:
-                env.close()
-            conn.close()
-            return
+    for _, arg in requests(conn):
         try:
             if env is None:
                 raise RuntimeError(failed)
@@ -162,6 +148,9 @@ def _worker(conn, members: range, env_cls, worlds, env_kwargs, n_steps: int, gam
                                   members.start)))
         except Exception as err:
             conn.send(("error", f"{type(err).__name__}: {err}"))
+    if env is not None:
+        env.close()
+    conn.close()
 
 
 class WorkerSampler:
@@ -170,25 +159,17 @@ class WorkerSampler:
 
     def __init__(self, num_envs: int, workers: int, n_steps: int, gamma: float, env_cls, worlds, sources: list,
                  **env_kwargs):
-        import multiprocessing as mp
-
-        from gapperc.sim.vector import GapVectorEnv
+        from gapperc.sim.vector import GapVectorEnv, member_slices, start_workers
 
         self.n_steps, self.gamma, self.num_envs = n_steps, gamma, num_envs
-        self.slices = [range(int(a[0]), int(a[-1]) + 1) for a in np.array_split(np.arange(num_envs), workers)
-                       if len(a)]
+        slices = member_slices(num_envs, workers)
         self.conns, self.procs, self.env = [], [], None
-        if len(self.slices) == 1:
+        if len(slices) == 1:
             self.env = GapVectorEnv(num_envs, env_cls, worlds, grid_source=sources, **env_kwargs)
             return
-        ctx = mp.get_context("fork")
-        for members in self.slices:
-            a, b = ctx.Pipe()
-            kw = {**env_kwargs, "grid_source": sources[members.start:members.stop]}
-            p = ctx.Process(target=_worker, args=(b, members, env_cls, worlds, kw, n_steps, gamma), daemon=True)
-            p.start()
-            self.conns.append(a)
-            self.procs.append(p)
+        self.conns, self.procs = start_workers(_worker, [
+            (s, env_cls, worlds, {**env_kwargs, "grid_source": sources[s.start:s.stop]}, n_steps, gamma)
+            for s in slices])
 
     def collect(self, net, seed: int, gen: torch.Generator | None = None) -> Rollout:
         """Reset every member from ``seed`` (member ``i`` from ``seed + i``) and roll; ``gen`` is not
@@ -213,15 +194,8 @@ class WorkerSampler:
         return Rollout.join(parts)
 
     def close(self) -> None:
+        from gapperc.sim.vector import stop_workers
+
         if self.env is not None:
             self.env.close()
-        for c in self.conns:
-            try:
-                c.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-        for p in self.procs:
-            p.join(timeout=5)
-            if p.is_alive():  # still rolling (a Ctrl-C mid-iteration): its rollout is not wanted
-                p.terminate()
-                p.join()
+        stop_workers(self.conns, self.procs)

@@ -141,27 +141,74 @@ def _merge_infos(parts: list[dict], sizes: list[int]) -> dict:
     return out
 
 
-def _worker(conn, n, env_cls, worlds, env_kwargs):
-    """Step ``n`` members on request until told to close, or until the parent is gone (Ctrl-C and
-    SIGTERM are the parent's to handle: it closes the workers)."""
+def member_slices(num_envs: int, workers: int) -> list[range]:
+    """Consecutive shares of ``num_envs`` members, one per worker (at most ``num_envs`` workers)."""
+    return [range(int(a[0]), int(a[-1]) + 1) for a in np.array_split(np.arange(num_envs), workers) if len(a)]
+
+
+def _run_worker(target, conn, *args) -> None:
+    """A worker process's body: Ctrl-C and SIGTERM are the parent's to handle (it closes the
+    workers), so the worker ignores the one and dies quietly of the other."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    env = GapVectorEnv(n, env_cls, worlds, **env_kwargs)
+    target(conn, *args)
+
+
+def start_workers(target, args: list[tuple]) -> tuple[list, list]:
+    """One forked daemon process per tuple of ``args``, running ``target(conn, *a)`` on its end of a
+    pipe; returns the parent's ends and the processes (stop them with :func:`stop_workers`)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    conns, procs = [], []
+    for a in args:
+        ours, theirs = ctx.Pipe()
+        p = ctx.Process(target=_run_worker, args=(target, theirs, *a), daemon=True)
+        p.start()
+        conns.append(ours)
+        procs.append(p)
+    return conns, procs
+
+
+def requests(conn):
+    """In a worker: the parent's (command, argument) pairs, until it sends ``close`` or is gone."""
     while True:
         try:
             cmd, arg = conn.recv()
         except EOFError:
-            cmd, arg = "close", None
+            return
+        if cmd == "close":
+            return
+        yield cmd, arg
+
+
+def stop_workers(conns: list, procs: list) -> None:
+    """Tell every worker to close and wait for it; one still busy after 5 s (its result no longer
+    wanted, after a Ctrl-C mid-step) is terminated."""
+    for c in conns:
+        try:
+            c.send(("close", None))
+        except (BrokenPipeError, OSError):
+            pass
+    for p in procs:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.terminate()
+            p.join()
+
+
+def _worker(conn, n, env_cls, worlds, env_kwargs):
+    """Step ``n`` members on request."""
+    env = GapVectorEnv(n, env_cls, worlds, **env_kwargs)
+    for cmd, arg in requests(conn):
         if cmd == "step":
             conn.send(env.step(arg))
         elif cmd == "reset":
             conn.send(env.reset(seed=arg[0], options=arg[1]))
-        else:
-            env.close()
-            conn.close()
-            return
+    env.close()
+    conn.close()
 
 
 class SubprocGapVectorEnv(gym.vector.VectorEnv):
@@ -171,23 +218,13 @@ class SubprocGapVectorEnv(gym.vector.VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int, workers: int, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
-        import multiprocessing as mp
-
         worlds = _worlds(worlds)
         self.num_envs = num_envs
         sources = member_sources(env_kwargs.pop("grid_source", "gt"), num_envs)
-        self.sizes = [len(a) for a in np.array_split(np.arange(num_envs), workers) if len(a)]
-        ctx = mp.get_context("fork")
-        self.conns, self.procs = [], []
-        start = 0
-        for n in self.sizes:
-            a, b = ctx.Pipe()
-            kw = {**env_kwargs, "grid_source": sources[start:start + n]}
-            start += n
-            p = ctx.Process(target=_worker, args=(b, n, env_cls, worlds, kw), daemon=True)
-            p.start()
-            self.conns.append(a)
-            self.procs.append(p)
+        slices = member_slices(num_envs, workers)
+        self.sizes = [len(s) for s in slices]
+        self.conns, self.procs = start_workers(_worker, [
+            (len(s), env_cls, worlds, {**env_kwargs, "grid_source": sources[s.start:s.stop]}) for s in slices])
         probe = env_cls(worlds=worlds[:1], grid_source=sources[0], **env_kwargs)
         self.single_observation_space, self.single_action_space = probe.observation_space, probe.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
@@ -218,13 +255,7 @@ class SubprocGapVectorEnv(gym.vector.VectorEnv):
                 np.concatenate([r[3] for r in res]), _merge_infos([r[4] for r in res], self.sizes))
 
     def close_extras(self, **kwargs):
-        for c in self.conns:
-            try:
-                c.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-        for p in self.procs:
-            p.join(timeout=5)
+        stop_workers(self.conns, self.procs)
 
 
 def make_vector_env(num_envs: int, *, workers: int = 1, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
