@@ -19,16 +19,29 @@ app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robot
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False, rich_markup_mode=None)
 
 
+def _is_output(name: str) -> bool:
+    return name == "out" or name.endswith("_out")
+
+
 def guarded(fn):
-    """Turn a user-caused :class:`GapperError`, or a file system's refusal (read-only, full, a file
-    where a folder is expected), into one line on stderr and exit status 2."""
+    """Run a command in its own :func:`~gapperc.files.input_scope`, with every path argument that is
+    not an output (``--out``, ``--*-out``) noted as an input that nothing may overwrite; turn a
+    user-caused :class:`GapperError`, or a file system's refusal (read-only, full, a file where a
+    folder is expected), into one line on stderr and exit status 2."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         from gapperc.errors import GapperError
+        from gapperc.files import input_scope, note_input
 
         try:
-            return fn(*args, **kwargs)
+            with input_scope():
+                for name, value in kwargs.items():
+                    if _is_output(name):
+                        continue
+                    for v in value if isinstance(value, (list, tuple)) else [value]:
+                        note_input(*(v.split(",") if isinstance(v, str) else [v]))
+                return fn(*args, **kwargs)
         except GapperError as err:
             typer.echo(f"gapperc: error: {err}", err=True)
             raise typer.Exit(2) from None

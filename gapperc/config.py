@@ -16,7 +16,12 @@ T = TypeVar("T")
 
 def build_config(cls: type[T], path: str | Path | None = None, section: str | None = None, **overrides: Any) -> T:
     """``cls`` from defaults, then the TOML file at ``path`` (optionally one ``[section]``), then the
-    non-``None`` ``overrides``. Lists become tuples. Unknown keys raise :class:`ConfigError`."""
+    non-``None`` ``overrides``. Lists become tuples. Unknown keys raise :class:`ConfigError`. The file,
+    and every string value that names a path on disk (a spec's world set, a config's checkpoint), are
+    noted as inputs that the command's outputs may not overwrite."""
+    from gapperc.files import note_input
+
+    note_input(path)
     values: dict[str, Any] = {}
     if path is not None:
         try:
@@ -34,6 +39,7 @@ def build_config(cls: type[T], path: str | Path | None = None, section: str | No
         raise ConfigError(f"{where}unknown {cls.__name__} key(s) {', '.join(unknown)}; "
                           f"known: {', '.join(sorted(known))}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    note_input(*(v for v in values.values() if isinstance(v, str)))
     try:
         return cls(**values)
     except TypeError as err:

@@ -8,6 +8,10 @@ gone. :func:`claim_output` decides up front whether a target may be written at a
 is one of the inputs (or holds one) is always refused, an existing one is refused unless
 ``overwrite``, and even then a folder is replaced only when gapperc wrote it (it holds
 :data:`MARK`).
+
+The inputs a claim protects are those its caller names, plus every input noted in the current
+:func:`input_scope` (the CLI opens one per command): the command's path arguments, and whatever
+the loaders (worlds, checkpoints, bags, datasets, configs and the paths named inside them) read.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import shutil
 import uuid
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 
 from gapperc.errors import GapperError
@@ -34,12 +39,42 @@ _LEGACY_TMP = re.compile(r"^\.(?P<name>.+)\.(tmp\.npz|tmp\.mp4|partial-[0-9a-f]{
 
 
 def safe_name(name: object, what: str) -> str:
-    """``name`` if it is a plain file name (no separator, not hidden, not ``..``), else OutputError.
-    For names read from files (sidecars, topics, spec fields) before they become path components."""
-    if not isinstance(name, str) or not name or name.startswith(".") or "/" in name or "\\" in name \
-            or "\0" in name or len(name) > 200:
-        raise OutputError(f"{what} {name!r} is not a plain file name")
+    """``name`` if it is a plain file name (printable, no separator, not hidden, not ``..``, not blank),
+    else OutputError. For names read from files (sidecars, topics, spec fields) before they become
+    path components."""
+    if not isinstance(name, str) or not name.strip() or name.startswith(".") or "/" in name or "\\" in name \
+            or len(name) > 200 or not name.isprintable() or name != name.strip():
+        raise OutputError(f"{what} {name!r} is not a plain file name (printable, no separators, no leading dot "
+                          "or surrounding spaces)")
     return name
+
+
+_INPUTS: ContextVar[list[Path] | None] = ContextVar("gapperc_inputs", default=None)
+
+
+@contextmanager
+def input_scope() -> Iterator[None]:
+    """Within it (one command), every :func:`note_input` is an input that no claim may overwrite."""
+    token = _INPUTS.set([])
+    try:
+        yield
+    finally:
+        _INPUTS.reset(token)
+
+
+def note_input(*paths: str | os.PathLike | None) -> None:
+    """Record ``paths`` that exist on disk as inputs of the current :func:`input_scope` (outside one,
+    nothing is recorded: a library caller names its inputs to :func:`claim_output` itself)."""
+    noted = _INPUTS.get()
+    if noted is None:
+        return
+    for p in paths:
+        if isinstance(p, (str, os.PathLike)) and str(p) and os.path.lexists(p):
+            noted.append(Path(p))
+
+
+def noted_inputs() -> list[Path]:
+    return list(_INPUTS.get() or ())
 
 
 def _alive(pid: int) -> bool:
@@ -88,11 +123,24 @@ def temporary_sibling(target: Path) -> Path:
 
 
 def _resolved(p: str | os.PathLike) -> Path:
-    return Path(os.path.abspath(p)).resolve()
+    return Path(os.path.realpath(os.path.abspath(p)))  # a symlink loop resolves as far as it goes
 
 
 def _within(inner: Path, outer: Path) -> bool:
     return inner == outer or outer in inner.parents
+
+
+def check_not_input(out: str | os.PathLike, *, inputs: Iterable[str | os.PathLike] = (), folder: bool = False,
+                    what: str = "output") -> Path:
+    """``out`` as a Path, or OutputError when it is one of ``inputs`` or of the noted inputs, lies
+    inside an input folder, or (a ``folder``) holds an input: the rule of every output."""
+    out = Path(out)
+    r = _resolved(out)
+    for inp in [*inputs, *noted_inputs()]:
+        i = _resolved(inp)
+        if _within(r, i) or (folder and _within(i, r)):
+            raise OutputError(f"{what} {out} would overwrite the input {inp}; choose another --out")
+    return out
 
 
 def claim_output(out: str | os.PathLike, *, inputs: Iterable[str | os.PathLike] = (), overwrite: bool = False,
@@ -102,12 +150,7 @@ def claim_output(out: str | os.PathLike, *, inputs: Iterable[str | os.PathLike] 
     Refused: ``out`` is an input, lies inside an input folder, or (a folder) holds an input; ``out``
     exists and ``overwrite`` is false; ``out`` is a file where a folder is asked for, or the
     reverse; ``out`` is a folder gapperc did not write (no :data:`MARK`), even with ``overwrite``."""
-    out = Path(out)
-    r = _resolved(out)
-    for inp in inputs:
-        i = _resolved(inp)
-        if _within(r, i) or (folder and _within(i, r)):
-            raise OutputError(f"{what} {out} would overwrite the input {inp}; choose another --out")
+    out = check_not_input(out, inputs=inputs, folder=folder, what=what)
     if not (out.exists() or out.is_symlink()):
         if out.parent.exists() and not out.parent.is_dir():
             raise OutputError(f"{what} {out}: {out.parent} is a file, not a folder")

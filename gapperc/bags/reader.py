@@ -23,6 +23,7 @@ from __future__ import annotations
 import bz2
 import heapq
 import io
+import os
 import re
 import sqlite3
 import struct
@@ -236,27 +237,40 @@ class Sqlite3Storage:
         self._dbs = []
         next_id = first_id
         self._scratch: list[Path] = []
-        for f in files:
+        try:
+            for f in files:
+                db, rows, defs = self._open_either(f)
+                self._dbs.append(db)
+                for tid, name, typ, fmt in rows:
+                    text, dfmt = defs.get(typ, ("", ""))
+                    conn = Connection(next_id, str(name), str(typ), text, dfmt, "cdr" if fmt == "cdr" else str(fmt), f)
+                    next_id += 1
+                    self._by_topic[f, tid] = conn
+                    self.connections.append(conn)
+        except BaseException:  # the databases opened so far and the salvage copies go
+            self.close()
+            raise
+
+    def _open_either(self, f: Path):
+        """The database ``f``, or a salvage copy of its whole pages when it is cut off."""
+        try:
+            return self._open(f)
+        except sqlite3.Error as err:  # a cut file: its header promises pages that are gone
             try:
-                db, rows, defs = self._open(f)
-            except sqlite3.Error as err:  # a cut file: its header promises pages that are gone
-                try:
-                    db, rows, defs = self._open(self._whole_pages(f))
-                except (sqlite3.Error, OSError, struct.error):
-                    raise BagError(f"{f}: not a readable sqlite3 bag ({type(err).__name__}: {err})") from err
-                warn(f"{f.name}: cut or damaged ({err}); reading the rows its pages still hold")
-            self._dbs.append(db)
-            for tid, name, typ, fmt in rows:
-                text, dfmt = defs.get(typ, ("", ""))
-                conn = Connection(next_id, str(name), str(typ), text, dfmt, "cdr" if fmt == "cdr" else str(fmt), f)
-                next_id += 1
-                self._by_topic[f, tid] = conn
-                self.connections.append(conn)
+                opened = self._open(self._whole_pages(f))
+            except (sqlite3.Error, OSError, struct.error):
+                raise BagError(f"{f}: not a readable sqlite3 bag ({type(err).__name__}: {err})") from err
+            self.warn(f"{f.name}: cut or damaged ({err}); reading the rows its pages still hold")
+            return opened
 
     def _open(self, f: Path):
         db = sqlite3.connect(f"file:{f}?mode=ro&immutable=1", uri=True)
-        rows = db.execute("SELECT id, name, type, serialization_format FROM topics").fetchall()
-        return db, rows, self._definitions(db)
+        try:
+            rows = db.execute("SELECT id, name, type, serialization_format FROM topics").fetchall()
+            return db, rows, self._definitions(db)
+        except BaseException:
+            db.close()
+            raise
 
     def _whole_pages(self, f: Path) -> Path:
         """A temporary copy of a cut database with its header's page count set to the whole pages
@@ -289,19 +303,29 @@ class Sqlite3Storage:
             if not tids:
                 continue
             marks = ",".join("?" * len(tids))
-            done = 0
+            done, odd = 0, [0]
             try:
                 query = (f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) "
                          "ORDER BY timestamp, id")
                 for tid, t, data in db.execute(query, tids):
-                    yield self._by_topic[f, tid], int(t), bytes(data)
                     done += 1
-                continue
+                    yield from self._row(f, tid, t, data, odd)
             except sqlite3.Error as err:
                 self.warn(f"{f.name}: damaged after {done} messages ({err}); reading the rest row by row")
-            yield from self._salvage(f, db, tids, marks, skip=done)
+                yield from self._salvage(f, db, tids, marks, skip=done, odd=odd)
+            if odd[0]:
+                self.warn(f"{f.name}: {odd[0]} message row(s) skipped: a timestamp that is not an integer, or "
+                          "data that is not a BLOB")
 
-    def _salvage(self, f: Path, db, tids, marks, skip: int):
+    def _row(self, f: Path, tid, t, data, odd: list[int]):
+        """The message of one row, or nothing (counted in ``odd``) when its timestamp is not an
+        integer (NULL, text) or its data not bytes (TEXT, NULL): a bag some other tool wrote."""
+        if isinstance(t, int) and not isinstance(t, bool) and isinstance(data, (bytes, memoryview)):
+            yield self._by_topic[f, tid], t, bytes(data)
+        else:
+            odd[0] += 1
+
+    def _salvage(self, f: Path, db, tids, marks, skip: int, odd: list[int]):
         """The rows of ``tids`` by id windows (unreadable windows row by row) up to the table's last
         id, or, where that is unreadable too, until MISSES ids in a row give nothing; ``skip`` rows
         (in time order) were already given."""
@@ -336,9 +360,9 @@ class Sqlite3Storage:
             self.warn(f"{f.name}: {bad} message rows unreadable, skipped")
         if tail:
             self.warn(f"{f.name}: the message table is unreadable past the last row read")
-        rows.sort(key=lambda r: (r[2], r[0]))
+        rows.sort(key=lambda r: (_sql_order(r[2]), r[0]))  # as ORDER BY timestamp, id
         for _, tid, t, data in rows[skip:]:
-            yield self._by_topic[f, tid], int(t), bytes(data)
+            yield from self._row(f, tid, t, data, odd)
 
     last_messages = messages
 
@@ -454,6 +478,15 @@ class Ros1Storage:
                     self.warn(f"{self.path.name}: record at byte {pos} skipped ({type(err).__name__})")
 
 
+def _sql_order(v) -> tuple:
+    """SQLite's order of values of mixed types: NULL, numbers, text, then BLOBs."""
+    if v is None:
+        return (0, 0)
+    if isinstance(v, (int, float)):
+        return (1, v)
+    return (2, v) if isinstance(v, str) else (3, bytes(v))
+
+
 def _lz4(data: bytes) -> bytes:
     import lz4.frame
 
@@ -488,8 +521,13 @@ class BagSet:
         self.warn = warn
         self.storages: list[StorageReader] = []
         next_id = 0
+        paths = [Path(p) for p in paths]
+        real = [os.path.realpath(p) for p in paths]
+        for i, r in enumerate(real):
+            if r in real[:i]:
+                raise BagError(f"{paths[i]}: the same bag as {paths[real.index(r)]}, named twice; name each bag once")
         try:
-            for p in map(Path, paths):
+            for p in paths:
                 self.storages.append(open_storage(p, next_id, warn))
                 next_id = max((c.id for c in self.storages[-1].connections), default=next_id) + 1
         except BaseException:  # a later bag does not open: close the ones that did
@@ -607,11 +645,29 @@ class BagSet:
             return own
 
 
+def _regular(path: Path) -> None:
+    """Refuse a bag file that is not a regular file: a FIFO would block the read forever, a device
+    (``/dev/zero``) never ends."""
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except OSError as err:
+        raise BagError(f"{path}: cannot be read ({err.strerror or err})") from None
+    if not stat.S_ISREG(mode):
+        raise BagError(f"{path}: not a regular file (a FIFO, device or socket); a bag is read from regular files only")
+
+
 def open_storage(path: Path, first_id: int, warn: Warn) -> StorageReader:
     """The reader for ``path``: a bare ``.mcap``, a ROS 1 ``.bag`` or a ROS 2 folder."""
+    from gapperc.files import note_input
+
+    note_input(path)
     if not path.exists():
-        raise BagError(f"{path}: no such bag")
-    if path.is_file():
+        raise BagError(f"{path}: no such bag" + (" (a symbolic link that leads nowhere, or in a loop)"
+                                                  if path.is_symlink() else ""))
+    if not path.is_dir():
+        _regular(path)
         if path.suffix == ".mcap":
             return McapStorage(path, [path], first_id, warn)
         if path.suffix == ".bag":
@@ -621,6 +677,11 @@ def open_storage(path: Path, first_id: int, warn: Warn) -> StorageReader:
         raise BagError(f"{path}: not a bag (a ROS 2 folder, a .mcap, a .db3 or a ROS 1 .bag)")
     mcaps = sorted(path.glob("*.mcap"), key=_natural)
     dbs = sorted(path.glob("*.db3"), key=_natural)
+    for f in mcaps + dbs:
+        _regular(f)
+    if mcaps and dbs:
+        raise BagError(f"{path}: holds both .mcap and .db3 files ({mcaps[0].name}, {dbs[0].name}); a ROS 2 bag has "
+                       "one storage: name each bag's folder or files on their own")
     if mcaps:
         return McapStorage(path, mcaps, first_id, warn)
     if dbs:

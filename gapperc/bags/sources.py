@@ -72,7 +72,16 @@ class VelodyneScanSource:
             raise BagError(f"packets of a {model.name} among those of a {self.model.name}")
 
     def scan(self, msg, t_ns: int) -> Scan:
+        """The scan of one VelodyneScan message. Refused (BagError, the message skipped): a packet of
+        the wrong size or of another model, or packet stamps that are zero, negative or do not
+        increase (the decoder times every point from them)."""
         vd = self.vd
+        if not len(msg.packets):
+            raise BagError("VelodyneScan without packets")
+        stamps = np.array([p.stamp.sec * 1_000_000_000 + p.stamp.nanosec for p in msg.packets], np.int64)
+        if stamps.min() <= 0 or np.any(np.diff(stamps) <= 0):
+            bad = int((stamps <= 0).sum() + (np.diff(stamps) <= 0).sum())
+            raise BagError(f"packet stamps zero, negative or not increasing ({bad} of {len(stamps)} packets)")
         pv = vd.PacketVector()
         for p in msg.packets:
             data = np.asarray(p.data, np.uint8)
@@ -82,8 +91,6 @@ class VelodyneScanSource:
             if not len(pv):
                 self._detect(raw)
             pv.append(vd.VelodynePacket(p.stamp.sec + p.stamp.nanosec * 1e-9, raw))
-        if not len(pv):
-            raise BagError("VelodyneScan without packets")
         try:
             stamp, raw = self.decoder.decode(pv, as_pcl_structs=True)
         except (RuntimeError, ValueError) as err:

@@ -10,6 +10,7 @@ clouds and a preview.
 from __future__ import annotations
 
 import os
+import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -168,9 +169,17 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
     scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns = [], [], [], [], [], {}, {}
     index: dict[str, int] = {}
     scan_k, pose_k, gimbal_k = [], [], []  # the message index of each, for warnings
+    seen: set[tuple[str, int, int, int]] = set()  # (topic, t_ns, size, crc-32) of every message read
+    repeats: dict[str, int] = {}
+    model_error = None  # the first lidar message of a model gapperc does not know
     for conn, t_ns, raw in bags.messages(wanted):
-        summary.messages += 1
         k = index[conn.topic] = index.get(conn.topic, -1) + 1
+        if conn.topic == lidar.topic:
+            summary.messages += 1
+        key = (conn.topic, t_ns, len(raw), zlib.crc32(raw))
+        if key in seen:
+            repeats[conn.topic] = repeats.get(conn.topic, 0) + 1
+        seen.add(key)
         try:
             if not bags.intact(conn, t_ns, raw):
                 raise BagError("checksum mismatch (damaged in the file)")
@@ -221,10 +230,16 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
                 gimbal_t.append(t)
                 gimbal.append(a)
                 gimbal_k.append(k)
-        except LidarModelError:
-            raise
+        except LidarModelError as err:
+            model_error = model_error or err
+            summary.skip(conn.topic, k, str(err))
         except (BagError, ValueError, TypeError, IndexError, KeyError, AttributeError, OverflowError) as err:
             summary.skip(conn.topic, k, str(err) if isinstance(err, BagError) else f"malformed ({type(err).__name__})")
+    if model_error is not None and not scans:
+        raise model_error
+    if repeats:
+        summary.warn("messages that repeat an earlier one (same topic, time and bytes), used as recorded: "
+                     + ", ".join(f"{n} x {t}" for t, n in sorted(repeats.items())))
     scans = [s for s, ok in zip(scans, _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)) if ok]
     if isinstance(source, VelodyneScanSource) and source.model is not None:
         summary.lidar_model, summary.return_mode = source.model.name, source.return_mode
@@ -391,8 +406,10 @@ def _recorded_sensor(scans: list[Scan], summary: BagSummary) -> dict:
         out["model"] = summary.lidar_model
     if summary.return_mode:
         out["return_mode"] = summary.return_mode
-    if len(scans) >= 2:
-        rpm = 60.0 / float(np.median(np.diff([s.stamp for s in scans])))
+    steps = np.diff([s.stamp for s in scans])
+    steps = steps[steps > 0]
+    if len(steps):
+        rpm = 60.0 / float(np.median(steps))
         if RPM_RANGE[0] <= rpm <= RPM_RANGE[1]:
             out["rpm"] = round(rpm, 1)
     return out

@@ -13,6 +13,8 @@ import hashlib
 import json
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +23,7 @@ import numpy as np
 from gapperc.dataset.episode import FIELDS, episode_seed, rollout_task, set_worlds
 from gapperc.dataset.spec import DatasetSpec
 from gapperc.errors import ConfigError
-from gapperc.files import atomic_output, sweep_stale, write_json
+from gapperc.files import atomic_output, check_not_input, sweep_stale, write_json
 from gapperc.parallel import Backend, connected, run_tasks
 from gapperc.sim.grid_source import make_noise_model
 
@@ -63,11 +65,62 @@ def _finished_length(path: Path) -> int | None:
         return None
 
 
+LOCK = ".build.lock"
+"""The file in ``OUT/`` that a running build holds an exclusive lock on."""
+
+
+def step_bytes() -> int:
+    """Bytes of one step of every field, uncompressed (as an episode file holds it)."""
+    return sum(int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize for shape, dtype in FIELDS.values())
+
+
+def _check_size(spec: DatasetSpec, out: Path) -> None:
+    """Refuse, before any work, a spec whose episodes could not fit on the disk of ``out``."""
+    need = spec.episodes * spec.max_steps * step_bytes()
+    where = next(p for p in (out, *out.parents) if p.exists())
+    free = shutil.disk_usage(where).free
+    if need > free:
+        raise ConfigError(f"{spec.episodes:,} episodes of up to {spec.max_steps:,} steps need up to "
+                          f"{need / 1e9:.3g} GB on disk, and {where} has {free / 1e9:.3g} GB free; "
+                          "build fewer episodes")
+
+
+@contextmanager
+def _build_lock(out: Path) -> Iterator[None]:
+    """An exclusive lock on ``OUT/.build.lock`` while this build writes ``out``: a second build into
+    the same folder (of another spec, or the same) is refused instead of mixing its episodes in."""
+    import fcntl
+
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(out / LOCK, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise ConfigError(f"{out}: another build-dataset is writing this folder; wait for it to end or "
+                                  "choose another --out") from None
+            yield
+    finally:
+        if created and {p.name for p in out.iterdir()} <= {LOCK}:  # failed before writing anything
+            shutil.rmtree(out, ignore_errors=True)
+
+
+def _nothing_built(out: Path) -> bool:
+    """Whether ``out`` holds nothing of a build but its lock, and an ``episodes/`` folder with nothing
+    in it but temporaries (what a build of an earlier version killed before its spec.json left)."""
+    names = {p.name for p in out.iterdir()}
+    if not names <= {LOCK, "episodes"}:
+        return False
+    eps = out / "episodes"
+    return not eps.exists() or (eps.is_dir() and all(p.name.startswith(".") for p in eps.iterdir()))
+
+
 def _check_out(out: Path, spec: DatasetSpec) -> None:
     """An output folder is new, or a build of this very spec (to resume or redo)."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: is a file; a dataset is a folder")
-    if not out.exists() or not any(out.iterdir()):
+    if not out.exists() or _nothing_built(out):
         return
     meta = out / "spec.json"
     if not meta.is_file():
@@ -96,7 +149,6 @@ def _roll_out(spec: DatasetSpec, out: Path, worlds: list, backend: Backend, prog
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     for i in range(spec.episodes):  # what killed runs left: their temporaries
         sweep_stale(_episode_path(out, i))
-    write_json(out / "spec.json", spec.to_dict())
     lengths = {}
     for i in range(spec.episodes):
         n = _finished_length(_episode_path(out, i))
@@ -121,18 +173,30 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
                   progress=None) -> BuiltDataset:
     """Build (or finish) the dataset of ``spec`` in ``out``: the episodes not yet on disk run on
     ``backend`` (default: ``workers`` local processes) and are written here as they arrive, so a
-    build interrupted on any backend resumes on any other to the same bytes."""
-    import zarr
-    from zarr.codecs import BloscCodec
-
+    build interrupted on any backend resumes on any other to the same bytes. ``out`` may not lie in
+    the spec's world set or hold its noise model, and only one build writes it at a time."""
     backend = backend or Backend("local", workers)
     out = Path(out)
-    _check_out(out, spec)
     worlds = _worlds(spec)  # a world set that does not load fails before anything is written
     if "gt+noise" in spec.grid_sources:  # and so does a noise model
         make_noise_model(spec.noise_model)
-    with connected(backend):  # and so does a cluster that is not there
-        lengths = _roll_out(spec, out, worlds, backend, progress)
+    check_not_input(out, inputs=[p for p in (spec.world_set, spec.noise_model) if os.path.exists(p)], folder=True,
+                    what="dataset folder")
+    _check_size(spec, out)
+    _check_out(out, spec)
+    with _build_lock(out):
+        _check_out(out, spec)  # again, now that no other build can write it
+        with connected(backend):  # a cluster that is not there fails before anything is written
+            write_json(out / "spec.json", spec.to_dict())  # first: a build killed at any point resumes
+            lengths = _roll_out(spec, out, worlds, backend, progress)
+        return _consolidate(spec, out, lengths)
+
+
+def _consolidate(spec: DatasetSpec, out: Path, lengths: dict[int, int]) -> BuiltDataset:
+    """``data.zarr`` (every episode, in order, into a fresh store renamed into place) and the manifest."""
+    import zarr
+    from zarr.codecs import BloscCodec
+
     # consolidate, in episode order, into a fresh store renamed into place
     shutil.rmtree(out / ".data.zarr.tmp", ignore_errors=True)  # an earlier version's temporary
     total = sum(lengths.values())

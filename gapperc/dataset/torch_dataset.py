@@ -20,7 +20,10 @@ class GapDataset(Dataset):
     def __init__(self, path: str | Path, grid_source: str = "gt"):
         import zarr
 
+        from gapperc.files import note_input
+
         path = Path(path)
+        note_input(path)
         if not (path / "manifest.json").is_file() or not (path / "data.zarr").is_dir():
             raise ConfigError(f"{path}: not a finished gapperc dataset (no manifest.json and data.zarr)")
         try:

@@ -278,7 +278,8 @@ def load_models(paths: list) -> list[dict]:
     regressor, supervised selector; ``model`` loaded) or a PPO policy (``model`` None: its
     episodes load it). ConfigError for a file that is neither, before anything is rolled out."""
     from gapperc.learn.networks import ARCH
-    from gapperc.learn.offline import read_checkpoint, selector_from
+    from gapperc.learn.checkpoint import read_checkpoint
+    from gapperc.learn.offline import selector_from
     from gapperc.learn.policies import policy_from
 
     out = []
@@ -497,8 +498,8 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     from gapperc.world import SETS, load_world_set, make_world_set
 
     real = [Path(p) for p in real] if real else None
-    out = claim_output(out, inputs=[*(real or ()), *map(Path, models)], overwrite=overwrite, folder=True,
-                       what="report folder")
+    named = [*(real or ()), *map(Path, models), *([worlds_name] if Path(worlds_name).exists() else [])]
+    out = claim_output(out, inputs=named, overwrite=overwrite, folder=True, what="report folder")
     if max_steps < 1 or (episodes is not None and episodes < 1):
         raise ConfigError("episodes and max steps must be >= 1")
     loaded = load_models(list(models))

@@ -45,7 +45,8 @@ def _success_figure(summary: dict) -> str:
     lo = np.array([summary["modes"][m]["ci95"][0] or 0.0 for m in modes]) * 100
     hi = np.array([summary["modes"][m]["ci95"][1] or 0.0 for m in modes]) * 100
     ax.bar(x, rate, color="#4c72b0", label="gapperc")
-    ax.errorbar(x, rate, yerr=[rate - lo, hi - rate], fmt="none", ecolor="black", capsize=4, label="95 % CI")
+    ax.errorbar(x, rate, yerr=np.clip([rate - lo, hi - rate], 0, None), fmt="none", ecolor="black", capsize=4,
+                label="95 % CI")
     ax.scatter(x, [PAPER[m][0] for m in modes], marker="D", color="#dd8452", zorder=3, label="paper")
     ax.set_xticks(x, [MODE_NAMES[m].replace(" gap behaviour", "\n") for m in modes], fontsize=8)
     ax.set_ylabel("success %")

@@ -371,14 +371,17 @@ def run_trials(cfg: EvalConfig, inputs: Inputs, *, workers: int = 1, backend: Ba
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float | None, float | None]:
-    """The Wilson score interval (95 %) of a success rate k / n."""
+    """The Wilson score interval (95 %) of a success rate k / n: it always holds k / n, and reaches 0 or
+    1 exactly when k / n does (the formula's rounding would leave 1 - 1e-16 at k = n)."""
     if n == 0:
         return None, None
     p = k / n
     den = 1 + z * z / n
     mid = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
+    lo = 0.0 if k == 0 else min(p, max(0.0, mid - half))
+    hi = 1.0 if k == n else max(p, min(1.0, mid + half))
+    return lo, hi
 
 
 def _rate(rows: list[Trial]) -> dict:
@@ -465,7 +468,9 @@ def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, backend: B
     from gapperc.evaluate.trial_report import report_html
     from gapperc.files import atomic_output, claim_output, write_json
 
-    claim_output(out, overwrite=overwrite, folder=True, what="evaluation folder")
+    named = [*cfg.worlds.split(","), cfg.gap_policy, cfg.selector]
+    claim_output(out, inputs=[p for p in named if p and Path(p).exists()], overwrite=overwrite, folder=True,
+                 what="evaluation folder")
     inputs = check_inputs(cfg)
     rows, traces = run_trials(cfg, inputs, workers=workers, backend=backend, progress=progress)
     summary = summarise(rows, cfg)

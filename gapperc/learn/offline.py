@@ -20,6 +20,7 @@ from gapperc.dataset.spec import GRID_SOURCES
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_json, write_text
 from gapperc.grid import AUX_ANGLES, AUX_DISTANCES, AUX_WIDTH, wrap_angle
+from gapperc.learn.checkpoint import build_net, load_weights, read_checkpoint
 from gapperc.learn.networks import ARCH, SelectorNet
 
 
@@ -176,24 +177,12 @@ def save_checkpoint(model, out: str | Path, *, cfg: TrainConfig, metrics: dict, 
     return pt
 
 
-def read_checkpoint(path: str | Path):
-    """The object a ``.pt`` file holds (any gapperc checkpoint), or one ConfigError line."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such checkpoint") from None
-    except Exception as err:  # torch raises many types for a bad file
-        raise ConfigError(f"{path}: not a readable checkpoint ({type(err).__name__})") from err
-
-
 def selector_from(ck, path: str | Path) -> SelectorNet:
     """The :class:`SelectorNet` (eval mode) of checkpoint ``ck`` read from ``path``."""
     if not isinstance(ck, dict) or ck.get("arch") != ARCH:
         arch = ck.get("arch") if isinstance(ck, dict) else "?"
         raise ConfigError(f"{path}: a checkpoint of another architecture ({arch}), expected {ARCH}")
-    model = SelectorNet(**ck["net"])
-    model.load_state_dict(ck["state_dict"])
-    return model.eval()
+    return load_weights(build_net(SelectorNet, ck.get("net"), path), ck.get("state_dict"), path).eval()
 
 
 def load_checkpoint(path: str | Path) -> SelectorNet:

@@ -15,6 +15,7 @@ the end the policy ``STEM.pt``, ``STEM.metrics.json``, the curve ``STEM.png`` an
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,6 +28,7 @@ from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_text
 from gapperc.learn import ppo
 from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_grid, with_command_input
+from gapperc.learn.checkpoint import load_weights, read_checkpoint
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import GRID_SOURCES, STACKS, derived_seed
@@ -246,6 +248,10 @@ def _diff(a: dict, b: dict) -> list[str]:
     return [k for k in a if k not in RESUMABLE and a.get(k) != b.get(k)]
 
 
+STATE_KEYS = ("config", "iteration", "global_step", "wall_s", "net", "opt", "gen", "history", "evals", "recent")
+"""What a run's ``state.pt`` holds."""
+
+
 def _state(cfg, net, opt, gen, it, step, wall_s, history, evals, recent) -> dict:
     return {"config": asdict(cfg), "iteration": it, "global_step": step, "wall_s": wall_s, "net": net.state_dict(),
             "opt": opt.state_dict(), "gen": gen.get_state(), "history": history, "evals": evals, "recent": recent}
@@ -260,11 +266,11 @@ def load_state(path: Path, cfg: OnlineConfig) -> dict:
     """The resumable state at ``path``; a run of another config is refused (ConfigError)."""
     if not path.is_file():
         raise ConfigError(f"{path}: nothing to resume (no checkpoint of that run)")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        saved = state["config"]
-    except Exception as err:
-        raise ConfigError(f"{path}: not a readable training checkpoint ({type(err).__name__})") from err
+    state = read_checkpoint(path, "training checkpoint")
+    missing = sorted(set(STATE_KEYS) - set(state)) if isinstance(state, dict) else ["all"]
+    if missing or not isinstance(state["config"], dict):
+        raise ConfigError(f"{path}: not a gapperc training checkpoint (missing {', '.join(missing) or 'config'})")
+    saved = dict(state["config"])
     saved = {**NEW_FIELDS, **saved}
     saved["eval_sources"] = tuple(saved.get("eval_sources", ()))
     changed = _diff(asdict(cfg), saved)
@@ -328,9 +334,13 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     it, step, wall_s, history, evals, recent = 0, 0, 0.0, [], [], []
     if resume:
         st = load_state(paths["state"], cfg)
-        net.load_state_dict(st["net"])
-        opt.load_state_dict(st["opt"])
-        gen.set_state(st["gen"])
+        load_weights(net, st["net"], paths["state"])
+        try:
+            opt.load_state_dict(st["opt"])
+            gen.set_state(st["gen"])
+        except (RuntimeError, KeyError, TypeError, ValueError) as err:
+            raise ConfigError(f"{paths['state']}: its optimiser or generator state does not fit the run "
+                              f"({type(err).__name__})") from None
         it, step, wall_s, history, evals, recent = (st[k] for k in ("iteration", "global_step", "wall_s", "history",
                                                                     "evals", "recent"))
     sampler = make_sampler(cfg, worlds)  # a bad gap policy fails here, before the run folder is touched
@@ -387,8 +397,12 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     finally:
         sampler.close()
         writer.close()
-    save_policy(net, paths["policy"], train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
-    final = measure_saved(paths["policy"], cfg, test_worlds, it, step, wall_s)
+    # the final test measures the policy inside the run folder; its card, metrics and curve are written
+    # next, and STEM.pt last, so a run killed before the end leaves no STEM.pt without its card (and
+    # --resume, whose state is past the last iteration, runs the final test again)
+    staged = paths["run"] / "final.pt"
+    save_policy(net, staged, train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
+    final = measure_saved(staged, cfg, test_worlds, it, step, wall_s)
     metrics = {"task": cfg.task, "kind": cfg.kind, "steps": step, "iterations": it, "train_wall_s": round(wall_s, 1),
                "train": {"success_rate_last_200": float(np.mean(recent)) if recent else None},
                "test": final["test"], "curve": [_curve_point(e) for e in evals + [final]],
@@ -396,6 +410,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     from gapperc.learn.cards import write_card
 
     write_card(paths, cfg, metrics, history, command=command)
+    os.replace(staged, paths["policy"])
     return metrics
 
 

@@ -11,7 +11,8 @@ import torch
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output
 from gapperc.learn.networks import ARCH, OBS_KEYS, POLICIES, SupervisedSelector
-from gapperc.learn.offline import read_checkpoint, selector_from
+from gapperc.learn.checkpoint import build_net, load_weights, read_checkpoint
+from gapperc.learn.offline import selector_from
 
 FORMAT = "gapperc.policy/1"
 
@@ -46,8 +47,8 @@ def policy_from(ck, path: str | Path, kind: str | None = None):
                           f"expected one written by `gapperc train gap-policy` or `train selector --rl`")
     if kind is not None and ck["kind"] != kind:
         raise ConfigError(f"{path}: a {ck['kind']} checkpoint, expected a {kind}")
-    net = POLICIES[ck["kind"]](**ck["net"])
-    net.load_state_dict(ck.pop("state_dict"))
+    net = build_net(POLICIES[ck["kind"]], ck.get("net"), path)
+    load_weights(net, ck.pop("state_dict", None), path)
     return net.eval(), ck
 
 

@@ -216,6 +216,9 @@ def make_noise_model(name: str | os.PathLike | NoiseModel = "default"):
         return default_noise_model()
     if str(name) == "handset":
         return HandSetCorruption()
+    from gapperc.files import note_input
+
+    note_input(name)
     return load_noise_model(name)
 
 

@@ -20,7 +20,7 @@ import trimesh
 
 from gapperc import robot
 from gapperc.errors import WorldError
-from gapperc.files import MARK, OutputError, atomic_output, claim_output, safe_name, write_text
+from gapperc.files import MARK, OutputError, atomic_output, claim_output, note_input, safe_name, write_text
 from gapperc.limits import MAX_COORD_M
 from gapperc.world.measure import measure_width
 from gapperc.world.world import NO_DOORWAY, DoorwayMeta, Part, World, scene_meta
@@ -28,6 +28,10 @@ from gapperc.world.world import NO_DOORWAY, DoorwayMeta, Part, World, scene_meta
 SIDECAR_VERSION = 1
 WIDTH_TOLERANCE_M = 0.01
 """How far the recorded gap width may be from the width measured by raycasting the mesh."""
+PART_TOLERANCE_M = 0.01
+"""How far a box part's faces may lie from the faces of the box the sidecar gives it, and the
+sidecar's ``bounds`` outside the mesh's extent: the physics builds its geoms from the parts, so a
+part that is not where its triangles are would let the robot drive through a wall."""
 
 
 def mesh_digest(mesh: trimesh.Trimesh) -> str:
@@ -104,6 +108,7 @@ def load_world(path: str | os.PathLike) -> World:
     """
     path = Path(path)
     side = path if path.suffix == ".json" else path.with_suffix(".json")
+    note_input(*world_files(path))
     if not path.exists():
         raise WorldError(f"{path}: no such file")
     if not side.is_file():
@@ -116,6 +121,9 @@ def load_world(path: str | os.PathLike) -> World:
         raise WorldError(f"{side}: sidecar needs 'mesh' and 'gap' keys")
     _check_types(doc, side)
     mesh_path = side.parent / doc["mesh"]
+    if not _within_folder(mesh_path, side.parent):
+        raise WorldError(f"{side}: mesh {doc['mesh']!r} lies outside the sidecar's folder; a world's mesh is "
+                         "named relative to its sidecar, beside it or below")
     try:
         mesh = trimesh.load(mesh_path, force="mesh", process=False)
     except Exception as err:  # trimesh raises many types for a bad file
@@ -151,6 +159,11 @@ def load_world(path: str | os.PathLike) -> World:
         bounds = np.asarray(doc.get("bounds", [lo[:2], hi[:2]]), float).reshape(2, 2)
     except (TypeError, ValueError) as err:
         raise WorldError(f"{side}: bounds must be 2x2 numbers") from err
+    if not (np.all(np.isfinite(bounds)) and np.all(bounds[0] < bounds[1])):
+        raise WorldError(f"{side}: bounds must be [[xmin, ymin], [xmax, ymax]] with min < max, got {bounds.tolist()}")
+    if np.any(bounds[0] < lo[:2] - PART_TOLERANCE_M) or np.any(bounds[1] > hi[:2] + PART_TOLERANCE_M):
+        raise WorldError(f"{side}: bounds {bounds.tolist()} reach outside the mesh "
+                         f"({np.round(lo[:2], 3).tolist()} to {np.round(hi[:2], 3).tolist()})")
     if not (np.all(centre[:2] >= lo[:2]) and np.all(centre[:2] <= hi[:2])):
         raise WorldError(f"{side}: gap centre {centre.tolist()} lies outside the mesh")
     t = float(doc.get("wall_thickness", 0.2))
@@ -205,10 +218,41 @@ def _check_types(doc: dict, side: Path) -> None:
         raise WorldError(f"{side}: wall_thickness must be in (0, 10) m, got {wt!r}")
 
 
+def _within_folder(path: Path, folder: Path) -> bool:
+    inner, outer = Path(os.path.realpath(path)), Path(os.path.realpath(folder))
+    return inner == outer or outer in inner.parents
+
+
 def _parts(doc: dict, side: Path, mesh: trimesh.Trimesh) -> tuple[Part, ...]:
     if "parts" in doc:
-        return tuple(_part(p, side) for p in doc["parts"])
+        parts = tuple(_part(p, side) for p in doc["parts"])
+        for p in parts:
+            _check_part(p, mesh, side)
+        return parts
     return (Part("mesh", "mesh", None, tuple(map(tuple, np.eye(4))), (0, len(mesh.faces))),)
+
+
+def _check_part(p: Part, mesh: trimesh.Trimesh, side: Path) -> None:
+    """Refuse a part whose faces are not the mesh's, or (a box) whose box is not where its faces
+    are: every vertex of its faces, in the box's frame, on the box within PART_TOLERANCE_M, and the
+    faces reaching the box's extent on every axis."""
+    start, count = p.faces
+    if not (isinstance(start, int) and isinstance(count, int) and 0 <= start and 0 < count
+            and start + count <= len(mesh.faces)):
+        raise WorldError(f"{side}: part {p.name!r} names faces {start}..{start + count} of a mesh of "
+                         f"{len(mesh.faces)}")
+    if p.size is None:
+        return
+    tf, size = np.asarray(p.transform, float), np.asarray(p.size, float)
+    if tf.shape != (4, 4) or size.shape != (3,) or not (np.all(np.isfinite(tf)) and np.all(np.isfinite(size))) \
+            or np.any(size <= 0) or not np.allclose(tf[:3, :3] @ tf[:3, :3].T, np.eye(3), atol=1e-6):
+        raise WorldError(f"{side}: part {p.name!r} needs a positive finite size (3) and a rigid transform (4x4)")
+    v = mesh.vertices[np.unique(mesh.faces[start:start + count])]
+    local = (v - tf[:3, 3]) @ tf[:3, :3]
+    off = np.abs(np.abs(local).max(0) - size / 2).max()
+    if off > PART_TOLERANCE_M:
+        raise WorldError(f"{side}: part {p.name!r} is not where its faces are (its box is {off:.3g} m from them); "
+                         "the physics would collide with the box, not with the mesh")
 
 
 def _part(p: dict, side: Path) -> Part:
@@ -240,6 +284,7 @@ def save_world_set(worlds: list[World], out: str | os.PathLike, *, info: dict, o
 def load_world_set(folder: str | os.PathLike) -> list[World]:
     """Load every world listed in ``folder/set.json``, in order."""
     folder = Path(folder)
+    note_input(folder)
     index = folder / "set.json"
     if not index.is_file():
         raise WorldError(f"{folder}: not a world set (no set.json)")
@@ -247,6 +292,12 @@ def load_world_set(folder: str | os.PathLike) -> list[World]:
         names = json.loads(index.read_text())["worlds"]
     except (OSError, json.JSONDecodeError, KeyError, TypeError) as err:
         raise WorldError(f"{index}: unreadable world-set index") from err
+    if not isinstance(names, list):
+        raise WorldError(f"{index}: 'worlds' must be a list of world names")
+    try:
+        names = [safe_name(n, "world name") for n in names]
+    except OutputError as err:
+        raise WorldError(f"{index}: {err}") from err
     return [load_world(folder / f"{n}.json") for n in names]
 
 
