@@ -62,6 +62,8 @@ class Connection:
 
 class StorageReader(Protocol):
     path: Path
+    files: list[Path]
+    """The files it reads."""
     connections: list[Connection]
 
     def messages(self, ids: set[int]) -> Iterator[tuple[Connection, int, bytes]]: ...
@@ -381,7 +383,7 @@ class Ros1Storage:
     cut off or damaged."""
 
     def __init__(self, path: Path, first_id: int, warn: Warn):
-        self.path, self.warn = path, warn
+        self.path, self.warn, self.files = path, warn, [path]
         self.connections = []
         self._indexed = None
         try:
@@ -521,15 +523,15 @@ class BagSet:
         self.warn = warn
         self.storages: list[StorageReader] = []
         next_id = 0
-        paths = [Path(p) for p in paths]
-        real = [os.path.realpath(p) for p in paths]
-        for i, r in enumerate(real):
-            if r in real[:i]:
-                raise BagError(f"{paths[i]}: the same bag as {paths[real.index(r)]}, named twice; name each bag once")
+        read_by: dict[str, Path] = {}  # every file read, by its real path → the bag named that reads it
         try:
-            for p in paths:
+            for p in map(Path, paths):
                 self.storages.append(open_storage(p, next_id, warn))
                 next_id = max((c.id for c in self.storages[-1].connections), default=next_id) + 1
+                for f in self.storages[-1].files:
+                    first = read_by.setdefault(os.path.realpath(f), p)
+                    if first is not p:
+                        raise BagError(f"{p}: the same bag as {first}, named twice; name each bag once")
         except BaseException:  # a later bag does not open: close the ones that did
             self.close()
             raise

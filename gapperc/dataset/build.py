@@ -116,15 +116,20 @@ def _nothing_built(out: Path) -> bool:
     return not eps.exists() or (eps.is_dir() and all(p.name.startswith(".") for p in eps.iterdir()))
 
 
-def _check_out(out: Path, spec: DatasetSpec) -> None:
-    """An output folder is new, or a build of this very spec (to resume or redo)."""
+def _check_foreign(out: Path) -> None:
+    """An output is new, or a folder of a build (nothing is written into anything else, not even the lock)."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: is a file; a dataset is a folder")
+    if out.exists() and not _nothing_built(out) and not (out / "spec.json").is_file():
+        raise ConfigError(f"{out}: exists and holds something else than a gapperc dataset; choose a new --out")
+
+
+def _check_out(out: Path, spec: DatasetSpec) -> None:
+    """An output folder is new, or a build of this very spec (to resume or redo)."""
+    _check_foreign(out)
     if not out.exists() or _nothing_built(out):
         return
     meta = out / "spec.json"
-    if not meta.is_file():
-        raise ConfigError(f"{out}: exists and holds something else than a gapperc dataset; choose a new --out")
     try:
         same = json.loads(meta.read_text()) == json.loads(json.dumps(spec.to_dict()))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -183,9 +188,9 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
     check_not_input(out, inputs=[p for p in (spec.world_set, spec.noise_model) if os.path.exists(p)], folder=True,
                     what="dataset folder")
     _check_size(spec, out)
-    _check_out(out, spec)
+    _check_foreign(out)
     with _build_lock(out):
-        _check_out(out, spec)  # again, now that no other build can write it
+        _check_out(out, spec)  # once no other build can write it
         with connected(backend):  # a cluster that is not there fails before anything is written
             write_json(out / "spec.json", spec.to_dict())  # first: a build killed at any point resumes
             lengths = _roll_out(spec, out, worlds, backend, progress)
