@@ -339,8 +339,9 @@ def test_fuzz_sweep_of_damaged_and_extreme_bags(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 0, (r.returncode, r.stdout[-3000:], r.stderr[-3000:])
     res = json.loads(r.stdout.strip().splitlines()[-1])
-    assert res["cases"] == 3 * 16 and not res["failures"]
-    assert res["exit_0"] > 0
+    real = (Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vlp16_packets").is_dir()
+    assert res["cases"] == 3 * 16 + 5 + 6 + 4 * real and not res["failures"], res["failures"]
+    assert res["exit_0"] > 0 and res["exit_2"] >= 6
 
 
 def test_bag_out_copies_the_bag_with_the_grids(episode, tmp_path):

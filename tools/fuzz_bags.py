@@ -3,9 +3,13 @@
 For each storage (mcap, sqlite3, ROS 1) one short recorded episode is the reference. Its damaged
 copies (cut at random lengths and by a single byte, random byte flips) and copies with one message
 made extreme (non-finite and huge values in every field the conversion reads) go through the
-command line's entry point. Each case must end with exit status 0 or 2 and no traceback; exit 2 with
-one line and no output file; exit 0 with the reference grids, or a warning that names what was
-skipped. A crash (segfault) ends this process, which the caller sees as its exit status.
+command line's entry point. So do the odd inputs another tool or a careless hand makes: sqlite
+rows with TEXT data or a NULL timestamp, repeated rows, a folder of two storages, FIFOs, device
+files and symbolic link loops, and (with the real packet recording) packet stamps that are zero,
+negative or repeated and an unknown factory byte in the first packet. Each case must end with
+exit status 0 or 2 and no traceback; exit 2 with one line and no output file; exit 0 with the
+reference grids, or a warning that names what was skipped (the file kinds must exit 2). A crash
+(segfault) ends this process, which the caller sees as its exit status.
 
     .venv/bin/python tools/fuzz_bags.py --seed 0 --cases 40       # a larger sweep than the tests
 
@@ -26,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 STORAGES = ("mcap", "sqlite3", "ros1")
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vlp16_packets"
 
 
 @dataclass
@@ -158,6 +163,102 @@ def write_drive(path: Path, storage: str, field: str | None = None, value: float
     return bag.final
 
 
+def _sql(bag: Path, dst: Path, script: str) -> Path:
+    """A copy of the sqlite3 bag ``bag`` with ``script`` run on its database."""
+    import sqlite3
+
+    shutil.copytree(bag, dst)
+    con = sqlite3.connect(data_file(dst))
+    con.executescript(script)
+    con.commit()
+    con.close()
+    return dst
+
+
+UNCONSTRAINED = ("create table m2 (id INTEGER PRIMARY KEY, topic_id INTEGER, timestamp INTEGER, data BLOB);"
+                 "insert into m2 select id, topic_id, timestamp, data from messages; drop table messages;"
+                 "alter table m2 rename to messages;")
+"""The messages table as a recorder that declares no NOT NULL writes it."""
+
+
+def odd_sqlite(ref: Path, work: Path, rng: np.random.Generator) -> list[Case]:
+    """Rows of other types and repeated rows in copies of the sqlite3 reference."""
+    lidar = "(select id from topics where name = '/velodyne_points')"
+    k = int(rng.integers(1, 6))
+    scripts = {
+        "TEXT data in a lidar row": f"update messages set data = 'text' where id in (select id from messages "
+                                    f"where topic_id = {lidar} limit 1 offset {k});",
+        "a NULL timestamp": UNCONSTRAINED + f"update messages set timestamp = NULL where id in (select id from "
+                                            f"messages where topic_id = {lidar} limit 1 offset {k});",
+        "a NULL data": UNCONSTRAINED + f"update messages set data = NULL where id = {k};",
+        "every row twice": "insert into messages (topic_id, timestamp, data) select topic_id, timestamp, data "
+                           "from messages;",
+        "one lidar row twice": f"insert into messages (topic_id, timestamp, data) select topic_id, timestamp, data "
+                               f"from messages where topic_id = {lidar} limit 1 offset {k};",
+    }
+    return [Case(f"sqlite3: {what}", _sql(ref, work / f"odd_sql_{i}", script))
+            for i, (what, script) in enumerate(scripts.items())]
+
+
+def odd_files(refs: dict[str, Path], work: Path) -> list[Case]:
+    """Bags that are not regular files, a folder of two storages, one bag named twice: each refused."""
+    import os
+
+    cases = []
+    mixed = work / "odd_mixed"
+    shutil.copytree(refs["sqlite3"], mixed)
+    shutil.copy(data_file(refs["mcap"]), mixed)
+    cases.append(Case("a folder of .mcap and .db3", mixed))
+    fifo = work / "odd_fifo"
+    fifo.mkdir()
+    os.mkfifo(fifo / "fifo_0.db3")
+    cases += [Case("a folder with a FIFO .db3", fifo), Case("a FIFO .db3", fifo / "fifo_0.db3")]
+    for dev in ("/dev/zero", "/dev/urandom"):
+        link = work / f"odd_{Path(dev).name}.mcap"
+        link.symlink_to(dev)
+        cases.append(Case(f"a .mcap linked to {dev}", link))
+    loop = work / "odd_loop.mcap"
+    loop.symlink_to(loop)
+    cases.append(Case("a symbolic link loop", loop))
+    return cases
+
+
+def odd_packets(real: Path, work: Path, rng: np.random.Generator) -> list[Case]:
+    """Copies of the real packet recording with one message's packet stamps zero, negative or all
+    the same, or its first packet's factory byte unknown."""
+    import sqlite3
+
+    from gapperc.bags import typestore
+
+    ts = typestore()
+    kinds = ("zero stamps", "negative stamps", "repeated stamps", "an unknown factory byte")
+    cases = []
+    for i, kind in enumerate(kinds):
+        dst = work / f"odd_packets_{i}"
+        shutil.copytree(real, dst, copy_function=shutil.copyfile)
+        con = sqlite3.connect(data_file(dst))
+        rows = con.execute("select id, data from messages order by timestamp").fetchall()
+        victim = 0 if kind == "an unknown factory byte" else int(rng.integers(len(rows)))
+        rowid, blob = rows[victim]
+        msg = ts.deserialize_cdr(blob, "velodyne_msgs/msg/VelodyneScan")
+        for j, pk in enumerate(msg.packets):
+            if kind == "zero stamps":
+                pk.stamp.sec = pk.stamp.nanosec = 0
+            elif kind == "negative stamps":
+                pk.stamp.sec = -1 - j
+            elif kind == "repeated stamps":
+                pk.stamp.sec, pk.stamp.nanosec = msg.packets[0].stamp.sec, msg.packets[0].stamp.nanosec
+        if kind == "an unknown factory byte":
+            msg.packets[0].data = msg.packets[0].data.copy()
+            msg.packets[0].data[1205] = 0x31
+        con.execute("update messages set data = ? where id = ?",
+                    (bytes(ts.serialize_cdr(msg, "velodyne_msgs/msg/VelodyneScan")), rowid))
+        con.commit()
+        con.close()
+        cases.append(Case(f"real packets: {kind} in message #{victim}", dst))
+    return cases
+
+
 def run(bag: Path, out: Path) -> tuple[int, str]:
     """``gapperc bag-to-grid BAG --out OUT`` in this process: exit status and stderr."""
     from gapperc.cli import main
@@ -189,6 +290,8 @@ def check(case: Case, out: Path, reference: np.ndarray, verbose: bool = False) -
         return rc, None
     if not out.exists():
         return rc, "exit 0 without an output file"
+    if reference is None:
+        return rc, "exit 0 on an input that must be refused"
     with np.load(out) as f:
         states = f["states"]
     same = states.shape == reference.shape and (states == reference).all()
@@ -197,31 +300,41 @@ def check(case: Case, out: Path, reference: np.ndarray, verbose: bool = False) -
     return rc, None
 
 
-def sweep(seed: int, cases: int, work: Path, verbose: bool = False) -> dict:
-    """``cases`` damaged and ``cases`` extreme bags per storage, from ``seed``."""
+def reference(bag: Path, out: Path) -> np.ndarray:
+    rc, err = run(bag, out)
+    if rc != 0:
+        raise SystemExit(f"the undamaged {bag} fails: {err}")
+    with np.load(out) as f:
+        return f["states"]
+
+
+def sweep(seed: int, cases: int, work: Path, verbose: bool = False, real: Path | None = None) -> dict:
+    """``cases`` damaged and ``cases`` extreme bags per storage, from ``seed``, and the odd inputs."""
     rng = np.random.default_rng(seed)
     counts, failures = {0: 0, 2: 0}, []
-    for storage in STORAGES:
-        ref = record(work, storage)
-        ref_out = work / f"ref_{storage}.npz"
-        rc, err = run(ref, ref_out)
-        if rc != 0:
-            raise SystemExit(f"the undamaged {storage} bag fails: {err}")
-        with np.load(ref_out) as f:
-            reference = f["states"]
-        clean_out = work / f"clean_{storage}.npz"
-        rc, err = run(write_drive(work / f"clean_{storage}", storage), clean_out)
-        if rc != 0:
-            raise SystemExit(f"the undamaged {storage} drive fails: {err}")
-        with np.load(clean_out) as f:
-            clean = f["states"]
-        batch = [(c, reference) for c in damaged(ref, work, rng, cases)]
-        batch += [(c, clean) for c in extreme(work, storage, rng, cases)]
+    refs: dict[str, Path] = {}
+
+    def tally(batch):
         for k, (case, ref_states) in enumerate(batch):
-            rc, problem = check(case, work / f"out_{storage}_{k}.npz", ref_states, verbose)
+            rc, problem = check(case, work / f"out_{len(failures)}_{sum(counts.values())}_{k}.npz", ref_states,
+                                verbose)
             counts[rc] = counts.get(rc, 0) + 1
             if problem:
                 failures.append(f"{case.name}: {problem}")
+
+    for storage in STORAGES:
+        ref = refs[storage] = record(work, storage)
+        ref_states = reference(ref, work / f"ref_{storage}.npz")
+        clean = reference(write_drive(work / f"clean_{storage}", storage), work / f"clean_{storage}.npz")
+        batch = [(c, ref_states) for c in damaged(ref, work, rng, cases)]
+        batch += [(c, clean) for c in extreme(work, storage, rng, cases)]
+        if storage == "sqlite3":
+            batch += [(c, ref_states) for c in odd_sqlite(ref, work, rng)]
+        tally(batch)
+    tally([(c, None) for c in odd_files(refs, work)])
+    if real is not None and real.is_dir():
+        real_states = reference(real, work / "ref_real.npz")
+        tally([(c, real_states) for c in odd_packets(real, work, rng)])
     return {"fuzz": "bags", "seed": seed, "cases": sum(counts.values()), "exit_0": counts[0], "exit_2": counts[2],
             "failures": failures}
 
@@ -232,10 +345,11 @@ def main() -> None:
     ap.add_argument("--cases", type=int, default=20, help="damaged and extreme cases per storage")
     ap.add_argument("--work", type=Path, default=None, help="folder for the bags (default: a temporary one)")
     ap.add_argument("--verbose", action="store_true", help="print each case's exit status and first stderr line")
+    ap.add_argument("--real", type=Path, default=REAL, help="the real packet recording (default: ../shared's)")
     a = ap.parse_args()
     work = a.work or Path(tempfile.mkdtemp(prefix="gapperc-fuzz-"))
     work.mkdir(parents=True, exist_ok=True)
-    res = sweep(a.seed, a.cases, work, a.verbose)
+    res = sweep(a.seed, a.cases, work, a.verbose, real=a.real)
     for f in res["failures"]:
         print(f"FAIL {f}")
     print(json.dumps(res))

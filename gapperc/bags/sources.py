@@ -79,9 +79,10 @@ class VelodyneScanSource:
         if not len(msg.packets):
             raise BagError("VelodyneScan without packets")
         stamps = np.array([p.stamp.sec * 1_000_000_000 + p.stamp.nanosec for p in msg.packets], np.int64)
-        if stamps.min() <= 0 or np.any(np.diff(stamps) <= 0):
-            bad = int((stamps <= 0).sum() + (np.diff(stamps) <= 0).sum())
-            raise BagError(f"packet stamps zero, negative or not increasing ({bad} of {len(stamps)} packets)")
+        bad = (stamps <= 0) | np.concatenate([[False], np.diff(stamps) <= 0])
+        if bad.any():
+            raise BagError(f"packet stamps zero, negative or not increasing ({int(bad.sum())} of {len(stamps)} "
+                           "packets)")
         pv = vd.PacketVector()
         for p in msg.packets:
             data = np.asarray(p.data, np.uint8)
