@@ -367,3 +367,18 @@ def test_bag_out_copies_the_bag_with_the_grids(episode, tmp_path):
     assert {t: n for t, n in counts.items() if t != "/grid/bag_to_grid"} == original
     assert len(grids) == len(r.states) == rec.steps
     np.testing.assert_array_equal(grids[-1], np.asarray(C.grid_msg(typestore(), r.states[-1], 0).data, np.int8))
+
+
+def test_the_ground_plane_of_a_large_floor_is_fitted_in_bounded_memory():
+    """A static scan's floor of 400,000 points 1.1 m below the sensor, tilted 2°: the fitted height
+    and normal are the plane's (an SVD of every inlier with full matrices asked for a 1.3 TB U)."""
+    from gapperc.bags.to_grid import fit_plane
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-15, 15, (400_000, 2))
+    slope = np.tan(np.deg2rad(2.0))
+    z = -1.1 + slope * xy[:, 0] + rng.normal(0, 0.004, len(xy))
+    nrm, d, frac = fit_plane(np.c_[xy, z])
+    expect = np.array([-slope, 0.0, 1.0]) / np.hypot(slope, 1.0)
+    assert np.degrees(np.arccos(min(1.0, float(nrm @ expect)))) < 0.05
+    assert d == pytest.approx(1.1 / np.hypot(slope, 1.0), abs=2e-3) and frac > 0.99

@@ -52,7 +52,7 @@ def _tiny(tmp_path, **kw):
 
 
 def _weights(path) -> bytes:
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch.load(path, map_location="cpu", weights_only=True)
     return b"".join(t.numpy().tobytes() for t in ck["state_dict"].values())
 
 
@@ -376,7 +376,7 @@ def test_log_std_ceiling_falls_to_log_std_final(tmp_path):
     assert [log_std_ceiling(cfg, s) for s in (0, 60, 120, 240)] == [0.0, -0.5, -1.0, -1.0]
     claim_run(tmp_path / "p", resume=False, overwrite=False)
     train_online(cfg, tmp_path / "p")
-    ck = torch.load(tmp_path / "p.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(tmp_path / "p.pt", map_location="cpu", weights_only=True)
     # a few Adam steps from 0 move the learned log std by far less than 1: the ceiling holds it
     assert ck["state_dict"]["log_std"].tolist() == [-1.0, -1.0]
 
@@ -397,4 +397,4 @@ def test_a_config_files_seed_is_not_overridden_by_the_command_lines_default(tiny
     seeded.write_text(tiny_config.read_text() + "seed = 3\n")
     r = cli("train", "gap-policy", "--out", tmp_path / "p", "--config", seeded, *TINY)
     assert r.returncode == 0, r.stderr
-    assert torch.load(tmp_path / "p.pt", map_location="cpu", weights_only=False)["train"]["seed"] == 3
+    assert torch.load(tmp_path / "p.pt", map_location="cpu", weights_only=True)["train"]["seed"] == 3

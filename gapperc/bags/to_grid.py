@@ -105,6 +105,10 @@ def _pose6(p, q, stamp: float) -> np.ndarray | None:
     return np.concatenate([v[:3], quat_to_rpy(w, x, y, z)])
 
 
+MAX_FIT_POINTS = 200_000
+"""Candidate points :func:`fit_plane` keeps, drawn evenly at random from a larger cloud."""
+
+
 def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.0, iters: int = 300,
               tol: float = 0.03, seed: int = 0) -> tuple[np.ndarray, float, float]:
     """RANSAC plane n·p + d = 0 with its normal within ``max_tilt_deg`` of vertical, through the
@@ -116,6 +120,8 @@ def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.
     cand = pts[pts[:, 2] < -0.1] if side == "below" else pts[pts[:, 2] > 0.1]
     if len(cand) < 3:
         raise BagError(f"too few points {side} the sensor to fit a plane")
+    if len(cand) > MAX_FIT_POINTS:  # a plane needs no more: memory and time stay bounded for any cloud
+        cand = cand[np.sort(rng.choice(len(cand), MAX_FIT_POINTS, replace=False))]
     cos_max = np.cos(np.deg2rad(max_tilt_deg))
     best, best_n = None, 0
     for _ in range(iters):
@@ -135,7 +141,7 @@ def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.
         raise BagError(f"no plane {side} the sensor")
     inl = cand[np.abs(cand @ best[0] + best[1]) < tol]
     centroid = inl.mean(0)
-    nrm = np.linalg.svd(inl - centroid)[2][2]
+    nrm = np.linalg.svd(inl - centroid, full_matrices=False)[2][2]  # (3, 3) Vt only, never an N x N U
     nrm = nrm * np.sign(nrm[2])
     return nrm, float(-nrm @ centroid), best_n / len(cand)
 
