@@ -77,3 +77,24 @@ def digest(path: Path) -> dict:
     """Every file under ``path`` (or ``path`` itself) → sha256: what must survive a refused run."""
     files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
     return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+
+def packet_copy(bag: Path, out: Path, edit) -> Path:
+    """A copy of a sqlite3 VelodyneScan bag (the real recording is read-only; its copy is not) with
+    ``edit(k, msg)`` applied to its k-th message in time order."""
+    import shutil
+    import sqlite3
+
+    from gapperc.bags import typestore
+
+    shutil.copytree(bag, out, copy_function=shutil.copyfile)
+    ts = typestore()
+    con = sqlite3.connect(next(out.glob("*.db3")))
+    for k, (rowid, blob) in enumerate(con.execute("select id, data from messages order by timestamp").fetchall()):
+        msg = ts.deserialize_cdr(blob, "velodyne_msgs/msg/VelodyneScan")
+        edit(k, msg)
+        con.execute("update messages set data = ? where id = ?",
+                    (bytes(ts.serialize_cdr(msg, "velodyne_msgs/msg/VelodyneScan")), rowid))
+    con.commit()
+    con.close()
+    return out

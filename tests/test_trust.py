@@ -18,9 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from gapperc.bags import typestore
 from gapperc.errors import ConfigError, WorldError
-from helpers import cli, digest, refused
+from helpers import cli, digest, packet_copy, refused
 
 TINY = ["--worlds", "smoke", "--steps", "40", "--envs", "2", "--workers", "1"]
 
@@ -261,21 +260,6 @@ def test_success_intervals_hold_the_rate_at_every_trial_count(tmp_path):
 
 
 # -- bags --------------------------------------------------------------------------------------------
-def _packet_copy(bag: Path, out: Path, edit) -> Path:
-    """A copy of the real packet bag with ``edit(k, msg)`` applied to each VelodyneScan message."""
-    shutil.copytree(bag, out, copy_function=shutil.copyfile)
-    ts = typestore()
-    con = sqlite3.connect(next(out.glob("*.db3")))
-    for k, (rowid, blob) in enumerate(con.execute("select id, data from messages order by timestamp").fetchall()):
-        msg = ts.deserialize_cdr(blob, "velodyne_msgs/msg/VelodyneScan")
-        edit(k, msg)
-        con.execute("update messages set data = ? where id = ?",
-                    (bytes(ts.serialize_cdr(msg, "velodyne_msgs/msg/VelodyneScan")), rowid))
-    con.commit()
-    con.close()
-    return out
-
-
 def test_damaged_packets_cost_their_message_not_the_bag(real_packets_bag, tmp_path):
     from gapperc.bags.to_grid import read_bag
 
@@ -296,7 +280,7 @@ def test_damaged_packets_cost_their_message_not_the_bag(real_packets_bag, tmp_pa
                 p.stamp.sec = p.stamp.nanosec = 0
 
     for edit, needle, kept in ((bad_factory_byte, "unknown lidar model", 3), (stamps, "packet stamps", 2)):
-        bag = _packet_copy(real_packets_bag, tmp_path / edit.__name__, edit)
+        bag = packet_copy(real_packets_bag, tmp_path / edit.__name__, edit)
         data = read_bag([bag])
         assert data.summary.scans == kept
         assert any(needle in line for line in data.summary.lines()), data.summary.lines()

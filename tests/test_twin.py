@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import re
 import sqlite3
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ from gapperc.sensors.models import MODELS, detect_from_packet
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.io import load_world
-from helpers import cli
+from helpers import cli, packet_copy
 
 SENSOR = SensorConfig(tilt_deg=0.0, gimbal_rev_s=0.0, mount_xyz=(0.0, 0.0, 0.8))
 
@@ -44,20 +43,12 @@ def test_sensor_table_matches_velodyne_decoders_calibrations():
 
 def _retag(bag: Path, out: Path, product: int) -> Path:
     """A copy of the real bag whose packets name another product in their factory byte."""
-    shutil.copytree(bag, out, copy_function=shutil.copyfile)  # the recording is read-only; its copy is not
-    db = next(out.glob("*.db3"))
-    ts = typestore()
-    con = sqlite3.connect(db)
-    for rowid, blob in con.execute("select id, data from messages").fetchall():
-        msg = ts.deserialize_cdr(blob, "velodyne_msgs/msg/VelodyneScan")
+    def edit(k, msg):
         for p in msg.packets:
             p.data = p.data.copy()
             p.data[1205] = product
-        con.execute("update messages set data = ? where id = ?",
-                    (bytes(ts.serialize_cdr(msg, "velodyne_msgs/msg/VelodyneScan")), rowid))
-    con.commit()
-    con.close()
-    return out
+
+    return packet_copy(bag, out, edit)
 
 
 def test_the_model_is_read_from_the_packets_and_an_unknown_one_refused(real_packets_bag, tmp_path):
