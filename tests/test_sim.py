@@ -242,3 +242,59 @@ def test_merged_infos_keep_one_entry_per_member_when_a_worker_lacks_a_key():
     assert len(out["command"]) == 3 and out["command"][2] is None
     np.testing.assert_array_equal(out["command"][1], [1.0, 1.0])
     np.testing.assert_array_equal(out["success"], [False, True, False])
+
+
+def test_odometry_presets_give_the_pose_error_their_fields_say():
+    """Over many runs of each preset: the position drift grows at ``drift_per_m`` in a direction
+    drawn per run, the heading drift at ``yaw_drift_per_m`` with either sign, and what is left about
+    those lines is white noise of ``jitter_xy`` and ``jitter_yaw``."""
+    from gapperc.sensors.noise import ODOMETRY_PRESETS, OdometryRun
+
+    d = np.linspace(0.0, 20.0, 201)
+    design = np.c_[np.ones_like(d), d]
+    for name, n in ODOMETRY_PRESETS.items():
+        rates, yaw_rates, res_xy, res_yaw, dirs = [], [], [], [], []
+        for run in range(300):
+            o = OdometryRun(n, np.random.default_rng(run))
+            err = np.array([o.believed(np.zeros(6), x) for x in d])  # (201, 6): the true pose is 0
+            coef, *_ = np.linalg.lstsq(design, err[:, [0, 1, 5]], rcond=None)
+            rates.append(np.hypot(*coef[1, :2]))
+            dirs.append(np.arctan2(coef[1, 1], coef[1, 0]))
+            yaw_rates.append(coef[1, 2])
+            res = err[:, [0, 1, 5]] - design @ coef
+            res_xy.append(res[:, :2].std())
+            res_yaw.append(res[:, 2].std())
+        assert np.mean(rates) == pytest.approx(n.drift_per_m, abs=0.002 * n.jitter_xy + 1e-12), name
+        assert np.mean(np.abs(yaw_rates)) == pytest.approx(n.yaw_drift_per_m, abs=0.002 * n.jitter_yaw + 1e-12)
+        assert np.mean(res_xy) == pytest.approx(n.jitter_xy, rel=0.05, abs=1e-12), name
+        assert np.mean(res_yaw) == pytest.approx(n.jitter_yaw, rel=0.05, abs=1e-12), name
+        if n.yaw_drift_per_m:  # either way, about as often; the direction anywhere on the circle
+            assert 0.35 < np.mean(np.asarray(yaw_rates) > 0) < 0.65, name
+            assert 0.2 < np.mean(np.cos(dirs) > 0) < 0.8 and 0.2 < np.mean(np.sin(dirs) > 0) < 0.8, name
+
+
+@pytest.mark.parametrize("preset", ["none", "harsh"])
+def test_the_lidar_grid_source_fuses_with_the_presets_pose_error(preset, smoke_worlds):
+    """The poses the lidar source fuses with: exact under ``none``; under ``harsh`` off the true
+    ones by jitter that changes from revolution to revolution, on top of the drift."""
+    from gapperc.sensors.noise import odometry_preset
+    from gapperc.sim.grid_source import LidarGridSource
+
+    revs = []
+    src = LidarGridSource(noise="none", odometry=preset, warmup=1, on_revolution=revs.append)
+    env = GapBehaviourEnv(worlds=smoke_worlds[:1], grid_source=src)
+    env.reset(seed=3)
+    for _ in range(30):
+        env.step([0.6, 0.0])
+    ends = np.array([r.scan.end for r in revs[1:]])
+    err = np.array([r.believed.at(np.array([t]))[0] - r.true.at(np.array([t]))[0] for r, t in zip(revs[1:], ends)])
+    if preset == "none":
+        assert np.all(err == 0.0)
+        return
+    n = odometry_preset(preset)
+    step = np.diff(err[:, [0, 1, 5]], axis=0)  # the drift adds < 1 mm a step; the jitter is new each step
+    assert np.std(step[:, :2]) == pytest.approx(np.sqrt(2) * n.jitter_xy, rel=0.35)
+    assert np.std(step[:, 2]) == pytest.approx(np.sqrt(2) * n.jitter_yaw, rel=0.35)
+    # each revolution starts where the last one's believed pose ended
+    for a, b in zip(revs[1:], revs[2:]):
+        np.testing.assert_allclose(a.believed.poses[-1], b.believed.poses[0])

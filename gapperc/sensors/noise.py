@@ -142,12 +142,35 @@ def odometry_preset(name: str) -> OdometryNoise:
     return ODOMETRY_PRESETS[name]
 
 
-def drifted(pose6: np.ndarray, noise: OdometryNoise, distance: float, direction: float) -> np.ndarray:
+def drifted(pose6: np.ndarray, noise: OdometryNoise, distance: float, direction: float,
+            yaw_sign: float = 1.0) -> np.ndarray:
     """A pose (6,) as odometry believes it after ``distance`` m of travel: position drift along
-    ``direction`` (rad) and heading drift, both growing with distance (no jitter)."""
+    ``direction`` (rad) and heading drift of sign ``yaw_sign``, both growing with distance (no jitter)."""
     return np.asarray(pose6, float) + np.array([noise.drift_per_m * distance * np.cos(direction),
                                                 noise.drift_per_m * distance * np.sin(direction), 0, 0, 0,
-                                                noise.yaw_drift_per_m * distance])
+                                                yaw_sign * noise.yaw_drift_per_m * distance])
+
+
+class OdometryRun:
+    """One run's odometry error, as :class:`OdometryNoise` describes it: position drift along a
+    direction and heading drift of a sign, both drawn once per run and growing with the distance
+    travelled, plus white jitter drawn for every pose sample (``jitter_xy`` m on x and y,
+    ``jitter_yaw`` rad). ``rng`` draws the sign and the jitter; ``direction`` (rad) may be given."""
+
+    def __init__(self, noise: OdometryNoise, rng: np.random.Generator, direction: float | None = None):
+        self.noise, self.rng = noise, rng
+        self.direction = float(rng.uniform(-np.pi, np.pi) if direction is None else direction)
+        self.yaw_sign = float(rng.choice([-1.0, 1.0]))
+
+    def believed(self, pose6: np.ndarray, distance: float) -> np.ndarray:
+        """The pose (6,) odometry reports for the true ``pose6`` after ``distance`` m of travel."""
+        n = self.noise
+        p = drifted(pose6, n, distance, self.direction, self.yaw_sign)
+        if n.jitter_xy > 0:
+            p[:2] += self.rng.normal(0.0, n.jitter_xy, 2)
+        if n.jitter_yaw > 0:
+            p[5] += self.rng.normal(0.0, n.jitter_yaw)
+        return p
 
 
 def believed_trajectory(true: Trajectory, noise: OdometryNoise, rng: np.random.Generator) -> Trajectory:

@@ -129,9 +129,14 @@ class LidarGridSource(_LeafTracking):
         self._seed = int(rng.integers(2**31))
         self.lidar = self._simulator()
         self.stack = PerceptionStack(sensor=self.sensor)
-        self._drift = np.zeros(3)
-        self._drift_dir = rng.uniform(-np.pi, np.pi)
+        from gapperc.sensors.noise import OdometryRun
+
+        # the drift's direction from the episode's stream as before; its heading sign and the jitter
+        # from a stream of their own, so that exact odometry leaves every other draw as it was
+        self._odometry = OdometryRun(self.odometry, np.random.default_rng([self._seed, 2]),
+                                     direction=rng.uniform(-np.pi, np.pi))
         self._last = sim.pose6()
+        self._last_believed = self._last.copy()
         self._odo = 0.0
         self._t0 = self.warmup * CONTROL_DT  # lidar time = simulation time + warm-up
         still = Trajectory.static(sim.pose2d())
@@ -144,11 +149,6 @@ class LidarGridSource(_LeafTracking):
             end = believed.pose2d(np.array([scan.end]))[0]
             self.on_revolution(Revolution(scan, true, believed, self.states_at(end)))
 
-    def _believed(self, pose6):
-        from gapperc.sensors import drifted
-
-        return drifted(pose6, self.odometry, self._odo, self._drift_dir)
-
     def observe(self, sim):
         from gapperc.sensors import Trajectory
 
@@ -157,12 +157,12 @@ class LidarGridSource(_LeafTracking):
         now = sim.pose6()
         t0, t1 = self._t0 + sim.time - CONTROL_DT, self._t0 + sim.time
         true = Trajectory(np.array([t0, t1]), np.stack([self._last, now]))
-        before = self._believed(self._last)
         self._odo += float(np.linalg.norm(now[:2] - self._last[:2]))
-        believed = Trajectory(np.array([t0, t1]), np.stack([before, self._believed(now)]))
+        now_believed = self._odometry.believed(now, self._odo)
+        believed = Trajectory(np.array([t0, t1]), np.stack([self._last_believed, now_believed]))
         self._fuse(self.lidar.scan(true, t0, t1), true, believed)
-        self._last = now
-        self._states = self.states_at(self._believed(now)[[0, 1, 5]])
+        self._last, self._last_believed = now, now_believed
+        self._states = self.states_at(now_believed[[0, 1, 5]])
         return (self._states != FREE).astype(np.uint8)
 
     def states(self):
