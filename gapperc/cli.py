@@ -237,11 +237,11 @@ def fuse(
     from gapperc.perception.run import fuse_scans, load_clouds, metrics_path, save_fused
     from gapperc.world import load_world, world_files
 
+    scans, believed, true, sensor = load_clouds(clouds)  # a missing or foreign input is named first
+    w = load_world(world) if world else None
     claim_outputs([out, *(preview_paths(out.with_suffix("")) if preview else ()),
                    *([metrics_path(out)] if world else ())],
                   inputs=[clouds] + (world_files(world) if world else []), overwrite=overwrite)
-    scans, believed, true, sensor = load_clouds(clouds)
-    w = load_world(world) if world else None
     with tqdm(total=len(scans), desc="scans", unit="scan", disable=None) as bar:
         res = fuse_scans(scans, true if use_true_poses else believed, true=true, sensor=sensor, world=w,
                          progress=bar.update)
@@ -276,7 +276,8 @@ def record(
     odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of /odom."),
     seed: int = typer.Option(0, **SEED),
 ) -> None:
-    """Roll out one episode (scripted gap behaviour) with lidar and perception; write it as a bag."""
+    """Roll out one episode of the selection env with τ = its label (the scripted gap behaviour at the gap,
+    go-to-goal elsewhere), lidar and perception; write it as a bag."""
     from tqdm import tqdm
 
     from gapperc.bags.record import record_episode
@@ -323,8 +324,12 @@ def bag_to_grid(
                f"{s.pose_source}), fused {s.scans} scans")
     for line in s.lines():
         typer.echo(f"warning: {line}", err=True)
-    for p in r.written[:3]:
-        typer.echo(f"wrote {p}")
+    typer.echo(f"wrote {out} ({len(r.times)} grids)")
+    if clouds_out is not None:
+        typer.echo(f"wrote {clouds_out}/ ({s.scans} PCD clouds)")
+    for p in r.written:
+        if p != out and (clouds_out is None or Path(clouds_out) not in p.parents):
+            typer.echo(f"wrote {p}")
 
 
 @app.command("build-dataset")
@@ -406,11 +411,18 @@ def noise_report(
     """The perception gap: every grid source against ground truth on the same episodes, what each
     noise source costs, what the gap costs the models given, and a real recording against its
     simulated twin."""
+    from tqdm import tqdm
+
     from gapperc.evaluate.noise_report import run_noise_report
 
-    path = run_noise_report(worlds, out, episodes=episodes, max_steps=max_steps, seed=seed,
-                            backend=_backend(backend, workers, address), real=real, models=models or (),
-                            ablation=ablation, overwrite=overwrite)
+    with tqdm(desc="episodes (every lidar setup)", unit="ep", disable=None) as bar:
+        def progress(n, total):
+            bar.total = total
+            bar.update(n)
+
+        path = run_noise_report(worlds, out, episodes=episodes, max_steps=max_steps, seed=seed,
+                                backend=_backend(backend, workers, address), real=real, models=models or (),
+                                ablation=ablation, overwrite=overwrite, progress=progress)
     typer.echo(f"wrote {path / 'report.html'}")
 
 
@@ -489,24 +501,37 @@ def _train_online(out, config, resume, overwrite, **values) -> None:
     from tqdm import tqdm
 
     from gapperc.config import build_config
-    from gapperc.learn.online import OnlineConfig, claim_run, train_online
+    from gapperc.learn.online import GRID_SOURCES, OnlineConfig, claim_run, train_online
 
     cfg = build_config(OnlineConfig, config, **values)
     claim_run(out, resume=resume, overwrite=overwrite)
-    bars = []  # made at the first iteration, after every check has passed
+    per_iteration = cfg.envs * cfg.n_steps
+    bars, test_bars = [], []  # made at the first iteration and test episode, after every check has passed
 
     def progress(row):
         if not bars:
-            bars.append(tqdm(total=cfg.iterations * cfg.envs * cfg.n_steps, unit="step", dynamic_ncols=True))
+            if cfg.iterations * per_iteration != cfg.steps:
+                typer.echo(f"training {cfg.iterations * per_iteration:,} steps: {cfg.steps:,} rounded up to whole "
+                           f"iterations of {per_iteration:,} ({cfg.envs} environments x {cfg.n_steps} steps)", err=True)
+            bars.append(tqdm(total=cfg.iterations * per_iteration, unit="step", dynamic_ncols=True))
         rate = row["success_recent"]
-        bars[0].set_postfix_str(f"{row['steps_per_s']:.0f} steps/s, success {'-' if rate is None else f'{rate:.0%}'}",
-                                refresh=False)
+        bars[0].set_postfix_str(f"{row['steps_per_s']:.0f} steps/s, training success (sampled) "
+                                f"{'-' if rate is None else f'{rate:.0%}'}", refresh=False)
         bars[0].update(row["step"] - bars[0].n)
 
+    def test_progress(n):
+        if not test_bars:
+            for bar in bars:
+                bar.close()
+            test_bars.append(tqdm(total=len(GRID_SOURCES) * cfg.eval_episodes, unit="ep", dynamic_ncols=True,
+                                  desc=f"final test on {cfg.eval_worlds}"))
+        test_bars[0].update(n)
+
     try:
-        metrics = train_online(cfg, out, resume=resume, progress=progress, command=_command())
+        metrics = train_online(cfg, out, resume=resume, progress=progress, test_progress=test_progress,
+                               command=_command())
     finally:
-        for bar in bars:
+        for bar in bars + test_bars:
             bar.close()
     for src, m in metrics["test"].items():
         typer.echo(f"test {src}: success {m['success_rate']:.1%} over {m['n_episodes']} episodes")
@@ -524,13 +549,15 @@ def train_gap_policy(
     envs: Optional[int] = typer.Option(None, min=1, help="Environments stepped together [default: 16]."),
     workers: Optional[int] = typer.Option(None, min=1, help="Processes stepping them [default: 2]."),
     seed: Optional[int] = typer.Option(None, **CONFIG_SEED),
+    test_episodes: Optional[int] = typer.Option(None, min=1, help="Episodes of each test, per grid source "
+                                                "[default: 30]."),
     resume: bool = typer.Option(False, help="Continue the run of that stem from its last checkpoint."),
     config: Optional[Path] = typer.Option(None, help="TOML of OnlineConfig keys (gapperc/learn/online.py)."),
     overwrite: bool = typer.Option(False, help="Replace an existing checkpoint (and run) of that stem."),
 ) -> None:
     """Train the gap behaviour policy with PPO on GapBehaviour-v0 (world m2 to m3, through the gap)."""
     _train_online(out, config, resume, overwrite, task="gap", grid_source=grid_source, seed=seed, worlds=worlds,
-                  steps=steps, envs=envs, workers=workers)
+                  steps=steps, envs=envs, workers=workers, eval_episodes=test_episodes)
 
 
 @app.command("evaluate-policy")
@@ -549,17 +576,32 @@ def evaluate_policy(
                                                     "its own)."),
     sampled: bool = typer.Option(False, "--sampled", help="Actions drawn from the policy (seeded per episode) "
                                                          "instead of its mean or most likely τ."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Also write DIR/episodes.csv and DIR/summary.json."),
+    overwrite: bool = typer.Option(False, help="Replace an earlier --out folder."),
 ) -> None:
-    """Roll a trained policy out (deterministic actions unless --sampled); print one JSON line of its success."""
+    """Roll a trained policy out (deterministic actions unless --sampled): a summary on stderr, one
+    JSON line of the whole result on stdout."""
     import json
 
+    from tqdm import tqdm
+
+    from gapperc.files import claim_output, strict_json
     from gapperc.learn.policy_eval import evaluate_policy as run
+    from gapperc.learn.policy_eval import summary_lines, write_episodes
     from gapperc.world import world_set
 
-    res = run(checkpoint, worlds=world_set(worlds), grid_source=grid_source, episodes=episodes, seed=seed,
-              backend=_backend(backend, workers, address), gap_policy=str(gap_policy) if gap_policy else None,
-              stack=stack, sampled=sampled)
-    typer.echo(json.dumps(res, allow_nan=False))
+    if out is not None:
+        claim_output(out, overwrite=overwrite, folder=True, what="--out")
+    with tqdm(total=episodes, desc="episodes", unit="ep", disable=None) as bar:
+        res = run(checkpoint, worlds=world_set(worlds), grid_source=grid_source, episodes=episodes, seed=seed,
+                  backend=_backend(backend, workers, address), gap_policy=str(gap_policy) if gap_policy else None,
+                  stack=stack, sampled=sampled, progress=bar.update)
+    for line in summary_lines(res):
+        typer.echo(line, err=True)
+    if out is not None:
+        write_episodes(res, out)
+        typer.echo(f"wrote {out}/ (episodes.csv, summary.json)", err=True)
+    typer.echo(json.dumps(strict_json(res), allow_nan=False))
 
 
 @train_app.command("selector")
@@ -584,6 +626,8 @@ def train_selector(
     steps: Optional[int] = typer.Option(None, min=1, help="--rl: environment steps [default: 300000]."),
     envs: Optional[int] = typer.Option(None, min=1, help="--rl: environments stepped together [default: 16]."),
     workers: Optional[int] = typer.Option(None, min=1, help="--rl: processes stepping them [default: 2]."),
+    test_episodes: Optional[int] = typer.Option(None, min=1, help="--rl: episodes of each test, per grid source "
+                                                "[default: 30]."),
     resume: bool = typer.Option(False, help="--rl: continue the run of that stem from its last checkpoint."),
     config: Optional[Path] = typer.Option(None, help="--rl: TOML of OnlineConfig keys (gapperc/learn/online.py)."),
 ) -> None:
@@ -593,7 +637,7 @@ def train_selector(
     if not supervised:
         _train_online(out, config, resume, overwrite, task="selector", grid_source=grid_source, seed=seed, aux=aux,
                       gap_policy=str(gap_policy) if gap_policy else None, stack=stack, worlds=worlds, steps=steps,
-                      envs=envs, workers=workers)
+                      envs=envs, workers=workers, eval_episodes=test_episodes)
         return
     if data is None or test_data is None:
         raise ConfigError("--supervised training needs --data and --test-data")

@@ -98,3 +98,21 @@ def packet_copy(bag: Path, out: Path, edit) -> Path:
     con.commit()
     con.close()
     return out
+
+
+def sqlite_drive_bag(tmp_path: Path, name: str = "b") -> Path:
+    """A short drive written by gapperc's writer as a sqlite3 bag (clouds and odometry)."""
+    from gapperc.bags import BagWriter
+    from gapperc.bags import convert as C
+    from gapperc.sensors import LidarSimulator, Trajectory
+    from gapperc.world import make_world_set
+
+    traj = Trajectory.straight((-3.0, 0.0), 0.0, 0.5, 1.0)
+    scans = LidarSimulator(make_world_set("smoke")[0], seed=0).simulate(traj, 0.5)
+    with BagWriter(tmp_path / name, storage="sqlite3") as bag:
+        for s in scans:
+            t = C.to_ns(s.stamp)
+            bag.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", C.cloud_msg(bag.ts, s.points, t), t)
+            bag.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(bag.ts, traj.at(np.array([s.stamp]))[0], [0.5, 0],
+                                                                   t), t)
+    return bag.final

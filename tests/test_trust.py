@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from gapperc.errors import ConfigError, WorldError
-from helpers import cli, digest, packet_copy, refused
+from helpers import cli, digest, packet_copy, refused, sqlite_drive_bag
 
 TINY = ["--worlds", "smoke", "--steps", "40", "--envs", "2", "--workers", "1"]
 
@@ -127,6 +127,8 @@ def test_no_command_writes_into_or_over_its_inputs(world_set, tmp_path):
     assert cli("make-world", "--set", "smoke", "--out", mine).returncode == 0
     (mine / "doorway.toml").write_text("clutter = [0, 1]\n")
     side = w / "smoke_000.json"
+    clouds = tmp_path / "c.npz"
+    assert cli("raycast-world", side, "--duration", "0.1", "--out", clouds).returncode == 0
     commands = [
         ("evaluate", "--modes", "stack", "--worlds", w, "--trials", "1", "--out", w, "--overwrite"),
         ("evaluate", "--modes", "stack", "--worlds", f"smoke,{w}", "--trials", "1", "--out", w / "ev"),
@@ -140,7 +142,7 @@ def test_no_command_writes_into_or_over_its_inputs(world_set, tmp_path):
         ("fit-noise", w, "--out", w / "model.json"),
         ("render-grid", w, "--out", w, "--overwrite"),
         ("raycast-world", side, "--duration", "0.2", "--out", w / "smoke_000.ply", "--overwrite"),
-        ("fuse", w / "none.npz", "--world", side, "--out", side, "--overwrite"),
+        ("fuse", clouds, "--world", side, "--out", side, "--overwrite"),
         ("make-world", "--set", "smoke", "--config", mine / "doorway.toml", "--out", mine, "--overwrite"),
     ]
     kept, listing = {**digest(w), **digest(mine)}, sorted(os.listdir(w))
@@ -290,28 +292,10 @@ def test_damaged_packets_cost_their_message_not_the_bag(real_packets_bag, tmp_pa
         assert r.returncode == 0 and needle in r.stderr, r.stderr
 
 
-def _sqlite_bag(tmp_path: Path, name: str = "b") -> Path:
-    """A short drive written by gapperc's writer as a sqlite3 bag (clouds and odometry)."""
-    from gapperc.bags import BagWriter
-    from gapperc.bags import convert as C
-    from gapperc.sensors import LidarSimulator, Trajectory
-    from gapperc.world import make_world_set
-
-    traj = Trajectory.straight((-3.0, 0.0), 0.0, 0.5, 1.0)
-    scans = LidarSimulator(make_world_set("smoke")[0], seed=0).simulate(traj, 0.5)
-    with BagWriter(tmp_path / name, storage="sqlite3") as bag:
-        for s in scans:
-            t = C.to_ns(s.stamp)
-            bag.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", C.cloud_msg(bag.ts, s.points, t), t)
-            bag.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(bag.ts, traj.at(np.array([s.stamp]))[0], [0.5, 0],
-                                                                   t), t)
-    return bag.final
-
-
 def test_sqlite_rows_of_other_types_and_repeated_rows(tmp_path):
     from gapperc.bags.to_grid import read_bag
 
-    bag = _sqlite_bag(tmp_path)
+    bag = sqlite_drive_bag(tmp_path)
     ref = read_bag([bag])
     db = next(bag.glob("*.db3"))
     odd = tmp_path / "odd"
@@ -345,7 +329,7 @@ def test_sqlite_rows_of_other_types_and_repeated_rows(tmp_path):
 
 
 def test_only_regular_bag_files_are_read(tmp_path):
-    bag = _sqlite_bag(tmp_path)
+    bag = sqlite_drive_bag(tmp_path)
     mixed = tmp_path / "mixed"
     shutil.copytree(bag, mixed)
     (mixed / "other.mcap").write_bytes(b"\x89MCAP0\r\n")

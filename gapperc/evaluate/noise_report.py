@@ -190,12 +190,12 @@ def score_sources(sources: dict[str, np.ndarray], gt: np.ndarray, poses: np.ndar
 
 
 def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed: int, backend: Backend,
-            ablation: bool = True) -> dict:
+            ablation: bool = True, progress=None) -> dict:
     """Roll the episodes out under every lidar variant (and, with ``ablation``, every source of
     :func:`ablation_setups`; a setup two names share is rolled out once) and draw the gt+noise
     sources along them: ``{"sources": {name: (N, 80, 80) states}, "ablation": {name: states},
     "seen": {name: (N, 80, 80) uint8 binary grid the policy gets}, "gt", "pose", "world", "step",
-    "state", "goal", "aux", "tau_label", "episode"}``."""
+    "state", "goal", "aux", "tau_label", "episode"}``. ``progress(1, total)`` after each episode."""
     variants = {name: LidarSetup.of_presets(*v) for name, v in LIDAR_VARIANTS.items()}
     studied = ablation_setups(variants[REFERENCE]) if ablation else {}
     unique: list[LidarSetup] = []
@@ -211,6 +211,8 @@ def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed:
                        init=set_worlds, init_args=(worlds,)) as results:
             for i, ep in results:
                 eps[i] = ep
+                if progress is not None:
+                    progress(1, len(unique) * episodes)
         rolled.append(eps)
     ref = rolled[unique.index(variants[REFERENCE])]
     for setup, eps in zip(unique, rolled):  # a privileged driver: the grids never move the robot
@@ -489,7 +491,7 @@ def real_panel(real: dict | None) -> str:
 
 def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None = None, max_steps: int = 150,
                      seed: int = 3, backend: Backend | None = None, real=None, models=(), ablation: bool = True,
-                     overwrite: bool = False) -> Path:
+                     overwrite: bool = False, progress=None) -> Path:
     """Roll out, score and write ``out/`` (report.html, report.json, episodes.npz). With ``real`` (a
     recording's bag paths) the recording's twin and the fitted preset are compared and written too
     (``out/twin/``, ``out/real-vlp16.json``); ``models`` (checkpoints) fill the model table;
@@ -511,7 +513,7 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     worlds = make_world_set(worlds_name) if worlds_name in SETS else load_world_set(worlds_name)
     episodes = episodes or len(worlds)
     backend = backend or Backend()
-    data = collect(worlds_name, worlds, episodes, max_steps, seed, backend, ablation=ablation)
+    data = collect(worlds_name, worlds, episodes, max_steps, seed, backend, ablation=ablation, progress=progress)
     metas = [worlds[int(w)].meta for w in data["world"]]
     sources, gt, poses = data["sources"], data["gt"], data["pose"].astype(float)
     scored = score_sources(sources, gt, poses, metas)

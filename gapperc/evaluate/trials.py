@@ -32,6 +32,7 @@ from gapperc.learn.policy_eval import GRID_SOURCES
 from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
+from gapperc.stats import wilson
 
 MODES = ("stack", "manual", "auto")
 BEHAVIOURS = ("path_follow", "decollide", "orientation_correction", "gap_behaviour")
@@ -368,20 +369,6 @@ def run_trials(cfg: EvalConfig, inputs: Inputs, *, workers: int = 1, backend: Ba
             if progress is not None:
                 progress(1)
     return [r for r, _ in done], [t for _, t in done]
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float | None, float | None]:
-    """The Wilson score interval (95 %) of a success rate k / n: it always holds k / n, and reaches 0 or
-    1 exactly when k / n does (the formula's rounding would leave 1 - 1e-16 at k = n)."""
-    if n == 0:
-        return None, None
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    lo = 0.0 if k == 0 else min(p, max(0.0, mid - half))
-    hi = 1.0 if k == n else max(p, min(1.0, mid + half))
-    return lo, hi
 
 
 def _rate(rows: list[Trial]) -> dict:

@@ -316,10 +316,11 @@ def _open_run(paths: dict, resume: bool, history: list[dict]) -> None:
     write_text(paths["history"], "".join(json.dumps(h) + "\n" for h in history))
 
 
-def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, progress=None,
+def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, progress=None, test_progress=None,
                  command: str = "") -> dict:
     """Train, checkpointing under ``STEM.run``; returns the final metrics. ``progress(dict)`` is called
-    after every iteration with steps, steps/s and success so far. The caller has :func:`claim_run`."""
+    after every iteration with steps, steps/s and success so far, ``test_progress(1)`` after each
+    episode of the final test. The caller has :func:`claim_run`."""
     from torch.utils.tensorboard import SummaryWriter
 
     from gapperc.world import world_set
@@ -402,7 +403,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     # --resume, whose state is past the last iteration, runs the final test again)
     staged = paths["run"] / "final.pt"
     save_policy(net, staged, train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
-    final = measure_saved(staged, cfg, test_worlds, it, step, wall_s)
+    final = measure_saved(staged, cfg, test_worlds, it, step, wall_s, progress=test_progress)
     metrics = {"task": cfg.task, "kind": cfg.kind, "steps": step, "iterations": it, "train_wall_s": round(wall_s, 1),
                "train": {"success_rate_last_200": float(np.mean(recent)) if recent else None},
                "test": final["test"], "curve": [_curve_point(e) for e in evals + [final]],
@@ -414,7 +415,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     return metrics
 
 
-def measure_saved(policy: Path, cfg, worlds, it, step, wall_s, sources=MIX) -> dict:
+def measure_saved(policy: Path, cfg, worlds, it, step, wall_s, sources=MIX, progress=None) -> dict:
     """The final measurement, of the saved policy, on each grid source, over ``cfg.workers`` processes
     (the same episodes as :func:`_measure`'s: each is a pure function of policy, world and seed)."""
     from gapperc.learn.policy_eval import evaluate_policy
@@ -423,7 +424,7 @@ def measure_saved(policy: Path, cfg, worlds, it, step, wall_s, sources=MIX) -> d
     for src in sources:
         res = evaluate_policy(policy, worlds=worlds, grid_source=src, episodes=cfg.eval_episodes,
                               seed=cfg.eval_seed, workers=cfg.workers, gap_policy=cfg.gap_policy or None,
-                              stack=cfg.stack)
+                              stack=cfg.stack, progress=progress)
         test[src] = {k: res[k] for k in ("n_episodes", "success_rate", "mean_time_s", "mean_contact_steps",
                                          "failures")}
     return {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "test": test}

@@ -7,7 +7,7 @@ the wall); for a selector, ``BehaviourSelection-v0``'s (world m4 reached with th
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -151,3 +151,41 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
            "actions": "sampled" if sampled else "deterministic",
            **summarise(results), "episodes": [asdict(r) for r in results]}
     return out
+
+
+def summary_lines(res: dict) -> list[str]:
+    """:func:`evaluate_policy`'s result for a person: success with its 95 % interval, the causes of
+    the failures, and success per door type."""
+    from gapperc.stats import wilson
+
+    eps = res["episodes"]
+    k, n = sum(e["success"] for e in eps), len(eps)
+    lo, hi = wilson(k, n)
+    mean = res["mean_time_s"]
+    lines = [f"{res['kind']} {res['checkpoint']} on {res['grid_source']} grids, {res['actions']} actions: "
+             f"success {k / n:.1%} ({k} of {n}; 95 % interval {lo:.1%}-{hi:.1%})"
+             + (f", mean time {mean:.1f} s" if mean is not None else ""),
+             "failures: " + (", ".join(f"{c} {m}" for c, m in sorted(res["failures"].items())) or "none")]
+    by_type: dict[str, list[bool]] = {}
+    for e in eps:
+        by_type.setdefault(e["door_type"], []).append(e["success"])
+    lines.append("by door type: " + ", ".join(f"{t} {sum(v)}/{len(v)}" for t, v in sorted(by_type.items())))
+    return lines
+
+
+def write_episodes(res: dict, out) -> list:
+    """``out/episodes.csv`` (one row an episode) and ``out/summary.json`` (the whole result), written
+    as one folder. The caller has claimed ``out``."""
+    import csv
+    import io
+
+    from gapperc.files import atomic_output, write_json
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=[f.name for f in fields(EpisodeResult)], lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(res["episodes"])
+    with atomic_output(out, folder=True) as tmp:
+        (tmp / "episodes.csv").write_text(buf.getvalue())
+        write_json(tmp / "summary.json", res)
+    return [out / "episodes.csv", out / "summary.json"]

@@ -68,6 +68,9 @@ def fuse_scans(scans: list[Scan], believed: Trajectory, *, true: Trajectory | No
 
 def load_clouds(path: str | os.PathLike) -> tuple[list[Scan], Trajectory, Trajectory, SensorConfig]:
     """Scans, believed and true trajectories and the sensor of a ``raycast-world`` .npz."""
+    if not Path(path).is_file():
+        raise PerceptionError(f"{path}: no such clouds file" if not Path(path).exists() else
+                              f"{path}: not a file; the clouds are the .npz that raycast-world writes")
     try:
         scans, extra = load_scans_npz(path)
         true = Trajectory(extra["trajectory_times"], extra["trajectory_poses"])
@@ -75,8 +78,9 @@ def load_clouds(path: str | os.PathLike) -> tuple[list[Scan], Trajectory, Trajec
         meta = json.loads(str(extra["meta_json"]))
         s = meta["sensor"]
         sensor = SensorConfig(**{**s, "mount_xyz": tuple(s["mount_xyz"])})
-    except (OSError, ValueError, KeyError, TypeError, EOFError) as err:
-        raise PerceptionError(f"{path}: not a raycast-world clouds file ({type(err).__name__}: {err})") from err
+    except (OSError, ValueError, KeyError, TypeError, EOFError) as err:  # numpy's own text misleads here
+        raise PerceptionError(f"{path}: not a raycast-world clouds file (an .npz with points, poses and the "
+                              f"sensor; {type(err).__name__})") from err
     return scans, believed, true, sensor
 
 
