@@ -403,8 +403,9 @@ def noise_report(
     address: Optional[str] = typer.Option(None, **ADDRESS),
     real: Optional[list[Path]] = typer.Option(None, "--real", help="A real recording (bag folder or file; repeat "
                                               "for split bags): its twin, compared and fitted (real-vlp16.json)."),
-    models: Optional[list[Path]] = typer.Option(None, "--models", help="A checkpoint (aux regressor, selector or "
-                                                "gap policy; repeat for more) to measure on each test grid source."),
+    models: Optional[list[Path]] = typer.Option(None, "--models", help="A checkpoint or registry name (aux "
+                                                "regressor, selector or gap policy; repeat for more) to measure on "
+                                                "each test grid source."),
     ablation: bool = typer.Option(True, help="Roll out each lidar noise source alone and each one off."),
     overwrite: bool = typer.Option(False, help="Replace an earlier report folder."),
 ) -> None:
@@ -563,7 +564,8 @@ def train_gap_policy(
 @app.command("evaluate-policy")
 @guarded
 def evaluate_policy(
-    checkpoint: Path = typer.Argument(..., help="A policy checkpoint (train gap-policy / train selector --rl)."),
+    checkpoint: Path = typer.Argument(..., help="A policy checkpoint (train gap-policy / train selector --rl) or a "
+                                                "model's name (`gapperc models`)."),
     worlds: str = typer.Option("test", help="World set (a name or a folder)."),
     grid_source: str = typer.Option("gt", help="Grids the policy sees: gt, gt+noise or lidar."),
     episodes: int = typer.Option(30, min=1, help="Episodes (episode k on world k mod the set's size)."),
@@ -571,7 +573,8 @@ def evaluate_policy(
     workers: int = _workers("Processes"),
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
-    gap_policy: Optional[Path] = typer.Option(None, help="Selector: the gap policy underneath (default: its own)."),
+    gap_policy: Optional[Path] = typer.Option(None, help="Selector: the gap policy underneath, a checkpoint or "
+                                                     "registry name (default: its own)."),
     stack: Optional[str] = typer.Option(None, help="Selector: the behaviour stack, stack or go_to_goal (default: "
                                                     "its own)."),
     sampled: bool = typer.Option(False, "--sampled", help="Actions drawn from the policy (seeded per episode) "
@@ -618,7 +621,8 @@ def train_selector(
     seed: Optional[int] = typer.Option(None, **CONFIG_SEED),
     aux: Optional[bool] = typer.Option(None, "--aux/--no-aux",
                                        help="--rl: train the auxiliary head jointly (default), or the ablation."),
-    gap_policy: Optional[Path] = typer.Option(None, help="--rl: gap policy underneath (default: the scripted one)."),
+    gap_policy: Optional[Path] = typer.Option(None, help="--rl: gap policy underneath, a checkpoint or registry "
+                                                     "name (default: the scripted one)."),
     stack: Optional[str] = typer.Option(None, help="--rl: behaviour stack underneath, stack (Hybrid A*, default) or "
                                                     "go_to_goal."),
     overwrite: bool = typer.Option(False, help="Replace an existing checkpoint (and run) of that stem."),
@@ -661,10 +665,11 @@ def evaluate(
     workers: int = _workers("Processes running trials"),
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
-    gap_policy: Optional[str] = typer.Option(None, help="Gap policy checkpoint, or 'scripted' [default: the "
-                                                        "committed one for the grid source]."),
-    selector: Optional[Path] = typer.Option(None, help="Selector checkpoint for auto [default: the committed one "
-                                                       "for the grid source]."),
+    gap_policy: Optional[str] = typer.Option(None, help="Gap policy: a checkpoint, a registry name (`gapperc "
+                                                        "models`; a grid source names its recommended one), or "
+                                                        "'scripted' [default: the recommended one for --grid-source]."),
+    selector: Optional[str] = typer.Option(None, help="Selector for auto, a checkpoint or registry name [default: "
+                                                      "the recommended one for --grid-source]."),
     time_limit: float = typer.Option(90.0, callback=positive, help="Seconds a trial may take."),
     stall: float = typer.Option(30.0, callback=positive, help="Seconds without progress after which it gives up."),
     refuse_after: float = typer.Option(10.0, min=0, callback=finite,
@@ -698,6 +703,31 @@ def evaluate(
         typer.echo(f"{mode}: success {s['success_rate']:.1%} over {s['trials']} trials, mean time "
                    f"{s['mean_time_s']:.1f} s, causes {s['causes']}")
     typer.echo(f"wrote {out}/ (trials.csv, summary.json, table.md, report.html)")
+
+
+models_app = typer.Typer(help="The committed models: `gapperc models` lists them, `gapperc models show NAME` "
+                              "prints one's card.", invoke_without_command=True)
+app.add_typer(models_app, name="models")
+
+
+@models_app.callback()
+def models(ctx: typer.Context) -> None:
+    """List the registry: every committed model, its role, grid source and figures; * marks the
+    recommended one of each role for each grid source."""
+    if ctx.invoked_subcommand is None:
+        from gapperc.learn.registry import listing
+
+        for line in listing():
+            typer.echo(line)
+
+
+@models_app.command("show")
+@guarded
+def models_show(name: str = typer.Argument(..., help="A model's name, as `gapperc models` lists it.")) -> None:
+    """Print a model's registry entry and its model card."""
+    from gapperc.learn.registry import show
+
+    typer.echo(show(name), nl=False)
 
 
 @app.command()

@@ -225,7 +225,8 @@ def test_auto_gets_past_the_open_leaf_where_decollide_and_path_follow_took_turns
     (80 switches); the stack now drives the plan and reaches m4."""
     from gapperc.evaluate.trials import BEHAVIOURS, OSCILLATION_SWITCHES, _init, _one, check_inputs
 
-    cfg = EvalConfig(modes=("auto",), worlds="test", grid_source="lidar", trials=30)
+    cfg = EvalConfig(modes=("auto",), worlds="test", grid_source="lidar", trials=30,
+                     gap_policy="policies/gap_policy_lidar.pt", selector="policies/selector_lidar.pt")  # Table I's
     _init(cfg, check_inputs(cfg))
     row, trace = _one(("auto", 5))
     assert row.world == "test_005" and row.door_type == "double" and row.through_gap

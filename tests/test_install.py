@@ -2,6 +2,7 @@
 never needed at run time."""
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -109,3 +110,31 @@ def test_help_text_keeps_its_brackets():
         text = re.sub(r"\s+", " ", r.stdout)
         for needle in needles:
             assert needle in text, (needle, r.stdout)
+
+
+def test_an_install_elsewhere_has_the_registry_and_evaluates_on_its_defaults(tmp_path):
+    """A non-editable install into another folder, run far from the source tree: `gapperc models`
+    lists the registry with the recommended models shipped, and Table I runs on the defaults."""
+    target, work = tmp_path / "site", tmp_path / "work"
+    work.mkdir()
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
+                        str(target), str(ROOT)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    shipped = sorted(p.name for p in (target / "gapperc" / "models").glob("*.pt"))
+    assert shipped and all(not (target / "gapperc" / "models" / f"{n}.run").exists() for n in shipped)
+    env = {**__import__("os").environ, "PYTHONPATH": str(target)}
+    where = subprocess.run([sys.executable, "-c", "import gapperc; print(gapperc.__file__)"], capture_output=True,
+                           text=True, cwd=work, env=env)
+    assert where.stdout.startswith(str(target)), where
+    r = subprocess.run([sys.executable, "-m", "gapperc.cli", "models"], capture_output=True, text=True, cwd=work,
+                       env=env)
+    assert r.returncode == 0, r.stderr
+    recommended = [ln.split()[1] for ln in r.stdout.splitlines() if ln.startswith(" * ")]
+    assert sorted(f"{n}.pt" for n in recommended) == shipped
+    assert "(repository only)" in r.stdout  # the others are listed, not shipped
+    r = subprocess.run([sys.executable, "-m", "gapperc.cli", "evaluate", "--modes", "auto", "--worlds", "test",
+                        "--trials", "2", "--out", "x"], capture_output=True, text=True, cwd=work, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((work / "x" / "summary.json").read_text())
+    assert s["modes"]["auto"]["trials"] == 2 and s["gap_policy"] == "policies/gap_policy_lidar_cmd_sharp.pt"
+    assert s["selector"] == "policies/selector_lidar.pt"

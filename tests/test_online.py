@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from gapperc.errors import ConfigError
 from gapperc.learn import ppo
 
 
@@ -381,13 +382,22 @@ def test_log_std_ceiling_falls_to_log_std_final(tmp_path):
     assert ck["state_dict"]["log_std"].tolist() == [-1.0, -1.0]
 
 
-def test_a_committed_run_saved_before_the_newer_fields_still_resumes():
+def test_a_run_saved_before_the_newer_fields_still_resumes(tiny_policy, tiny_config, tmp_path):
+    """A run's state.pt of an older version lacks the config fields added since; it resumes with
+    their defaults (the behaviour it was trained with), and a run of another config is still refused."""
     from gapperc.config import build_config
-    from gapperc.learn.online import OnlineConfig, load_state, run_paths
+    from gapperc.learn.online import NEW_FIELDS, OnlineConfig, load_state, run_paths
 
-    cfg = build_config(OnlineConfig, "policies/gap_policy_gt.toml")
-    state = load_state(run_paths("policies/gap_policy_gt")["state"], cfg)
-    assert "log_std_final" not in state["config"] and state["global_step"] == 501_120
+    state = torch.load(run_paths(tiny_policy)["state"], map_location="cpu", weights_only=True)
+    for k in NEW_FIELDS:
+        state["config"].pop(k, None)
+    old = tmp_path / "state.pt"
+    torch.save(state, old)
+    same = dict(worlds="smoke", steps=40, envs=2, workers=1, **NEW_FIELDS)  # what the old run was trained with
+    back = load_state(old, build_config(OnlineConfig, tiny_config, **same))
+    assert not set(NEW_FIELDS) & set(back["config"]) and back["global_step"] == 40
+    with pytest.raises(ConfigError, match="another config"):
+        load_state(old, build_config(OnlineConfig, tiny_config, **{**same, "seed": 9}))
 
 
 def test_a_config_files_seed_is_not_overridden_by_the_command_lines_default(tiny_config, tmp_path):

@@ -42,11 +42,6 @@ CAUSES = ("success", "tipped", "refused", "oscillation", "switched_too_early", "
 OSCILLATION_SWITCHES = 5
 """Hand-overs to decollide (from the gap behaviour or path follow) in one trial from which it counts
 as oscillation."""
-POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
-DEFAULT_GAP_POLICY = {"gt": "gap_policy_gt.pt", "gt+noise": "gap_policy_lidar.pt", "lidar": "gap_policy_lidar.pt"}
-"""The committed gap policy for each grid source: the one trained (or fine-tuned) on such grids."""
-DEFAULT_SELECTOR = {"gt": "selector_rl.pt", "gt+noise": "selector_lidar.pt", "lidar": "selector_lidar.pt"}
-"""The committed selector for each grid source, likewise."""
 
 
 @dataclass(frozen=True)
@@ -59,10 +54,11 @@ class EvalConfig:
     trials: int = 30
     seed: int = 0
     gap_policy: str | None = None
-    """A gap policy checkpoint; None: the committed one for the grid source, ``scripted``: the
-    privileged scripted gap behaviour."""
+    """A gap policy checkpoint or registry name; None: the registry's recommended one for the grid
+    source, ``scripted``: the privileged scripted gap behaviour."""
     selector: str | None = None
-    """A selector checkpoint (RL or supervised); None: the committed RL selector for the grid source."""
+    """A selector checkpoint (RL or supervised) or registry name; None: the recommended one for the
+    grid source."""
     time_limit_s: float = 90.0
     stall_s: float = 30.0
     progress_m: float = 0.1
@@ -87,13 +83,17 @@ class EvalConfig:
     @property
     def gap_policy_path(self) -> str | None:
         """The gap policy checkpoint the trials use (None: the scripted gap behaviour)."""
+        from gapperc.learn.registry import resolve
+
         if self.gap_policy == "scripted":
             return None
-        return self.gap_policy or str(POLICIES_DIR / DEFAULT_GAP_POLICY[self.grid_source])
+        return resolve(self.gap_policy, "gap_policy", self.grid_source)
 
     @property
     def selector_path(self) -> str:
-        return self.selector or str(POLICIES_DIR / DEFAULT_SELECTOR[self.grid_source])
+        from gapperc.learn.registry import resolve
+
+        return resolve(self.selector, "selector", self.grid_source)
 
 
 @dataclass(frozen=True)
@@ -385,8 +385,10 @@ def _shown(path: str | None) -> str | None:
     (``policies/NAME``), so the same evaluation gives the same bytes in any checkout."""
     if path is None:
         return None
+    from gapperc.learn.registry import shipped_dir
+
     p = Path(path)
-    return f"policies/{p.name}" if p.is_absolute() and p.parent == POLICIES_DIR else path
+    return f"policies/{p.name}" if p.is_absolute() and p.parent == shipped_dir() else path
 
 
 def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:

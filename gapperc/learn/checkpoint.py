@@ -17,12 +17,14 @@ import torch
 from gapperc.errors import ConfigError
 
 
-def read_checkpoint(path: str | Path, what: str = "checkpoint"):
+def read_checkpoint(path: str | Path, what: str = "checkpoint", role: str | None = None):
     """The plain object (dicts, lists, numbers, strings, tensors) a ``.pt`` file holds, or one
-    ConfigError line: missing, not a regular file, unreadable, or holding anything but weights."""
+    ConfigError line: missing, not a regular file, unreadable, or holding anything but weights.
+    ``path`` may be a registry name (:func:`gapperc.learn.registry.resolve`, for ``role``)."""
     from gapperc.files import note_input
+    from gapperc.learn.registry import resolve
 
-    path = Path(path)
+    path = Path(resolve(path, role))
     note_input(path)
     if not path.exists():
         raise ConfigError(f"{path}: no such {what}")

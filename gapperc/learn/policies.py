@@ -31,7 +31,8 @@ def load_policy(path: str | Path, kind: str | None = None):
     policy, or the supervised selector (``train selector --supervised``) behind the same interface.
     ``kind`` (``gap_policy``, ``selector_rl``, ``selector_supervised``) refuses a checkpoint of
     another kind with a ConfigError."""
-    return policy_from(read_checkpoint(path), path, kind)
+    role = None if kind is None else "gap_policy" if kind == "gap_policy" else "selector"
+    return policy_from(read_checkpoint(path, role=role), path, kind)
 
 
 def policy_from(ck, path: str | Path, kind: str | None = None):

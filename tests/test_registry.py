@@ -1,0 +1,91 @@
+"""The registry (policies/index.toml) against the models' own cards, checkpoints and TOMLs, and the
+names every command that takes a checkpoint accepts."""
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+import torch
+
+from gapperc.errors import ConfigError
+from gapperc.learn.registry import ROLES, models, recommended, resolve
+from helpers import cli, refused
+
+POLICIES = Path(__file__).resolve().parents[1] / "policies"
+SOURCES = ("gt", "gt+noise", "lidar")
+
+
+def _chain(name: str) -> list[str]:
+    """The ``init`` chain of a model's TOML, oldest first."""
+    out, cur = [], name
+    while (POLICIES / f"{cur}.toml").is_file():
+        init = tomllib.loads((POLICIES / f"{cur}.toml").read_text()).get("init", "")
+        if not init:
+            break
+        cur = Path(init).stem
+        out.insert(0, cur)
+    return out
+
+
+def test_every_committed_model_is_in_the_index_as_its_card_describes_it():
+    committed = sorted(p.stem for p in POLICIES.glob("*.pt"))
+    assert sorted(m.name for m in models()) == committed
+    for m in models():
+        ck = torch.load(POLICIES / f"{m.name}.pt", map_location="cpu", weights_only=True)
+        card = json.loads((POLICIES / f"{m.name}.metrics.json").read_text())["test"]
+        if "format" in ck:  # a PPO policy
+            assert m.role == ("gap_policy" if ck["kind"] == "gap_policy" else "selector"), m.name
+            assert {s: pytest.approx(v["success_rate"], abs=5e-5) for s, v in card.items()} == m.figures, m.name
+            assert Path(ck["train"].get("gap_policy") or "").stem == m.over, m.name
+        else:  # offline: the regressor or the supervised selector
+            assert m.role == ("aux" if ck["train"]["mode"] == "aux" else "selector"), m.name
+            for s, v in card.items():
+                assert m.figures[s]["tau_accuracy"] == pytest.approx(v["tau_accuracy"], abs=5e-5), m.name
+                assert m.figures[s]["width_error_cm"] == pytest.approx(v["width_error_cm"], abs=5e-4), m.name
+        assert m.grid_source == ck["train"]["grid_source"], m.name
+        assert list(m.lineage) == _chain(m.name), m.name
+        assert m.card is not None and m.summary
+
+
+def test_one_recommended_model_per_role_and_grid_source_and_each_is_shipped():
+    pyproject = tomllib.loads((POLICIES.parent / "pyproject.toml").read_text())
+    shipped = pyproject["tool"]["setuptools"]["package-data"]["gapperc.models"]
+    for role in ROLES:
+        for src in SOURCES:
+            found = [m for m in models() if m.role == role and m.grid_source == src and m.recommended]
+            assert len(found) == 1, (role, src, found)
+            assert f"{found[0].name}.*" in shipped
+    assert sum(m.recommended for m in models()) == len(ROLES) * len(SOURCES)
+
+
+def test_names_resolve_to_checkpoints_and_defaults_are_the_recommended_ones(tmp_path):
+    from gapperc.evaluate.trials import EvalConfig
+
+    lidar = recommended("gap_policy", "lidar")
+    assert resolve("lidar", "gap_policy") == resolve(lidar.name, "gap_policy") == str(lidar.checkpoint)
+    assert resolve(None, "selector", "gt") == str(recommended("selector", "gt").checkpoint)
+    assert resolve(str(tmp_path / "mine.pt"), "gap_policy") == str(tmp_path / "mine.pt")  # a file is a file
+    cfg = EvalConfig(grid_source="gt")
+    assert Path(cfg.gap_policy_path).stem == recommended("gap_policy", "gt").name
+    assert Path(cfg.selector_path).stem == recommended("selector", "gt").name
+    with pytest.raises(ConfigError, match="is a selector, not a gap_policy"):
+        resolve("selector_lidar", "gap_policy")
+    with pytest.raises(ConfigError, match="neither a checkpoint file nor a model"):
+        resolve("no_such_model", "gap_policy")
+
+
+def test_models_lists_the_registry_and_shows_a_card():
+    r = cli("models")
+    assert r.returncode == 0
+    for m in models():
+        assert any(line.split()[:2] in ([m.name, m.grid_source], ["*", m.name]) for line in r.stdout.splitlines())
+    best = recommended("gap_policy", "lidar")
+    r = cli("models", "show", best.name)
+    assert r.returncode == 0 and "(recommended)" in r.stdout
+    assert best.card.read_text() in r.stdout and " -> ".join([*best.lineage, best.name]) in r.stdout
+    refused(cli("models", "show", "nope"), "no model 'nope'")
+    refused(cli("evaluate-policy", "selector_lidar", "--gap-policy", "selector_rl", "--worlds", "smoke"),
+            "is a selector, not a gap_policy")
+    refused(cli("evaluate-policy", "lidar", "--worlds", "smoke"), "name a model")
