@@ -1,4 +1,4 @@
-"""The robot-centric grid and the labels read with it, shared by every stage (ARCHITECTURE.md).
+"""The robot-centric grid and the labels read with it, shared by every stage (docs/design.md).
 
 ``grid[r, c]`` (``GRID_SIZE`` square, ``GRID_RES`` cells) has its centre at
 x = (GRID_CENTRE - r) * GRID_RES, y = (GRID_CENTRE - c) * GRID_RES in ``base_link``: row 0 is 4 m

@@ -28,7 +28,7 @@ FOOTPRINT = np.array([[LENGTH_M / 2, WIDTH_M / 2], [LENGTH_M / 2, -WIDTH_M / 2],
 FOOTPRINT.flags.writeable = False
 
 START_BACK_M = 1.5
-"""How far before its first marker an episode starts, m (PAPER.md)."""
+"""How far before its first marker an episode starts, m (docs/paper.md)."""
 
 
 def start_pose(markers, normal, *, marker: int = 0, back_m: float = START_BACK_M) -> np.ndarray:

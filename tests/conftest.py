@@ -24,3 +24,10 @@ def real_packets_bag() -> Path:
             pytest.fail(f"{path} is missing under CI")
         pytest.skip(f"real recording not found at {path}")
     return path
+
+
+def pytest_collection_modifyitems(items):
+    """Every test that reads the real recording is marked ``real_data``."""
+    for item in items:
+        if "real_packets_bag" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.real_data)

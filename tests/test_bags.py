@@ -161,6 +161,7 @@ def assert_clean_failure(r, out: Path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_fuzz_truncated_and_bit_flipped_bags(real_packets_bag, episode, tmp_path):
     rng = np.random.default_rng(0)
     real_db = next(Path(real_packets_bag).glob("*.db3"))
@@ -330,6 +331,7 @@ def test_values_that_would_look_right_are_refused_or_warned(episode, tmp_path):
         assert f["states"].shape == ref.states.shape
 
 
+@pytest.mark.slow
 def test_fuzz_sweep_of_damaged_and_extreme_bags(tmp_path):
     """tools/fuzz_bags.py on a seed fixed here: cuts and byte flips of recorded bags in every storage
     and extreme values in every field the conversion reads; each run exits 0 or 2 without a

@@ -65,6 +65,7 @@ def test_same_spec_same_bytes_with_any_workers(built, tmp_path):
     assert tree_bytes(built) != tree_bytes(tmp_path / "other")
 
 
+@pytest.mark.slow
 def test_killed_build_resumes_to_the_same_bytes(built, tmp_path):
     spec_file = tmp_path / "spec.toml"
     d = SPEC.to_dict()
@@ -85,6 +86,7 @@ def test_killed_build_resumes_to_the_same_bytes(built, tmp_path):
     assert tree_bytes(out) == tree_bytes(built)
 
 
+@pytest.mark.slow
 def test_short_training_lowers_loss_and_beats_the_mean(built):
     from gapperc.learn.offline import TrainConfig, evaluate, train
 

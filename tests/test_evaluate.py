@@ -42,6 +42,7 @@ class Forced:
         return self.value
 
 
+@pytest.mark.slow
 def test_a_trial_replays_byte_for_byte_from_its_seed(test_worlds):
     cfg = EvalConfig(grid_source="gt", time_limit_s=20, stall_s=5)
     a_env, b_env = _env(test_worlds), _env(test_worlds)
@@ -129,6 +130,7 @@ def screenshot(html_path, png_path, height=4000) -> np.ndarray:
     return cv2.imread(str(png_path))[..., ::-1]
 
 
+@pytest.mark.slow
 def test_cli_writes_the_table_the_summary_matches_its_csv_and_the_page_renders(tmp_path):
     out = tmp_path / "ev"
     r = cli("evaluate", "--out", out, "--modes", "stack,manual", "--grid-source", "gt", "--trials", "3",
@@ -218,6 +220,7 @@ def test_the_gap_guard_refuses_a_gap_too_narrow_instead_of_wedging():
     assert np.hypot(*(trace.poses[-1, :2] - trace.poses[-2, :2])) < 0.01  # and has nearly stopped
 
 
+@pytest.mark.slow
 def test_auto_gets_past_the_open_leaf_where_decollide_and_path_follow_took_turns():
     """Trial 5 of Table I on lidar (a double-leaf door): the selector hands back just past the gap,
     beside an open leaf. Pure pursuit once turned on the spot there towards a target behind the

@@ -10,13 +10,16 @@ import textwrap
 import tomllib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def dev_only_modules() -> list[str]:
     """Import names of the ``[dev]`` extra's packages that the runtime dependencies do not bring."""
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    names = {"pytest": "pytest", "embreex": "embreex", "mcap-ros2-support": "mcap_ros2", "pyoctomap": "pyoctomap",
+    names = {"pytest": "pytest", "pytest-timeout": "pytest_timeout", "embreex": "embreex",
+             "mcap-ros2-support": "mcap_ros2", "pyoctomap": "pyoctomap",
              "rtree": "rtree", "ruff": "ruff"}
     dev = [re.split(r"[<>=\[ ]", d)[0] for d in meta["optional-dependencies"]["dev"]]
     missing = [d for d in dev if d not in names]
@@ -24,6 +27,7 @@ def dev_only_modules() -> list[str]:
     return [names[d] for d in dev]
 
 
+@pytest.mark.slow
 def test_every_command_runs_without_the_dev_extras(tmp_path):
     blocked = dev_only_modules()
     script = textwrap.dedent(f"""
@@ -103,7 +107,7 @@ def test_help_text_keeps_its_brackets():
     import sys
 
     for cmd, needles in ((["build-dataset"], ["pip install 'gapperc[ray]'", "[default: a local Ray"]),
-                         (["evaluate"], ["[default: the committed one"])):
+                         (["evaluate"], ["[default: the recommended one for --grid-source]"])):
         r = subprocess.run([sys.executable, "-m", "gapperc.cli", *cmd, "--help"], capture_output=True, text=True,
                            env={**os.environ, "COLUMNS": "200"})
         assert r.returncode == 0, r.stderr
@@ -112,6 +116,7 @@ def test_help_text_keeps_its_brackets():
             assert needle in text, (needle, r.stdout)
 
 
+@pytest.mark.slow
 def test_an_install_elsewhere_has_the_registry_and_evaluates_on_its_defaults(tmp_path):
     """A non-editable install into another folder, run far from the source tree: `gapperc models`
     lists the registry with the recommended models shipped, and Table I runs on the defaults."""
@@ -133,8 +138,9 @@ def test_an_install_elsewhere_has_the_registry_and_evaluates_on_its_defaults(tmp
     assert sorted(f"{n}.pt" for n in recommended) == shipped
     assert "(repository only)" in r.stdout  # the others are listed, not shipped
     r = subprocess.run([sys.executable, "-m", "gapperc.cli", "evaluate", "--modes", "auto", "--worlds", "test",
-                        "--trials", "2", "--out", "x"], capture_output=True, text=True, cwd=work, env=env)
+                        "--trials", "2", "--grid-source", "gt", "--out", "x"], capture_output=True, text=True, cwd=work,
+                       env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((work / "x" / "summary.json").read_text())
-    assert s["modes"]["auto"]["trials"] == 2 and s["gap_policy"] == "policies/gap_policy_lidar_cmd_sharp.pt"
-    assert s["selector"] == "policies/selector_lidar.pt"
+    assert s["modes"]["auto"]["trials"] == 2 and s["gap_policy"] == "policies/gap_policy_gt_cmd_long.pt"
+    assert s["selector"] == "policies/selector_rl.pt"

@@ -38,19 +38,6 @@ def test_evaluate_policy_summarises_for_a_person_and_writes_its_episodes(untrain
     refused(cli(*args, "--out", tmp_path / "ev"), "--overwrite")
 
 
-def test_train_says_how_it_rounds_steps_and_takes_test_episodes(tmp_path):
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_worlds = "smoke"\nthreads = 1\n')
-    stem = tmp_path / "gap"
-    r = cli("train", "gap-policy", "--out", stem, "--config", cfg, "--worlds", "smoke", "--steps", "30", "--envs",
-            "2", "--workers", "1", "--test-episodes", "2")
-    assert r.returncode == 0, r.stderr
-    assert "training 40 steps: 30 rounded up to whole iterations of 40 (2 environments x 20 steps)" in r.stderr
-    m = json.loads(stem.with_suffix(".metrics.json").read_text())
-    assert m["steps"] == 40 and {s: v["n_episodes"] for s, v in m["test"].items()} == {
-        "gt": 2, "gt+noise": 2, "lidar": 2}
-
-
 def test_fuse_names_a_missing_or_foreign_input_first(tmp_path):
     refused(cli("fuse", tmp_path / "nothere.npz", "--out", tmp_path / "nothere.npz"), "no such clouds file")
     js = tmp_path / "clouds.json"

@@ -107,6 +107,7 @@ def test_vector_env_batched_draws_equal_single_envs(smoke_worlds):
         assert np.array_equal(obs["grid"], np.stack([o["grid"] for o in one]))
 
 
+@pytest.mark.slow
 def test_fit_noise_on_lidar_grids_explains_them_better_than_ground_truth(tmp_path):
     spec = tmp_path / "s.toml"
     spec.write_text('[dataset]\nworld_set = "smoke"\nepisodes = 3\ngrid_sources = ["gt", "lidar"]\n'

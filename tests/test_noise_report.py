@@ -12,6 +12,8 @@ from gapperc.perception.metrics import scores
 from helpers import cli, refused
 from test_evaluate import screenshot
 
+pytestmark = pytest.mark.slow
+
 
 OFFLINE, POLICY = "policies/selector_calibrated.pt", "policies/gap_policy_lidar.pt"
 MODELS = ("--models", OFFLINE, "--models", POLICY)

@@ -57,6 +57,7 @@ def _weights(path) -> bytes:
     return b"".join(t.numpy().tobytes() for t in ck["state_dict"].values())
 
 
+@pytest.mark.slow
 def test_resumed_run_equals_uninterrupted_one(tmp_path):
     from gapperc.learn.online import claim_run, train_online
 
@@ -150,6 +151,7 @@ def tiny_policy(tmp_path_factory, tiny_config):
     return out
 
 
+@pytest.mark.slow
 def test_train_gap_policy_writes_card_metrics_curve_and_logs(tiny_policy):
     stem = tiny_policy
     for suffix in (".pt", ".md", ".metrics.json", ".png"):
@@ -168,6 +170,7 @@ def test_train_gap_policy_writes_card_metrics_curve_and_logs(tiny_policy):
     assert {"rollout/episode_return", "train/approx_kl", "train/entropy", "time/steps_per_s"} <= tags
 
 
+@pytest.mark.slow
 def test_evaluate_policy_prints_one_json_line_that_replays(tiny_policy):
     from helpers import cli
 
@@ -184,6 +187,7 @@ def test_evaluate_policy_prints_one_json_line_that_replays(tiny_policy):
     assert json.loads(b.stdout) == res  # the same episodes in any worker count
 
 
+@pytest.mark.slow
 def test_sampled_actions_replay_and_collapse_to_the_mean_when_the_spread_does(tiny_policy, tmp_path):
     """``--sampled`` draws actions from the policy, the same draws for the same seed; with the
     policy's spread shrunk to nothing its episodes are the deterministic ones, step for step, while
@@ -212,6 +216,7 @@ def test_sampled_actions_replay_and_collapse_to_the_mean_when_the_spread_does(ti
     assert trace(run(narrow, "--sampled")) == trace(run(narrow))
 
 
+@pytest.mark.slow
 def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
     from helpers import cli, digest, refused
 
@@ -235,6 +240,7 @@ def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_short_run_on_an_easy_doorway_beats_the_untrained_policy(tmp_path):
     from gapperc.learn.online import claim_run, train_online
     from gapperc.world import DoorwayConfig, make_doorway, save_world_set
@@ -267,6 +273,7 @@ def test_mix_gives_each_member_its_grid_source(smoke_worlds):
     assert near[2] > near[0] + 0.05 and near[0] == near[3] == 0
 
 
+@pytest.mark.slow
 def test_worker_count_does_not_change_the_weights_when_the_learner_infers(tmp_path):
     from gapperc.learn.online import claim_run, train_online
 
@@ -370,6 +377,7 @@ def test_the_command_input_reaches_the_heads_and_older_policies_load_or_widen_un
             assert torch.allclose(out, ref, atol=1e-6) and torch.allclose(v_out, v_ref, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_log_std_ceiling_falls_to_log_std_final(tmp_path):
     from gapperc.learn.online import claim_run, log_std_ceiling, train_online
 
@@ -382,6 +390,7 @@ def test_log_std_ceiling_falls_to_log_std_final(tmp_path):
     assert ck["state_dict"]["log_std"].tolist() == [-1.0, -1.0]
 
 
+@pytest.mark.slow
 def test_a_run_saved_before_the_newer_fields_still_resumes(tiny_policy, tiny_config, tmp_path):
     """A run's state.pt of an older version lacks the config fields added since; it resumes with
     their defaults (the behaviour it was trained with), and a run of another config is still refused."""
@@ -400,6 +409,7 @@ def test_a_run_saved_before_the_newer_fields_still_resumes(tiny_policy, tiny_con
         load_state(old, build_config(OnlineConfig, tiny_config, **{**same, "seed": 9}))
 
 
+@pytest.mark.slow
 def test_a_config_files_seed_is_not_overridden_by_the_command_lines_default(tiny_config, tmp_path):
     from helpers import cli
 

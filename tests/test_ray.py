@@ -17,6 +17,8 @@ import pytest
 
 from gapperc.dataset import DatasetSpec, build_dataset
 
+pytestmark = pytest.mark.ray
+
 SPEC = DatasetSpec(world_set="smoke", episodes=4, grid_sources=("gt", "lidar"), max_steps=40, seed=11)
 TASK_TITLE = b"ray::gapperc._episode_task"
 ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}

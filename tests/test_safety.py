@@ -243,6 +243,7 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+@pytest.mark.slow
 def test_killed_build_leaves_no_workers(sig, tmp_path):
     spec = tmp_path / "s.toml"
     spec.write_text('[dataset]\nworld_set = "smoke"\nepisodes = 4\ngrid_sources = ["gt", "lidar"]\nmax_steps = 150\n')

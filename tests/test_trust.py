@@ -155,6 +155,7 @@ def test_no_command_writes_into_or_over_its_inputs(world_set, tmp_path):
     assert r.returncode == 0 and len(list((tmp_path / "grids").glob("*.png"))) == 3, r.stderr
 
 
+@pytest.mark.slow
 def test_a_second_build_into_the_same_folder_is_refused_and_a_killed_one_resumes(tmp_path):
     spec = tmp_path / "s.toml"
     spec.write_text('[dataset]\nworld_set = "smoke"\nepisodes = 4\ngrid_sources = ["gt", "lidar"]\nmax_steps = 150\n')
@@ -359,14 +360,16 @@ def test_an_unreadable_db3_leaves_no_salvage_copy(tmp_path, monkeypatch):
 
 
 # -- training ----------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_run_killed_in_its_final_test_leaves_no_checkpoint_without_its_card(tmp_path):
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_episodes = 3\n'
+    cfg.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_episodes = 2\n'
                    'eval_worlds = "smoke"\nthreads = 1\n')
     stem = tmp_path / "gap"
-    args = ["train", "gap-policy", "--out", str(stem), "--config", str(cfg), *TINY]
+    args = ["train", "gap-policy", "--out", str(stem), "--config", str(cfg), "--worlds", "smoke", "--steps", "30",
+            "--envs", "2", "--workers", "1"]
     p = subprocess.Popen([sys.executable, "-m", "gapperc.cli", *args], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
+                         stderr=subprocess.PIPE, text=True)
     state = tmp_path / "gap.run" / "state.pt"  # saved after the last iteration, before the final test
     try:
         for _ in range(6000):
@@ -377,16 +380,20 @@ def test_a_run_killed_in_its_final_test_leaves_no_checkpoint_without_its_card(tm
         assert p.poll() is None, "the run ended before it could be killed in its final test"
     finally:
         p.send_signal(signal.SIGKILL)
-        p.wait()
+        _, err = p.communicate()
+    # --steps 30 is one whole iteration of 2 x 20: the run said so
+    assert "training 40 steps: 30 rounded up to whole iterations of 40 (2 environments x 20 steps)" in err
     assert not [s for s in (".pt", ".md", ".metrics.json", ".png") if stem.with_suffix(s).exists()]
     staged = tmp_path / "gap.run" / "final.pt"
-    r = cli(*args, "--resume")  # the state is past the last iteration: the final test runs again
+    r = cli(*args, "--resume", "--test-episodes", "1")  # past the last iteration: the final test runs again
     assert r.returncode == 0, r.stderr
     assert all(stem.with_suffix(s).is_file() for s in (".pt", ".md", ".metrics.json", ".png"))
     assert not staged.exists()
     from gapperc.learn.policies import load_policy
 
     assert load_policy(stem.with_suffix(".pt"))[1]["info"]["steps"] == 40
+    m = json.loads(stem.with_suffix(".metrics.json").read_text())
+    assert {s: v["n_episodes"] for s, v in m["test"].items()} == {"gt": 1, "gt+noise": 1, "lidar": 1}
 
 
 def test_config_and_checkpoint_errors_are_config_errors(tmp_path):

@@ -128,6 +128,7 @@ def test_twin_of_a_simulated_static_scan_reproduces_the_room(tmp_path):
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow
 def test_the_fit_recovers_the_noise_of_a_synthetic_recording(tmp_path):
     from gapperc.evaluate.sim_to_real import real_comparison
 

@@ -1,6 +1,6 @@
 """Robot-centric crops of a world-aligned raster: the one function every grid source shares.
 
-Grid contract (:mod:`gapperc.grid`, ARCHITECTURE.md). A crop cell takes the value of the
+Grid contract (:mod:`gapperc.grid`, docs/design.md). A crop cell takes the value of the
 raster cell that contains its centre (nearest neighbour, no blending), so a crop of an exact
 raster is exact at the crop cell centres.
 """

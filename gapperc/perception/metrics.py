@@ -1,5 +1,5 @@
 """Perceived grids against ground truth at the same true pose: the numbers the sim-to-real
-reports stand on. Grids follow ARCHITECTURE.md; perceived grids come as three states
+reports stand on. Grids follow docs/design.md; perceived grids come as three states
 (FREE / OCCUPIED / UNKNOWN from :mod:`.mapper`), ground truth as 0 free / 1 occupied."""
 from __future__ import annotations
 

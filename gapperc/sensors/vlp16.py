@@ -1,4 +1,4 @@
-"""The Velodyne VLP-16: laser table and firing timing (VLP-16 user manual, PAPER.md)."""
+"""The Velodyne VLP-16: laser table and firing timing (VLP-16 user manual, docs/paper.md)."""
 from __future__ import annotations
 
 import numpy as np

@@ -9,7 +9,7 @@ its exit, world m2 → m3 (the paper's m1 and m2). Start uniform in a 1.5 m disc
 before m2, heading within ±1.5 rad of the gap's normal. Target m2, then m3 once within 0.5 m of
 m2; success (terminated) on reaching m3 with the whole footprint past the wall's exit face; also
 terminated if the robot tips over (roll or pitch beyond 1.2 rad); truncated after 180 steps of
-0.1 s. Reward as PAPER.md, each term in ``info["reward_terms"]``. ``info["target"]`` names the
+0.1 s. Reward as docs/paper.md, each term in ``info["reward_terms"]``. ``info["target"]`` names the
 world marker (``"m2"``, ``"m3"``).
 
 ``BehaviourSelectionEnv`` — observation adds ``"goal": (2,)`` [distance, angle] of the current

@@ -14,7 +14,7 @@ from gapperc.sim.model import RobotParams, build_mjcf
 from gapperc.world.world import World
 
 CONTROL_DT = 0.1
-"""Seconds per control step (PAPER.md: 180 steps of 0.1 s)."""
+"""Seconds per control step (docs/paper.md: 180 steps of 0.1 s)."""
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Hybrid A* for a skid-steer robot over robot-centric grids, and a plain grid A* to compare with.
 
-Grids follow ARCHITECTURE.md (80 x 80, 0.1 m, robot at the centre); plans are in ``base_link``
+Grids follow docs/design.md (80 x 80, 0.1 m, robot at the centre); plans are in ``base_link``
 (x forward, y left). A pose is free when the robot's 1.40 x 0.78 m rectangle grown by ``margin`` on
 every side overlaps no occupied (or unknown) cell, cells taken as full 0.1 m squares (exact
 separating-axis test, vectorised over candidate poses). Motion primitives: arcs forward and backward at

@@ -1,4 +1,4 @@
-"""The gap behaviour's reward (PAPER.md), term by term, as a pure function."""
+"""The gap behaviour's reward (docs/paper.md), term by term, as a pure function."""
 from __future__ import annotations
 
 import math

@@ -49,7 +49,7 @@ class DoorwayConfig:
     marker_offset: float = robot.LENGTH_M / 2
     """m2 (m3) lies this far before (after) the wall's entrance (exit) face, on the gap's axis."""
     marker_spacing: float = 1.5
-    """m1 lies this far before m2, m4 this far after m3 (PAPER.md)."""
+    """m1 lies this far before m2, m4 this far after m3 (docs/paper.md)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
