@@ -82,13 +82,17 @@ class PoseSource(str, Enum):
 
 
 class GridSource(str, Enum):
-    """Where grids come from: ground truth, the lidar stack, or ground truth with lidar-like errors."""
+    """Where grids come from: ground truth, ground truth with lidar-like errors, or the lidar stack."""
 
     gt = "gt"
-    lidar = "lidar"
     gt_noise = "gt+noise"
+    lidar = "lidar"
 
 
 def values(choice: type[Enum]) -> tuple[str, ...]:
     """The values of a choice, in order."""
     return tuple(c.value for c in choice)
+
+
+GRID_SOURCES = values(GridSource)
+"""The grid sources, in the one order every stage uses (a ``mix`` of them takes them in turn)."""

@@ -502,7 +502,8 @@ def _train_online(out, config, resume, overwrite, **values) -> None:
     from tqdm import tqdm
 
     from gapperc.config import build_config
-    from gapperc.learn.online import GRID_SOURCES, OnlineConfig, claim_run, train_online
+    from gapperc.choices import GRID_SOURCES
+    from gapperc.learn.online import OnlineConfig, claim_run, train_online
 
     cfg = build_config(OnlineConfig, config, **values)
     claim_run(out, resume=resume, overwrite=overwrite)
@@ -680,7 +681,8 @@ def evaluate(
     """The paper's Table I: paired trials of the behaviour stack, manual and autonomous selection."""
     from tqdm import tqdm
 
-    from gapperc.evaluate.trials import EvalConfig, write_evaluation
+    from gapperc.evaluate.table1 import write_evaluation
+    from gapperc.evaluate.trials import EvalConfig
 
     cfg = EvalConfig(modes=tuple(m.strip() for m in modes.split(",") if m.strip()), worlds=worlds,
                      grid_source=grid_source.value, trials=trials, seed=seed, gap_policy=gap_policy,

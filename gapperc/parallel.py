@@ -89,14 +89,9 @@ def _pool_worker(conn, fn, init, init_args) -> None:
     and sends back ``(position, ok, result or exception)``. The kernel kills it when the driver
     dies, however it dies (``kill -9`` included), so no worker outlives its run; Ctrl-C and
     SIGTERM are the driver's to handle."""
-    import ctypes
+    from gapperc.workers import worker_setup
 
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    worker_setup()
     if init is not None:
         init(*init_args)
     while True:

@@ -11,7 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from gapperc.evaluate.trials import EvalConfig, Operator, chooser, read_trials, run_trial
+from gapperc.evaluate.table1 import read_trials
+from gapperc.evaluate.trials import EvalConfig, Operator, chooser, run_trial
 from helpers import cli, digest, refused
 
 

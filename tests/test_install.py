@@ -66,24 +66,39 @@ def test_every_command_runs_without_the_dev_extras(tmp_path):
 
 
 def test_stages_import_only_upstream():
-    """ARCHITECTURE.md: nothing imports ``evaluate`` or the CLI, and the modules at the bottom of
-    the package (robot, grid, limits, files, render, errors, config, choices, parallel) import no stage."""
+    """docs/design.md: a stage imports only the stages upstream of it (world → sensors → perception
+    → sim → bags → dataset → learn → evaluate), nothing imports ``evaluate`` or the CLI, the modules
+    at the bottom of the package import no stage, and no two modules import each other, at any depth
+    (a lazy import inside a function included)."""
     import ast
 
-    bottom = {"robot", "grid", "limits", "files", "render", "errors", "config", "choices", "parallel"}
+    order = ["world", "sensors", "perception", "sim", "bags", "dataset", "learn", "evaluate"]
+    bottom = {"robot", "grid", "limits", "files", "render", "errors", "config", "choices", "parallel", "stats",
+              "seeds", "workers", "models"}
+    edges: dict[str, set[str]] = {}
     for path in sorted((ROOT / "gapperc").rglob("*.py")):
         rel = path.relative_to(ROOT / "gapperc")
         stage = rel.parts[0].removesuffix(".py")
-        imported = set()
+        module = "gapperc." + ".".join(rel.with_suffix("").parts).removesuffix(".__init__")
+        imported, modules = set(), set()
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("gapperc."):
                 imported.add(node.module.split(".")[1])
+                modules.add(node.module)
             elif isinstance(node, ast.Import):
                 imported |= {a.name.split(".")[1] for a in node.names if a.name.startswith("gapperc.")}
+                modules |= {a.name for a in node.names if a.name.startswith("gapperc.")}
+        edges[module] = modules - {module}
         if stage not in ("evaluate", "cli"):
             assert not imported & {"evaluate", "cli"}, f"{rel} imports {imported & {'evaluate', 'cli'}}"
         if stage in bottom:
             assert imported <= bottom, f"{rel} (bottom of the package) imports the stage(s) {imported - bottom}"
+        if stage in order:
+            later = set(order[order.index(stage) + 1:]) & imported
+            assert not later, f"{rel} ({stage}) imports the downstream stage(s) {later}"
+    for a, outs in edges.items():
+        for b in outs:
+            assert a not in edges.get(b, set()), f"{a} and {b} import each other"
 
 
 def test_choices_match_what_the_stages_accept():

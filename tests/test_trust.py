@@ -247,7 +247,7 @@ def test_success_intervals_hold_the_rate_at_every_trial_count(tmp_path):
     """Wilson intervals at 0 % and 100 % for n = 1..100 contain the rate and reach it exactly; the
     figure draws at the counts that used to fail (6, 21, 31, 38 at 100 %; 11, 22, 27 at 0 %)."""
     from gapperc.evaluate.trial_report import _success_figure
-    from gapperc.evaluate.trials import wilson
+    from gapperc.stats import wilson
 
     for n in range(1, 101):
         assert wilson(n, n)[1] == 1.0 and wilson(0, n)[0] == 0.0

@@ -7,6 +7,7 @@ import numpy as np
 from gapperc.dataset.spec import DatasetSpec
 from gapperc.grid import FREE, GRID_SIZE, tau_label
 from gapperc.perception import ground_truth_grids
+from gapperc.seeds import child_seed
 from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
 from gapperc.sim.grid_source import LidarGridSource, make_noise_model
 from gapperc.sim.labels import aux_labels
@@ -35,7 +36,7 @@ FIELDS = {
 
 
 def episode_seed(spec: DatasetSpec, index: int) -> int:
-    return int(np.random.SeedSequence(spec.seed, spawn_key=(index,)).generate_state(1)[0])
+    return child_seed(spec.seed, index)
 
 
 _WORLDS: list = []

@@ -4,14 +4,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from gapperc.choices import GridSource, values
+from gapperc.choices import GRID_SOURCES
 from gapperc.config import build_config, check_fields
 from gapperc.errors import ConfigError
 from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESET_NAMES
 
 DRIVERS = ("scripted", "stack", "go_to_goal", "random")
 ENVS = ("selection", "gap")
-GRID_SOURCES = values(GridSource)
 
 
 @dataclass(frozen=True)

@@ -45,9 +45,9 @@ def _cast(world: World, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarr
     """Range (n,) to the first surface of ``world`` and the incidence cosine (n,) along rays."""
     import open3d as o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
+    from gapperc.world.measure import raycasting_scene
+
+    scene = raycasting_scene(world)
     ans = scene.cast_rays(o3d.core.Tensor(np.hstack([origins, dirs]).astype(np.float32)))
     t = ans["t_hit"].numpy().astype(np.float64)
     cos = np.abs((ans["primitive_normals"].numpy() * dirs).sum(1))

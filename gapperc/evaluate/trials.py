@@ -20,7 +20,7 @@ instead of wedging in it (``refuse_after_s`` None: bare, as in the paper).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,7 @@ import numpy as np
 from gapperc import robot
 from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY
-from gapperc.learn.policy_eval import GRID_SOURCES
+from gapperc.choices import GRID_SOURCES
 from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
@@ -445,42 +445,3 @@ def table_md(summary: dict) -> str:
         lines.append(f"| {MODE_NAMES[mode]} | {100 * s['success_rate']:.1f} | {100 * lo:.0f}–{100 * hi:.0f} | "
                      f"{s['mean_time_s']:.1f} | {s['operator_actions']:.0f} | {ps} | {pt} |")
     return "\n".join(lines) + "\n"
-
-
-def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, backend: Backend | None = None,
-                     overwrite: bool = False, progress=None) -> dict:
-    """Run the trials and write ``out``/ ``trials.csv``, ``summary.json``, ``table.md`` and
-    ``report.html``, whole or not at all. Returns the summary."""
-    import csv
-    import io
-
-    from gapperc.evaluate.trial_report import report_html
-    from gapperc.files import atomic_output, claim_output, write_json
-
-    named = [*cfg.worlds.split(","), cfg.gap_policy, cfg.selector]
-    claim_output(out, inputs=[p for p in named if p and Path(p).exists()], overwrite=overwrite, folder=True,
-                 what="evaluation folder")
-    inputs = check_inputs(cfg)
-    rows, traces = run_trials(cfg, inputs, workers=workers, backend=backend, progress=progress)
-    summary = summarise(rows, cfg)
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=[f.name for f in fields(Trial)], lineterminator="\n")
-    writer.writeheader()
-    for r in rows:
-        writer.writerow(asdict(r))
-    with atomic_output(out, folder=True) as tmp:
-        (tmp / "trials.csv").write_text(buf.getvalue())
-        write_json(tmp / "summary.json", summary)
-        (tmp / "table.md").write_text(table_md(summary))
-        (tmp / "report.html").write_text(report_html(summary, rows, traces, inputs.worlds))
-    return summary
-
-
-def read_trials(path: Path) -> list[Trial]:
-    """``trials.csv`` back as Trial rows (types restored)."""
-    import csv
-
-    types = {f.name: f.type for f in fields(Trial)}
-    conv = {"int": int, "float": float, "bool": lambda v: v == "True", "str": str}
-    with open(path, newline="") as f:
-        return [Trial(**{k: conv[types[k]](v) for k, v in row.items()}) for row in csv.DictReader(f)]

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from gapperc.config import check_fields
-from gapperc.dataset.spec import GRID_SOURCES
+from gapperc.choices import GRID_SOURCES
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_json, write_text
 from gapperc.grid import AUX_ANGLES, AUX_DISTANCES, AUX_WIDTH, wrap_angle

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gapperc.choices import GRID_SOURCES
 from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_text
@@ -31,10 +32,10 @@ from gapperc.learn.networks import GapActorCritic, SelectorActorCritic, pooled_g
 from gapperc.learn.checkpoint import load_weights, read_checkpoint
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import gap_behaviour, load_policy, save_policy
-from gapperc.learn.policy_eval import GRID_SOURCES, STACKS, derived_seed
+from gapperc.learn.policy_eval import STACKS, derived_seed
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
-TRAIN_SOURCES = ("gt", "gt+noise", "lidar", "mix")
+TRAIN_SOURCES = (*GRID_SOURCES, "mix")
 MIX = GRID_SOURCES
 """The members' grid sources under ``mix``, in turn (gt, gt+noise, lidar)."""
 INFERENCE = ("workers", "learner")

@@ -11,12 +11,13 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from gapperc.choices import GRID_SOURCES
 from gapperc.errors import ConfigError
+from gapperc.seeds import child_seed
 from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy, sampled_action
 from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.physics import CONTROL_DT
 
-GRID_SOURCES = ("gt", "gt+noise", "lidar")
 STACKS = ("stack", "go_to_goal")
 """The behaviour stack under a selector: Hybrid A* with decollide and orientation correction, or a
 plain go-to-goal controller."""
@@ -44,7 +45,7 @@ class EpisodeResult:
 
 def derived_seed(seed: int, index: int) -> int:
     """The seed of episode (or training iteration) ``index`` of a run seeded ``seed``, < 2**31."""
-    return int(np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(1)[0] % 2**31)
+    return child_seed(seed, index) % 2**31
 
 
 def check_env(kind: str, grid_source: str, stack: str | None) -> None:

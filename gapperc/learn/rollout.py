@@ -127,7 +127,8 @@ class LearnerSampler:
 
 def _worker(conn, members: range, env_cls, worlds, env_kwargs, n_steps: int, gamma: float) -> None:
     """Roll ``members`` on request (``sim.vector.start_workers``)."""
-    from gapperc.sim.vector import GapVectorEnv, requests
+    from gapperc.sim.vector import GapVectorEnv
+    from gapperc.workers import requests
 
     torch.set_num_threads(1)
     net = None
@@ -159,7 +160,8 @@ class WorkerSampler:
 
     def __init__(self, num_envs: int, workers: int, n_steps: int, gamma: float, env_cls, worlds, sources: list,
                  **env_kwargs):
-        from gapperc.sim.vector import GapVectorEnv, member_slices, start_workers
+        from gapperc.sim.vector import GapVectorEnv, member_slices
+        from gapperc.workers import start_workers
 
         self.n_steps, self.gamma, self.num_envs = n_steps, gamma, num_envs
         slices = member_slices(num_envs, workers)
@@ -194,7 +196,7 @@ class WorkerSampler:
         return Rollout.join(parts)
 
     def close(self) -> None:
-        from gapperc.sim.vector import stop_workers
+        from gapperc.workers import stop_workers
 
         if self.env is not None:
             self.env.close()

@@ -24,6 +24,7 @@ from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.noise import NoiseConfig
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 from gapperc.sensors.trajectory import Trajectory
+from gapperc.world.measure import raycasting_scene
 from gapperc.world.world import World
 
 ROBOT_REFLECTIVITY = 0.3
@@ -73,9 +74,7 @@ class LidarSimulator:
                 raise SensorError(f"noise range_bias has {len(noise.range_bias)} values, the {self.model.name} "
                                   f"has {n_lasers} lasers")
             self.bias = self.bias + np.asarray(noise.range_bias, np.float64)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(np.asarray(world.mesh.vertices, np.float32)),
-                                 o3d.core.Tensor(np.asarray(world.mesh.faces, np.uint32)))
+        self.scene = raycasting_scene(world)
         self.face_reflectivity = np.append(world.face_reflectivity, ROBOT_REFLECTIVITY).astype(np.float32)
         self._tilt = sensor.kernel_params.tilt
         self._tables: dict = {}

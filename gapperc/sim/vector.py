@@ -13,6 +13,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from gapperc.sim.envs import GapBehaviourEnv, _worlds
+from gapperc.workers import requests, start_workers, stop_workers
 BATCHED = ("gt", "gt+noise")
 """Grid sources whose members a vector env observes in one batch."""
 
@@ -144,59 +145,6 @@ def _merge_infos(parts: list[dict], sizes: list[int]) -> dict:
 def member_slices(num_envs: int, workers: int) -> list[range]:
     """Consecutive shares of ``num_envs`` members, one per worker (at most ``num_envs`` workers)."""
     return [range(int(a[0]), int(a[-1]) + 1) for a in np.array_split(np.arange(num_envs), workers) if len(a)]
-
-
-def _run_worker(target, conn, *args) -> None:
-    """A worker process's body: Ctrl-C and SIGTERM are the parent's to handle (it closes the
-    workers), so the worker ignores the one and dies quietly of the other."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    target(conn, *args)
-
-
-def start_workers(target, args: list[tuple]) -> tuple[list, list]:
-    """One forked daemon process per tuple of ``args``, running ``target(conn, *a)`` on its end of a
-    pipe; returns the parent's ends and the processes (stop them with :func:`stop_workers`)."""
-    import multiprocessing as mp
-
-    ctx = mp.get_context("fork")
-    conns, procs = [], []
-    for a in args:
-        ours, theirs = ctx.Pipe()
-        p = ctx.Process(target=_run_worker, args=(target, theirs, *a), daemon=True)
-        p.start()
-        conns.append(ours)
-        procs.append(p)
-    return conns, procs
-
-
-def requests(conn):
-    """In a worker: the parent's (command, argument) pairs, until it sends ``close`` or is gone."""
-    while True:
-        try:
-            cmd, arg = conn.recv()
-        except EOFError:
-            return
-        if cmd == "close":
-            return
-        yield cmd, arg
-
-
-def stop_workers(conns: list, procs: list) -> None:
-    """Tell every worker to close and wait for it; one still busy after 5 s (its result no longer
-    wanted, after a Ctrl-C mid-step) is terminated."""
-    for c in conns:
-        try:
-            c.send(("close", None))
-        except (BrokenPipeError, OSError):
-            pass
-    for p in procs:
-        p.join(timeout=5)
-        if p.is_alive():
-            p.terminate()
-            p.join()
 
 
 def _worker(conn, n, env_cls, worlds, env_kwargs):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from gapperc.errors import WorldError
+from gapperc.seeds import child_seed
 from gapperc.world.doorway import DoorwayConfig, make_doorway
 from gapperc.world.world import World
 
@@ -23,7 +24,7 @@ EVEN_WIDTHS = {"sweep"}
 
 def world_seed(stream: int, index: int) -> int:
     """Seed of world ``index`` of a stream: independent streams never share a world."""
-    return int(np.random.SeedSequence(stream, spawn_key=(index,)).generate_state(1)[0])
+    return child_seed(stream, index)
 
 
 def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[World]:
