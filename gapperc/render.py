@@ -36,6 +36,32 @@ def strip(images: list[np.ndarray], *, gap: int = 4) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
+def titled(img: np.ndarray, title: str, *, height: int = 18) -> np.ndarray:
+    """``img`` with a white band above it holding ``title`` in black."""
+    import cv2
+
+    band = np.full((height, img.shape[1], 3), 255, np.uint8)
+    cv2.putText(band, title, (3, height - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([band, img], axis=0)
+
+
+def legend(width: int, *, height: int = 18) -> np.ndarray:
+    """A band naming the colours of :func:`grid_image`: free, occupied, unknown and the footprint."""
+    import cv2
+
+    band = np.full((height, width, 3), 224, np.uint8)
+    x = 3
+    for label, colour in (("free", (255, 255, 255)), ("occupied", (0, 0, 0)), ("unknown", (128, 128, 128)),
+                          ("robot", (0, 0, 255))):
+        swatch = label != "robot"  # the footprint is drawn as an outline
+        cv2.rectangle(band, (x, 4), (x + 10, height - 5), colour, -1 if swatch else 1)
+        if swatch:
+            cv2.rectangle(band, (x, 4), (x + 10, height - 5), (90, 90, 90), 1)
+        cv2.putText(band, label, (x + 14, height - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 14 + 8 * len(label) + 10
+    return band
+
+
 def cloud_image(points_world: np.ndarray, pose: np.ndarray, *, scale: int = 4, z_max: float = 2.5) -> np.ndarray:
     """Bird's-eye view of map-frame points (n, 3) in the 8 x 8 m window of the grid at ``pose`` (3,),
     oriented like :func:`grid_image`, coloured by height. (80*scale, 80*scale, 3) uint8 BGR."""
@@ -86,9 +112,13 @@ def write_png(path, img: np.ndarray):
     return write_bytes(path, png_bytes(img))
 
 
-def write_strip(states: np.ndarray, stem, *, every: int = 10):
-    """``STEM.png``: every ``every``-th three-state grid (T, 80, 80) side by side (unknown grey)."""
+def write_strip(states: np.ndarray, stem, *, every: int = 10, times: np.ndarray | None = None):
+    """``STEM.png``: every ``every``-th three-state grid (T, 80, 80) side by side (unknown grey),
+    each titled with its time (``times`` (T,), s, from the first), over a legend."""
     from pathlib import Path
 
-    imgs = [grid_image(st != 0, unknown=st == UNKNOWN) for st in states[::every]]
-    return [write_png(Path(stem).with_suffix(".png"), strip(imgs))]
+    idx = range(0, len(states), every)
+    t = np.zeros(len(states)) if times is None else np.asarray(times, float) - float(np.asarray(times)[0])
+    imgs = [titled(grid_image(states[i] != 0, unknown=states[i] == UNKNOWN), f"t = {t[i]:.1f} s") for i in idx]
+    img = strip(imgs)
+    return [write_png(Path(stem).with_suffix(".png"), np.concatenate([img, legend(img.shape[1])], axis=0))]

@@ -492,7 +492,7 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
     if preview and len(states):
         from gapperc.render import write_strip
 
-        written += write_strip(states, out.with_suffix(""))
+        written += write_strip(states, out.with_suffix(""), times=np.array(times))
     return BagGrids(states, np.array(times), sensor, summary, written)
 
 

@@ -8,16 +8,21 @@ import numpy as np
 from gapperc.files import atomic_output
 from gapperc.grid import UNKNOWN
 from gapperc.perception.run import FusedGrids
-from gapperc.render import grid_image, strip, write_png
+from gapperc.render import grid_image, legend, strip, titled, write_png
 
 
 def frames(result: FusedGrids, scale: int = 4) -> list[np.ndarray]:
-    """One BGR frame per scan: ground truth (if any) | perceived (unknown grey)."""
+    """One BGR frame per scan: ground truth (if any) | perceived (unknown grey), each titled with
+    the time since the first scan, over a legend of the colours."""
     out = []
+    t0 = float(result.times[0]) if len(result.times) else 0.0
     for i in range(len(result.times)):
-        imgs = [grid_image(result.gt[i], scale=scale)] if result.gt is not None else []
-        imgs.append(grid_image(result.grids[i], scale=scale, unknown=result.states[i] == UNKNOWN))
-        out.append(strip(imgs))
+        t = f"t = {float(result.times[i]) - t0:.1f} s"
+        imgs = [titled(grid_image(result.gt[i], scale=scale), f"ground truth, {t}")] if result.gt is not None else []
+        imgs.append(titled(grid_image(result.grids[i], scale=scale, unknown=result.states[i] == UNKNOWN),
+                           f"perceived, {t}"))
+        img = strip(imgs)
+        out.append(np.concatenate([img, legend(img.shape[1])], axis=0))
     return out
 
 
