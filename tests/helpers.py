@@ -116,3 +116,17 @@ def sqlite_drive_bag(tmp_path: Path, name: str = "b") -> Path:
             bag.write("/odom", "nav_msgs/msg/Odometry", C.odom_msg(bag.ts, traj.at(np.array([s.stamp]))[0], [0.5, 0],
                                                                    t), t)
     return bag.final
+
+
+def tree_bytes(folder: Path) -> dict:
+    """A built dataset's arrays and manifest, file by file: what two builds of one spec must share."""
+    files = sorted([*(folder / "data.zarr").rglob("*"), folder / "manifest.json"])
+    return {str(p.relative_to(folder)): p.read_bytes() for p in files if p.is_file()}
+
+
+def spec_file(path: Path, **fields) -> Path:
+    """A dataset spec TOML at ``path`` with ``fields`` in its ``[dataset]`` table."""
+    import json
+
+    path.write_text("[dataset]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in fields.items()))
+    return path

@@ -16,14 +16,9 @@ from gapperc.dataset.torch_dataset import GapDataset
 from gapperc.errors import ConfigError
 from gapperc.perception import ground_truth_grids
 from gapperc.world import make_world_set
-from helpers import cli
+from helpers import cli, tree_bytes
 
 SPEC = DatasetSpec(world_set="smoke", episodes=3, grid_sources=("gt", "gt+noise"), max_steps=60, seed=5)
-
-
-def tree_bytes(folder: Path) -> dict:
-    files = sorted((folder / "data.zarr").rglob("*"))
-    return {str(p.relative_to(folder)): p.read_bytes() for p in files if p.is_file()}
 
 
 @pytest.fixture(scope="module")

@@ -16,17 +16,13 @@ from pathlib import Path
 import pytest
 
 from gapperc.dataset import DatasetSpec, build_dataset
+from helpers import tree_bytes
 
 pytestmark = pytest.mark.ray
 
 SPEC = DatasetSpec(world_set="smoke", episodes=4, grid_sources=("gt", "lidar"), max_steps=40, seed=11)
 TASK_TITLE = b"ray::gapperc._episode_task"
 ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-
-
-def tree_bytes(folder: Path) -> dict:
-    files = sorted([*(folder / "data.zarr").rglob("*"), folder / "manifest.json"])
-    return {str(p.relative_to(folder)): p.read_bytes() for p in files if p.is_file()}
 
 
 def free_port() -> int:

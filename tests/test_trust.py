@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from gapperc.errors import ConfigError, WorldError
-from helpers import cli, digest, packet_copy, refused, sqlite_drive_bag
+from helpers import cli, digest, packet_copy, refused, spec_file, sqlite_drive_bag
 
 TINY = ["--worlds", "smoke", "--steps", "40", "--envs", "2", "--workers", "1"]
 
@@ -119,8 +119,7 @@ def test_non_finite_or_mismatched_weights_are_refused(tmp_path):
 def test_no_command_writes_into_or_over_its_inputs(world_set, tmp_path):
     """Every command, every input, with and without --overwrite, inputs named in a spec or config too."""
     w = world_set
-    spec = tmp_path / "spec.toml"
-    spec.write_text(f'[dataset]\nworld_set = "{w}"\nepisodes = 1\ngrid_sources = ["gt"]\nmax_steps = 5\n')
+    spec = spec_file(tmp_path / "spec.toml", world_set=str(w), episodes=1, grid_sources=["gt"], max_steps=5)
     cfg = tmp_path / "cfg.toml"
     cfg.write_text(f'worlds = "{w}"\n')
     mine = tmp_path / "mine"
@@ -157,10 +156,8 @@ def test_no_command_writes_into_or_over_its_inputs(world_set, tmp_path):
 
 @pytest.mark.slow
 def test_a_second_build_into_the_same_folder_is_refused_and_a_killed_one_resumes(tmp_path):
-    spec = tmp_path / "s.toml"
-    spec.write_text('[dataset]\nworld_set = "smoke"\nepisodes = 4\ngrid_sources = ["gt", "lidar"]\nmax_steps = 150\n')
-    other = tmp_path / "other.toml"
-    other.write_text('[dataset]\nworld_set = "smoke"\nepisodes = 4\ngrid_sources = ["gt"]\nmax_steps = 5\nseed = 3\n')
+    spec = spec_file(tmp_path / "s.toml", world_set="smoke", episodes=4, grid_sources=["gt", "lidar"], max_steps=150)
+    other = spec_file(tmp_path / "other.toml", world_set="smoke", episodes=4, grid_sources=["gt"], max_steps=5, seed=3)
     out = tmp_path / "ds"
     p = subprocess.Popen([sys.executable, "-m", "gapperc.cli", "build-dataset", str(spec), "--out", str(out)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -188,8 +185,7 @@ def test_a_second_build_into_the_same_folder_is_refused_and_a_killed_one_resumes
 
 def test_a_spec_too_large_for_the_disk_is_refused_before_any_work(tmp_path):
     for n in (100_000_000, 2**63 - 1):
-        spec = tmp_path / f"big{n}.toml"
-        spec.write_text(f'[dataset]\nworld_set = "smoke"\nepisodes = {n}\n')
+        spec = spec_file(tmp_path / f"big{n}.toml", world_set="smoke", episodes=n)
         refused(cli("build-dataset", spec, "--out", tmp_path / "big"), "GB on disk")
     assert not (tmp_path / "big").exists()
 
