@@ -135,10 +135,16 @@ def test_help_text_keeps_its_brackets():
 def test_an_install_elsewhere_has_the_registry_and_evaluates_on_its_defaults(tmp_path):
     """A non-editable install into another folder, run far from the source tree: `gapperc models`
     lists the registry with the recommended models shipped, and Table I runs on the defaults."""
-    target, work = tmp_path / "site", tmp_path / "work"
+    import shutil
+
+    target, work, src = tmp_path / "site", tmp_path / "work", tmp_path / "src"
     work.mkdir()
+    # the package's sources alone (a checkout's build/ folder could hold files of an older build)
+    skip = shutil.ignore_patterns(".*", "build", "*.egg-info", "__pycache__", "*.run", "tests", "tools", "results",
+                                  "docs", "datasets")
+    shutil.copytree(ROOT, src, ignore=skip)
     r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
-                        str(target), str(ROOT)], capture_output=True, text=True)
+                        str(target), str(src)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     shipped = sorted(p.name for p in (target / "gapperc" / "models").glob("*.pt"))
     assert shipped and all(not (target / "gapperc" / "models" / f"{n}.run").exists() for n in shipped)
