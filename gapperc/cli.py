@@ -6,7 +6,6 @@ import math
 import signal
 import sys
 import threading
-import time
 from pathlib import Path
 from typing import Optional
 
@@ -137,27 +136,10 @@ def render_grid(
     overwrite: bool = typer.Option(False, help="Replace an existing PNG, or a folder gapperc wrote."),
 ) -> None:
     """Render the ground-truth 80x80 grid of a world at a pose as a PNG."""
-    import numpy as np
+    from gapperc.perception.render_world import render_world_grids
 
-    from gapperc import robot
-    from gapperc.errors import ConfigError
-    from gapperc.render import grid_image, write_png
-    from gapperc.files import atomic_output, claim_output
-    from gapperc.perception import ground_truth_grids
-    from gapperc.world import load_worlds, world_files
-
-    worlds = load_worlds(world)
-    several = len(worlds) > 1
-    if not several and out.suffix.lower() != ".png":
-        raise ConfigError(f"--out {out}: a grid is written as PNG; name the file NAME.png")
-    claim_output(out, inputs=world_files(world), overwrite=overwrite, folder=several)
-    with atomic_output(out, folder=several) as tmp:
-        for w in worlds:
-            pose = robot.start_pose(w.meta.markers, w.meta.normal)
-            pose = np.array([pose[0] if x is None else x, pose[1] if y is None else y, pose[2] if yaw is None else yaw])
-            write_png(tmp / f"{w.name}.png" if several else tmp, grid_image(ground_truth_grids(w, pose[None])[0]))
-            typer.echo(f"{w.name}: pose ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.2f}) -> "
-                       f"{out / f'{w.name}.png' if several else out}")
+    for name, pose, path in render_world_grids(world, out, x=x, y=y, yaw=yaw, overwrite=overwrite):
+        typer.echo(f"{name}: pose ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.2f}) -> {path}")
 
 
 @app.command("raycast-world")
@@ -460,23 +442,11 @@ def _command() -> str:
 
 
 def _train(mode, data, test_data, out, grid_source, epochs, seed, command, overwrite):
-    from gapperc.dataset.torch_dataset import GapDataset
-    from gapperc.files import claim_output
-    from gapperc.learn.offline import TrainConfig, checkpoint_paths, evaluate, save_checkpoint, train
+    from gapperc.learn.offline import TrainConfig, train_supervised
 
-    for path in checkpoint_paths(out):
-        claim_output(path, inputs=[data, test_data], overwrite=overwrite, what="checkpoint")
     cfg = TrainConfig(mode=mode, grid_source=grid_source, epochs=epochs, seed=seed)
-    ds = GapDataset(data, grid_source)
-    test_ds = GapDataset(test_data, "gt")  # a bad test folder is refused before training
-    t0 = time.monotonic()
-    model, losses = train(ds, cfg, progress=lambda e, loss: typer.echo(f"epoch {e + 1}/{epochs}: loss {loss:.4f}"))
-    wall_s = time.monotonic() - t0
-    test = {src: evaluate(model, GapDataset(test_data, src)) for src in ("gt", "lidar")}
-    metrics = {"train_losses": losses, "train_wall_s": round(wall_s, 1), "train": evaluate(model, ds), "test": test}
-    specs = {"train_spec": ds.manifest["spec"], "test_spec": test_ds.manifest["spec"]}
-    path = save_checkpoint(model, out, cfg=cfg, metrics=metrics, command=command,
-                           data={"train": str(data), "test": str(test_data), "train_samples": len(ds), **specs})
+    path, test = train_supervised(cfg, data, test_data, out, command=command, overwrite=overwrite,
+                                  progress=lambda e, loss: typer.echo(f"epoch {e + 1}/{epochs}: loss {loss:.4f}"))
     for src, m in test.items():
         typer.echo(f"test {src}: width {m['width_error_cm']:.2f} cm, distance {m['marker_distance_error_m']:.3f} m, "
                    f"angle {m['marker_angle_error_deg']:.1f} deg, tau accuracy {m['tau_accuracy']:.3f}")

@@ -187,3 +187,29 @@ def selector_from(ck, path: str | Path) -> SelectorNet:
 
 def load_checkpoint(path: str | Path) -> SelectorNet:
     return selector_from(read_checkpoint(path), path)
+
+
+def train_supervised(cfg: TrainConfig, data: str | Path, test_data: str | Path, out: str | Path, *,
+                     command: str = "", overwrite: bool = False, progress=None) -> tuple[Path, dict]:
+    """``train aux`` and ``train selector --supervised``: claim ``OUT.pt``, ``.md`` and
+    ``.metrics.json`` first, train on the dataset ``data`` (``progress(epoch, loss)`` after each
+    epoch), measure on ``test_data``'s gt and lidar grids and write the checkpoint with its card.
+    Returns the checkpoint and the test metrics per grid source."""
+    import time
+
+    from gapperc.dataset.torch_dataset import GapDataset
+    from gapperc.files import claim_output
+
+    for path in checkpoint_paths(out):
+        claim_output(path, inputs=[data, test_data], overwrite=overwrite, what="checkpoint")
+    ds = GapDataset(data, cfg.grid_source)
+    test_ds = GapDataset(test_data, "gt")  # a bad test folder is refused before training
+    t0 = time.monotonic()
+    model, losses = train(ds, cfg, progress=progress)
+    wall_s = time.monotonic() - t0
+    test = {src: evaluate(model, GapDataset(test_data, src)) for src in ("gt", "lidar")}
+    metrics = {"train_losses": losses, "train_wall_s": round(wall_s, 1), "train": evaluate(model, ds), "test": test}
+    specs = {"train_spec": ds.manifest["spec"], "test_spec": test_ds.manifest["spec"]}
+    path = save_checkpoint(model, out, cfg=cfg, metrics=metrics, command=command,
+                           data={"train": str(data), "test": str(test_data), "train_samples": len(ds), **specs})
+    return path, test
