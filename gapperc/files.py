@@ -133,10 +133,13 @@ def _within(inner: Path, outer: Path) -> bool:
 def check_not_input(out: str | os.PathLike, *, inputs: Iterable[str | os.PathLike] = (), folder: bool = False,
                     what: str = "output") -> Path:
     """``out`` as a Path, or OutputError when it is one of ``inputs`` or of the noted inputs, lies
-    inside an input folder, or (a ``folder``) holds an input: the rule of every output."""
+    inside an input folder, or (a ``folder``) holds an input: the rule of every output. Inputs not on
+    disk (a named world set such as ``test``, an unset option) protect nothing and are passed over."""
     out = Path(out)
     r = _resolved(out)
     for inp in [*inputs, *noted_inputs()]:
+        if inp is None or not str(inp) or not os.path.lexists(inp):
+            continue
         i = _resolved(inp)
         if _within(r, i) or (folder and _within(i, r)):
             raise OutputError(f"{what} {out} would overwrite the input {inp}; choose another --out")

@@ -185,8 +185,7 @@ def build_dataset(spec: DatasetSpec, out: str | os.PathLike, *, workers: int = 1
     worlds = _worlds(spec)  # a world set that does not load fails before anything is written
     if "gt+noise" in spec.grid_sources:  # and so does a noise model
         make_noise_model(spec.noise_model)
-    check_not_input(out, inputs=[p for p in (spec.world_set, spec.noise_model) if os.path.exists(p)], folder=True,
-                    what="dataset folder")
+    check_not_input(out, inputs=[spec.world_set, spec.noise_model], folder=True, what="dataset folder")
     _check_size(spec, out)
     _check_foreign(out)
     with _build_lock(out):

@@ -500,8 +500,8 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     from gapperc.world import SETS, load_world_set, make_world_set
 
     real = [Path(p) for p in real] if real else None
-    named = [*(real or ()), *map(Path, models), *([worlds_name] if Path(worlds_name).exists() else [])]
-    out = claim_output(out, inputs=named, overwrite=overwrite, folder=True, what="report folder")
+    out = claim_output(out, inputs=[*(real or ()), *models, worlds_name], overwrite=overwrite, folder=True,
+                       what="report folder")
     if max_steps < 1 or (episodes is not None and episodes < 1):
         raise ConfigError("episodes and max steps must be >= 1")
     loaded = load_models(list(models))

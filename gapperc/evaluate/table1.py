@@ -20,9 +20,8 @@ def write_evaluation(cfg: EvalConfig, out: Path, *, workers: int = 1, backend: B
 
     from gapperc.files import atomic_output, claim_output, write_json
 
-    named = [*cfg.worlds.split(","), cfg.gap_policy, cfg.selector]
-    claim_output(out, inputs=[p for p in named if p and Path(p).exists()], overwrite=overwrite, folder=True,
-                 what="evaluation folder")
+    claim_output(out, inputs=[*cfg.worlds.split(","), cfg.gap_policy, cfg.selector], overwrite=overwrite,
+                 folder=True, what="evaluation folder")
     inputs = check_inputs(cfg)
     rows, traces = run_trials(cfg, inputs, workers=workers, backend=backend, progress=progress)
     summary = summarise(rows, cfg)

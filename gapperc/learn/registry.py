@@ -41,12 +41,14 @@ class Model:
     def checkpoint(self) -> Path | None:
         """The ``.pt`` file, where this install has it (the recommended ones always; the others in a
         checkout of the repository)."""
-        p = Path(str(files("gapperc.models") / f"{self.name}.pt"))
-        return p if p.is_file() else None
+        return self._file(".pt")
 
     @property
     def card(self) -> Path | None:
-        p = Path(str(files("gapperc.models") / f"{self.name}.md"))
+        return self._file(".md")
+
+    def _file(self, suffix: str) -> Path | None:
+        p = shipped_dir() / f"{self.name}{suffix}"
         return p if p.is_file() else None
 
 
@@ -58,7 +60,7 @@ def shipped_dir() -> Path:
 @lru_cache(maxsize=1)
 def models() -> tuple[Model, ...]:
     """Every model of the index, in its order."""
-    doc = tomllib.loads((files("gapperc.models") / INDEX).read_text())
+    doc = tomllib.loads((shipped_dir() / INDEX).read_text())
     out = []
     for name, e in doc.items():
         out.append(Model(name=name, role=e["role"], grid_source=e["grid_source"], recommended=e["recommended"],
