@@ -42,38 +42,82 @@ def cloud_msg(ts, points: np.ndarray, t_ns: int, frame: str = "velodyne"):
                 row_step=points.dtype.itemsize * len(points), data=data, is_dense=True)
 
 
-def cloud_points(msg, required=("x", "y", "z")) -> np.ndarray:
-    """PointCloud2 → structured array, reading fields by name and offset (any layout: Velodyne,
-    Ouster, simulated). Missing optional fields (intensity, ring, time) are zero."""
+TIME_FIELDS = ("time", "t", "timestamp", "offset_time")
+"""Per-point time as drivers name it: Velodyne ``time`` (float32 s from the stamp), Ouster ``t``
+(uint32 ns from the scan start), Hesai and Robosense ``timestamp`` (float64 s, absolute), Livox
+``offset_time`` (uint32 ns from the stamp) or ``timestamp`` (float64 ns, absolute)."""
+RING_FIELDS = ("ring", "channel", "laser_id", "line")
+INTENSITY_FIELDS = ("intensity", "reflectivity", "signal")
+ABSOLUTE_AFTER_S = 1e5
+"""A point time larger than this (about a day) is absolute, not relative to the cloud's stamp."""
+
+
+def _field(fields: dict, names: tuple[str, ...]):
+    return next((fields[n] for n in names if n in fields), None)
+
+
+def _values(raw: np.ndarray, f, n: int, step: int, big: bool) -> np.ndarray:
+    """The (n,) values of PointField ``f`` in the cloud's byte order, as their own dtype."""
+    if f.datatype not in PC2_TYPES:
+        raise BagError(f"point field {f.name!r} has unknown datatype {f.datatype}")
+    dt = np.dtype(PC2_TYPES[f.datatype]).newbyteorder(">" if big else "<")
+    if not 0 <= int(f.offset) <= step - dt.itemsize:
+        raise BagError(f"point field {f.name!r} at offset {f.offset} does not fit a point of {step} bytes")
+    return np.ndarray((n,), dtype=dt, buffer=raw, offset=int(f.offset), strides=(step,))
+
+
+def point_seconds(f, vals: np.ndarray, stamp: float) -> np.ndarray:
+    """A time field's values (n,) → seconds from the cloud's ``stamp``: integer fields are ns,
+    float fields s (ns where they read as a date in ns); absolute times have the stamp taken off."""
+    if np.issubdtype(vals.dtype, np.integer):
+        ns = vals.astype(np.int64) if vals.dtype != np.uint64 else vals.astype(np.float64)
+        big = len(vals) and float(np.max(ns)) * 1e-9 > ABSOLUTE_AFTER_S
+        if big:  # absolute ns: the stamp taken off in integers, then to s
+            return ((ns - np.int64(round(stamp * 1e9))) * 1e-9).astype(np.float64)
+        return ns * 1e-9
+    s = vals.astype(np.float64)
+    top = float(np.nanmax(np.abs(s))) if len(s) and np.isfinite(s).any() else 0.0
+    if top > 1e15:  # float ns since the epoch (Livox)
+        return (s - stamp * 1e9) * 1e-9
+    return s - stamp if top > ABSOLUTE_AFTER_S else s
+
+
+def cloud_points(msg, required=("x", "y", "z"), stamp: float | None = None) -> tuple[np.ndarray, bool]:
+    """PointCloud2 → (structured POINT_DTYPE array, whether it had per-point time), reading fields
+    by name and offset in either byte order, as the Velodyne, Ouster, Hesai, Livox and Robosense
+    drivers write them (names in TIME_FIELDS, RING_FIELDS, INTENSITY_FIELDS). Points at (0, 0, 0)
+    (Ouster's no-return) are left out, and so are non-finite ones where the cloud says it pads
+    (``height > 1`` or not ``is_dense``); a dense cloud's non-finite points stay, for the stack to
+    reject and count. Missing optional fields are zero; ``time`` is s from ``stamp`` (the header's
+    by default)."""
     fields = {f.name: f for f in msg.fields}
     missing = [n for n in required if n not in fields]
     if missing:
         raise BagError(f"point cloud lacks field(s) {', '.join(missing)} (has {', '.join(fields) or 'none'})")
-    if msg.is_bigendian:
-        raise BagError("big-endian point clouds are not supported")
     n = int(msg.width) * int(msg.height)
     step = int(msg.point_step)
     raw = np.asarray(msg.data, np.uint8)
+    f_time = _field(fields, TIME_FIELDS)
     if n == 0:
-        return np.zeros(0, POINT_DTYPE)
+        return np.zeros(0, POINT_DTYPE), f_time is not None
     if step <= 0 or raw.size < n * step:
         raise BagError(f"point cloud data holds {raw.size} bytes, {n} points of {step} need {n * step}")
-    out = np.zeros(n, POINT_DTYPE)
-    for name in POINT_DTYPE.names:
-        f = fields.get(name) or (fields.get("t") if name == "time" else None)
-        if f is None:
-            continue
-        if f.datatype not in PC2_TYPES:
-            raise BagError(f"point field {name!r} has unknown datatype {f.datatype}")
-        dt = np.dtype(PC2_TYPES[f.datatype]).newbyteorder("<")
-        if not 0 <= int(f.offset) <= step - dt.itemsize:
-            raise BagError(f"point field {name!r} at offset {f.offset} does not fit a point of {step} bytes")
-        view = np.ndarray((n,), dtype=dt, buffer=raw, offset=int(f.offset), strides=(step,))
-        vals = view.astype(np.float64)
-        if name == "time" and f.name == "t":  # Ouster: nanoseconds from the scan start
-            vals = vals * 1e-9
-        out[name] = vals
-    return out
+    big = bool(msg.is_bigendian)
+    xyz = [_values(raw, fields[k], n, step, big) for k in ("x", "y", "z")]
+    keep = (xyz[0] != 0) | (xyz[1] != 0) | (xyz[2] != 0)
+    if int(msg.height) > 1 or not msg.is_dense:
+        for v in xyz:
+            keep &= np.isfinite(v)
+    out = np.zeros(int(keep.sum()), POINT_DTYPE)
+    for k, v in zip(("x", "y", "z"), xyz):
+        out[k] = v[keep]
+    for name, f in (("intensity", _field(fields, INTENSITY_FIELDS)), ("ring", _field(fields, RING_FIELDS))):
+        if f is not None:
+            out[name] = _values(raw, f, n, step, big)[keep]
+    if f_time is not None:
+        t0 = header_s(msg.header) if stamp is None else stamp
+        out["time"] = point_seconds(f_time, _values(raw, f_time, n, step, big)[keep], t0)
+    return out, f_time is not None
 
 
 def grid_msg(ts, grid_states: np.ndarray, t_ns: int, frame: str = "base_link", three_state: bool = True):

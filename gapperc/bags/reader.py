@@ -79,6 +79,16 @@ DEFINITION_FORMATS = {"ros2msg": "msg", "ros2idl": "idl"}
 """A bag's name for its message definitions' encoding → ``Connection.msgdef_format``."""
 
 
+def ros2_encoding(fmt, topic: str, warn: Warn) -> str:
+    """A ROS 2 topic's message encoding: ``cdr`` where the recorder left it empty (some do, though
+    every ROS 2 message is CDR), with a warning; otherwise as recorded."""
+    fmt = "" if fmt is None else str(fmt)
+    if not fmt.strip():
+        warn(f"{topic}: the bag leaves the serialization format empty; read as CDR (the ROS 2 default)")
+        return "cdr"
+    return fmt
+
+
 def _natural(p: Path):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
 
@@ -138,7 +148,8 @@ class McapStorage:
             name = schema.name if schema is not None else ""
             fmt = DEFINITION_FORMATS.get(schema.encoding, "") if schema is not None else ""
             text = schema.data.decode("utf-8", "replace") if schema is not None else ""
-            conn = Connection(self._next_id, rec.topic, name, text, fmt, rec.message_encoding, self.files[k])
+            conn = Connection(self._next_id, rec.topic, name, text, fmt,
+                              ros2_encoding(rec.message_encoding, rec.topic, self.warn), self.files[k])
             self._next_id += 1
             self._by_channel[k, rec.id] = conn
             self.connections.append(conn)
@@ -245,7 +256,7 @@ class Sqlite3Storage:
                 self._dbs.append(db)
                 for tid, name, typ, fmt in rows:
                     text, dfmt = defs.get(typ, ("", ""))
-                    conn = Connection(next_id, str(name), str(typ), text, dfmt, "cdr" if fmt == "cdr" else str(fmt), f)
+                    conn = Connection(next_id, str(name), str(typ), text, dfmt, ros2_encoding(fmt, str(name), warn), f)
                     next_id += 1
                     self._by_topic[f, tid] = conn
                     self.connections.append(conn)

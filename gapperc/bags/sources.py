@@ -37,12 +37,18 @@ def cloud_model(scans: list[Scan]) -> LidarModel | None:
 
 
 class PointCloud2Source:
+    """Clouds of any driver (see :func:`gapperc.bags.convert.cloud_points`). ``untimed`` counts the
+    clouds without per-point time: those are fused without de-skew."""
+
     msgtype = "sensor_msgs/msg/PointCloud2"
 
-    def scan(self, msg, t_ns: int) -> Scan:
-        pts = cloud_points(msg)
-        return Scan(header_s(msg.header), pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
+    def __init__(self):
+        self.untimed = 0
 
+    def scan(self, msg, t_ns: int) -> Scan:
+        pts, timed = cloud_points(msg)
+        self.untimed += not timed
+        return Scan(header_s(msg.header), pts, np.zeros(0, POINT_DTYPE), np.zeros((0, 3), np.float32))
 
 
 class VelodyneScanSource:

@@ -204,7 +204,7 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
                 t = C.header_s(msg.header)
                 if not (np.isfinite(t) and abs(t) <= MAX_TIME_S):
                     raise BagError(f"stamp {t} is not a time")
-                no_returns[_key(t)] = C.cloud_points(msg)
+                no_returns[_key(t)] = C.cloud_points(msg)[0]
             elif conn.topic == pose_topic_name and kind == "odom":
                 t = C.header_s(msg.header)
                 p6 = _pose6(msg.pose.pose.position, msg.pose.pose.orientation, t)
@@ -247,6 +247,9 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
         summary.warn("messages that repeat an earlier one (same topic, time and bytes), used as recorded: "
                      + ", ".join(f"{n} x {t}" for t, n in sorted(repeats.items())))
     scans = [s for s, ok in zip(scans, _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)) if ok]
+    if getattr(source, "untimed", 0):
+        summary.warn(f"{lidar.topic}: {source.untimed} cloud(s) carry no per-point time "
+                     f"({', '.join(C.TIME_FIELDS)}); fused without de-skew")
     if isinstance(source, VelodyneScanSource) and source.model is not None:
         summary.lidar_model, summary.return_mode = source.model.name, source.return_mode
     elif scans:
@@ -275,7 +278,7 @@ def _assemble(scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar
         raise BagError(f"pose source {summary.pose_source} never arrives in the bag ({_why(summary)})")
     if sensor_height is not None and len(gimbal) >= 2:
         summary.warn(f"--sensor-height {sensor_height} m is the gimbal's height above base_link here")
-    sensor = _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static=pose_topic_name is None)
+    sensor = _sensor(statics, gimbal_t, gimbal, scans, sensor_height, pose_topic_name is None, summary)
     sensor = replace(sensor, **_recorded_sensor(scans, summary))
     if pose_topic_name is None:
         traj = Trajectory.static((0.0, 0.0, 0.0))
@@ -421,26 +424,49 @@ def _recorded_sensor(scans: list[Scan], summary: BagSummary) -> dict:
     return out
 
 
-def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static) -> SensorConfig:
+DEFAULT_MOUNT_HEIGHT_M = SensorConfig().mount_xyz[2]
+
+
+def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static, summary: BagSummary) -> SensorConfig:
+    """The mount: the tilt from ``/tf_static`` (``lidar_mount`` → ``velodyne``) and the height from
+    ``--sensor-height``, a static ``base_link`` → ``lidar_mount``/``velodyne`` transform, or (a static
+    sensor) the floor fitted under it. What was assumed for want of them is said in ``summary``."""
     tilt = 0.0
     tr = statics.get(("lidar_mount", "velodyne"))
     if tr is not None:
         q = tr.rotation
         tilt = float(np.rad2deg(quat_to_rpy(q.w, q.x, q.y, q.z)[1]))
+    else:
+        summary.warn("no /tf_static lidar_mount -> velodyne: assumed the puck untilted (tilt 0°)")
+    mounted = statics.get(("base_link", "lidar_mount")) or statics.get(("base_link", "velodyne"))
+    height = sensor_height if sensor_height is not None else (
+        float(mounted.translation.z) if mounted is not None else None)
     if len(gimbal) >= 2:
         t, a = np.asarray(gimbal_t), np.unwrap(np.asarray(gimbal))
         rate, phase = np.polyfit(t, a, 1)
+        if height is None:
+            summary.warn(f"no --sensor-height or /tf_static base_link -> lidar_mount: assumed the gimbal "
+                         f"{DEFAULT_MOUNT_HEIGHT_M} m above base_link")
         return SensorConfig(tilt_deg=tilt, gimbal_rev_s=float(rate / (2 * np.pi)), gimbal_phase=float(phase),
-                            mount_xyz=(0.0, 0.0, 0.85 if sensor_height is None else float(sensor_height)))
+                            mount_xyz=(0.0, 0.0, DEFAULT_MOUNT_HEIGHT_M if height is None else height))
     if static:
-        h = sensor_height
+        h = height
         if h is None:  # put base_link on the ground plane under the sensor
             try:
                 _, h, _ = fit_plane(np.concatenate([s.xyz for s in scans[:5]]).astype(np.float64), side="below")
+                summary.warn(f"static sensor, no --sensor-height: base_link put on the floor fitted {h:.2f} m "
+                             "below the sensor")
             except BagError:
                 h = 0.0
+                summary.warn("static sensor, no --sensor-height and no floor below it: base_link at the sensor")
         return SensorConfig(tilt_deg=tilt, gimbal_rev_s=0.0, mount_xyz=(0.0, 0.0, float(h)), range_min=0.0)
-    return SensorConfig(tilt_deg=tilt, mount_xyz=(0.0, 0.0, 0.85 if sensor_height is None else float(sensor_height)))
+    default = SensorConfig()
+    summary.warn(f"no /joint_states gimbal angles: assumed gapperc's gimbal ({default.gimbal_rev_s} rev/s from "
+                 f"phase {default.gimbal_phase})")
+    if height is None:
+        summary.warn(f"no --sensor-height or /tf_static base_link -> lidar_mount: assumed the gimbal "
+                     f"{DEFAULT_MOUNT_HEIGHT_M} m above base_link")
+    return SensorConfig(tilt_deg=tilt, mount_xyz=(0.0, 0.0, DEFAULT_MOUNT_HEIGHT_M if height is None else height))
 
 
 def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=None, pose_source="auto",
