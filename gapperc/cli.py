@@ -304,6 +304,8 @@ def bag_to_grid(
     s = r.summary
     typer.echo(f"read {s.messages} messages from {s.lidar_topic} ({s.lidar_model or 'unknown lidar model'}; poses: "
                f"{s.pose_source}), fused {s.scans} scans")
+    for line in s.assumed:
+        typer.echo(f"assumed: {line}", err=True)
     for line in s.lines():
         typer.echo(f"warning: {line}", err=True)
     typer.echo(f"wrote {out} ({len(r.times)} grids)")

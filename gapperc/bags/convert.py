@@ -1,6 +1,8 @@
 """gapperc data ↔ ROS messages: clouds, grids, poses, commands, markers and labels."""
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from gapperc import robot
@@ -25,6 +27,19 @@ def header(ts, t_ns: int, frame: str):
 
 def to_ns(t: float) -> int:
     return int(round(t * 1e9))
+
+
+def raw_header_s(raw: bytes, encoding: str) -> float | None:
+    """The stamp of a serialised message that starts with a std_msgs/Header, s, read from its first
+    12 bytes without decoding the rest; None when there are fewer. CDR: a 4-byte encapsulation
+    (byte 1 odd: little-endian), then sec int32 and nanosec uint32; ROS 1: seq, then sec, nsec."""
+    if len(raw) < 12:
+        return None
+    if encoding == "ros1":
+        sec, nsec = struct.unpack_from("<II", raw, 4)
+    else:
+        sec, nsec = struct.unpack_from("<iI" if raw[1] & 1 else ">iI", raw, 4)
+    return sec + nsec * 1e-9
 
 
 def header_s(header) -> float:

@@ -9,8 +9,12 @@ clouds and a preview.
 """
 from __future__ import annotations
 
+import contextlib
+import heapq
+import itertools
 import os
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -42,6 +46,8 @@ class BagSummary:
     scans: int = 0
     skipped: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    assumed: list = field(default_factory=list)
+    """What the conversion assumed for want of it in the bag (the mount, the gimbal), one line each."""
     lidar_topic: str = ""
     pose_source: str = ""
     lidar_model: str = ""
@@ -54,6 +60,9 @@ class BagSummary:
 
     def warn(self, text: str) -> None:
         self.notes.append(text)
+
+    def assume(self, text: str) -> None:
+        self.assumed.append(text)
 
     def lines(self) -> list[str]:
         """One warning line per kind of damage, naming the topic and the first message indices."""
@@ -146,72 +155,122 @@ def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.
     return nrm, float(-nrm @ centroid), best_n / len(cand)
 
 
+REORDER_SCANS = 8
+"""Scans held back to put a bag's lidar messages in stamp order: a scan that arrives later than
+this many newer ones is skipped and counted."""
+PEEK_SCANS = 5
+"""The first scans the mount and the model are told from."""
+
+
+@dataclass(eq=False)
+class BagStream:
+    """An open bag's scans, one at a time in stamp order (only :data:`REORDER_SCANS` held at once,
+    so memory does not grow with the bag), with the trajectory and sensor known before the first.
+    ``summary`` is complete once the scans have been iterated."""
+
+    trajectory: Trajectory
+    sensor: SensorConfig
+    summary: BagSummary
+    first: list[Scan]
+    rest: Iterator[Scan]
+
+    def __iter__(self) -> Iterator[Scan]:
+        yield from self.first
+        self.first = []
+        yield from self.rest
+
+
 def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = None, pose_source: str = "auto",
-             sensor_height: float | None = None, progress=None) -> BagData:
-    """Scans, poses and sensor of one or more bags (all of them used, or refused). A message that is
-    damaged, undecodable, non-finite or out of range is skipped and counted by topic and index."""
+             sensor_height: float | None = None, progress=None, max_scans: int | None = None) -> BagData:
+    """Scans, poses and sensor of one or more bags (all of them used, or refused): every scan, or
+    with ``max_scans`` an even sample of at most that many (the others are never decoded). A message
+    that is damaged, undecodable, non-finite or out of range is skipped and counted by topic and index."""
+    with open_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
+                  sensor_height=sensor_height, progress=progress, max_scans=max_scans) as stream:
+        scans = list(stream)
+    return BagData(scans, stream.trajectory, stream.sensor, stream.summary)
+
+
+@contextlib.contextmanager
+def open_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = None, pose_source: str = "auto",
+             sensor_height: float | None = None, progress=None, max_scans: int | None = None) -> Iterator[BagStream]:
+    """:func:`read_bag` as a stream: a first pass reads everything but the lidar's payloads (poses,
+    transforms, gimbal angles, the lidar messages' stamps); the scans are then decoded one by one as
+    the caller iterates."""
     summary = BagSummary()
     with BagSet(paths, warn=summary.warn) as bags:
-        scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind = _decode(
-            bags, lidar_topic, pose_topic, pose_source, summary, progress)
-    return _assemble(scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind,
-                     sensor_height, summary)
+        survey = _survey(bags, lidar_topic, pose_topic, pose_source, summary)
+        step = max(1, -(-survey.lidar_messages // max_scans)) if max_scans else 1
+        gen = _scans(bags, survey, summary, progress, step)
+        first = list(itertools.islice(gen, PEEK_SCANS))
+        if not first:
+            raise BagError(f"{summary.lidar_topic}: no usable scans ({_why(summary)})")
+        yield _assemble(first, gen, survey, sensor_height, summary)
 
 
-def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSummary, progress):
-    """Every message :func:`read_bag` uses, checked where it enters; the damaged ones counted."""
+@dataclass(eq=False)
+class _Survey:
+    """What the first pass found: the connections, the poses, transforms and gimbal angles, and the
+    lidar messages' header stamps (read from the first bytes, the payload never decoded)."""
+
+    lidar: object
+    source: object
+    pose_topic: str | None
+    kind: str
+    wanted: list
+    lidar_messages: int = 0
+    lidar_stamps: list = field(default_factory=list)
+    pose_t: list = field(default_factory=list)
+    poses: list = field(default_factory=list)
+    gimbal_t: list = field(default_factory=list)
+    gimbal: list = field(default_factory=list)
+    statics: dict = field(default_factory=dict)
+
+
+def _survey(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSummary) -> _Survey:
+    """Every message :func:`read_bag` uses but the lidar's, checked where it enters; the damaged ones
+    counted. The lidar messages are counted, their stamps read and repeats found."""
     conns = bags.connections
     lidar = _pick_lidar(conns, lidar_topic)
     summary.lidar_topic = lidar.topic
-    source = LIDAR_SOURCES[lidar.msgtype]()
     pose_topic_name, kind = _pick_pose(conns, pose_topic, pose_source)
     summary.pose_source = kind if pose_topic_name is None else f"{kind}:{pose_topic_name}"
-    used = {lidar.topic, f"{lidar.topic}/no_return", "/tf_static", "/joint_states"} | {pose_topic_name}
-    wanted = [c for c in conns if c.topic in used]
+    used = {lidar.topic, f"{lidar.topic}{NO_RETURN_SUFFIX}", "/tf_static", "/joint_states"} | {pose_topic_name}
+    sv = _Survey(lidar, LIDAR_SOURCES[lidar.msgtype](), pose_topic_name, kind, [c for c in conns if c.topic in used])
     for s in bags.storages:  # every bag named is used, or refused
         if not any(c.topic in used for c in s.connections):
             raise BagError(f"{s.path}: holds none of the topics this conversion reads "
                            f"({', '.join(sorted(t for t in used if t))}); leave it out or convert it on its own")
-    scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns = [], [], [], [], [], {}, {}
     index: dict[str, int] = {}
-    scan_k, pose_k, gimbal_k = [], [], []  # the message index of each, for warnings
+    pose_k, gimbal_k, stamp_k = [], [], []  # the message index of each, for warnings
     seen: set[tuple[str, int, int, int]] = set()  # (topic, t_ns, size, crc-32) of every message read
     repeats: dict[str, int] = {}
-    model_error = None  # the first lidar message of a model gapperc does not know
-    for conn, t_ns, raw in bags.messages(wanted):
+    for conn, t_ns, raw in bags.messages(sv.wanted):
         k = index[conn.topic] = index.get(conn.topic, -1) + 1
-        if conn.topic == lidar.topic:
-            summary.messages += 1
         key = (conn.topic, t_ns, len(raw), zlib.crc32(raw))
         if key in seen:
             repeats[conn.topic] = repeats.get(conn.topic, 0) + 1
         seen.add(key)
+        if conn.topic == lidar.topic:
+            sv.lidar_messages += 1
+            t = C.raw_header_s(raw, conn.encoding)
+            if t is not None and np.isfinite(t) and abs(t) <= MAX_TIME_S:
+                sv.lidar_stamps.append(t)
+                stamp_k.append(k)
+            continue
+        if conn.topic.endswith(NO_RETURN_SUFFIX):
+            continue
         try:
             if not bags.intact(conn, t_ns, raw):
                 raise BagError("checksum mismatch (damaged in the file)")
             msg = bags.deserialize(raw, conn)
-            if conn.topic == lidar.topic:
-                if conn.msgtype != lidar.msgtype:
-                    raise BagError(f"of type {conn.msgtype}, not {lidar.msgtype} as in the first bag")
-                scan = source.scan(msg, t_ns)
-                if not (np.isfinite(scan.stamp) and abs(scan.stamp) <= MAX_TIME_S):
-                    raise BagError(f"stamp {scan.stamp} is not a time")
-                scans.append(scan)
-                scan_k.append(k)
-                if progress is not None:
-                    progress(1)
-            elif conn.topic == f"{lidar.topic}/no_return":
-                t = C.header_s(msg.header)
-                if not (np.isfinite(t) and abs(t) <= MAX_TIME_S):
-                    raise BagError(f"stamp {t} is not a time")
-                no_returns[_key(t)] = C.cloud_points(msg)[0]
-            elif conn.topic == pose_topic_name and kind == "odom":
+            if conn.topic == pose_topic_name and kind == "odom":
                 t = C.header_s(msg.header)
                 p6 = _pose6(msg.pose.pose.position, msg.pose.pose.orientation, t)
                 if p6 is None:
                     raise BagError("non-finite or out-of-range pose or stamp, or a quaternion that is no rotation")
-                pose_t.append(t)
-                poses.append(p6)
+                sv.pose_t.append(t)
+                sv.poses.append(p6)
                 pose_k.append(k)
             elif conn.topic == pose_topic_name and kind == "tf":
                 for tr in msg.transforms:
@@ -220,75 +279,134 @@ def _decode(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
                         p6 = _pose6(tr.transform.translation, tr.transform.rotation, t)
                         if p6 is None:
                             raise BagError("non-finite or out-of-range transform to base_link")
-                        pose_t.append(t)
-                        poses.append(p6)
+                        sv.pose_t.append(t)
+                        sv.poses.append(p6)
                         pose_k.append(k)
             elif conn.topic == "/tf_static":
                 for tr in msg.transforms:
                     if _pose6(tr.transform.translation, tr.transform.rotation, 0.0) is None:
                         raise BagError(f"non-finite or out-of-range transform {tr.header.frame_id} -> "
                                        f"{tr.child_frame_id}")
-                    statics[(tr.header.frame_id, tr.child_frame_id)] = tr.transform
+                    sv.statics[(tr.header.frame_id, tr.child_frame_id)] = tr.transform
             elif conn.topic == "/joint_states" and "gimbal" in list(msg.name):
                 t, a = C.header_s(msg.header), float(np.asarray(msg.position)[list(msg.name).index("gimbal")])
                 if not (np.isfinite(t) and np.isfinite(a) and abs(t) <= MAX_TIME_S):
                     raise BagError("non-finite gimbal angle or stamp")
-                gimbal_t.append(t)
-                gimbal.append(a)
+                sv.gimbal_t.append(t)
+                sv.gimbal.append(a)
                 gimbal_k.append(k)
-        except LidarModelError as err:
-            model_error = model_error or err
-            summary.skip(conn.topic, k, str(err))
         except (BagError, ValueError, TypeError, IndexError, KeyError, AttributeError, OverflowError) as err:
             summary.skip(conn.topic, k, str(err) if isinstance(err, BagError) else f"malformed ({type(err).__name__})")
-    if model_error is not None and not scans:
-        raise model_error
     if repeats:
         summary.warn("messages that repeat an earlier one (same topic, time and bytes), used as recorded: "
                      + ", ".join(f"{n} x {t}" for t, n in sorted(repeats.items())))
-    scans = [s for s, ok in zip(scans, _in_span([s.stamp for s in scans], scan_k, lidar.topic, summary)) if ok]
+    keep = _in_span(sv.lidar_stamps, stamp_k, lidar.topic, BagSummary())  # counted when the scan is decoded
+    sv.lidar_stamps = list(np.asarray(sv.lidar_stamps)[keep])
+    keep = _in_span(sv.pose_t, pose_k, pose_topic_name, summary)
+    keep[keep] &= _no_spikes(np.asarray(sv.pose_t)[keep], np.asarray(sv.poses).reshape(-1, 6)[keep, :3],
+                             np.asarray(pose_k, int)[keep], pose_topic_name, summary)
+    sv.pose_t, sv.poses = [t for t, ok in zip(sv.pose_t, keep) if ok], [p for p, ok in zip(sv.poses, keep) if ok]
+    keep = _in_span(sv.gimbal_t, gimbal_k, "/joint_states", summary)
+    keep[keep] &= _on_the_line(np.asarray(sv.gimbal_t)[keep], np.asarray(sv.gimbal)[keep],
+                               np.asarray(gimbal_k, int)[keep], summary)
+    sv.gimbal_t, sv.gimbal = ([t for t, ok in zip(sv.gimbal_t, keep) if ok],
+                              [a for a, ok in zip(sv.gimbal, keep) if ok])
+    return sv
+
+
+def _scans(bags: BagSet, sv: _Survey, summary: BagSummary, progress, step: int) -> Iterator[Scan]:
+    """The second pass: each lidar message (every ``step``-th) decoded into a Scan, checked, put in
+    stamp order through a small buffer and given its no-return beams."""
+    lidar, source = sv.lidar, sv.source
+    mid = float(np.median(sv.lidar_stamps)) if sv.lidar_stamps else None
+    pending: list[tuple[float, int, Scan]] = []  # a heap by stamp
+    no_returns: dict[tuple[int, int], np.ndarray] = {}
+    index: dict[str, int] = {}
+    model_error, emitted, last = None, 0, -np.inf
+
+    def release(scan: Scan) -> Scan:
+        nr = no_returns.pop(_key(scan.stamp), None)
+        while len(no_returns) > 4 * REORDER_SCANS:  # companions no scan claimed: the oldest go
+            no_returns.pop(min(no_returns))
+        return scan if nr is None else Scan(scan.stamp, scan.points, nr, scan.world)
+
+    for conn, t_ns, raw in bags.messages([c for c in sv.wanted if c.topic in
+                                          (lidar.topic, f"{lidar.topic}{NO_RETURN_SUFFIX}")]):
+        k = index[conn.topic] = index.get(conn.topic, -1) + 1
+        if conn.topic == lidar.topic:
+            summary.messages += 1
+            if k % step:
+                continue
+        try:
+            if not bags.intact(conn, t_ns, raw):
+                raise BagError("checksum mismatch (damaged in the file)")
+            msg = bags.deserialize(raw, conn)
+            del raw
+            if conn.topic != lidar.topic:
+                t = C.header_s(msg.header)
+                if not (np.isfinite(t) and abs(t) <= MAX_TIME_S):
+                    raise BagError(f"stamp {t} is not a time")
+                no_returns[_key(t)] = C.cloud_points(msg)[0]
+                continue
+            if conn.msgtype != lidar.msgtype:
+                raise BagError(f"of type {conn.msgtype}, not {lidar.msgtype} as in the first bag")
+            scan = source.scan(msg, t_ns)
+            del msg
+            if not (np.isfinite(scan.stamp) and abs(scan.stamp) <= MAX_TIME_S):
+                raise BagError(f"stamp {scan.stamp} is not a time")
+            if mid is not None and abs(scan.stamp - mid) > MAX_BAG_SPAN_S:
+                raise BagError("stamp more than a day from the topic's other stamps")
+            if progress is not None:
+                progress(1)
+        except LidarModelError as err:
+            model_error = model_error or err
+            summary.skip(conn.topic, k, str(err))
+            continue
+        except (BagError, ValueError, TypeError, IndexError, KeyError, AttributeError, OverflowError) as err:
+            summary.skip(conn.topic, k, str(err) if isinstance(err, BagError) else f"malformed ({type(err).__name__})")
+            continue
+        if scan.stamp < last:
+            summary.skip(conn.topic, k, f"arrives after {REORDER_SCANS} newer scans (out of stamp order)")
+            continue
+        heapq.heappush(pending, (scan.stamp, k, scan))
+        if len(pending) > REORDER_SCANS:
+            last, _, out = heapq.heappop(pending)
+            emitted += 1
+            yield release(out)
+    while pending:
+        _, _, out = heapq.heappop(pending)
+        emitted += 1
+        yield release(out)
+    if model_error is not None and not emitted:
+        raise model_error
+    summary.scans = emitted
     if getattr(source, "untimed", 0):
         summary.warn(f"{lidar.topic}: {source.untimed} cloud(s) carry no per-point time "
                      f"({', '.join(C.TIME_FIELDS)}); fused without de-skew")
+
+
+def _assemble(first: list[Scan], rest: Iterator[Scan], sv: _Survey, sensor_height, summary: BagSummary) -> BagStream:
+    """The stream with its trajectory and mount, told from the survey and the first scans."""
+    source = sv.source
     if isinstance(source, VelodyneScanSource) and source.model is not None:
         summary.lidar_model, summary.return_mode = source.model.name, source.return_mode
-    elif scans:
-        model = cloud_model(scans)
+    else:
+        model = cloud_model(first)
         summary.lidar_model = model.name if model is not None else ""
-    keep = _in_span(pose_t, pose_k, pose_topic_name, summary)
-    keep[keep] &= _no_spikes(np.asarray(pose_t)[keep], np.asarray(poses).reshape(-1, 6)[keep, :3],
-                             np.asarray(pose_k, int)[keep], pose_topic_name, summary)
-    pose_t, poses = [t for t, ok in zip(pose_t, keep) if ok], [p for p, ok in zip(poses, keep) if ok]
-    keep = _in_span(gimbal_t, gimbal_k, "/joint_states", summary)
-    keep[keep] &= _on_the_line(np.asarray(gimbal_t)[keep], np.asarray(gimbal)[keep], np.asarray(gimbal_k, int)[keep],
-                               summary)
-    gimbal_t, gimbal = [t for t, ok in zip(gimbal_t, keep) if ok], [a for a, ok in zip(gimbal, keep) if ok]
-    return scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind
-
-
-def _assemble(scans, pose_t, poses, gimbal_t, gimbal, statics, no_returns, lidar, pose_topic_name, kind,
-              sensor_height, summary: BagSummary) -> BagData:
-    """The scans in time order with their no-return beams, the trajectory and the mount."""
-    if not scans:
-        raise BagError(f"{summary.lidar_topic}: no usable scans ({_why(summary)})")
-    scans.sort(key=lambda s: s.stamp)
-    if no_returns:  # the companion topic's beams, matched to their revolution by stamp
-        scans = [Scan(s.stamp, s.points, no_returns.get(_key(s.stamp), s.no_return), s.world) for s in scans]
-    if pose_topic_name is not None and not poses:
+    if sv.pose_topic is not None and not sv.poses:
         raise BagError(f"pose source {summary.pose_source} never arrives in the bag ({_why(summary)})")
-    if sensor_height is not None and len(gimbal) >= 2:
+    if sensor_height is not None and len(sv.gimbal) >= 2:
         summary.warn(f"--sensor-height {sensor_height} m is the gimbal's height above base_link here")
-    sensor = _sensor(statics, gimbal_t, gimbal, scans, sensor_height, pose_topic_name is None, summary)
-    sensor = replace(sensor, **_recorded_sensor(scans, summary))
-    if pose_topic_name is None:
+    sensor = _sensor(sv.statics, sv.gimbal_t, sv.gimbal, first, sensor_height, sv.pose_topic is None, summary)
+    sensor = replace(sensor, **_recorded_sensor(sv.lidar_stamps, summary))
+    if sv.pose_topic is None:
         traj = Trajectory.static((0.0, 0.0, 0.0))
     else:
-        order = np.argsort(pose_t, kind="stable")
-        t, p = np.asarray(pose_t)[order], np.asarray(poses)[order]
+        order = np.argsort(sv.pose_t, kind="stable")
+        t, p = np.asarray(sv.pose_t)[order], np.asarray(sv.poses)[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
         traj = Trajectory(t[keep], p[keep])
-    summary.scans = len(scans)
-    return BagData(scans, traj, sensor, summary)
+    return BagStream(traj, sensor, summary, first, rest)
 
 
 def _in_span(stamps: list[float], index: list[int], topic: str, summary: BagSummary) -> np.ndarray:
@@ -407,7 +525,7 @@ def _pick_pose(conns, topic, kind) -> tuple[str | None, str]:
     return None, "none"
 
 
-def _recorded_sensor(scans: list[Scan], summary: BagSummary) -> dict:
+def _recorded_sensor(stamps: list[float], summary: BagSummary) -> dict:
     """SensorConfig fields the recording itself gives: model, return mode, and the spin rate from
     the revolutions' stamps (one scan a revolution)."""
     out = {}
@@ -415,7 +533,7 @@ def _recorded_sensor(scans: list[Scan], summary: BagSummary) -> dict:
         out["model"] = summary.lidar_model
     if summary.return_mode:
         out["return_mode"] = summary.return_mode
-    steps = np.diff([s.stamp for s in scans])
+    steps = np.diff(np.sort(np.asarray(stamps, np.float64)))
     steps = steps[steps > 0]
     if len(steps):
         rpm = 60.0 / float(np.median(steps))
@@ -437,7 +555,7 @@ def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static, summary: Ba
         q = tr.rotation
         tilt = float(np.rad2deg(quat_to_rpy(q.w, q.x, q.y, q.z)[1]))
     else:
-        summary.warn("no /tf_static lidar_mount -> velodyne: assumed the puck untilted (tilt 0°)")
+        summary.assume("no /tf_static lidar_mount -> velodyne: the puck untilted (tilt 0°)")
     mounted = statics.get(("base_link", "lidar_mount")) or statics.get(("base_link", "velodyne"))
     height = sensor_height if sensor_height is not None else (
         float(mounted.translation.z) if mounted is not None else None)
@@ -445,8 +563,8 @@ def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static, summary: Ba
         t, a = np.asarray(gimbal_t), np.unwrap(np.asarray(gimbal))
         rate, phase = np.polyfit(t, a, 1)
         if height is None:
-            summary.warn(f"no --sensor-height or /tf_static base_link -> lidar_mount: assumed the gimbal "
-                         f"{DEFAULT_MOUNT_HEIGHT_M} m above base_link")
+            summary.assume(f"no --sensor-height or /tf_static base_link -> lidar_mount: the gimbal "
+                           f"{DEFAULT_MOUNT_HEIGHT_M} m above base_link")
         return SensorConfig(tilt_deg=tilt, gimbal_rev_s=float(rate / (2 * np.pi)), gimbal_phase=float(phase),
                             mount_xyz=(0.0, 0.0, DEFAULT_MOUNT_HEIGHT_M if height is None else height))
     if static:
@@ -454,18 +572,18 @@ def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static, summary: Ba
         if h is None:  # put base_link on the ground plane under the sensor
             try:
                 _, h, _ = fit_plane(np.concatenate([s.xyz for s in scans[:5]]).astype(np.float64), side="below")
-                summary.warn(f"static sensor, no --sensor-height: base_link put on the floor fitted {h:.2f} m "
-                             "below the sensor")
+                summary.assume(f"static sensor, no --sensor-height: base_link put on the floor fitted {h:.2f} m "
+                               "below the sensor")
             except BagError:
                 h = 0.0
-                summary.warn("static sensor, no --sensor-height and no floor below it: base_link at the sensor")
+                summary.assume("static sensor, no --sensor-height and no floor below it: base_link at the sensor")
         return SensorConfig(tilt_deg=tilt, gimbal_rev_s=0.0, mount_xyz=(0.0, 0.0, float(h)), range_min=0.0)
     default = SensorConfig()
-    summary.warn(f"no /joint_states gimbal angles: assumed gapperc's gimbal ({default.gimbal_rev_s} rev/s from "
-                 f"phase {default.gimbal_phase})")
+    summary.assume(f"no /joint_states gimbal angles: gapperc's gimbal ({default.gimbal_rev_s} rev/s from "
+                   f"phase {default.gimbal_phase})")
     if height is None:
-        summary.warn(f"no --sensor-height or /tf_static base_link -> lidar_mount: assumed the gimbal "
-                     f"{DEFAULT_MOUNT_HEIGHT_M} m above base_link")
+        summary.assume(f"no --sensor-height or /tf_static base_link -> lidar_mount: the gimbal "
+                       f"{DEFAULT_MOUNT_HEIGHT_M} m above base_link")
     return SensorConfig(tilt_deg=tilt, mount_xyz=(0.0, 0.0, DEFAULT_MOUNT_HEIGHT_M if height is None else height))
 
 
@@ -476,6 +594,7 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
     optional extras. Every output is checked before the bag is read: none may be an input, and an
     existing one is replaced only with ``overwrite`` (a bag never). Returns the summary and the grids."""
     from gapperc.files import atomic_output, claim_output, claim_outputs
+    from gapperc.sensors.scan import write_cloud
 
     paths = [Path(p) for p in paths]
     out = Path(out)
@@ -484,36 +603,31 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
         claim_output(clouds_out, inputs=paths, overwrite=overwrite, folder=True, what="--clouds-out")
     if bag_out is not None:
         claim_output(bag_out, inputs=paths, overwrite=False, folder=True, what="--bag-out (a bag is never overwritten)")
-    data = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
-                    sensor_height=sensor_height, progress=progress)
-    scans, traj, sensor, summary = data.scans, data.trajectory, data.sensor, data.summary
-    stack = PerceptionStack(sensor=sensor)
-    states, times = [], []
-    for s in scans:
-        t_end = s.end
-        stack.update(s, traj)
-        states.append(stack.states(traj.pose2d(np.array([t_end])))[0])
-        times.append(t_end)
-    states = np.array(states)
-    if stack.stats.rejected_non_finite:
-        summary.warn(f"{stack.stats.rejected_non_finite} non-finite points rejected")
-    if stack.stats.rejected_out_of_range:
-        summary.warn(f"{stack.stats.rejected_out_of_range} points rejected: farther than {MAX_POINT_RANGE_M:.0f} m, "
-                     "or timed outside their scan")
-    written = []
-    with atomic_output(out) as tmp:
+    written, states, times = [], [], []
+    with open_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
+                  sensor_height=sensor_height, progress=progress) as stream, contextlib.ExitStack() as outputs:
+        tmp = outputs.enter_context(atomic_output(out))
+        folder = outputs.enter_context(atomic_output(clouds_out, folder=True)) if clouds_out is not None else None
+        traj, sensor, summary = stream.trajectory, stream.sensor, stream.summary
+        stack = PerceptionStack(sensor=sensor)
+        for i, s in enumerate(stream):
+            stack.update(s, traj)
+            states.append(stack.states(traj.pose2d(np.array([s.end])))[0])
+            times.append(s.end)
+            if folder is not None:
+                write_cloud(s.xyz, s.points["intensity"], folder / f"scan_{i:05d}.pcd")
+                written.append(Path(clouds_out) / f"scan_{i:05d}.pcd")
+        states, times = np.array(states), np.array(times)
+        if stack.stats.rejected_non_finite:
+            summary.warn(f"{stack.stats.rejected_non_finite} non-finite points rejected")
+        if stack.stats.rejected_out_of_range:
+            summary.warn(f"{stack.stats.rejected_out_of_range} points rejected: farther than "
+                         f"{MAX_POINT_RANGE_M:.0f} m, or timed outside their scan")
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, times=np.array(times), poses=traj.pose2d(np.array(times)), states=states,
+            np.savez_compressed(f, times=times, poses=traj.pose2d(times), states=states,
                                 grids=np.packbits((states != FREE).astype(np.uint8), axis=-1))
-        if clouds_out is not None:
-            from gapperc.sensors.scan import write_cloud
-
-            with atomic_output(clouds_out, folder=True) as folder:
-                for i, s in enumerate(scans):
-                    write_cloud(s.xyz, s.points["intensity"], folder / f"scan_{i:05d}.pcd")
-            written += [Path(clouds_out) / f"scan_{i:05d}.pcd" for i in range(len(scans))]
         if bag_out is not None:
-            written.append(_copy_with_grids(paths, bag_out, storage, np.array(times), states, summary))
+            written.append(_copy_with_grids(paths, bag_out, storage, times, states, summary))
     written.insert(0, out)
     if preview and len(states):
         from gapperc.render import write_strip
