@@ -3,9 +3,7 @@ from __future__ import annotations
 
 import functools
 import math
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Optional
 
@@ -734,24 +732,19 @@ def main(argv: list[str] | None = None) -> int:
     """The entry point (``argv`` defaults to the command line): usage errors as one line and exit
     status 2; SIGTERM and Ctrl-C end the run through the same clean-up as an error (temporaries
     removed, workers stopped)."""
-    def terminate(signum, frame):
-        raise SystemExit(128 + signum)
+    from gapperc.signals import ending_promptly
 
-    main_thread = threading.current_thread() is threading.main_thread()
-    before = signal.signal(signal.SIGTERM, terminate) if main_thread else None
     _ARGV[:] = sys.argv[1:] if argv is None else [str(a) for a in argv]
-    try:
-        code = app(args=argv, standalone_mode=False, prog_name="gapperc")
-    except _usage_errors() as err:
-        if type(err).__name__ == "NoArgsIsHelpError":  # bare `gapperc`: its help was printed
-            return 2
-        typer.echo(f"gapperc: error: {err.format_message()}", err=True)
-        return getattr(err, "exit_code", 2) or 2
-    except (KeyboardInterrupt, typer.Abort):
-        code = 130
-    finally:
-        if main_thread:  # a caller that runs main() in its own process keeps its own SIGTERM
-            signal.signal(signal.SIGTERM, before)
+    with ending_promptly():
+        try:
+            code = app(args=argv, standalone_mode=False, prog_name="gapperc")
+        except _usage_errors() as err:
+            if type(err).__name__ == "NoArgsIsHelpError":  # bare `gapperc`: its help was printed
+                return 2
+            typer.echo(f"gapperc: error: {err.format_message()}", err=True)
+            return getattr(err, "exit_code", 2) or 2
+        except (KeyboardInterrupt, typer.Abort):
+            code = 130
     if code == 130:  # typer turns Ctrl-C into exit status 130
         typer.echo("gapperc: interrupted", err=True)
     return code if isinstance(code, int) else 0

@@ -89,6 +89,7 @@ def _alive(pid: int) -> bool:
 
 
 def _remove(path: Path) -> None:
+    _LIVE.discard(path)
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)
     else:
@@ -116,10 +117,23 @@ def glob_escape(name: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", name)
 
 
+_LIVE: set[Path] = set()
+"""Temporary names handed out and not yet renamed or removed: what an abrupt end must remove."""
+
+
 def temporary_sibling(target: Path) -> Path:
     """A hidden name beside ``target`` with the same suffixes, unique to this process."""
     suffix = "".join(target.suffixes[-2:]) if target.name.count(".") else ""
-    return target.with_name(f".{target.name}.gapperc-tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}")
+    tmp = target.with_name(f".{target.name}.gapperc-tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}")
+    _LIVE.add(tmp)
+    return tmp
+
+
+def remove_live_temporaries() -> None:
+    """Remove every temporary still on disk under the name :func:`temporary_sibling` gave it (one
+    renamed to its target is no longer there)."""
+    for tmp in list(_LIVE):
+        _remove(tmp)
 
 
 def _resolved(p: str | os.PathLike) -> Path:
@@ -212,6 +226,7 @@ def atomic_output(target: str | os.PathLike, *, folder: bool = False) -> Iterato
             _remove(old)
         else:
             os.replace(tmp, target)
+        _LIVE.discard(tmp)
     except OSError as err:  # a full or read-only disk: say which output could not be written
         _remove(tmp)
         raise OutputError(f"{target}: cannot write it ({err.strerror or err})") from err

@@ -130,3 +130,72 @@ def spec_file(path: Path, **fields) -> Path:
 
     path.write_text("[dataset]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in fields.items()))
     return path
+
+
+def room_cloud(rng: np.random.Generator, n_floor: int, height: float = 0.85, wall_m: float = 3.0) -> np.ndarray:
+    """A static scan (POINT_DTYPE, sensor frame) of a square room: ``n_floor`` returns on a floor
+    ``height`` below the sensor out to 6 m, 20,000 on four walls ``wall_m`` away; rings by elevation
+    as a VLP-16's, times by azimuth over a 0.1 s revolution."""
+    from gapperc.sensors.scan import POINT_DTYPE
+
+    r, a = np.sqrt(rng.uniform(0.5 ** 2, 6.0 ** 2, n_floor)), rng.uniform(0, 2 * np.pi, n_floor)
+    floor = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(n_floor, -height)])
+    a, z = rng.uniform(0, 2 * np.pi, 20_000), rng.uniform(-height, 1.0, 20_000)
+    d = wall_m / np.maximum(np.abs(np.cos(a)), np.abs(np.sin(a)))
+    xyz = np.concatenate([floor, np.column_stack([d * np.cos(a), d * np.sin(a), z])])
+    p = np.zeros(len(xyz), POINT_DTYPE)
+    p["x"], p["y"], p["z"] = xyz.T
+    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    p["ring"] = np.clip(np.round((el + 15) / 2), 0, 15)
+    p["intensity"] = 50
+    p["time"] = (np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)) / (2 * np.pi) * 0.1
+    return p
+
+
+def room_bag(path: Path, n_floor: int, scans: int, seed: int = 0) -> Path:
+    """``scans`` revolutions of :func:`room_cloud` at 10 Hz, written by gapperc's bag writer (mcap)."""
+    from gapperc.bags import BagWriter
+    from gapperc.bags import convert as C
+
+    rng = np.random.default_rng(seed)
+    with BagWriter(path) as bag:
+        for i in range(scans):
+            t = C.to_ns(1.0 + 0.1 * i)
+            msg = C.cloud_msg(bag.ts, room_cloud(rng, n_floor), t)
+            bag.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", msg, t)
+    return bag.final
+
+
+_HIGH_WATER = """
+import atexit, runpy, sys
+out = sys.argv.pop(1)
+
+def report():
+    with open("/proc/self/status") as f:
+        kb = next(line for line in f if line.startswith("VmHWM")).split()[1]
+    with open(out, "w") as f:
+        f.write(kb)
+
+atexit.register(report)
+if sys.argv[1] == "-m":
+    sys.argv = sys.argv[2:]
+    runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
+else:
+    code, sys.argv = sys.argv[2], ["-c", *sys.argv[3:]]
+    exec(compile(code, "<command>", "exec"), {"__name__": "__main__"})
+"""
+
+
+def peak_rss_mb(python_args: list[str]) -> tuple[int, float, str]:
+    """Run ``python ARGS`` (``-m module ...`` or ``-c code ...``) to its end: its exit status, its
+    peak resident memory (MB, ``VmHWM`` of its own image: the ``ru_maxrss`` a parent sees starts at
+    the parent's size) and its stderr."""
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d, open(Path(d) / "err", "w+b") as err:
+        p = subprocess.run([sys.executable, "-c", _HIGH_WATER, str(Path(d) / "kb"), *python_args],
+                           stdout=subprocess.DEVNULL, stderr=err)
+        err.seek(0)
+        kb = Path(d, "kb").read_text() if Path(d, "kb").exists() else "nan"
+        return p.returncode, float(kb) / 1024, err.read().decode("utf-8", "replace")

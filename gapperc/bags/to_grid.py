@@ -158,6 +158,13 @@ def fit_plane(xyz: np.ndarray, *, side: str = "below", max_tilt_deg: float = 10.
 REORDER_SCANS = 8
 """Scans held back to put a bag's lidar messages in stamp order: a scan that arrives later than
 this many newer ones is skipped and counted."""
+REORDER_BYTES = 128 << 20
+"""...and no more points than this held back (huge clouds are fused in arrival order)."""
+BYTES_PER_MESSAGE_BYTE = 5.0
+"""Peak memory of decoding and fusing one lidar message, per byte of the message (measured by
+``tools/bench_bags.py``: 5 M points, 110 MB, peak 0.93 GB)."""
+BASE_BYTES = 450 << 20
+"""The process itself: Python, numpy, numba's kernels, open3d."""
 PEEK_SCANS = 5
 """The first scans the mount and the model are told from."""
 
@@ -200,6 +207,7 @@ def open_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = 
     summary = BagSummary()
     with BagSet(paths, warn=summary.warn) as bags:
         survey = _survey(bags, lidar_topic, pose_topic, pose_source, summary)
+        _fits_in_memory(survey)
         step = max(1, -(-survey.lidar_messages // max_scans)) if max_scans else 1
         gen = _scans(bags, survey, summary, progress, step)
         first = list(itertools.islice(gen, PEEK_SCANS))
@@ -219,6 +227,8 @@ class _Survey:
     kind: str
     wanted: list
     lidar_messages: int = 0
+    largest: int = 0
+    """Bytes of the largest lidar message."""
     lidar_stamps: list = field(default_factory=list)
     pose_t: list = field(default_factory=list)
     poses: list = field(default_factory=list)
@@ -253,6 +263,7 @@ def _survey(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
         seen.add(key)
         if conn.topic == lidar.topic:
             sv.lidar_messages += 1
+            sv.largest = max(sv.largest, len(raw))
             t = C.raw_header_s(raw, conn.encoding)
             if t is not None and np.isfinite(t) and abs(t) <= MAX_TIME_S:
                 sv.lidar_stamps.append(t)
@@ -314,6 +325,28 @@ def _survey(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
     return sv
 
 
+def available_memory() -> int:
+    """Bytes this machine can still give a process (MemAvailable; free pages where there is none)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def _fits_in_memory(sv: _Survey) -> None:
+    """Refuse, before any scan is decoded, a bag whose largest lidar message would need more memory
+    to decode and fuse than the machine has free (the estimate is the refusal's)."""
+    need = BASE_BYTES + BYTES_PER_MESSAGE_BYTE * sv.largest
+    have = available_memory()
+    if need > have:
+        raise BagError(f"{sv.lidar.topic}: its largest message ({sv.largest / 2**20:.0f} MB) needs about "
+                       f"{need / 2**30:.1f} GB to convert, and this machine has {have / 2**30:.1f} GB free")
+
+
 def _scans(bags: BagSet, sv: _Survey, summary: BagSummary, progress, step: int) -> Iterator[Scan]:
     """The second pass: each lidar message (every ``step``-th) decoded into a Scan, checked, put in
     stamp order through a small buffer and given its no-return beams."""
@@ -369,8 +402,10 @@ def _scans(bags: BagSet, sv: _Survey, summary: BagSummary, progress, step: int) 
             summary.skip(conn.topic, k, f"arrives after {REORDER_SCANS} newer scans (out of stamp order)")
             continue
         heapq.heappush(pending, (scan.stamp, k, scan))
-        if len(pending) > REORDER_SCANS:
+        held = sum(p[2].points.nbytes for p in pending)
+        while len(pending) > REORDER_SCANS or (len(pending) > 1 and held > REORDER_BYTES):
             last, _, out = heapq.heappop(pending)
+            held -= out.points.nbytes
             emitted += 1
             yield release(out)
     while pending:

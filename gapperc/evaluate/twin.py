@@ -41,6 +41,9 @@ class TwinConfig:
     """A recording with fewer returns cannot be rebuilt."""
     static_chamfer_m: float = 0.15
     """Revolutions of a recording without poses farther apart than this mean it moved."""
+    max_revolutions: int = 40
+    """At most this many revolutions, spread evenly over the recording, rebuild the twin (the
+    others are never decoded): memory stays bounded whatever the recording's length."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,7 +112,7 @@ class Recording:
 def load_recording(paths, *, config: TwinConfig = TwinConfig(), lidar_topic=None, pose_topic=None) -> Recording:
     """Read a bag's revolutions and place them in ``map``. A recording without poses must be static:
     one whose revolutions do not overlay is refused."""
-    data = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic)
+    data = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, max_scans=config.max_revolutions)
     if not data.summary.lidar_model:
         raise BagError(f"{data.summary.lidar_topic}: unknown lidar model (no packets, and the clouds' rings match "
                        "no model of gapperc's sensor table)")
