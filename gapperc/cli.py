@@ -152,6 +152,9 @@ def raycast_world(
                                              help="Seconds to simulate (default: the whole trajectory)."),
     noise: LidarPreset = typer.Option(LidarPreset.default, help="Lidar noise preset."),
     odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of the believed poses."),
+    sensor_model: str = typer.Option("VLP-16", help="The Velodyne simulated, its laser table and firing timing: "
+                                     "VLP-16, Puck Hi-Res, VLP-32A, VLP-32B, VLP-32C, HDL-32E, HDL-64E S1/S2/S3, "
+                                     "VLS-128."),
     rpm: float = typer.Option(600.0, callback=finite, help="Puck spin, 300-1200 RPM."),
     return_mode: ReturnMode = typer.Option(ReturnMode.strongest, help="Returns per beam (single = strongest)."),
     tilt_deg: float = typer.Option(45.0, callback=finite, help="Puck tilt from vertical, degrees."),
@@ -162,12 +165,15 @@ def raycast_world(
                             help="npz (one file), npz-per-rev, pcd or ply (one file per revolution), "
                                                     "or bag (PointCloud2 and poses; see --storage)."),
     storage: Storage = typer.Option(Storage.mcap, help="Bag storage for --format bag."),
+    packets: bool = typer.Option(False, help="With --format bag: the sensor's raw data packets (VelodyneScan on "
+                                 "/velodyne_packets) instead of PointCloud2."),
     frame: CloudFrame = typer.Option(CloudFrame.map, help="Frame of PCD/PLY clouds: map (undistorted) or sensor."),
     seed: int = typer.Option(0, **SEED),
     overwrite: bool = typer.Option(False,
                                    help="Replace an existing output file, or a folder gapperc wrote (never a bag)."),
 ) -> None:
-    """Simulate the tilted spinning VLP-16 driving through a world; write its clouds."""
+    """Simulate the tilted spinning Velodyne (VLP-16 unless --sensor-model) driving through a world; write its
+    clouds."""
     from tqdm import tqdm
 
     from gapperc.files import claim_output
@@ -176,13 +182,17 @@ def raycast_world(
     from gapperc.sensors.run import raycast_world as run
     from gapperc.world import load_world, world_files
 
+    from gapperc.errors import ConfigError
+
+    if packets and fmt != CloudFormat.bag:
+        raise ConfigError("--packets writes a bag: give --format bag")
     inputs = world_files(world) + ([trajectory] if trajectory else [])
     if fmt != CloudFormat.bag:
         claim_output(out, inputs=inputs, overwrite=overwrite, folder=fmt != CloudFormat.npz)
     odo, noise_cfg = odometry_preset(odometry.value), preset(noise.value)
     w = load_world(world)
-    sensor = SensorConfig(rpm=rpm, return_mode=return_mode.value, tilt_deg=tilt_deg, gimbal_rev_s=gimbal_rev_s,
-                          mount_xyz=(0.0, 0.0, mount_height), range_max=range_max)
+    sensor = SensorConfig(model=sensor_model, rpm=rpm, return_mode=return_mode.value, tilt_deg=tilt_deg,
+                          gimbal_rev_s=gimbal_rev_s, mount_xyz=(0.0, 0.0, mount_height), range_max=range_max)
     traj = Trajectory.load(trajectory) if trajectory else None
     with tqdm(desc="revolutions", unit="rev", disable=None) as bar:
         res = run(w, traj, duration=duration, sensor=sensor, noise=noise_cfg, odometry=odo,
@@ -190,7 +200,7 @@ def raycast_world(
     if fmt == CloudFormat.bag:
         from gapperc.bags.episode_io import write_raycast_bag
 
-        path = write_raycast_bag(res, out, storage=storage.value)
+        path = write_raycast_bag(res, out, storage=storage.value, packets=packets)
     else:
         path = write_raycast(res, out, fmt.value, frame=frame.value, overwrite=overwrite)
     s = res.summary()
@@ -271,6 +281,10 @@ def record(
     typer.echo(f"{r.steps} steps, reached {r.reached} -> {r.path}")
 
 
+LIDAR_MODEL_HELP = ("The lidar model where the recording cannot tell it: VLP-32A or VLP-32B (one product id), an "
+                    "HDL-64E's variant, a cloud's model [default: from the packets, or the clouds' rings].")
+
+
 @app.command("bag-to-grid")
 @guarded
 def bag_to_grid(
@@ -284,6 +298,7 @@ def bag_to_grid(
     sensor_height: Optional[float] = typer.Option(None, callback=finite, help="Height above the ground of a static "
                                                   "sensor (default: fitted to the ground plane) or of the gimbal "
                                                   "(default 0.85), m."),
+    lidar_model: Optional[str] = typer.Option(None, help=LIDAR_MODEL_HELP),
     clouds_out: Optional[Path] = typer.Option(None, help="Also write each revolution as PCD (sensor frame) here."),
     bag_out: Optional[Path] = typer.Option(None, help="Also write a copy of the bag with /grid/bag_to_grid added."),
     storage: Storage = typer.Option(Storage.mcap, help="Storage of --bag-out."),
@@ -298,7 +313,7 @@ def bag_to_grid(
     with tqdm(desc="scans", unit="scan", disable=None) as bar:
         r = run(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source.value,
                 sensor_height=sensor_height, clouds_out=clouds_out, bag_out=bag_out, storage=storage.value,
-                preview=preview, overwrite=overwrite, progress=bar.update)
+                preview=preview, overwrite=overwrite, progress=bar.update, lidar_model=lidar_model)
     s = r.summary
     typer.echo(f"read {s.messages} messages from {s.lidar_topic} ({s.lidar_model or 'unknown lidar model'}; poses: "
                f"{s.pose_source}), fused {s.scans} scans")
@@ -416,12 +431,14 @@ def twin(
     out: Path = typer.Option(..., "--out", help="World folder to write (twin.ply, twin.json)."),
     lidar_topic: Optional[str] = typer.Option(None, help="Lidar topic [default: the first of the usual ones]."),
     pose_topic: Optional[str] = typer.Option(None, help="Pose topic of a moving recording."),
+    lidar_model: Optional[str] = typer.Option(None, help=LIDAR_MODEL_HELP),
     overwrite: bool = typer.Option(False, help="Replace an earlier world folder."),
 ) -> None:
     """Rebuild a recording's scene as a gapperc world (its digital twin)."""
     from gapperc.evaluate.twin import twin as make_twin, twin_summary
 
-    world, side = make_twin(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, overwrite=overwrite)
+    world, side = make_twin(bags, out, lidar_topic=lidar_topic, pose_topic=pose_topic, lidar_model=lidar_model,
+                            overwrite=overwrite)
     typer.echo(f"wrote {side}: {twin_summary(world)}")
 
 

@@ -4,7 +4,6 @@ room, the noise fit against noise put in on purpose, and the real recording end 
 from __future__ import annotations
 
 import json
-import re
 import sqlite3
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import trimesh
 from gapperc.bags import BagWriter, typestore
 from gapperc.bags import convert as C
 from gapperc.sensors import LidarSimulator, NoiseConfig
-from gapperc.sensors.models import MODELS, detect_from_packet
+from gapperc.sensors.models import MODELS, TABLES, detect_from_packet
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.trajectory import Trajectory
 from gapperc.world.io import load_world
@@ -24,21 +23,38 @@ from helpers import cli, packet_copy
 SENSOR = SensorConfig(tilt_deg=0.0, gimbal_rev_s=0.0, mount_xyz=(0.0, 0.0, 0.8))
 
 
-def test_sensor_table_matches_velodyne_decoders_calibrations():
-    import velodyne_decoder
+def _decoder_table(model) -> dict:
+    """The installed velodyne-decoder's own table of ``model``: the calibration it decodes with by
+    default, or (the HDL-64E, calibrated per unit) the bundled file gapperc took its angles from."""
+    import velodyne_decoder as vd
+    import yaml
 
-    folder = Path(velodyne_decoder.__file__).parent / "calibrations"
-    for name, m in MODELS.items():
-        text = (folder / f"{name}.yml").read_text()
-        vert = np.degrees([float(v) for v in re.findall(r"vert_correction: (\S+)", text)])
-        rot = np.degrees([float(v) for v in re.findall(r"rot_correction: (\S+)", text)])
-        assert len(vert) == m.lasers, name
-        np.testing.assert_allclose(m.elevation_deg, vert, atol=0.01, err_msg=name)
-        np.testing.assert_allclose(m.azimuth_offset_deg, rot, atol=0.01, err_msg=name)
-        # every laser fires once a cycle, inside it
-        t, laser = m.firing_times(0.0, m.cycle_s * 3)
-        assert np.bincount(laser).tolist() == [3] * m.lasers and np.all(np.diff(t) >= 0)
-        assert (m.firing_slot.max() + 1) * m.slot_s < m.cycle_s
+    if model.factory_id is None:
+        text = (Path(vd.__file__).parent / "calibrations" / TABLES[model.name]["calibration_file"]).read_text()
+    else:
+        text = vd.Calibration.default_calibs[getattr(vd.Model, model.decoder_model)].to_string()
+    lasers = sorted(yaml.safe_load(text)["lasers"], key=lambda laser: laser["laser_id"])
+    return {"elevation": np.degrees([la["vert_correction"] for la in lasers]),
+            "azimuth": np.degrees([la.get("rot_correction", 0.0) for la in lasers]),
+            "offset": np.array([la.get("vert_offset_correction", 0.0) for la in lasers])}
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_sensor_table_matches_velodyne_decoders_calibrations(name):
+    """Angles within 0.01° (the manuals' tables round to it) and laser origins within 0.1 mm of the
+    decoder's (the HDL-64E's origins are per-unit corrections, not modelled); every laser fires once
+    a cycle, inside it."""
+    m = MODELS[name]
+    ref = _decoder_table(m)
+    assert len(ref["elevation"]) == m.lasers
+    np.testing.assert_allclose(m.elevation_deg, ref["elevation"], atol=0.01)
+    np.testing.assert_allclose(m.azimuth_offset_deg, ref["azimuth"], atol=0.01)
+    if m.factory_id is not None:
+        np.testing.assert_allclose(m.vertical_offset_m, ref["offset"], atol=1e-4)
+    t, laser = m.firing_times(0.0, m.cycle_s * 3)
+    assert np.bincount(laser).tolist() == [3] * m.lasers
+    np.testing.assert_array_equal(np.floor(t / m.cycle_s + 1e-9), np.repeat(np.arange(3), m.lasers))
+    assert 0 <= m.firing_offset_s.min() and m.firing_offset_s.max() < m.cycle_s
 
 
 def _retag(bag: Path, out: Path, product: int) -> Path:

@@ -97,6 +97,14 @@ def point_seconds(f, vals: np.ndarray, stamp: float) -> np.ndarray:
     return s - stamp if top > ABSOLUTE_AFTER_S else s
 
 
+def velodyne_scan_msg(ts, packets: np.ndarray, stamps: np.ndarray, frame: str = "velodyne"):
+    """Raw data packets (P, 1206) uint8 with their stamps (P,) s → velodyne_msgs/VelodyneScan,
+    stamped with the last packet's time as the ROS driver does."""
+    pk = [make(ts, "velodyne_msgs/msg/VelodynePacket", stamp=stamp(ts, to_ns(t)), data=np.array(p, np.uint8))
+          for p, t in zip(packets, stamps)]
+    return make(ts, "velodyne_msgs/msg/VelodyneScan", header=header(ts, to_ns(float(stamps[-1])), frame), packets=pk)
+
+
 def cloud_points(msg, required=("x", "y", "z"), stamp: float | None = None) -> tuple[np.ndarray, bool]:
     """PointCloud2 → (structured POINT_DTYPE array, whether it had per-point time), reading fields
     by name and offset in either byte order, as the Velodyne, Ouster, Hesai, Livox and Robosense

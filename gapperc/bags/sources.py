@@ -13,14 +13,17 @@ import numpy as np
 from gapperc.bags.convert import cloud_points, header_s
 from gapperc.bags.types import BagError, LidarModelError
 from gapperc.errors import SensorError
-from gapperc.sensors.models import LidarModel, detect_from_cloud, detect_from_packet
+from gapperc.sensors.models import LidarModel, detect_from_cloud, detect_from_packets
 from gapperc.sensors.scan import POINT_DTYPE, Scan
 
 
 class LidarMessageSource(Protocol):
-    """Turns one lidar message of type ``msgtype`` into a Scan."""
+    """Turns one lidar message of type ``msgtype`` into a Scan; built with the model the user named
+    (None: detect it)."""
 
     msgtype: str
+
+    def __init__(self, named: str | None = None): ...
 
     def scan(self, msg, t_ns: int) -> Scan: ...
 
@@ -42,7 +45,7 @@ class PointCloud2Source:
 
     msgtype = "sensor_msgs/msg/PointCloud2"
 
-    def __init__(self):
+    def __init__(self, named: str | None = None):
         self.untimed = 0
 
     def scan(self, msg, t_ns: int) -> Scan:
@@ -58,23 +61,27 @@ class VelodyneScanSource:
 
     msgtype = "velodyne_msgs/msg/VelodyneScan"
 
-    def __init__(self):
+    def __init__(self, named: str | None = None):
         import velodyne_decoder as vd
 
         self.vd = vd
+        self.named = named
         self.model: LidarModel | None = None
         self.return_mode: str | None = None
         self.decoder = None
 
-    def _detect(self, packet: bytes) -> None:
+    def _detect(self, packets: list[bytes]) -> None:
         try:
-            model, mode = detect_from_packet(packet)
+            model, mode = detect_from_packets(packets, self.named)
         except SensorError as err:
             raise LidarModelError(str(err)) from err
         if self.model is None:
             self.model, self.return_mode = model, mode
-            self.decoder = self.vd.ScanDecoder(self.vd.Config(model=getattr(self.vd.Model, model.decoder_model)))
-        elif model is not self.model:
+            config = self.vd.Config(model=getattr(self.vd.Model, model.decoder_model))
+            if model.factory_id is None:  # the HDL-64E's bundled calibrations are per unit: decode with the table
+                config.calibration = self.vd.Calibration.from_string(model.decoder_calibration())
+            self.decoder = self.vd.ScanDecoder(config)
+        elif model is not self.model and not (model.factory_id is None and self.model.factory_id is None):
             raise BagError(f"packets of a {model.name} among those of a {self.model.name}")
 
     def scan(self, msg, t_ns: int) -> Scan:
@@ -89,15 +96,14 @@ class VelodyneScanSource:
         if bad.any():
             raise BagError(f"packet stamps zero, negative or not increasing ({int(bad.sum())} of {len(stamps)} "
                            "packets)")
-        pv = vd.PacketVector()
+        pv, raws = vd.PacketVector(), []
         for p in msg.packets:
             data = np.asarray(p.data, np.uint8)
             if data.size != vd.PACKET_SIZE:
                 raise BagError(f"Velodyne packet of {data.size} bytes, expected {vd.PACKET_SIZE}")
-            raw = data.tobytes()
-            if not len(pv):
-                self._detect(raw)
-            pv.append(vd.VelodynePacket(p.stamp.sec + p.stamp.nanosec * 1e-9, raw))
+            raws.append(data.tobytes())
+            pv.append(vd.VelodynePacket(p.stamp.sec + p.stamp.nanosec * 1e-9, raws[-1]))
+        self._detect(raws)
         try:
             stamp, raw = self.decoder.decode(pv, as_pcl_structs=True)
         except (RuntimeError, ValueError) as err:

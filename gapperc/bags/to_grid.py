@@ -28,6 +28,8 @@ from gapperc.choices import PoseSource, values
 from gapperc.grid import FREE
 from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_POINT_RANGE_M, MAX_TIME_S
 from gapperc.perception import PerceptionStack
+from gapperc.sensors.models import AMBIGUOUS
+from gapperc.sensors.models import lidar_model as find_model
 from gapperc.sensors.mount import SensorConfig
 from gapperc.sensors.vlp16 import RPM_RANGE
 from gapperc.sensors.scan import Scan
@@ -188,25 +190,31 @@ class BagStream:
 
 
 def read_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = None, pose_source: str = "auto",
-             sensor_height: float | None = None, progress=None, max_scans: int | None = None) -> BagData:
+             sensor_height: float | None = None, progress=None, max_scans: int | None = None,
+             lidar_model: str | None = None) -> BagData:
     """Scans, poses and sensor of one or more bags (all of them used, or refused): every scan, or
     with ``max_scans`` an even sample of at most that many (the others are never decoded). A message
-    that is damaged, undecodable, non-finite or out of range is skipped and counted by topic and index."""
+    that is damaged, undecodable, non-finite or out of range is skipped and counted by topic and index.
+    ``lidar_model`` names the model where the recording cannot tell it (see
+    :func:`gapperc.sensors.models.detect_from_packets`; a cloud's model by its name)."""
     with open_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
-                  sensor_height=sensor_height, progress=progress, max_scans=max_scans) as stream:
+                  sensor_height=sensor_height, progress=progress, max_scans=max_scans,
+                  lidar_model=lidar_model) as stream:
         scans = list(stream)
     return BagData(scans, stream.trajectory, stream.sensor, stream.summary)
 
 
 @contextlib.contextmanager
 def open_bag(paths, *, lidar_topic: str | None = None, pose_topic: str | None = None, pose_source: str = "auto",
-             sensor_height: float | None = None, progress=None, max_scans: int | None = None) -> Iterator[BagStream]:
+             sensor_height: float | None = None, progress=None, max_scans: int | None = None,
+             lidar_model: str | None = None) -> Iterator[BagStream]:
     """:func:`read_bag` as a stream: a first pass reads everything but the lidar's payloads (poses,
     transforms, gimbal angles, the lidar messages' stamps); the scans are then decoded one by one as
     the caller iterates."""
     summary = BagSummary()
+    named = None if lidar_model is None else find_model(lidar_model).name
     with BagSet(paths, warn=summary.warn) as bags:
-        survey = _survey(bags, lidar_topic, pose_topic, pose_source, summary)
+        survey = _survey(bags, lidar_topic, pose_topic, pose_source, summary, named)
         _fits_in_memory(survey)
         step = max(1, -(-survey.lidar_messages // max_scans)) if max_scans else 1
         gen = _scans(bags, survey, summary, progress, step)
@@ -226,6 +234,8 @@ class _Survey:
     pose_topic: str | None
     kind: str
     wanted: list
+    named: str | None = None
+    """The model the user named, if any."""
     lidar_messages: int = 0
     largest: int = 0
     """Bytes of the largest lidar message."""
@@ -237,7 +247,7 @@ class _Survey:
     statics: dict = field(default_factory=dict)
 
 
-def _survey(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSummary) -> _Survey:
+def _survey(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSummary, named: str | None) -> _Survey:
     """Every message :func:`read_bag` uses but the lidar's, checked where it enters; the damaged ones
     counted. The lidar messages are counted, their stamps read and repeats found."""
     conns = bags.connections
@@ -246,7 +256,8 @@ def _survey(bags: BagSet, lidar_topic, pose_topic, pose_source, summary: BagSumm
     pose_topic_name, kind = _pick_pose(conns, pose_topic, pose_source)
     summary.pose_source = kind if pose_topic_name is None else f"{kind}:{pose_topic_name}"
     used = {lidar.topic, f"{lidar.topic}{NO_RETURN_SUFFIX}", "/tf_static", "/joint_states"} | {pose_topic_name}
-    sv = _Survey(lidar, LIDAR_SOURCES[lidar.msgtype](), pose_topic_name, kind, [c for c in conns if c.topic in used])
+    wanted = [c for c in conns if c.topic in used]
+    sv = _Survey(lidar, LIDAR_SOURCES[lidar.msgtype](named), pose_topic_name, kind, wanted, named=named)
     for s in bags.storages:  # every bag named is used, or refused
         if not any(c.topic in used for c in s.connections):
             raise BagError(f"{s.path}: holds none of the topics this conversion reads "
@@ -420,11 +431,27 @@ def _scans(bags: BagSet, sv: _Survey, summary: BagSummary, progress, step: int) 
                      f"({', '.join(C.TIME_FIELDS)}); fused without de-skew")
 
 
+def _said_of_the_model(model, named: str | None, summary: BagSummary) -> None:
+    """What the packets could not tell of the model, and a named model they contradict."""
+    if named is not None and named != model.name:
+        summary.warn(f"--lidar-model {named}, but the packets are a {model.name}'s: decoded as a {model.name}")
+    shared = AMBIGUOUS.get(model.factory_id, ())
+    if shared and named is None:
+        summary.assume(f"product id 0x{model.factory_id:02x} is a {' or a '.join(shared)}: decoded as a {model.name} "
+                       "(name it with --lidar-model)")
+    if model.factory_id is None:
+        summary.assume(f"a {model.name} (its status stream says so, or --lidar-model), decoded with gapperc's nominal "
+                       "table: its per-unit calibration is not read")
+
+
 def _assemble(first: list[Scan], rest: Iterator[Scan], sv: _Survey, sensor_height, summary: BagSummary) -> BagStream:
     """The stream with its trajectory and mount, told from the survey and the first scans."""
     source = sv.source
     if isinstance(source, VelodyneScanSource) and source.model is not None:
         summary.lidar_model, summary.return_mode = source.model.name, source.return_mode
+        _said_of_the_model(source.model, sv.named, summary)
+    elif sv.named is not None:
+        summary.lidar_model = sv.named
     else:
         model = cloud_model(first)
         summary.lidar_model = model.name if model is not None else ""
@@ -624,7 +651,7 @@ def _sensor(statics, gimbal_t, gimbal, scans, sensor_height, static, summary: Ba
 
 def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=None, pose_source="auto",
                 sensor_height=None, clouds_out=None, bag_out=None, storage="mcap", preview=True, overwrite=False,
-                progress=None) -> BagGrids:
+                progress=None, lidar_model=None) -> BagGrids:
     """Fuse a bag's scans into grids at the pose of each scan's end; write ``out`` (.npz) and the
     optional extras. Every output is checked before the bag is read: none may be an input, and an
     existing one is replaced only with ``overwrite`` (a bag never). Returns the summary and the grids."""
@@ -640,7 +667,8 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
         claim_output(bag_out, inputs=paths, overwrite=False, folder=True, what="--bag-out (a bag is never overwritten)")
     written, states, times = [], [], []
     with open_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
-                  sensor_height=sensor_height, progress=progress) as stream, contextlib.ExitStack() as outputs:
+                  sensor_height=sensor_height, progress=progress, lidar_model=lidar_model) as stream, \
+            contextlib.ExitStack() as outputs:
         tmp = outputs.enter_context(atomic_output(out))
         folder = outputs.enter_context(atomic_output(clouds_out, folder=True)) if clouds_out is not None else None
         traj, sensor, summary = stream.trajectory, stream.sensor, stream.summary

@@ -109,10 +109,12 @@ class Recording:
         return self.data.summary.pose_source == "none"
 
 
-def load_recording(paths, *, config: TwinConfig = TwinConfig(), lidar_topic=None, pose_topic=None) -> Recording:
+def load_recording(paths, *, config: TwinConfig = TwinConfig(), lidar_topic=None, pose_topic=None,
+                   lidar_model=None) -> Recording:
     """Read a bag's revolutions and place them in ``map``. A recording without poses must be static:
     one whose revolutions do not overlay is refused."""
-    data = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, max_scans=config.max_revolutions)
+    data = read_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, max_scans=config.max_revolutions,
+                    lidar_model=lidar_model)
     if not data.summary.lidar_model:
         raise BagError(f"{data.summary.lidar_topic}: unknown lidar model (no packets, and the clouds' rings match "
                        "no model of gapperc's sensor table)")
@@ -292,7 +294,7 @@ def _world(pieces, rec: Recording, config: TwinConfig) -> World:
 
 
 def twin(paths, out: str | os.PathLike, *, config: TwinConfig = TwinConfig(), lidar_topic=None, pose_topic=None,
-         overwrite: bool = False) -> tuple[World, Path]:
+         lidar_model=None, overwrite: bool = False) -> tuple[World, Path]:
     """``gapperc twin``: rebuild a recording's scene and write it as a world folder (``twin.ply`` and
     ``twin.json``), whole or not at all. Returns the world and its sidecar's path."""
     from gapperc.files import atomic_output, claim_output
@@ -301,7 +303,8 @@ def twin(paths, out: str | os.PathLike, *, config: TwinConfig = TwinConfig(), li
     paths = [Path(p) for p in paths]
     out = Path(out)
     claim_output(out, inputs=paths, overwrite=overwrite, folder=True, what="--out")
-    world = reconstruct(load_recording(paths, config=config, lidar_topic=lidar_topic, pose_topic=pose_topic), config)
+    world = reconstruct(load_recording(paths, config=config, lidar_topic=lidar_topic, pose_topic=pose_topic,
+                                       lidar_model=lidar_model), config)
     with atomic_output(out, folder=True) as folder:
         save_world(world, folder)
     return world, out / "twin.json"
