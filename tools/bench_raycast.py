@@ -1,7 +1,9 @@
 """Rays per second of the full lidar simulation on a doorway world, next to raw open3d
-``RaycastingScene.cast_rays`` and trimesh + embreex on the same rays, in the same run.
+``RaycastingScene.cast_rays`` and trimesh + embreex on the same rays, in the same run; then the
+real-time factor of every sensor model (default noise, 1 s simulated), the VLS-128 firing 8 times
+the VLP-16's beams.
 
-    .venv/bin/python tools/bench_raycast.py [--seconds 2]
+    .venv/bin/python tools/bench_raycast.py [--seconds 2] [--no-models]
 """
 from __future__ import annotations
 
@@ -30,9 +32,26 @@ def best_of(fn, n=3):
     return best
 
 
+def model_realtime(world, traj, seconds: float = 1.0) -> dict:
+    """Simulated seconds per wall second of each model, default noise, one thread per core."""
+    from gapperc.sensors.models import MODELS
+
+    out = {}
+    for name, m in MODELS.items():
+        s = LidarSimulator(world, SensorConfig(model=name), preset("default"), seed=0)
+        s.simulate(traj, 0.1)
+        dt = best_of(lambda: s.simulate(traj, seconds), 1)
+        key = name.lower().replace(" ", "_").replace("-", "")
+        out[f"{key}_x_realtime"] = seconds / dt
+        print(f"{name:12s} {m.lasers:4d} lasers {m.lasers / m.cycle_s / 1e6:5.2f} M firings/s  "
+              f"{seconds / dt:6.1f} x real time")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per measurement")
+    ap.add_argument("--no-models", dest="models", action="store_false", help="skip the per-model real-time factors")
     args = ap.parse_args()
     world = make_world_set("smoke")[1]
     traj = default_trajectory(world)
@@ -64,6 +83,8 @@ def main() -> None:
     print(f"raw open3d cast_rays     {raw_rate / 1e6:6.2f} M rays/s   trimesh+embreex {emb_rate / 1e6:6.2f} M rays/s")
     out["rays_per_s"] = out["noise_off_beams_per_s"]
     out["ratio_vs_open3d"] = out["noise_off_ratio_vs_open3d"]
+    if args.models:
+        out.update(model_realtime(world, traj))
     def rounded(v):
         return (round(v, 3) if v < 1000 else round(v)) if isinstance(v, float) else v
 
