@@ -399,7 +399,8 @@ def noise_report(
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
     real: Optional[list[Path]] = typer.Option(None, "--real", help="A real recording (bag folder or file; repeat "
-                                              "for split bags): its twin, compared and fitted (real-vlp16.json)."),
+                                              "for split bags): its twin, compared and fitted (real-MODEL.json, named after the sensor "
+                                              "model found: real-vlp16.json, real-vlp32c.json, ...)."),
     models: Optional[list[Path]] = typer.Option(None, "--models", help="A checkpoint or registry name (aux "
                                                 "regressor, selector or gap policy; repeat for more) to measure on "
                                                 "each test grid source."),

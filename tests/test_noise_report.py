@@ -68,6 +68,7 @@ def test_the_real_recording_runs_end_to_end(report, real_packets_bag):
 
     real = json.loads((report / "report.json").read_text())["real"]
     assert real["lidar_model"] == "VLP-16" and real["return_mode"] == "dual" and real["static"]
+    assert real["preset_name"] == "real-vlp16"
     clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(s.xyz.astype(np.float64)))
               for s in read_bag([real["bag_path"]]).scans]
     rr = np.mean([(np.mean(a.compute_point_cloud_distance(b)) + np.mean(b.compute_point_cloud_distance(a))) / 2

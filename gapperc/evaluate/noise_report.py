@@ -486,7 +486,7 @@ def real_panel(real: dict | None) -> str:
             "with the real beams by ring and azimuth. Range σ is revolution against revolution (the sensor's own "
             "noise); the residual is to the twin's surface, which was built from the same returns and so "
             "absorbs any per-laser bias.</p>"
-            f"{table}{goals}<h3>Fitted preset (real-vlp16)</h3>{fit}{png_img(fig)}")
+            f"{table}{goals}<h3>Fitted preset ({html.escape(real['preset_name'])})</h3>{fit}{png_img(fig)}")
 
 
 def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None = None, max_steps: int = 150,
@@ -494,7 +494,7 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
                      overwrite: bool = False, progress=None) -> Path:
     """Roll out, score and write ``out/`` (report.html, report.json, episodes.npz). With ``real`` (a
     recording's bag paths) the recording's twin and the fitted preset are compared and written too
-    (``out/twin/``, ``out/real-vlp16.json``); ``models`` (checkpoints) fill the model table;
+    (``out/twin/``, ``out/real-MODEL.json``, e.g. ``real-vlp16.json``); ``models`` (checkpoints) fill the model table;
     ``ablation`` rolls out each noise source alone and each one off."""
     from gapperc.files import atomic_output, claim_output, write_json, write_text
     from gapperc.world import SETS, load_world_set, make_world_set
@@ -535,7 +535,7 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
         if real_section is not None:
             from gapperc.world.io import save_world
 
-            write_json(tmp / "real-vlp16.json", real_section["fitted"])
+            write_json(tmp / f"{real_section['preset_name']}.json", real_section["fitted"])
             (tmp / "twin").mkdir()
             save_world(twin, tmp / "twin")
         write_text(tmp / "report.html", report_html(report, sources, gt))

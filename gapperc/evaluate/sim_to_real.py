@@ -17,7 +17,7 @@ import numpy as np
 from gapperc.evaluate.twin import Recording, Revolutions, TwinConfig, chamfer, load_recording, reconstruct
 from gapperc.sensors.lidar import LidarSimulator
 from gapperc.sensors.mount import SensorConfig
-from gapperc.sensors.noise import NoiseConfig, preset
+from gapperc.sensors.noise import NoiseConfig, fitted_preset_name, preset
 from gapperc.world.world import World
 
 RANGE_BANDS_M = (0.0, 1.0, 2.0, 4.0, 8.0, 16.0, np.inf)
@@ -264,6 +264,7 @@ def real_comparison(paths, *, config: TwinConfig = TwinConfig(), before: str = "
         "twin_faces": int(len(world.mesh.faces)),
         "real": real_m, "before": out["before"], "after": out["after"],
         "fitted": _preset_doc(fitted, unc, rec, bag),
+        "preset_name": fitted_preset_name(rec.data.summary.lidar_model),
         "goals": goals(out["after"]),
     })
     return section, section["fitted"], world

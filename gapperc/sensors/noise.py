@@ -86,6 +86,12 @@ FITTED_PRESETS = {"real-vlp16": "real_vlp16.json"}
 """Presets fitted from real recordings (``gapperc noise-report --real``), packaged beside this module."""
 
 
+def fitted_preset_name(model: str) -> str:
+    """The name of a preset fitted to a recording of ``model``: ``real-vlp16``, ``real-vlp32c``,
+    ``real-hdl64es3``, ``real-vls128``, ..."""
+    return "real-" + "".join(c for c in model.lower() if c.isalnum())
+
+
 PRESET_NAMES = (*PRESETS, *FITTED_PRESETS)
 
 
