@@ -89,6 +89,38 @@ class GridSource(str, Enum):
     lidar = "lidar"
 
 
+class Physics(str, Enum):
+    """The robot's physics (``gapperc.sim.physics.PHYSICS_PRESETS``)."""
+
+    nominal = "nominal"
+    worn = "worn"
+    slippery = "slippery"
+    heavy = "heavy"
+
+
+class Drive(str, Enum):
+    """How commands reach the tracks (``gapperc.sim.physics.DRIVE_PRESETS``)."""
+
+    nominal = "nominal"
+    laggy = "laggy"
+    noisy = "noisy"
+
+
+class Start(str, Enum):
+    """Where episodes start (``gapperc.sim.conditions.START_PRESETS``)."""
+
+    nominal = "nominal"
+    close = "close"
+    wide = "wide"
+    close_wide = "close-wide"
+
+
+class Suite(str, Enum):
+    """Fixed matrices of conditions (``gapperc.sim.conditions.SUITES``)."""
+
+    robust = "robust"
+
+
 def values(choice: type[Enum]) -> tuple[str, ...]:
     """The values of a choice, in order."""
     return tuple(c.value for c in choice)

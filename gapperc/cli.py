@@ -9,8 +9,8 @@ from typing import Optional
 
 import typer
 
-from gapperc.choices import (BackendKind, CloudFormat, CloudFrame, Distro, GridSource, LidarPreset, PoseSource, Preset,
-                             ReturnMode, Storage)
+from gapperc.choices import (BackendKind, CloudFormat, CloudFrame, Distro, Drive, GridSource, LidarPreset, Physics,
+                             PoseSource, Preset, ReturnMode, Start, Storage, Suite)
 
 app = typer.Typer(help="gapperc: occupancy-map perception and datasets for robots that pass narrow gaps.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False, rich_markup_mode=None)
@@ -399,8 +399,8 @@ def noise_report(
     backend: BackendKind = typer.Option(BackendKind.local, **BACKEND),
     address: Optional[str] = typer.Option(None, **ADDRESS),
     real: Optional[list[Path]] = typer.Option(None, "--real", help="A real recording (bag folder or file; repeat "
-                                              "for split bags): its twin, compared and fitted (real-MODEL.json, named after the sensor "
-                                              "model found: real-vlp16.json, real-vlp32c.json, ...)."),
+                                              "for split bags): its twin, compared and fitted (real-MODEL.json, "
+                                              "named after the model found: real-vlp16.json, ...)."),
     models: Optional[list[Path]] = typer.Option(None, "--models", help="A checkpoint or registry name (aux "
                                                 "regressor, selector or gap policy; repeat for more) to measure on "
                                                 "each test grid source."),
@@ -514,7 +514,7 @@ def _train_online(out, config, resume, overwrite, **values) -> None:
             for bar in bars:
                 bar.close()
             test_bars.append(tqdm(total=len(GRID_SOURCES) * cfg.eval_episodes, unit="ep", dynamic_ncols=True,
-                                  desc=f"final test on {cfg.eval_worlds}"))
+                                  desc=f"final test on {cfg.test_worlds}"))
         test_bars[0].update(n)
 
     try:
@@ -568,26 +568,62 @@ def evaluate_policy(
                                                     "its own)."),
     sampled: bool = typer.Option(False, "--sampled", help="Actions drawn from the policy (seeded per episode) "
                                                          "instead of its mean or most likely τ."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Also write DIR/episodes.csv and DIR/summary.json."),
+    physics: Physics = typer.Option(Physics.nominal, help="Robot physics: as modelled, worn tracks, a slippery "
+                                    "floor, a heavy high payload."),
+    drive: Drive = typer.Option(Drive.nominal, help="Command path: as modelled, 0.5 s lag and half the acceleration, "
+                                "10 % noise."),
+    noise: LidarPreset = typer.Option(LidarPreset.default, help="Lidar noise preset of the lidar grids."),
+    odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of the lidar grids."),
+    start: Start = typer.Option(Start.nominal, help="Start distribution: the environment's, 0.5 m closer in a "
+                                "smaller disc, headings 0.5 rad wider, both."),
+    suite: Optional[Suite] = typer.Option(None, help="Run a fixed matrix of conditions instead (each alone, then all "
+                                          "together): needs --out, writes suite.json and report.html."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Also write DIR/episodes.csv and DIR/summary.json "
+                                                           "(with --suite: DIR/suite.json and DIR/report.html)."),
     overwrite: bool = typer.Option(False, help="Replace an earlier --out folder."),
 ) -> None:
-    """Roll a trained policy out (deterministic actions unless --sampled): a summary on stderr, one
-    JSON line of the whole result on stdout."""
+    """Roll a trained policy out (deterministic actions unless --sampled) under one condition, or
+    a suite of them: a summary on stderr, one JSON line of the whole result on stdout."""
     import json
 
     from tqdm import tqdm
 
+    from gapperc.errors import ConfigError
     from gapperc.files import claim_output, strict_json
     from gapperc.learn.policy_eval import evaluate_policy as run
     from gapperc.learn.policy_eval import summary_lines, write_episodes
+    from gapperc.sim.conditions import Condition
+    from gapperc.sim.conditions import suite as suite_conditions
     from gapperc.world import world_set
 
+    condition = Condition(physics=physics.value, drive=drive.value, noise=noise.value, odometry=odometry.value,
+                          start=start.value)
+    suite = suite.value if suite is not None else None
+    if suite is not None:
+        if out is None:
+            raise ConfigError("--suite writes a folder: give --out DIR")
+        if condition != Condition():
+            raise ConfigError("--suite sets every condition itself: leave out --physics, --drive, --noise, "
+                              "--odometry and --start")
+        n_conditions = len(suite_conditions(suite))
     if out is not None:
         claim_output(out, overwrite=overwrite, folder=True, what="--out")
+    kw = dict(worlds=world_set(worlds), grid_source=grid_source, episodes=episodes, seed=seed,
+              backend=_backend(backend, workers, address), gap_policy=str(gap_policy) if gap_policy else None,
+              stack=stack, sampled=sampled)
+    if suite is not None:
+        from gapperc.evaluate.robustness import run_suite, suite_lines, write_suite
+
+        with tqdm(total=episodes * n_conditions, desc=f"suite {suite}", unit="ep", disable=None) as bar:
+            res = run_suite(checkpoint, suite, progress=bar.update, **kw)
+        for line in suite_lines(res):
+            typer.echo(line, err=True)
+        write_suite(res, out)
+        typer.echo(f"wrote {out}/ (suite.json, report.html)", err=True)
+        typer.echo(json.dumps(strict_json(res), allow_nan=False))
+        return
     with tqdm(total=episodes, desc="episodes", unit="ep", disable=None) as bar:
-        res = run(checkpoint, worlds=world_set(worlds), grid_source=grid_source, episodes=episodes, seed=seed,
-                  backend=_backend(backend, workers, address), gap_policy=str(gap_policy) if gap_policy else None,
-                  stack=stack, sampled=sampled, progress=bar.update)
+        res = run(checkpoint, condition=condition, progress=bar.update, **kw)
     for line in summary_lines(res):
         typer.echo(line, err=True)
     if out is not None:

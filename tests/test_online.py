@@ -46,8 +46,8 @@ def test_clipped_surrogate_matches_hand_computed_case():
 def _tiny(tmp_path, **kw):
     from gapperc.learn.online import OnlineConfig
 
-    base = dict(worlds="smoke", eval_worlds="smoke", envs=2, workers=1, n_steps=20, minibatch=20, epochs=2,
-                eval_every=0, eval_episodes=1, threads=1, checkpoint_s=0.0, steps=120)
+    base = dict(worlds="smoke", eval_worlds="smoke", test_worlds="smoke", envs=2, workers=1, n_steps=20, minibatch=20,
+                epochs=2, eval_every=0, eval_episodes=1, threads=1, checkpoint_s=0.0, steps=120)
     base.update(kw)
     return OnlineConfig(**base)
 
@@ -137,7 +137,7 @@ TINY = ["--worlds", "smoke", "--steps", "40", "--envs", "2", "--workers", "1"]
 def tiny_config(tmp_path_factory):
     p = tmp_path_factory.mktemp("cfg") / "tiny.toml"
     p.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_episodes = 1\n'
-                 'eval_worlds = "smoke"\nthreads = 1\n')
+                 'eval_worlds = "smoke"\ntest_worlds = "smoke"\nthreads = 1\n')
     return p
 
 
@@ -247,7 +247,8 @@ def test_short_run_on_an_easy_doorway_beats_the_untrained_policy(tmp_path):
 
     easy = make_doorway(DoorwayConfig(width=(0.95, 0.95), clutter=(0, 0)), seed=1, door_type="plain", name="easy")
     save_world_set([easy], tmp_path / "easy", info={"name": "easy"})
-    cfg = _tiny(tmp_path, worlds=str(tmp_path / "easy"), eval_worlds=str(tmp_path / "easy"), envs=4, n_steps=180,
+    cfg = _tiny(tmp_path, worlds=str(tmp_path / "easy"), eval_worlds=str(tmp_path / "easy"),
+                test_worlds=str(tmp_path / "easy"), envs=4, n_steps=180,
                 minibatch=180, epochs=8, lr=3e-3, steps=4 * 180 * 20, threads=2)
     claim_run(tmp_path / "p", resume=False, overwrite=False)
     train_online(cfg, tmp_path / "p")

@@ -360,7 +360,7 @@ def test_an_unreadable_db3_leaves_no_salvage_copy(tmp_path, monkeypatch):
 def test_a_run_killed_in_its_final_test_leaves_no_checkpoint_without_its_card(tmp_path):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_episodes = 2\n'
-                   'eval_worlds = "smoke"\nthreads = 1\n')
+                   'eval_worlds = "smoke"\ntest_worlds = "smoke"\nthreads = 1\n')
     stem = tmp_path / "gap"
     args = ["train", "gap-policy", "--out", str(stem), "--config", str(cfg), "--worlds", "smoke", "--steps", "30",
             "--envs", "2", "--workers", "1"]

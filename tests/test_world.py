@@ -93,6 +93,23 @@ def test_same_seed_same_bytes_different_seed_different_world(tmp_path):
     assert not {w.meta.seed for w in train} & {w.meta.seed for w in test}
 
 
+def test_the_splits_share_no_world_and_the_benchmark_spans_every_door_type():
+    """train, val (chosen on), test (reported on) and benchmark (the headline) are disjoint (a world
+    is a pure function of its seed); the benchmark's 100 doorways take every door type in turn,
+    0.80-0.85 m wide."""
+    from gapperc.world.world import DOOR_TYPES
+
+    sets = {n: make_world_set(n) for n in ("train", "val", "test", "benchmark")}
+    assert [len(sets[n]) for n in sets] == [98, 30, 30, 100]
+    names = list(sets)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert not {w.meta.seed for w in sets[a]} & {w.meta.seed for w in sets[b]}, (a, b)
+    bench = sets["benchmark"]
+    assert [w.meta.door_type for w in bench] == [DOOR_TYPES[i % len(DOOR_TYPES)] for i in range(100)]
+    assert all(0.80 <= w.meta.width <= 0.85 for w in bench)
+
+
 def test_user_mesh_with_minimal_sidecar_is_a_world(tmp_path, smoke_worlds):
     w = smoke_worlds[0]
     w.mesh.export(tmp_path / "lab.obj")

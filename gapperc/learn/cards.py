@@ -11,9 +11,9 @@ from gapperc.learn.networks import GapActorCritic, SelectorActorCritic
 from gapperc.render import figure_png
 
 
-def curve_png(history: list[dict], curve: list[dict]) -> bytes:
-    """Training success (sampled actions, per iteration) and test success per grid source
-    (deterministic actions) against environment steps, with training wall time on the top axis."""
+def curve_png(history: list[dict], curve: list[dict], worlds: str = "val") -> bytes:
+    """Training success (sampled actions, per iteration) and success on the ``worlds`` doorways per
+    grid source (deterministic actions) against environment steps, training wall time on top."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,7 +27,7 @@ def curve_png(history: list[dict], curve: list[dict]) -> bytes:
     for key in sources:
         pts = [(c["step"], c[key]) for c in curve if c.get(key) is not None]
         if pts:
-            ax.plot(*zip(*pts), marker="o", label=f"{key.split('.')[1]} test doorways (deterministic)")
+            ax.plot(*zip(*pts), marker="o", label=f"{key.split('.')[1]} grids, {worlds} doorways (deterministic)")
     ax.axhline(0.9, color="k", ls=":", lw=0.8)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("success rate")
@@ -65,7 +65,7 @@ def _ceiling_sentence(cfg) -> str:
 def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command: str) -> None:
     net_doc = inspect.cleandoc((GapActorCritic if cfg.task == "gap" else SelectorActorCritic).__doc__)
     write_json(paths["metrics"], metrics)
-    write_bytes(paths["curve"], curve_png(history, metrics["curve"]))
+    write_bytes(paths["curve"], curve_png(history, metrics["curve"], metrics.get("curve_worlds", "val")))
     name = paths["policy"].stem
     lines = [f"# {name}", "", f"Made by: `{command or 'gapperc.learn.online.train_online'}`", "",
              f"PPO ({'GapBehaviour-v0' if cfg.task == 'gap' else 'BehaviourSelection-v0'}), "
@@ -75,15 +75,16 @@ def write_card(paths: dict, cfg, metrics: dict, history: list[dict], *, command:
              + (f" Fine-tuned from `{cfg.init}` (see its card for how that was trained)." if cfg.init else "")
              + _ceiling_sentence(cfg), "",
              f"![training curve]({paths['curve'].name})", "", "## Data", "",
-             f"Trained on the `{cfg.worlds}` world set with `{cfg.grid_source}` grids; measured on the "
-             f"`{cfg.eval_worlds}` doorways, deterministic actions, the episodes of "
-             f"`gapperc evaluate-policy {paths['policy'].as_posix()} --worlds {cfg.eval_worlds} "
+             f"Trained on the `{cfg.worlds}` world set with `{cfg.grid_source}` grids; the curve measured on "
+             f"the `{cfg.eval_worlds}` doorways (what the run is judged by while it trains), the figures below "
+             f"on the `{cfg.test_worlds}` doorways, deterministic actions, the episodes of "
+             f"`gapperc evaluate-policy {paths['policy'].as_posix()} --worlds {cfg.test_worlds} "
              f"--episodes {cfg.eval_episodes} "
              f"--seed {cfg.eval_seed} --grid-source SOURCE`.", "", "## Network", "", net_doc, "",
              "## Training config", "", "```json", json.dumps(asdict(cfg), indent=1), "```", "",
              METRICS_HEADING, "", *metrics_lines(metrics["test"])]
     if metrics.get("time_to_90"):
-        lines += ["", "Time to 90 % test success: " + ", ".join(
+        lines += ["", f"Time to 90 % success on `{cfg.eval_worlds}`: " + ", ".join(
             f"`{s}` {v['step']:,} steps / {v['wall_s']:.0f} s" for s, v in metrics["time_to_90"].items())
             + (f" (of this fine-tune, after the training of `{cfg.init}`)" if cfg.init else "")]
     write_text(paths["card"], "\n".join(lines) + "\n")

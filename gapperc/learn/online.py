@@ -110,10 +110,12 @@ class OnlineConfig:
     checkpoint_s: float = 120.0
     """Seconds between resumable checkpoints."""
     eval_every: int = 10
-    """Iterations between measurements on the test doorways (0: only at the end)."""
+    """Iterations between measurements on the validation doorways (0: only at the end)."""
     eval_episodes: int = 30
-    eval_worlds: str = "test"
-    """World set measured on (during training, and at the end with gt and lidar grids)."""
+    eval_worlds: str = "val"
+    """World set measured on during training: what a run is chosen by (never the test set)."""
+    test_worlds: str = "test"
+    """World set of the final test, on every grid source: the figures the card reports."""
     eval_sources: tuple[str, ...] = ("gt",)
     """Grid sources measured during training (all three at the end)."""
 
@@ -329,7 +331,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     paths = run_paths(out)
     torch.set_num_threads(cfg.threads)
     worlds = world_set(cfg.worlds)
-    test_worlds = world_set(cfg.eval_worlds)
+    val_worlds, test_worlds = world_set(cfg.eval_worlds), world_set(cfg.test_worlds)
     net = make_net(cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -385,7 +387,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
                    "episode_return": float(np.mean([e["return"] for e in buf.episodes])) if buf.episodes else None,
                    "episodes": len(buf.episodes), **asdict(stats)}
             if cfg.eval_every and it % cfg.eval_every == 0 and it < cfg.iterations:
-                evals.append(_measure(net, cfg, test_worlds, it, step, wall_s, cfg.eval_sources))
+                evals.append(_measure(net, cfg, val_worlds, it, step, wall_s, cfg.eval_sources))
                 row["test"] = evals[-1]["test"]
             history.append(row)
             _log(writer, row)
@@ -407,8 +409,9 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     final = measure_saved(staged, cfg, test_worlds, it, step, wall_s, progress=test_progress)
     metrics = {"task": cfg.task, "kind": cfg.kind, "steps": step, "iterations": it, "train_wall_s": round(wall_s, 1),
                "train": {"success_rate_last_200": float(np.mean(recent)) if recent else None},
-               "test": final["test"], "curve": [_curve_point(e) for e in evals + [final]],
-               "time_to_90": _time_to(evals + [final], 0.9)}
+               "test": final["test"], "test_worlds": cfg.test_worlds,
+               "curve_worlds": cfg.eval_worlds, "curve": [_curve_point(e) for e in evals],
+               "time_to_90": _time_to(evals, 0.9)}
     from gapperc.learn.cards import write_card
 
     write_card(paths, cfg, metrics, history, command=command)

@@ -16,6 +16,7 @@ from gapperc.errors import ConfigError
 from gapperc.seeds import child_seed
 from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy, sampled_action
 from gapperc.parallel import Backend, run_tasks
+from gapperc.sim.conditions import Condition
 from gapperc.sim.physics import CONTROL_DT
 
 STACKS = ("stack", "go_to_goal")
@@ -56,16 +57,22 @@ def check_env(kind: str, grid_source: str, stack: str | None) -> None:
         raise ConfigError(f"unknown behaviour stack {stack!r}; known: {', '.join(STACKS)}")
 
 
-def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str = "stack"):
-    """The environment a policy of ``kind`` is measured in; a selector's runs over the gap policy
-    ``gap_policy`` (a checkpoint or its loaded network; None: the scripted gap behaviour) and ``stack``."""
+def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str = "stack",
+             condition: Condition = Condition()):
+    """The environment a policy of ``kind`` is measured in, under ``condition`` (its noise and
+    odometry shape the lidar grids); a selector's runs over the gap policy ``gap_policy`` (a
+    checkpoint or its loaded network; None: the scripted gap behaviour) and ``stack``."""
     from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
+    from gapperc.sim.grid_source import make_grid_source
 
     check_env(kind, grid_source, stack)
+    source = make_grid_source(grid_source, **({"noise": condition.noise_config, "odometry": condition.odometry_noise}
+                                              if grid_source == "lidar" else {}))
+    kw = dict(worlds=worlds, grid_source=source, physics=condition.robot_params, drive=condition.drive_params,
+              start=condition.start_config)
     if kind == "gap_policy":
-        return GapBehaviourEnv(worlds=worlds, grid_source=grid_source)
-    return BehaviourSelectionEnv(worlds=worlds, grid_source=grid_source, gap_behaviour=gap_behaviour(gap_policy),
-                                 behaviour_stack=stack)
+        return GapBehaviourEnv(**kw)
+    return BehaviourSelectionEnv(**kw, gap_behaviour=gap_behaviour(gap_policy), behaviour_stack=stack)
 
 
 def run_episode(net, env, episode: int, seed: int, sampled: bool = False) -> EpisodeResult:
@@ -111,12 +118,13 @@ _EVAL: dict = {}
 """Per process: the measured network, its env and the run's seed (:func:`_init_eval`)."""
 
 
-def _init_eval(net, kind: str, worlds, grid_source: str, gap_net, stack, seed: int, sampled: bool) -> None:
+def _init_eval(net, kind: str, worlds, grid_source: str, gap_net, stack, seed: int, sampled: bool,
+               condition: Condition) -> None:
     import torch
 
     torch.set_num_threads(1)
     _EVAL.update(net=net, seed=seed, sampled=sampled,
-                 env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack))
+                 env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack, condition=condition))
 
 
 def _episode(e: int) -> EpisodeResult:
@@ -125,14 +133,15 @@ def _episode(e: int) -> EpisodeResult:
 
 def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30, seed: int = 0, workers: int = 1,
                     gap_policy=None, stack: str | None = None, backend: Backend | None = None,
-                    progress=None, sampled: bool = False) -> dict:
+                    progress=None, sampled: bool = False, condition: Condition = Condition()) -> dict:
     """Roll the policy in checkpoint ``path`` out for ``episodes`` episodes (episode k on world
     k mod len(worlds), seed from (``seed``, k)), deterministic actions (``sampled``: drawn from the
     policy, reproducibly per seed; a selector's gap policy stays deterministic). A selector runs over the
     gap policy in ``gap_policy`` and the behaviour ``stack`` (default: those its training used; no
     gap policy there: the scripted one). One task an episode, on ``backend`` (default: ``workers``
     local processes); the networks travel with the tasks, so a cluster needs none of the files.
-    Returns the summary with every episode under ``"episodes"``."""
+    Every episode runs under ``condition`` (physics, drive, lidar noise, odometry, start), recorded
+    in the result. Returns the summary with every episode under ``"episodes"``."""
     net, ck = load_policy(path)
     if episodes < 1:
         raise ConfigError(f"need at least one episode, got {episodes}")
@@ -143,13 +152,13 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
     gap_net = load_policy(gap_policy, "gap_policy")[0] if ck["kind"] != "gap_policy" and gap_policy else None
     results: list = [None] * episodes
     with run_tasks(_episode, range(episodes), backend or Backend("local", workers), init=_init_eval,
-                   init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed, sampled)) as done:
+                   init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed, sampled, condition)) as done:
         for e, r in done:
             results[e] = r
             if progress is not None:
                 progress(1)
     out = {"checkpoint": str(path), "kind": ck["kind"], "grid_source": grid_source, "seed": seed,
-           "actions": "sampled" if sampled else "deterministic",
+           "actions": "sampled" if sampled else "deterministic", "condition": condition.record(),
            **summarise(results), "episodes": [asdict(r) for r in results]}
     return out
 

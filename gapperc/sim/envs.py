@@ -35,8 +35,10 @@ from gymnasium import spaces
 from gapperc import robot
 from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY, GAP_EXIT, GRID_SIZE, tau_label
+from gapperc.sim.conditions import StartConfig
 from gapperc.sim.grid_source import GridSource, make_grid_source
 from gapperc.sim.labels import aux_labels, passed_gap, polar, reached, sample_start
+from gapperc.sim.model import RobotParams
 from gapperc.sim.physics import DriveParams, RobotSim
 from gapperc.sim.rewards import gap_reward, gap_reward_terms
 from gapperc.sim.scripted import Context, go_to_goal, scripted_gap
@@ -61,10 +63,14 @@ class _Base(gym.Env):
     max_steps = 180
 
     def __init__(self, worlds=None, grid_source: str | GridSource = "gt", drive: DriveParams = DriveParams(),
-                 max_steps: int | None = None, render_mode: str | None = None, grid_provided: bool = False):
+                 max_steps: int | None = None, render_mode: str | None = None, grid_provided: bool = False,
+                 physics: RobotParams = RobotParams(), start: StartConfig = StartConfig()):
         """``grid_provided``: a step leaves the grid to :meth:`provide_grid` (a vector env that
-        crops its members' ground-truth grids in one batch), the reset still observes it."""
+        crops its members' ground-truth grids in one batch), the reset still observes it.
+        ``physics``, ``drive`` and ``start``: the robot's model, its command path and the start
+        distribution (:mod:`gapperc.sim.conditions`)."""
         self.grid_provided = grid_provided
+        self.physics, self.start = physics, start
         self.worlds = _worlds(worlds)
         self.source = make_grid_source(grid_source) if isinstance(grid_source, str) else grid_source
         self.drive = drive
@@ -79,7 +85,7 @@ class _Base(gym.Env):
 
     def _sim(self, i: int) -> RobotSim:
         if i not in self._sims:
-            self._sims[i] = RobotSim(self.worlds[i], drive=self.drive)
+            self._sims[i] = RobotSim(self.worlds[i], self.physics, drive=self.drive)
         return self._sims[i]
 
     def _start(self, seed, options):
@@ -140,9 +146,11 @@ class GapBehaviourEnv(_Base):
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def _start_pose(self):
-        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=GAP_ENTRY)
-        return sample_start(self.world, self.np_random, centre=centre[:2], radius=1.5, heading=float(centre[2]),
-                            heading_spread=1.5)
+        st = self.start
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=GAP_ENTRY,
+                                  back_m=robot.START_BACK_M - st.closer_m)
+        return sample_start(self.world, self.np_random, centre=centre[:2], radius=st.radius_m, heading=float(centre[2]),
+                            heading_spread=min(1.5 + st.extra_heading_rad, np.pi))
 
     def reset(self, *, seed=None, options=None):
         self._start(seed, options)
@@ -195,9 +203,10 @@ class BehaviourSelectionEnv(_Base):
         self.action_space = spaces.Box(0.0, 1.0, (1,), np.float32)
 
     def _start_pose(self):
-        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=1, back_m=4.5)
-        return sample_start(self.world, self.np_random, centre=centre[:2], radius=1.5, heading=0.0,
-                            heading_spread=np.pi)
+        st = self.start
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=1, back_m=4.5 - st.closer_m)
+        return sample_start(self.world, self.np_random, centre=centre[:2], radius=st.radius_m, heading=0.0,
+                            heading_spread=min(np.pi + st.extra_heading_rad, np.pi))
 
     def _goal_xy(self):
         return np.asarray(self.world.meta.markers[0 if self.target == 0 else 3])[:2]

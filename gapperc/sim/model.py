@@ -47,6 +47,10 @@ class RobotParams:
     leaf_stiffness: float = 15.0
     """Spring-back of door leaves towards their initial angle, N m/rad."""
     leaf_mass: float = 15.0
+    payload_mass: float = 0.5
+    """Mass of the payload box on top, kg."""
+    payload_z: float = robot.HEIGHT_M + 0.125
+    """Height of the payload's centre above base_link, m (a high, heavy payload tips the robot sooner)."""
     timestep: float = 0.01
     """Physics step, s (10 per 0.1 s control step; implicit integration keeps the servos stable)."""
 
@@ -120,7 +124,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
       <geom name="sprocket_rear" type="capsule" contype="3" conaffinity="3"
             fromto="{-L / 2 + r:.4f} {-W / 2 + r:.4f} {r} {-L / 2 + r:.4f} {W / 2 - r:.4f} {r}"
             size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
-      <geom name="payload" type="box" size="0.35 0.30 0.125" pos="0 0 {H + 0.125}" mass="0.5" contype="0"
+      <geom name="payload" type="box" size="0.35 0.30 0.125" pos="0 0 {p.payload_z}" mass="{p.payload_mass}" contype="0"
             conaffinity="0" rgba="0.3 0.3 0.3 1"/>
       <site name="track_left" pos="0 {W / 2:.4f} {r}"/>
       <site name="track_right" pos="0 {-W / 2:.4f} {r}"/>

@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
 
 from gapperc import robot
+from gapperc.choices import Drive, Physics
 from gapperc.grid import wrap_scalar
 from gapperc.sensors.trajectory import quat_to_rpy
 from gapperc.sim.model import RobotParams, build_mjcf
@@ -34,6 +35,28 @@ class DriveParams:
     noise: float = 0.0
     """Relative Gaussian noise on the track references per control step."""
 
+
+DRIVE_PRESETS = {
+    Drive.nominal.value: DriveParams(),
+    Drive.laggy.value: DriveParams(lag_s=0.5, accel_max=0.75, yaw_accel_max=1.5),
+    Drive.noisy.value: DriveParams(noise=0.1),
+}
+"""How commands reach the tracks: as modelled, with 0.5 s of lag and half the acceleration, or with
+10 % noise on every track reference."""
+
+_NOMINAL = RobotParams()
+PHYSICS_PRESETS = {
+    Physics.nominal.value: _NOMINAL,
+    Physics.worn.value: replace(_NOMINAL, track_force=0.6 * _NOMINAL.track_force,
+                                turn_friction=3 * _NOMINAL.turn_friction, lateral_force=0.5 * _NOMINAL.lateral_force),
+    Physics.slippery.value: replace(_NOMINAL, track_force=0.4 * _NOMINAL.track_force,
+                                    lateral_force=0.4 * _NOMINAL.lateral_force,
+                                    turn_friction=0.5 * _NOMINAL.turn_friction),
+    Physics.heavy.value: replace(_NOMINAL, payload_mass=30.0, payload_z=robot.HEIGHT_M + 0.35),
+}
+"""The robot's physics: as modelled; worn tracks (60 % traction, 3x turning resistance, half the
+lateral grip); a slippery floor (40 % traction and grip, half the turning resistance); a heavy
+payload (30 kg, its centre 0.35 m above the hull)."""
 
 STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""

@@ -1,6 +1,8 @@
-"""Named world sets: ``train`` (98, as in the paper), ``test`` (30 unseen), ``smoke`` (3), and two
-for the evaluation beyond the paper: ``narrow`` (20 unseen gaps of 0.70–0.77 m, too narrow to pass)
-and ``sweep`` (18 unseen gaps from 0.78 to 0.95 m, evenly spaced)."""
+"""Named world sets, each from its own seed stream: ``train`` (98, as in the paper); ``val`` (30) for
+everything done while developing (training curves, choosing a run); ``test`` (30 unseen) only for
+the figures reported; ``benchmark`` (100: every door type in turn, 0.80–0.85 m) for the headline
+figures; ``smoke`` (3); and two beyond the paper: ``narrow`` (20 gaps of 0.70–0.77 m, too narrow to
+pass) and ``sweep`` (18 gaps from 0.78 to 0.95 m, evenly spaced)."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +10,7 @@ import numpy as np
 from gapperc.errors import WorldError
 from gapperc.seeds import child_seed
 from gapperc.world.doorway import DoorwayConfig, make_doorway
-from gapperc.world.world import World
+from gapperc.world.world import DOOR_TYPES, World
 
 SETS = {
     # name: (count, seed stream, forced door types or None, forced widths (min, max) or None)
@@ -17,6 +19,8 @@ SETS = {
     "smoke": (3, 20210003, ("plain", "single", "double"), None),
     "narrow": (20, 20210004, None, (0.70, 0.77)),
     "sweep": (18, 20210005, None, (0.78, 0.95)),
+    "val": (30, 20210006, None, None),
+    "benchmark": (100, 20210007, tuple(DOOR_TYPES[i % len(DOOR_TYPES)] for i in range(100)), (0.80, 0.85)),
 }
 EVEN_WIDTHS = {"sweep"}
 """Sets whose widths are spaced evenly over their range instead of drawn."""
@@ -45,7 +49,7 @@ def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[W
 
 
 def world_set(spec: str) -> list[World]:
-    """A named set (``train``, ``test``, ``smoke``) or, for any other ``spec``, the worlds at that path."""
+    """A named set (:data:`SETS`) or, for any other ``spec``, the worlds at that path."""
     if spec in SETS:
         return make_world_set(spec)
     from gapperc.world.io import load_worlds

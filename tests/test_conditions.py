@@ -1,0 +1,125 @@
+"""Conditions the tools can ask for: each physics, drive and start preset does to the MuJoCo robot
+what its fields say, the condition travels into the results, and the robustness suite runs the
+same episodes under each and renders its heat map in a real browser."""
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from gapperc.sim.conditions import SUITES, Condition
+from gapperc.sim.physics import DRIVE_PRESETS, PHYSICS_PRESETS, RobotSim
+from helpers import box_world, cli, refused
+from test_evaluate import screenshot
+
+OPEN = box_world([])
+"""An open floor: nothing but the robot's own physics."""
+
+
+def _drive(physics="nominal", drive="nominal", v=0.0, w=0.0, seconds=1.0) -> RobotSim:
+    sim = RobotSim(OPEN, PHYSICS_PRESETS[physics], DRIVE_PRESETS[drive])
+    sim.reset((0.0, 0.0, 0.0))
+    for _ in range(int(round(seconds / 0.1))):
+        sim.step(v, w)
+    return sim
+
+
+def test_worn_tracks_turn_slower_and_each_preset_reaches_the_model():
+    """Spinning on the spot from rest for 0.5 s: 3x the turning resistance on 60 % of the traction
+    leaves the worn robot at least 10 % behind. Every preset's traction, lateral grip and turning
+    resistance are the compiled model's actuator limits and yaw friction."""
+    nominal, worn = (_drive(p, w=1.0, seconds=0.5).robot_state()[6] for p in ("nominal", "worn"))
+    assert worn < 0.9 * nominal, (worn, nominal)
+    for name, params in PHYSICS_PRESETS.items():
+        sim = RobotSim(OPEN, params)
+        for track in ("track_left", "track_right"):
+            assert sim.model.actuator(track).forcerange[1] == pytest.approx(params.track_force, rel=1e-4), name
+        assert sim.model.actuator("lateral_grip").forcerange[1] == pytest.approx(params.lateral_force, rel=1e-4)
+        assert sim.model.dof_frictionloss[sim._dadr + 5] == pytest.approx(params.turn_friction), name
+
+
+def test_a_heavy_payload_adds_its_mass_high_up():
+    light, heavy = (RobotSim(OPEN, PHYSICS_PRESETS[p]) for p in ("nominal", "heavy"))
+    body = light.model.body("base_link").id
+    extra = float(heavy.model.body_subtreemass[body] - light.model.body_subtreemass[body])
+    assert extra == pytest.approx(PHYSICS_PRESETS["heavy"].payload_mass - PHYSICS_PRESETS["nominal"].payload_mass)
+    for s in (light, heavy):
+        mujoco.mj_forward(s.model, s.data)
+    assert heavy.data.subtree_com[body][2] > light.data.subtree_com[body][2] + 0.1
+
+
+def test_a_laggy_drive_reaches_its_speed_later():
+    """0.5 s of a full forward command: the laggy reference (0.5 s lag, half the acceleration)
+    leaves the robot slower, and its speed never exceeds what its acceleration limit allows."""
+    fast, slow = (_drive(drive=d, v=1.0, seconds=0.5).robot_state()[0] for d in ("nominal", "laggy"))
+    assert slow < 0.75 * fast
+    assert slow <= DRIVE_PRESETS["laggy"].accel_max * 0.5 + 0.05
+
+
+def test_close_and_wide_starts_are_closer_and_wider(smoke_worlds):
+    from gapperc.grid import GAP_ENTRY
+    from gapperc.sim.envs import GapBehaviourEnv
+
+    poses = {}
+    for start in ("nominal", "close", "wide"):
+        c = Condition(start=start)
+        env = GapBehaviourEnv(worlds=smoke_worlds[:1], start=c.start_config)
+        poses[start] = np.array([env.reset(seed=s)[1]["pose"] for s in range(60)])
+    entry = np.asarray(smoke_worlds[0].meta.markers[GAP_ENTRY])[:2]
+    dist = {k: np.linalg.norm(p[:, :2] - entry, axis=1).mean() for k, p in poses.items()}
+    assert dist["close"] < dist["nominal"] - 0.3
+    spread = {k: np.abs(np.angle(np.exp(1j * (p[:, 2] - np.median(p[:, 2]))))).max() for k, p in poses.items()}
+    assert spread["wide"] > spread["nominal"] + 0.2
+
+
+@pytest.fixture(scope="module")
+def untrained(tmp_path_factory):
+    from gapperc.learn.networks import GapActorCritic
+    from gapperc.learn.policies import save_policy
+
+    return save_policy(GapActorCritic(), tmp_path_factory.mktemp("p") / "fresh.pt", train={}, info={})
+
+
+def test_the_condition_is_recorded_and_unknown_presets_refused(untrained):
+    r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "1", "--physics", "worn", "--drive",
+            "laggy", "--start", "close")
+    assert r.returncode == 0, r.stderr
+    cond = json.loads(r.stdout.strip().splitlines()[-1])["condition"]
+    assert cond["presets"] == {"physics": "worn", "drive": "laggy", "noise": "default", "odometry": "none",
+                               "start": "close"}
+    assert cond["physics"]["track_force"] == pytest.approx(0.6 * PHYSICS_PRESETS["nominal"].track_force)
+    assert cond["drive"]["lag_s"] == 0.5 and cond["start"]["closer_m"] == 0.5
+    refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--physics", "icy"), "icy")
+    refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--suite", "robust"), "--out")
+
+
+@pytest.mark.slow
+def test_the_robust_suite_runs_the_same_episodes_under_each_condition_and_renders(untrained, tmp_path):
+    out = tmp_path / "suite"
+    r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "2", "--suite", "robust", "--out", out,
+            "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((out / "suite.json").read_text())
+    assert list(res["conditions"]) == list(SUITES["robust"])
+    worlds = None
+    for label, c in res["conditions"].items():
+        runs = c["runs"]
+        assert c["successes"] == sum(e["success"] for e in runs) and c["episodes"] == len(runs) == 2
+        lo, hi = c["interval_95"]
+        assert 0 <= lo <= c["success_rate"] <= hi <= 1
+        for t, v in c["by_door_type"].items():
+            mine = [e["success"] for e in runs if e["door_type"] == t]
+            assert v["success_rate"] == sum(mine) / len(mine)
+        assert c["condition"]["presets"] == {k: getattr(SUITES["robust"][label], k) for k in c["condition"]["presets"]}
+        seen = [(e["world"], e["seed"]) for e in runs]
+        assert worlds is None or seen == worlds  # the same episodes in every condition
+        worlds = seen
+        assert f"  {label}" in r.stderr
+    worst = res["conditions"]["worst case"]["condition"]
+    assert worst["physics"]["turn_friction"] == pytest.approx(3 * PHYSICS_PRESETS["nominal"].turn_friction)
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 1 and "worst case" in page
+    img = screenshot(out / "report.html", tmp_path / "page.png", height=1200)
+    assert img.shape[0] >= 1000 and (img.std(axis=2) > 30).mean() > 0.01  # the coloured heat map is drawn
