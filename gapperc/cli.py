@@ -69,6 +69,19 @@ BACKEND = dict(help="Where the tasks run: local processes, or Ray tasks (pip ins
                     "bytes either way.")
 ADDRESS = dict(help="--backend ray: the cluster's address (host:port of `ray start --head`, or 'auto') [default: "
                     "a local Ray cluster for this run].")
+PHYSICS = dict(help="Robot physics: as modelled, worn tracks, a slippery floor, a heavy high payload.")
+DRIVE = dict(help="Command path: as modelled, 0.5 s lag and half the acceleration, 10 % noise.")
+NOISE = dict(help="Lidar noise preset of the lidar grids.")
+ODOMETRY = dict(help="Odometry error preset of the lidar grids.")
+START = dict(help="Start distribution: the environment's, 0.5 m closer in a smaller disc, headings 0.5 rad wider, "
+                  "both.")
+
+
+def _condition(physics, drive, noise, odometry, start):
+    from gapperc.sim.conditions import Condition
+
+    return Condition(physics=physics.value, drive=drive.value, noise=noise.value, odometry=odometry.value,
+                     start=start.value)
 
 
 def _workers(what: str):
@@ -568,14 +581,11 @@ def evaluate_policy(
                                                     "its own)."),
     sampled: bool = typer.Option(False, "--sampled", help="Actions drawn from the policy (seeded per episode) "
                                                          "instead of its mean or most likely τ."),
-    physics: Physics = typer.Option(Physics.nominal, help="Robot physics: as modelled, worn tracks, a slippery "
-                                    "floor, a heavy high payload."),
-    drive: Drive = typer.Option(Drive.nominal, help="Command path: as modelled, 0.5 s lag and half the acceleration, "
-                                "10 % noise."),
-    noise: LidarPreset = typer.Option(LidarPreset.default, help="Lidar noise preset of the lidar grids."),
-    odometry: Preset = typer.Option(Preset.none, help="Odometry error preset of the lidar grids."),
-    start: Start = typer.Option(Start.nominal, help="Start distribution: the environment's, 0.5 m closer in a "
-                                "smaller disc, headings 0.5 rad wider, both."),
+    physics: Physics = typer.Option(Physics.nominal, **PHYSICS),
+    drive: Drive = typer.Option(Drive.nominal, **DRIVE),
+    noise: LidarPreset = typer.Option(LidarPreset.default, **NOISE),
+    odometry: Preset = typer.Option(Preset.none, **ODOMETRY),
+    start: Start = typer.Option(Start.nominal, **START),
     suite: Optional[Suite] = typer.Option(None, help="Run a fixed matrix of conditions instead (each alone, then all "
                                           "together): needs --out, writes suite.json and report.html."),
     out: Optional[Path] = typer.Option(None, "--out", help="Also write DIR/episodes.csv and DIR/summary.json "
@@ -596,8 +606,7 @@ def evaluate_policy(
     from gapperc.sim.conditions import suite as suite_conditions
     from gapperc.world import world_set
 
-    condition = Condition(physics=physics.value, drive=drive.value, noise=noise.value, odometry=odometry.value,
-                          start=start.value)
+    condition = _condition(physics, drive, noise, odometry, start)
     suite = suite.value if suite is not None else None
     if suite is not None:
         if out is None:
@@ -700,6 +709,11 @@ def evaluate(
     refuse_after: float = typer.Option(10.0, min=0, callback=finite,
                                        help="Seconds the gap behaviour may run without progress before it backs out "
                                             "and refuses the gap (0: never, as in the paper)."),
+    physics: Physics = typer.Option(Physics.nominal, **PHYSICS),
+    drive: Drive = typer.Option(Drive.nominal, **DRIVE),
+    noise: LidarPreset = typer.Option(LidarPreset.default, **NOISE),
+    odometry: Preset = typer.Option(Preset.none, **ODOMETRY),
+    start: Start = typer.Option(Start.nominal, **START),
     overwrite: bool = typer.Option(False, help="Replace an earlier evaluation folder."),
 ) -> None:
     """The paper's Table I: paired trials of the behaviour stack, manual and autonomous selection."""
@@ -711,7 +725,8 @@ def evaluate(
     cfg = EvalConfig(modes=tuple(m.strip() for m in modes.split(",") if m.strip()), worlds=worlds,
                      grid_source=grid_source.value, trials=trials, seed=seed, gap_policy=gap_policy,
                      selector=str(selector) if selector else None, time_limit_s=time_limit, stall_s=stall,
-                     refuse_after_s=refuse_after or None)
+                     refuse_after_s=refuse_after or None,
+                     condition=_condition(physics, drive, noise, odometry, start))
     bars = []  # made when the first trial ends, after every check has passed
 
     def progress(n):

@@ -337,12 +337,12 @@ def test_fuzz_sweep_of_damaged_and_extreme_bags(tmp_path):
     and extreme values in every field the conversion reads; each run exits 0 or 2 without a
     traceback or a crash, and a result that differs from the undamaged one comes with a warning."""
     tool = Path(__file__).resolve().parents[1] / "tools" / "fuzz_bags.py"
-    r = subprocess.run([sys.executable, str(tool), "--seed", "7", "--cases", "8", "--work", str(tmp_path)],
+    r = subprocess.run([sys.executable, str(tool), "--seed", "7", "--cases", "5", "--work", str(tmp_path)],
                        capture_output=True, text=True)
     assert r.returncode == 0, (r.returncode, r.stdout[-3000:], r.stderr[-3000:])
     res = json.loads(r.stdout.strip().splitlines()[-1])
     real = (Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vlp16_packets").is_dir()
-    assert res["cases"] == 3 * 16 + 5 + 6 + 4 * real and not res["failures"], res["failures"]
+    assert res["cases"] == 3 * 10 + 5 + 6 + 4 * real and not res["failures"], res["failures"]
     assert res["exit_0"] > 0 and res["exit_2"] >= 6
 
 

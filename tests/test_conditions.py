@@ -123,3 +123,13 @@ def test_the_robust_suite_runs_the_same_episodes_under_each_condition_and_render
     assert page.count("data:image/png;base64,") == 1 and "worst case" in page
     img = screenshot(out / "report.html", tmp_path / "page.png", height=1200)
     assert img.shape[0] >= 1000 and (img.std(axis=2) > 30).mean() > 0.01  # the coloured heat map is drawn
+
+
+def test_table_one_runs_under_a_condition_and_records_it(tmp_path):
+    r = cli("evaluate", "--out", tmp_path / "ev", "--modes", "manual", "--grid-source", "gt", "--trials", "1",
+            "--worlds", "smoke", "--gap-policy", "scripted", "--time-limit", "20", "--physics", "heavy", "--drive",
+            "noisy")
+    assert r.returncode == 0, r.stderr
+    cond = json.loads((tmp_path / "ev" / "summary.json").read_text())["condition"]
+    assert cond["presets"]["physics"] == "heavy" and cond["presets"]["drive"] == "noisy"
+    assert cond["physics"]["payload_mass"] == PHYSICS_PRESETS["heavy"].payload_mass and cond["drive"]["noise"] == 0.1

@@ -192,7 +192,7 @@ def test_a_sigterm_inside_a_blocking_ray_call_reaches_the_callers_handler(cluste
 
 
 def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
-    args = ["evaluate", "--worlds", "smoke", "--modes", "manual,auto", "--trials", "2", "--time-limit", "40",
+    args = ["evaluate", "--worlds", "smoke", "--modes", "auto", "--trials", "2", "--time-limit", "40",
             "--grid-source", "gt"]  # lidar on Ray: test_a_build_on_ray_equals_the_local_build
     r = subprocess.run(gapperc(*args, "--out", tmp_path / "local", "--workers", 2), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

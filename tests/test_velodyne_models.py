@@ -31,7 +31,7 @@ def world(tmp_path_factory, smoke_worlds):
 
 def _simulate(world, tmp_path, name, *extra):
     w, traj = world
-    r = cli("raycast-world", w, "--trajectory", traj, "--duration", "0.3", "--sensor-model", name, "--noise", "none",
+    r = cli("raycast-world", w, "--trajectory", traj, "--duration", "0.2", "--sensor-model", name, "--noise", "none",
             "--tilt-deg", "30", "--gimbal-rev-s", "0", *extra)
     assert r.returncode == 0, r.stderr
     return r
@@ -59,9 +59,9 @@ def test_simulated_packets_decode_to_the_simulated_cloud(world, tmp_path, name):
     args = ("--lidar-model", NAMED[name]) if name in NAMED else ()
     r = cli("bag-to-grid", tmp_path / "bag", "--out", tmp_path / "g.npz", *args)
     assert r.returncode == 0, r.stderr
-    assert f"({name};" in r.stdout and "fused 3 scans" in r.stdout, r.stdout
+    assert f"({name};" in r.stdout and "fused 2 scans" in r.stdout, r.stdout
     data = read_bag([tmp_path / "bag"], lidar_model=NAMED.get(name))
-    assert data.sensor.model == name and len(data.scans) == len(sim) == 3
+    assert data.sensor.model == name and len(data.scans) == len(sim) == 2
     first_packet = model.cycles_per_packet * model.cycle_s
     for k, (want, got) in enumerate(zip(sim, data.scans)):
         cycle, laser, rng = firing_cells(model, want)

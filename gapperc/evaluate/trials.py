@@ -30,6 +30,7 @@ from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY
 from gapperc.choices import GRID_SOURCES
 from gapperc.parallel import Backend, run_tasks
+from gapperc.sim.conditions import Condition
 from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
 from gapperc.stats import wilson
@@ -65,6 +66,8 @@ class EvalConfig:
     refuse_after_s: float | None = 10.0
     """The gap behaviour's guard (:class:`GapGuard`): seconds of it running without progress after
     which it backs out and stops, refusing the gap; None runs it unguarded, as the paper did."""
+    condition: Condition = Condition()
+    """Physics, drive, lidar noise, odometry and start of every trial (:mod:`gapperc.sim.conditions`)."""
 
     def __post_init__(self):
         bad = [m for m in self.modes if m not in MODES]
@@ -314,8 +317,9 @@ def _init(cfg: EvalConfig, inputs: Inputs) -> None:
     behaviour = scripted_gap if inputs.gap_net is None else PolicyController(inputs.gap_net)
     if cfg.refuse_after_s is not None:
         behaviour = GapGuard(behaviour, cfg.refuse_after_s, cfg.progress_m)
-    env = BehaviourSelectionEnv(worlds=inputs.worlds, grid_source=cfg.grid_source, gap_behaviour=behaviour,
-                                max_steps=round(cfg.time_limit_s / CONTROL_DT) + 1)
+    env = BehaviourSelectionEnv(worlds=inputs.worlds, gap_behaviour=behaviour,
+                                max_steps=round(cfg.time_limit_s / CONTROL_DT) + 1,
+                                **cfg.condition.env_kwargs(cfg.grid_source))
     _WORKER.update(cfg=cfg, env=env, selector=inputs.selector)
 
 
@@ -399,7 +403,7 @@ def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
     out = {"grid_source": cfg.grid_source, "worlds": cfg.worlds, "trials": cfg.trials, "seed": cfg.seed,
            "gap_policy": _shown(cfg.gap_policy_path) or "scripted", "refuse_after_s": cfg.refuse_after_s,
            "selector": _shown(cfg.selector_path) if "auto" in cfg.modes else None, "time_limit_s": cfg.time_limit_s,
-           "stall_s": cfg.stall_s, "modes": {}}
+           "stall_s": cfg.stall_s, "condition": cfg.condition.record(), "modes": {}}
     for mode in cfg.modes:
         mine = [r for r in rows if r.mode == mode]
         passable = [r for r in mine if r.passable]

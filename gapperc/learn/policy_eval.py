@@ -63,13 +63,9 @@ def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str
     odometry shape the lidar grids); a selector's runs over the gap policy ``gap_policy`` (a
     checkpoint or its loaded network; None: the scripted gap behaviour) and ``stack``."""
     from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
-    from gapperc.sim.grid_source import make_grid_source
 
     check_env(kind, grid_source, stack)
-    source = make_grid_source(grid_source, **({"noise": condition.noise_config, "odometry": condition.odometry_noise}
-                                              if grid_source == "lidar" else {}))
-    kw = dict(worlds=worlds, grid_source=source, physics=condition.robot_params, drive=condition.drive_params,
-              start=condition.start_config)
+    kw = dict(worlds=worlds, **condition.env_kwargs(grid_source))
     if kind == "gap_policy":
         return GapBehaviourEnv(**kw)
     return BehaviourSelectionEnv(**kw, gap_behaviour=gap_behaviour(gap_policy), behaviour_stack=stack)

@@ -76,6 +76,15 @@ class Condition:
     def odometry_noise(self) -> OdometryNoise:
         return odometry_preset(self.odometry)
 
+    def env_kwargs(self, grid_source: str) -> dict:
+        """The environment arguments of this condition with grids from ``grid_source`` (its noise and
+        odometry shape only the lidar's)."""
+        from gapperc.sim.grid_source import make_grid_source
+
+        extra = {"noise": self.noise_config, "odometry": self.odometry_noise} if grid_source == "lidar" else {}
+        return {"grid_source": make_grid_source(grid_source, **extra), "physics": self.robot_params,
+                "drive": self.drive_params, "start": self.start_config}
+
     def record(self) -> dict:
         """The names and every field they resolve to: what a result's JSON carries."""
         return {"presets": asdict(self), "physics": asdict(self.robot_params), "drive": asdict(self.drive_params),
