@@ -133,3 +133,48 @@ def test_table_one_runs_under_a_condition_and_records_it(tmp_path):
     cond = json.loads((tmp_path / "ev" / "summary.json").read_text())["condition"]
     assert cond["presets"]["physics"] == "heavy" and cond["presets"]["drive"] == "noisy"
     assert cond["physics"]["payload_mass"] == PHYSICS_PRESETS["heavy"].payload_mass and cond["drive"]["noise"] == 0.1
+
+
+def test_randomised_episodes_draw_their_condition_within_its_ranges_reproducibly(smoke_worlds):
+    """Each episode of a randomised env draws physics, drive, start and (lidar) noise and odometry
+    from the ranges, the same draws for the same seeds; without randomisation nothing is drawn."""
+    from gapperc.sim.conditions import RANDOMISATIONS
+    from gapperc.sim.envs import GapBehaviourEnv
+    from gapperc.sim.grid_source import LidarGridSource
+
+    dr = RANDOMISATIONS["robust"]
+    nominal = PHYSICS_PRESETS["nominal"]
+
+    def draws(seed_base):
+        env = GapBehaviourEnv(worlds=smoke_worlds, grid_source=LidarGridSource(warmup=1), randomise=dr)
+        out = []
+        for s in range(6):
+            _, info = env.reset(seed=seed_base + s)
+            p, d = env.sim.params, env.sim.drive
+            out.append((p.track_force / nominal.track_force, p.lateral_force / nominal.lateral_force,
+                        p.turn_friction / nominal.turn_friction, p.payload_mass, d.lag_s, env.source.noise.range_sigma,
+                        env.source.odometry.jitter_xy, *map(float, info["pose"])))
+        return np.array(out)
+
+    a, b = draws(0), draws(0)
+    np.testing.assert_array_equal(a, b)
+    for col, (lo, hi) in enumerate((dr.traction, dr.lateral_grip, dr.turn_resistance, dr.payload_mass_kg, dr.lag_s)):
+        assert np.all((a[:, col] >= lo - 1e-9) & (a[:, col] <= hi + 1e-9)) and np.ptp(a[:, col]) > 0, col
+    assert len(set(a[:, 5])) > 1 or len(set(a[:, 6])) > 1  # noise or odometry presets change
+    plain = GapBehaviourEnv(worlds=smoke_worlds)
+    plain.reset(seed=0)
+    assert plain.sim.params == nominal and plain.sim.drive == DRIVE_PRESETS["nominal"]
+
+
+@pytest.mark.slow
+def test_a_randomised_training_run_trains_and_says_so(tmp_path):
+    cfg = tmp_path / "dr.toml"
+    cfg.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_episodes = 1\n'
+                   'eval_worlds = "smoke"\ntest_worlds = "smoke"\nthreads = 1\nrandomise = "robust"\n')
+    r = cli("train", "gap-policy", "--out", tmp_path / "dr", "--config", cfg, "--worlds", "smoke", "--steps", "40",
+            "--envs", "2", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    assert '"randomise": "robust"' in (tmp_path / "dr.md").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text('randomise = "everything"\n')
+    refused(cli("train", "gap-policy", "--out", tmp_path / "x", "--config", bad, "--worlds", "smoke"), "everything")

@@ -33,6 +33,7 @@ from gapperc.learn.checkpoint import load_weights, read_checkpoint
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import STACKS, derived_seed
+from gapperc.sim.conditions import randomisation
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = (*GRID_SOURCES, "mix")
@@ -116,6 +117,10 @@ class OnlineConfig:
     """World set measured on during training: what a run is chosen by (never the test set)."""
     test_worlds: str = "test"
     """World set of the final test, on every grid source: the figures the card reports."""
+    randomise: str = ""
+    """Domain randomisation: a name of :data:`gapperc.sim.conditions.RANDOMISATIONS` (``robust``)
+    whose ranges each training episode draws its physics, drive, lidar noise, odometry and start
+    from ("" = the nominal condition). Measurements stay nominal."""
     eval_sources: tuple[str, ...] = ("gt",)
     """Grid sources measured during training (all three at the end)."""
 
@@ -132,6 +137,7 @@ class OnlineConfig:
             raise ConfigError(f"unknown inference {self.inference!r}; known: {', '.join(INFERENCE)}")
         if self.stack not in STACKS:
             raise ConfigError(f"unknown behaviour stack {self.stack!r}; known: {', '.join(STACKS)}")
+        randomisation(self.randomise)
         if self.log_std_final is not None and self.log_std_final > self.log_std_init:
             raise ConfigError(f"log_std_final ({self.log_std_final}) must be at most log_std_init "
                               f"({self.log_std_init}): it is a falling ceiling")
@@ -226,6 +232,8 @@ def make_sampler(cfg: OnlineConfig, worlds):
     kw = {}
     if cfg.task == "selector":
         kw = {"gap_behaviour": gap_behaviour(cfg.gap_policy), "behaviour_stack": cfg.stack}
+    if cfg.randomise:
+        kw["randomise"] = randomisation(cfg.randomise)
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     max_steps = cfg.n_steps if cfg.task == "gap" else None
     if cfg.inference == "workers":

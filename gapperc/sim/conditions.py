@@ -98,6 +98,79 @@ class Condition:
         return " + ".join(parts) or "nominal"
 
 
+@dataclass(frozen=True)
+class Randomisation:
+    """What each training episode draws its condition from (domain randomisation): scales of the
+    nominal physics and drive, uniform in each range, and presets drawn uniformly from each list
+    (an empty list leaves the grid source's own)."""
+
+    traction: tuple[float, float] = (1.0, 1.0)
+    """Scale of each track's traction."""
+    lateral_grip: tuple[float, float] = (1.0, 1.0)
+    """Scale of the tracks' lateral grip."""
+    turn_resistance: tuple[float, float] = (1.0, 1.0)
+    """Scale of the skid-steer turning resistance."""
+    payload_mass_kg: tuple[float, float] = (0.5, 0.5)
+    """The payload's mass (its height rises with it to the heavy preset's at 30 kg), kg."""
+    lag_s: tuple[float, float] = (0.2, 0.2)
+    """First-order lag of the track references, s."""
+    accel_scale: tuple[float, float] = (1.0, 1.0)
+    """Scale of the forward and yaw acceleration limits."""
+    noise: tuple[str, ...] = ()
+    """Lidar noise presets."""
+    odometry: tuple[str, ...] = ()
+    """Odometry error presets."""
+    start: tuple[str, ...] = ("nominal",)
+    """Start distribution presets."""
+
+    def __post_init__(self):
+        for f in ("traction", "lateral_grip", "turn_resistance", "payload_mass_kg", "lag_s", "accel_scale"):
+            lo, hi = getattr(self, f)
+            if not 0 <= lo <= hi:
+                raise ConfigError(f"randomisation {f}: need 0 <= low <= high, got ({lo}, {hi})")
+        for name in self.noise:
+            preset(name)
+        for name in self.odometry:
+            odometry_preset(name)
+        for name in self.start:
+            _pick(START_PRESETS, name, "start")
+
+    def draw(self, rng) -> tuple[RobotParams, DriveParams, StartConfig, NoiseConfig | None, OdometryNoise | None]:
+        """One episode's physics, drive, start, and lidar noise and odometry (None: unchanged)."""
+        from dataclasses import replace
+
+        u = lambda r: float(rng.uniform(*r))  # noqa: E731
+        nominal, drive, heavy = PHYSICS_PRESETS["nominal"], DRIVE_PRESETS["nominal"], PHYSICS_PRESETS["heavy"]
+        mass = u(self.payload_mass_kg)
+        share = (mass - nominal.payload_mass) / max(heavy.payload_mass - nominal.payload_mass, 1e-9)
+        physics = replace(nominal, track_force=nominal.track_force * u(self.traction),
+                          lateral_force=nominal.lateral_force * u(self.lateral_grip),
+                          turn_friction=nominal.turn_friction * u(self.turn_resistance), payload_mass=mass,
+                          payload_z=nominal.payload_z + share * (heavy.payload_z - nominal.payload_z))
+        a = u(self.accel_scale)
+        drive = replace(drive, lag_s=u(self.lag_s), accel_max=drive.accel_max * a,
+                        yaw_accel_max=drive.yaw_accel_max * a)
+        start = START_PRESETS[self.start[int(rng.integers(len(self.start)))]]
+        noise = preset(self.noise[int(rng.integers(len(self.noise)))]) if self.noise else None
+        odo = odometry_preset(self.odometry[int(rng.integers(len(self.odometry)))]) if self.odometry else None
+        return physics, drive, start, noise, odo
+
+
+RANDOMISATIONS = {
+    "robust": Randomisation(traction=(0.5, 1.0), lateral_grip=(0.4, 1.0), turn_resistance=(0.5, 3.5),
+                            payload_mass_kg=(0.5, 30.0), lag_s=(0.15, 0.6), accel_scale=(0.4, 1.0),
+                            noise=("default", "harsh"), odometry=("none", "default", "harsh"),
+                            start=("nominal", "close", "wide", "close-wide")),
+}
+"""Named randomisations for ``OnlineConfig.randomise``: ``robust`` spans (and goes past) every
+condition of the robustness suite."""
+
+
+def randomisation(name: str) -> Randomisation | None:
+    """The named randomisation; None for ""."""
+    return None if not name else _pick(RANDOMISATIONS, name, "randomisation")
+
+
 def _plain(d: dict) -> dict:
     """JSON-ready: tuples as lists, an infinite range as None."""
     return {k: (list(v) if isinstance(v, tuple) else None if isinstance(v, float) and v == float("inf") else v)

@@ -35,7 +35,7 @@ from gymnasium import spaces
 from gapperc import robot
 from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY, GAP_EXIT, GRID_SIZE, tau_label
-from gapperc.sim.conditions import StartConfig
+from gapperc.sim.conditions import Randomisation, StartConfig
 from gapperc.sim.grid_source import GridSource, make_grid_source
 from gapperc.sim.labels import aux_labels, passed_gap, polar, reached, sample_start
 from gapperc.sim.model import RobotParams
@@ -64,13 +64,15 @@ class _Base(gym.Env):
 
     def __init__(self, worlds=None, grid_source: str | GridSource = "gt", drive: DriveParams = DriveParams(),
                  max_steps: int | None = None, render_mode: str | None = None, grid_provided: bool = False,
-                 physics: RobotParams = RobotParams(), start: StartConfig = StartConfig()):
+                 physics: RobotParams = RobotParams(), start: StartConfig = StartConfig(),
+                 randomise: Randomisation | None = None):
         """``grid_provided``: a step leaves the grid to :meth:`provide_grid` (a vector env that
         crops its members' ground-truth grids in one batch), the reset still observes it.
         ``physics``, ``drive`` and ``start``: the robot's model, its command path and the start
-        distribution (:mod:`gapperc.sim.conditions`)."""
+        distribution (:mod:`gapperc.sim.conditions`); with ``randomise`` each episode draws them (and
+        the lidar's noise and odometry) anew."""
         self.grid_provided = grid_provided
-        self.physics, self.start = physics, start
+        self.physics, self.start, self.randomise = physics, start, randomise
         self.worlds = _worlds(worlds)
         self.source = make_grid_source(grid_source) if isinstance(grid_source, str) else grid_source
         self.drive = drive
@@ -84,15 +86,28 @@ class _Base(gym.Env):
         })
 
     def _sim(self, i: int) -> RobotSim:
-        if i not in self._sims:
-            self._sims[i] = RobotSim(self.worlds[i], self.physics, drive=self.drive)
-        return self._sims[i]
+        sim = self._sims.get(i)
+        if sim is None or sim.params != self.physics:
+            sim = self._sims[i] = RobotSim(self.worlds[i], self.physics, drive=self.drive)
+        sim.drive = self.drive
+        return sim
+
+    def _randomise(self) -> None:
+        """This episode's physics, drive, start, noise and odometry, from its own stream."""
+        rng = np.random.default_rng(int(self.np_random.integers(2**63)))
+        self.physics, self.drive, self.start, noise, odometry = self.randomise.draw(rng)
+        if noise is not None and hasattr(self.source, "noise"):
+            self.source.noise = noise
+        if odometry is not None and hasattr(self.source, "odometry"):
+            self.source.odometry = odometry
 
     def _start(self, seed, options):
         super().reset(seed=seed)
         options = options or {}
         self.world_index = int(options.get("world_index", self.np_random.integers(len(self.worlds))))
         self.world = self.worlds[self.world_index]
+        if self.randomise is not None:
+            self._randomise()
         self.sim = self._sim(self.world_index)
         pose = options.get("pose")
         self.sim.reset(self._start_pose() if pose is None else np.asarray(pose, float),
