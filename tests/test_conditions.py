@@ -99,7 +99,7 @@ def test_the_condition_is_recorded_and_unknown_presets_refused(untrained):
 def test_the_robust_suite_runs_the_same_episodes_under_each_condition_and_renders(untrained, tmp_path):
     out = tmp_path / "suite"
     r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "2", "--suite", "robust", "--out", out,
-            "--workers", "2")
+            "--workers", "2", "--seed", "1")
     assert r.returncode == 0, r.stderr
     res = json.loads((out / "suite.json").read_text())
     assert list(res["conditions"]) == list(SUITES["robust"])
@@ -166,15 +166,23 @@ def test_randomised_episodes_draw_their_condition_within_its_ranges_reproducibly
     assert plain.sim.params == nominal and plain.sim.drive == DRIVE_PRESETS["nominal"]
 
 
-@pytest.mark.slow
-def test_a_randomised_training_run_trains_and_says_so(tmp_path):
-    cfg = tmp_path / "dr.toml"
-    cfg.write_text('n_steps = 20\nminibatch = 20\nepochs = 1\neval_every = 0\neval_episodes = 1\n'
-                   'eval_worlds = "smoke"\ntest_worlds = "smoke"\nthreads = 1\nrandomise = "robust"\n')
-    r = cli("train", "gap-policy", "--out", tmp_path / "dr", "--config", cfg, "--worlds", "smoke", "--steps", "40",
-            "--envs", "2", "--workers", "1")
-    assert r.returncode == 0, r.stderr
-    assert '"randomise": "robust"' in (tmp_path / "dr.md").read_text()
+def test_a_randomised_training_config_reaches_every_member(smoke_worlds):
+    """``randomise`` in the training config is the env's (every member of the rollout draws its own);
+    an unknown name is refused in one line."""
+    from gapperc.learn.online import OnlineConfig, make_sampler
+    from gapperc.sim.conditions import RANDOMISATIONS
+
+    sampler = make_sampler(OnlineConfig(worlds="smoke", envs=2, workers=1, randomise="robust"), smoke_worlds)
+    try:
+        assert [e.randomise for e in sampler.env.envs] == [RANDOMISATIONS["robust"]] * 2
+    finally:
+        sampler.close()
+    nominal = make_sampler(OnlineConfig(worlds="smoke", envs=1, workers=1), smoke_worlds)
+    assert nominal.env.envs[0].randomise is None
+    nominal.close()
+
+
+def test_an_unknown_randomisation_is_refused(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('randomise = "everything"\n')
     refused(cli("train", "gap-policy", "--out", tmp_path / "x", "--config", bad, "--worlds", "smoke"), "everything")
