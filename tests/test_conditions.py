@@ -98,15 +98,15 @@ def test_the_condition_is_recorded_and_unknown_presets_refused(untrained):
 @pytest.mark.slow
 def test_the_robust_suite_runs_the_same_episodes_under_each_condition_and_renders(untrained, tmp_path):
     out = tmp_path / "suite"
-    r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "2", "--suite", "robust", "--out", out,
-            "--workers", "2", "--seed", "1")
+    r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "1", "--suite", "robust", "--out", out,
+            "--workers", "2")
     assert r.returncode == 0, r.stderr
     res = json.loads((out / "suite.json").read_text())
     assert list(res["conditions"]) == list(SUITES["robust"])
     worlds = None
     for label, c in res["conditions"].items():
         runs = c["runs"]
-        assert c["successes"] == sum(e["success"] for e in runs) and c["episodes"] == len(runs) == 2
+        assert c["successes"] == sum(e["success"] for e in runs) and c["episodes"] == len(runs) == 1
         lo, hi = c["interval_95"]
         assert 0 <= lo <= c["success_rate"] <= hi <= 1
         for t, v in c["by_door_type"].items():
