@@ -78,7 +78,7 @@ def test_sigterm_ends_bag_to_grid_within_2_s(large_floor, tmp_path):
 
 
 LONG_CALL = """
-import sys, numpy as np
+import signal, sys, numpy as np
 from numba import njit
 from gapperc.files import atomic_output
 from gapperc.signals import ending_promptly
@@ -91,6 +91,7 @@ def spin(n):
     return s
 
 spin(10)
+signal.signal(signal.SIGINT, signal.default_int_handler)  # a foreground process (a background job ignores Ctrl-C)
 with ending_promptly(), atomic_output(sys.argv[1]) as tmp:
     open(tmp, "w").write("partial")
     print("in the call", flush=True)
@@ -105,6 +106,7 @@ def test_a_signal_ends_a_long_compiled_call_within_2_s(tmp_path, sig):
     p = subprocess.Popen([sys.executable, "-c", LONG_CALL, str(tmp_path / "out.txt")], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     assert p.stdout.readline() == "in the call\n", p.stderr.read()
+    time.sleep(0.5)  # into the kernel (minutes long): a signal before it would be handled by Python itself
     p.send_signal(sig)
     sent = time.monotonic()
     p.wait(timeout=30)

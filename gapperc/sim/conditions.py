@@ -53,8 +53,7 @@ class Condition:
     start: str = "nominal"
 
     def __post_init__(self):
-        self.robot_params, self.drive_params, self.start_config  # unknown names fail here  # noqa: B018
-        self.noise_config, self.odometry_noise  # noqa: B018
+        self.record()  # resolves every name: an unknown one fails here, before any episode
 
     @property
     def robot_params(self) -> RobotParams:
