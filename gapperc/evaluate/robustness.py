@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gapperc.learn.policy_eval import evaluate_policy
+from gapperc.learn.policy_eval import by_door_type, evaluate_policy
 from gapperc.sim.conditions import suite as suite_conditions
 from gapperc.stats import wilson
 
@@ -20,14 +20,11 @@ def condition_summary(res: dict) -> dict:
     eps = res["episodes"]
     k, n = sum(e["success"] for e in eps), len(eps)
     lo, hi = wilson(k, n)
-    by_type: dict[str, list[bool]] = {}
-    for e in eps:
-        by_type.setdefault(e["door_type"], []).append(bool(e["success"]))
     return {"success_rate": k / n, "successes": k, "episodes": n, "interval_95": [lo, hi],
             "failures": res["failures"], "mean_contact_steps": res["mean_contact_steps"],
             "mean_time_s": res["mean_time_s"],
             "by_door_type": {t: {"success_rate": sum(v) / len(v), "episodes": len(v)}
-                             for t, v in sorted(by_type.items())},
+                             for t, v in by_door_type(eps).items()},
             "condition": res["condition"], "runs": eps}
 
 

@@ -172,11 +172,16 @@ def summary_lines(res: dict) -> list[str]:
              f"success {k / n:.1%} ({k} of {n}; 95 % interval {lo:.1%}-{hi:.1%})"
              + (f", mean time {mean:.1f} s" if mean is not None else ""),
              "failures: " + (", ".join(f"{c} {m}" for c, m in sorted(res["failures"].items())) or "none")]
-    by_type: dict[str, list[bool]] = {}
-    for e in eps:
-        by_type.setdefault(e["door_type"], []).append(e["success"])
-    lines.append("by door type: " + ", ".join(f"{t} {sum(v)}/{len(v)}" for t, v in sorted(by_type.items())))
+    lines.append("by door type: " + ", ".join(f"{t} {sum(v)}/{len(v)}" for t, v in by_door_type(eps).items()))
     return lines
+
+
+def by_door_type(episodes: list[dict]) -> dict[str, list[bool]]:
+    """Each door type (sorted) → the successes of its episodes, in order."""
+    out: dict[str, list[bool]] = {}
+    for e in episodes:
+        out.setdefault(e["door_type"], []).append(bool(e["success"]))
+    return dict(sorted(out.items()))
 
 
 def write_episodes(res: dict, out) -> list:
