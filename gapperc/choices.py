@@ -96,6 +96,7 @@ class Physics(str, Enum):
     worn = "worn"
     slippery = "slippery"
     heavy = "heavy"
+    legacy = "legacy"
 
 
 class Drive(str, Enum):

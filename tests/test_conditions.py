@@ -27,17 +27,24 @@ def _drive(physics="nominal", drive="nominal", v=0.0, w=0.0, seconds=1.0) -> Rob
 
 
 def test_worn_tracks_turn_slower_and_each_preset_reaches_the_model():
-    """Spinning on the spot from rest for 0.5 s: 3x the turning resistance on 60 % of the traction
-    leaves the worn robot at least 10 % behind. Every preset's traction, lateral grip and turning
-    resistance are the compiled model's actuator limits and yaw friction."""
+    """Spinning on the spot from rest for 0.5 s: worn tracks (60 % of the traction against 75 % of
+    the turning resistance) leave the robot at least 10 % behind. Every preset's limits are the
+    compiled model's actuator limits and yaw friction, for the load the last step measured."""
+    from gapperc.sim.model import track_limits
+
     nominal, worn = (_drive(p, w=1.0, seconds=0.5).robot_state()[6] for p in ("nominal", "worn"))
     assert worn < 0.9 * nominal, (worn, nominal)
     for name, params in PHYSICS_PRESETS.items():
-        sim = RobotSim(OPEN, params)
-        for track in ("track_left", "track_right"):
-            assert sim.model.actuator(track).forcerange[1] == pytest.approx(params.track_force, rel=1e-4), name
-        assert sim.model.actuator("lateral_grip").forcerange[1] == pytest.approx(params.lateral_force, rel=1e-4)
-        assert sim.model.dof_frictionloss[sim._dadr + 5] == pytest.approx(params.turn_friction), name
+        sim = _drive(name, v=0.3, seconds=0.3)
+        load = sim.track_loads()
+        sim.step(0.3, 0.0)  # applies the limits of ``load``
+        lim = track_limits(params, load)
+        for i, track in enumerate(("track_left", "track_right")):
+            assert sim.model.actuator(track).forcerange[1] == pytest.approx(lim.traction[i], rel=1e-4), name
+        assert sim.model.actuator("lateral_grip").forcerange[1] == pytest.approx(lim.lateral, rel=1e-4)
+        assert sim.model.dof_frictionloss[sim._dadr + 5] == pytest.approx(lim.turn), name
+        if params.contact_traction:
+            assert lim.traction[0] == pytest.approx(params.mu_long * load[0]) and load.sum() > 800, name
 
 
 def test_a_heavy_payload_adds_its_mass_high_up():
@@ -89,7 +96,7 @@ def test_the_condition_is_recorded_and_unknown_presets_refused(untrained):
     cond = json.loads(r.stdout.strip().splitlines()[-1])["condition"]
     assert cond["presets"] == {"physics": "worn", "drive": "laggy", "noise": "default", "odometry": "none",
                                "start": "close"}
-    assert cond["physics"]["track_force"] == pytest.approx(0.6 * PHYSICS_PRESETS["nominal"].track_force)
+    assert cond["physics"]["mu_long"] == pytest.approx(0.6 * PHYSICS_PRESETS["nominal"].mu_long)
     assert cond["drive"]["lag_s"] == 0.5 and cond["start"]["closer_m"] == 0.5
     refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--physics", "icy"), "icy")
     refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--suite", "robust"), "--out")
@@ -118,7 +125,7 @@ def test_the_robust_suite_runs_the_same_episodes_under_each_condition_and_render
         worlds = seen
         assert f"  {label}" in r.stderr
     worst = res["conditions"]["worst case"]["condition"]
-    assert worst["physics"]["turn_friction"] == pytest.approx(3 * PHYSICS_PRESETS["nominal"].turn_friction)
+    assert worst["physics"]["turn_scale"] == PHYSICS_PRESETS["worn"].turn_scale
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 1 and "worst case" in page
     img = screenshot(out / "report.html", tmp_path / "page.png", height=1200)
@@ -151,8 +158,8 @@ def test_randomised_episodes_draw_their_condition_within_its_ranges_reproducibly
         for s in range(6):
             _, info = env.reset(seed=seed_base + s)
             p, d = env.sim.params, env.sim.drive
-            out.append((p.track_force / nominal.track_force, p.lateral_force / nominal.lateral_force,
-                        p.turn_friction / nominal.turn_friction, p.payload_mass, d.lag_s, env.source.noise.range_sigma,
+            out.append((p.mu_long / nominal.mu_long, p.mu_lat / nominal.mu_lat,
+                        p.turn_scale / nominal.turn_scale, p.payload_mass, d.lag_s, env.source.noise.range_sigma,
                         env.source.odometry.jitter_xy, *map(float, info["pose"])))
         return np.array(out)
 

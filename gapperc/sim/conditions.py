@@ -104,11 +104,11 @@ class Randomisation:
     (an empty list leaves the grid source's own)."""
 
     traction: tuple[float, float] = (1.0, 1.0)
-    """Scale of each track's traction."""
+    """Scale of the tracks' longitudinal friction (``mu_long``)."""
     lateral_grip: tuple[float, float] = (1.0, 1.0)
-    """Scale of the tracks' lateral grip."""
+    """Scale of their lateral friction (``mu_lat``: lateral grip and skid-steer moment)."""
     turn_resistance: tuple[float, float] = (1.0, 1.0)
-    """Scale of the skid-steer turning resistance."""
+    """The skid-steer moment's multiplier (``turn_scale``)."""
     payload_mass_kg: tuple[float, float] = (0.5, 0.5)
     """The payload's mass (its height rises with it to the heavy preset's at 30 kg), kg."""
     lag_s: tuple[float, float] = (0.2, 0.2)
@@ -142,9 +142,9 @@ class Randomisation:
         nominal, drive, heavy = PHYSICS_PRESETS["nominal"], DRIVE_PRESETS["nominal"], PHYSICS_PRESETS["heavy"]
         mass = u(self.payload_mass_kg)
         share = (mass - nominal.payload_mass) / max(heavy.payload_mass - nominal.payload_mass, 1e-9)
-        physics = replace(nominal, track_force=nominal.track_force * u(self.traction),
-                          lateral_force=nominal.lateral_force * u(self.lateral_grip),
-                          turn_friction=nominal.turn_friction * u(self.turn_resistance), payload_mass=mass,
+        physics = replace(nominal, mu_long=nominal.mu_long * u(self.traction),
+                          mu_lat=nominal.mu_lat * u(self.lateral_grip),
+                          turn_scale=nominal.turn_scale * u(self.turn_resistance), payload_mass=mass,
                           payload_z=nominal.payload_z + share * (heavy.payload_z - nominal.payload_z))
         a = u(self.accel_scale)
         drive = replace(drive, lag_s=u(self.lag_s), accel_max=drive.accel_max * a,
@@ -156,7 +156,7 @@ class Randomisation:
 
 
 RANDOMISATIONS = {
-    "robust": Randomisation(traction=(0.5, 1.0), lateral_grip=(0.4, 1.0), turn_resistance=(0.5, 3.5),
+    "robust": Randomisation(traction=(0.5, 1.0), lateral_grip=(0.4, 1.0), turn_resistance=(0.7, 1.8),
                             payload_mass_kg=(0.5, 30.0), lag_s=(0.15, 0.6), accel_scale=(0.4, 1.0),
                             noise=("default", "harsh"), odometry=("none", "default", "harsh"),
                             start=("nominal", "close", "wide", "close-wide")),

@@ -6,12 +6,20 @@ front and rear sprockets (radius 0.10 m), so the tracks ride up a threshold and 
 Payload box on top (visual and lidar only: it is in the raycaster's robot boxes too).
 
 Leaves collide with the robot only (not with the jamb they hang on); their hinge range keeps them
-on the exit side. Tracks, inside MuJoCo: two velocity servos (``track_left``, ``track_right``) push along body x at
-y = ±0.39 m, so a speed difference turns the robot on the spot; their force range is each track's
-traction. A third velocity servo along body y with control 0 (``lateral_grip``) is the tracks'
-lateral grip: it resists sliding up to its force range, beyond that the robot slips sideways. A
-dry friction torque on the body's yaw is the skid-steer turning resistance. The floor contact
-itself is nearly frictionless (the tracks' rolling is modelled by the servos).
+on the exit side. Tracks, inside MuJoCo: two velocity servos (``track_left``, ``track_right``) push
+along body x at y = ±0.39 m, so a speed difference turns the robot on the spot. A third velocity
+servo along body y with control 0 (``lateral_grip``) is the tracks' lateral grip, and a dry friction
+torque on the body's yaw the skid-steer turning resistance. The floor contact itself is nearly
+frictionless (the tracks' rolling is modelled by the servos).
+
+With ``contact_traction`` (the default) the servos' limits follow the ground: before every control
+step :func:`track_limits` turns the normal load MuJoCo reports under each track (a touch sensor
+over each half of the underside: the sprockets' contacts with floor and threshold) into its traction
+(at most μ_long × load, reached at ``slip_speed`` of slip), the lateral grip (μ_lat × load) and the
+skid-steer moment (μ_lat × load × track length / 4; Wong, *Theory of Ground Vehicles*, ch. 7). A
+lifted robot has no traction. Friction uses an elliptic cone with ``impratio`` 50, so a wedged hull
+is held at the wall's μ. Without it (the ``legacy`` preset) the limits are the fixed
+``track_force``, ``lateral_force`` and ``turn_friction``, as before 2026-12-20.
 """
 from __future__ import annotations
 
@@ -29,15 +37,44 @@ class RobotParams:
     """Every physical parameter of the robot model, documented in one place."""
 
     mass: float = robot.MASS_KG
+    contact_traction: bool = True
+    """Traction, lateral grip and turning resistance from each track's normal load (False: the fixed
+    limits below, the model the figures before 2026-12-20 were measured under)."""
+    mu_long: float = 0.9
+    """Longitudinal friction coefficient of a track on the floor: its traction is at most μ_long × its load."""
+    mu_lat: float = 0.6
+    """Lateral friction coefficient: the lateral grip is μ_lat × load, the turning resistance μ_lat × load × L / 4."""
+    track_length: float = robot.LENGTH_M
+    """Length of each track's ground contact, m (the skid-steer moment's L)."""
+    turn_scale: float = 1.0
+    """Multiplier of the skid-steer moment (a worn or tight track turns harder than its lateral grip says)."""
+    slip_speed: float = 0.03
+    """Slip speed at which a track's traction (and the lateral grip) saturates, m/s: the slip model,
+    traction = μ × load × min(1, slip / slip_speed)."""
+    motor_force: float = 600.0
+    """Most force each track's drive can push with, N (on a good floor the ground limits it first)."""
+    impratio: float = 50.0
+    """MuJoCo's frictional-to-normal impedance ratio: high keeps a wedged hull from creeping."""
+    noslip_iterations: int = 0
+    """MuJoCo's noslip iterations (a post-pass that removes the soft friction's creep)."""
+    cone: str = "elliptic"
+    """Friction cone (``elliptic``; ``pyramidal`` in the legacy model)."""
+    wall_solimp: tuple[float, float, float] = (0.9, 0.95, 0.005)
+    """MuJoCo solimp of the robot's contacts: softer than the legacy (0.95, 0.99, 0.001), whose wedge
+    in a gap 5 mm too narrow pressed at 1.85 MN."""
+    floor_solref: tuple[float, float] | None = (0.04, 1.0)
+    """MuJoCo solref of the floor (time constant, damping ratio): soft enough that a spinning robot does
+    not chatter on it (a 0.02 s floor makes the load under each track jump 300-1,500 N at 100 Hz).
+    None: the default's (0.01, 1)."""
     track_gain: float = 2000.0
-    """Velocity servo gain of each track, N per m/s of speed error."""
+    """Legacy: velocity servo gain of each track, N per m/s of speed error."""
     track_force: float = 0.45 * robot.MASS_KG * 9.81
-    """Traction of each track (μ_long 0.9 of half the weight), N."""
+    """Legacy: traction of each track (μ_long 0.9 of half the weight), N."""
     lateral_gain: float = 2000.0
     lateral_force: float = 0.7 * robot.MASS_KG * 9.81
-    """Lateral grip of the tracks (μ_lat 0.7 of the weight), N: more force and the robot slips."""
+    """Legacy: lateral grip of the tracks (μ_lat 0.7 of the weight), N: more force and the robot slips."""
     turn_friction: float = 40.0
-    """Dry friction torque against yaw (skid-steer turning resistance), N m."""
+    """Legacy: dry friction torque against yaw (skid-steer turning resistance), N m."""
     floor_friction: float = 0.02
     """Sliding friction of the hull on the floor (the tracks' rolling)."""
     wall_friction: float = 0.6
@@ -53,6 +90,45 @@ class RobotParams:
     """Height of the payload's centre above base_link, m (a high, heavy payload tips the robot sooner)."""
     timestep: float = 0.01
     """Physics step, s (10 per 0.1 s control step; implicit integration keeps the servos stable)."""
+
+    def __post_init__(self):
+        if self.cone not in ("elliptic", "pyramidal"):
+            raise ConfigError(f"friction cone must be elliptic or pyramidal, got {self.cone!r}")
+        for f in ("mu_long", "mu_lat", "track_length", "turn_scale", "slip_speed", "motor_force", "impratio"):
+            if not getattr(self, f) > 0:
+                raise ConfigError(f"physics {f} must be > 0, got {getattr(self, f)}")
+
+
+LEGACY = RobotParams(contact_traction=False, impratio=1.0, cone="pyramidal", wall_solimp=(0.95, 0.99, 0.001),
+                     floor_solref=None)
+"""The first model: fixed traction whatever the load, 40 N m of turning resistance, a pyramidal cone."""
+
+
+@dataclass(frozen=True)
+class TrackLimits:
+    """What the ground lets the tracks do at one instant (:func:`track_limits`)."""
+
+    traction: tuple[float, float]
+    """Most force of the left and right track, N."""
+    gain: tuple[float, float]
+    """Each track servo's gain, N per m/s of slip."""
+    lateral: float
+    """Lateral grip, N."""
+    lateral_gain: float
+    turn: float
+    """Skid-steer resistance moment, N m."""
+
+
+def track_limits(p: RobotParams, load) -> TrackLimits:
+    """The tracks' limits under ``load`` (2,), the normal force on the left and right track, N."""
+    left, right = (max(float(x), 0.0) for x in load)
+    if not p.contact_traction:
+        return TrackLimits((p.track_force,) * 2, (p.track_gain,) * 2, p.lateral_force, p.lateral_gain,
+                           p.turn_friction)
+    traction = tuple(min(p.motor_force, p.mu_long * n) for n in (left, right))
+    total = left + right
+    return TrackLimits(traction, tuple(p.mu_long * n / p.slip_speed for n in (left, right)), p.mu_lat * total,
+                       p.mu_lat * total / p.slip_speed, p.turn_scale * p.mu_lat * total * p.track_length / 4)
 
 
 def _fmt(v) -> str:
@@ -72,6 +148,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     """MJCF XML of ``world`` (its box parts: static geoms; leaves: hinged bodies) and the robot."""
     p = params
     static, leaves = [], []
+    floor_sol = f'solref="{p.floor_solref[0]:g} {p.floor_solref[1]:g}" ' if p.floor_solref else ""
     for i, part in enumerate(world.parts):
         if part.kind == "mesh" or part.size is None:
             raise ConfigError(f"{world.name}: part {part.name!r} is a free-form mesh; the physics needs box parts")
@@ -81,7 +158,8 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
         if part.kind == "floor":  # the floor box's top face as a plane: the cheapest contact
             top = tf[:3, 3] + tf[:3, :3] @ np.array([0, 0, half[2]])
             static.append(f'<geom name="{part.name}" type="plane" size="{_fmt(half[:2])} 1" pos="{_fmt(top)}" '
-                          f'quat="{_fmt(_quat(tf[:3, :3]))}" friction="{fr} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
+                          f'{floor_sol}quat="{_fmt(_quat(tf[:3, :3]))}" friction="{fr} 0.005 0.0001" '
+                          'rgba="0.5 0.5 0.5 1"/>')
             continue
         geom = (f'<geom name="{part.name}" type="box" size="{_fmt(half)}" pos="{_fmt(tf[:3, 3])}" '
                 f'quat="{_fmt(_quat(tf[:3, :3]))}" friction="{fr} 0.005 0.0001" rgba="0.7 0.7 0.7 1"/>')
@@ -108,8 +186,9 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     caps_mass = p.mass * 0.1
     return f"""<mujoco model="gapperc_{world.name}">
   <compiler angle="radian"/>
-  <option timestep="{p.timestep}" integrator="implicitfast"/>
-  <default><geom condim="3" solref="0.01 1" solimp="0.95 0.99 0.001"/></default>
+  <option timestep="{p.timestep}" integrator="implicitfast" cone="{p.cone}" impratio="{p.impratio:g}"
+          noslip_iterations="{p.noslip_iterations}"/>
+  <default><geom condim="3" solref="0.01 1" solimp="{_fmt(p.wall_solimp)}"/></default>
   <worldbody>
     {''.join(static)}
     {''.join(leaves)}
@@ -129,6 +208,8 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
       <site name="track_left" pos="0 {W / 2:.4f} {r}"/>
       <site name="track_right" pos="0 {-W / 2:.4f} {r}"/>
       <site name="centre" pos="0 0 {r}"/>
+      <site name="load_left" type="box" pos="0 {W / 4:.4f} 0" size="{L / 2:.4f} {W / 4:.4f} 0.07" rgba="0 0 0 0"/>
+      <site name="load_right" type="box" pos="0 {-W / 4:.4f} 0" size="{L / 2:.4f} {W / 4:.4f} 0.07" rgba="0 0 0 0"/>
     </body>
   </worldbody>
   <actuator>
@@ -139,5 +220,9 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     <velocity name="lateral_grip" site="centre" gear="0 1 0 0 0 0" kv="{p.lateral_gain}"
               forcelimited="true" forcerange="{-p.lateral_force:.2f} {p.lateral_force:.2f}" ctrllimited="false"/>
   </actuator>
+  <sensor>
+    <touch name="load_left" site="load_left"/>
+    <touch name="load_right" site="load_right"/>
+  </sensor>
 </mujoco>
 """

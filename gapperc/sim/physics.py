@@ -11,7 +11,7 @@ from gapperc import robot
 from gapperc.choices import Drive, Physics
 from gapperc.grid import wrap_scalar
 from gapperc.sensors.trajectory import quat_to_rpy
-from gapperc.sim.model import RobotParams, build_mjcf
+from gapperc.sim.model import LEGACY, RobotParams, build_mjcf, track_limits
 from gapperc.world.world import World
 
 CONTROL_DT = 0.1
@@ -47,16 +47,16 @@ DRIVE_PRESETS = {
 _NOMINAL = RobotParams()
 PHYSICS_PRESETS = {
     Physics.nominal.value: _NOMINAL,
-    Physics.worn.value: replace(_NOMINAL, track_force=0.6 * _NOMINAL.track_force,
-                                turn_friction=3 * _NOMINAL.turn_friction, lateral_force=0.5 * _NOMINAL.lateral_force),
-    Physics.slippery.value: replace(_NOMINAL, track_force=0.4 * _NOMINAL.track_force,
-                                    lateral_force=0.4 * _NOMINAL.lateral_force,
-                                    turn_friction=0.5 * _NOMINAL.turn_friction),
+    Physics.worn.value: replace(_NOMINAL, mu_long=0.6 * _NOMINAL.mu_long, mu_lat=0.5 * _NOMINAL.mu_lat,
+                                turn_scale=1.5),
+    Physics.slippery.value: replace(_NOMINAL, mu_long=0.4 * _NOMINAL.mu_long, mu_lat=0.4 * _NOMINAL.mu_lat),
     Physics.heavy.value: replace(_NOMINAL, payload_mass=30.0, payload_z=robot.HEIGHT_M + 0.35),
+    Physics.legacy.value: LEGACY,
 }
-"""The robot's physics: as modelled; worn tracks (60 % traction, 3x turning resistance, half the
-lateral grip); a slippery floor (40 % traction and grip, half the turning resistance); a heavy
-payload (30 kg, its centre 0.35 m above the hull)."""
+"""The robot's physics: as modelled; worn tracks (60 % of the longitudinal friction, half the
+lateral, a skid-steer moment 1.5 times what that grip gives: 75 % of nominal's, against 60 % of the
+traction); a slippery floor (40 % of both frictions); a heavy payload (30 kg, its centre 0.35 m
+above the hull); legacy, the fixed-traction model the figures before 2026-12-20 were measured under."""
 
 STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""
@@ -73,7 +73,16 @@ class RobotSim:
         self.data = mujoco.MjData(self.model)
         jid = self.model.joint("root").id
         self._qadr, self._dadr = self.model.jnt_qposadr[jid], self.model.jnt_dofadr[jid]
-        self.model.dof_frictionloss[self._dadr + 5] = params.turn_friction
+        self._load = self.model.sensor_adr[self.model.sensor("load_left").id]
+        self._base = self.model.body("base_link").id
+        self._geoms_of: dict[tuple[str, ...], frozenset[int]] = {}
+        self._static_load = np.full(2, float(self.model.body_subtreemass[self.model.body("base_link").id]) * 9.81 / 2)
+        self._load_mean = self._static_load
+        if params.contact_traction:
+            self._apply_limits(self._static_load)
+        else:  # the legacy model's limits are the MJCF's own
+            self.model.dof_frictionloss[self._dadr + 5] = params.turn_friction
+            self.limits = track_limits(params, (0.0, 0.0))
         self._nsub = int(round(CONTROL_DT / self.model.opt.timestep))
         self.leaf_joints = [self.model.joint(f"{p.name}_hinge").id for p in world.parts if p.kind == "leaf"]
         self.rng = np.random.default_rng(seed)
@@ -89,6 +98,8 @@ class RobotSim:
         q = self.data.qpos
         q[self._qadr:self._qadr + 7] = [x, y, 0.0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         mujoco.mj_forward(self.model, self.data)
+        # until a step has measured it: the resting load, shared
+        self._load_mean = np.full(2, self.data.sensordata[self._load:self._load + 2].sum() / 2)
         self._pose = None
         self.ref[:] = 0.0
         self.time = 0.0
@@ -105,9 +116,41 @@ class RobotSim:
         half = robot.WIDTH_M / 2
         self.data.ctrl[:3] = [ref[0] - ref[1] * half, ref[0] + ref[1] * half, 0.0]
         self._prev = self.pose6()
-        mujoco.mj_step(self.model, self.data, nstep=self._nsub)
+        if self.params.contact_traction:
+            self._apply_limits(self._load_mean)
+            self._load_mean = self._step_measuring_load()
+        else:
+            mujoco.mj_step(self.model, self.data, nstep=self._nsub)
         self.time += CONTROL_DT
         self._pose = None
+
+    def track_loads(self) -> np.ndarray:
+        """(2,) the ground's normal force on the left and right track, N, averaged over the last control
+        step (MuJoCo's ``load_left`` and ``load_right`` touch sensors under the sprockets: a sliding
+        contact's force chatters from one physics step to the next, its mean does not). The legacy
+        model, which does not use it, reads the sensors at the last physics step."""
+        if not self.params.contact_traction:
+            return self.data.sensordata[self._load:self._load + 2].copy()
+        return self._load_mean.copy()
+
+    def _step_measuring_load(self) -> np.ndarray:
+        """One control step of physics steps; the mean of the two load sensors over them, N."""
+        m, d, a = self.model, self.data, self._load
+        total = np.zeros(2)
+        for _ in range(self._nsub):
+            mujoco.mj_step(m, d)
+            total += d.sensordata[a:a + 2]
+        return total / self._nsub
+
+    def _apply_limits(self, load) -> None:
+        """The tracks' force ranges, servo gains and the yaw friction for ``load`` (2,), N."""
+        lim = self.limits = track_limits(self.params, load)
+        m = self.model
+        force = np.array([*lim.traction, lim.lateral])
+        gain = np.array([*lim.gain, lim.lateral_gain])
+        m.actuator_forcerange[:3] = np.stack([-force, force], axis=1)
+        m.actuator_gainprm[:3, 0], m.actuator_biasprm[:3, 2] = gain, -gain
+        m.dof_frictionloss[self._dadr + 5] = lim.turn
 
     def pose6(self) -> np.ndarray:
         """(6,) x, y, z, roll, pitch, yaw of base_link in map (cached until the next step)."""
@@ -139,16 +182,39 @@ class RobotSim:
         """(n_leaves,) how far each leaf has swung from its initial angle, rad."""
         return np.array([self.data.qpos[self.model.jnt_qposadr[j]] for j in self.leaf_joints])
 
-    def contacts_with(self, kinds: tuple[str, ...] = ("wall", "jamb", "leaf", "clutter", "lintel")) -> int:
+    OBSTACLES = ("wall", "jamb", "leaf", "clutter", "lintel")
+    """The world part kinds a contact with counts as touching (not floor or threshold)."""
+
+    def contacts_with(self, kinds: tuple[str, ...] = OBSTACLES) -> int:
         """Number of contacts between the robot and world parts of the given kinds."""
-        names = {p.name for p in self.world.parts if p.kind in kinds}
-        body = self.model.body("base_link").id
-        n = 0
-        for c in self.data.contact[: self.data.ncon]:
+        return self.contact_report(kinds)[0]
+
+    def contact_report(self, kinds: tuple[str, ...] = OBSTACLES) -> tuple[int, float]:
+        """The robot's contacts with world parts of the given kinds now: their number and the largest
+        normal force among them, N."""
+        ids = self._geoms_of.get(kinds)
+        if ids is None:
+            names = {p.name for p in self.world.parts if p.kind in kinds}
+            ids = self._geoms_of[kinds] = frozenset(
+                i for i in range(self.model.ngeom)
+                if mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, i) in names)
+        n, peak, out = 0, 0.0, np.zeros(6)
+        bodies = self.model.geom_bodyid
+        for i, c in enumerate(self.data.contact[: self.data.ncon]):
             g1, g2 = c.geom1, c.geom2
-            b1, b2 = self.model.geom_bodyid[g1], self.model.geom_bodyid[g2]
-            if body in (b1, b2):
-                other = g2 if b1 == body else g1
-                if mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, other) in names:
-                    n += 1
-        return n
+            b1, b2 = bodies[g1], bodies[g2]
+            if self._base in (b1, b2) and (g2 if b1 == self._base else g1) in ids:
+                n += 1
+                mujoco.mj_contactForce(self.model, self.data, i, out)
+                peak = max(peak, abs(float(out[0])))
+        return n, peak
+
+    def track_slip(self) -> np.ndarray:
+        """(2,) each track's commanded speed minus its speed over the ground, m/s (left, right): how
+        much the tracks slip (positive: spinning faster than the robot moves)."""
+        rot = self.data.xmat[self._base].reshape(3, 3)
+        lin = rot.T @ self.data.qvel[self._dadr:self._dadr + 3]  # the free joint's linear velocity is in map
+        yaw_rate = float(self.data.qvel[self._dadr + 5])  # its angular velocity is in the body frame
+        half = robot.WIDTH_M / 2
+        ground = np.array([lin[0] - yaw_rate * half, lin[0] + yaw_rate * half])
+        return np.asarray(self.data.ctrl[:2], float) - ground
