@@ -152,6 +152,10 @@ def test_cli_writes_the_table_the_summary_matches_its_csv_and_the_page_renders(t
         for r in mine:
             causes[r["cause"]] = causes.get(r["cause"], 0) + 1
         assert summary["modes"][mode]["causes"] == causes
+        contact = summary["modes"][mode]["contact"]
+        assert contact["clean_success_rate"] == sum(r["clean"] == "True" for r in mine) / len(mine)
+        assert contact["mean_contact_s"] == pytest.approx(np.mean([float(r["contact_s"]) for r in mine]))
+    assert all(r.clean <= r.success for r in rows)
     assert summary["modes"]["stack"]["operator_actions"] == 1
     assert all(r.operator_actions == 3 for r in rows if r.mode == "manual" and r.through_gap)
     # paired: every mode faces the same starts
@@ -249,7 +253,8 @@ def test_the_report_draws_every_cause():
     assert set(CAUSE_COLOURS) == set(CAUSES)
     world = make_world_set("smoke")[0]
     rows = [Trial("auto", k, world.name, world.meta.door_type, world.meta.width, True, k, cause == "success",
-                  10.0 + k, cause, 1, 0, True, False, 0, 10.0, 0.0, 0.0, 0.0, False) for k, cause in enumerate(CAUSES)]
+                  10.0 + k, cause, 1, 0, True, False, 0, 10.0, 0.0, 0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0,
+                  cause == "success") for k, cause in enumerate(CAUSES)]
     m = np.asarray(world.meta.markers)
     poses = np.column_stack([m[:, 0], m[:, 1], np.zeros(4)]).astype(np.float32)
     traces = [Trace(poses, np.zeros(3, np.uint8)) for _ in rows]

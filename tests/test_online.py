@@ -183,6 +183,11 @@ def test_evaluate_policy_prints_one_json_line_that_replays(tiny_policy):
     eps = res["episodes"]
     assert len(eps) == 3 and res["success_rate"] == sum(e["success"] for e in eps) / 3
     assert sum(res["failures"].values()) == sum(not e["success"] for e in eps)
+    c = res["contact"]  # the contact figures summarise the episodes' own
+    assert c["clean_success_rate"] == sum(e["clean"] for e in eps) / 3
+    assert c["max_peak_force_n"] == max(e["peak_force_n"] for e in eps)
+    assert all(e["clean"] <= e["success"] and (e["contact_s"] > 0.5 or e["clean"] == e["success"]) for e in eps)
+    assert "clean success" in a.stderr
     b = cli(*args, "--workers", "2")
     assert json.loads(b.stdout) == res  # the same episodes in any worker count
 

@@ -22,12 +22,12 @@ def gap_world(width: float):
 
 
 def drive(sim: RobotSim, v: float, w: float, seconds: float):
-    """Command (v, w) for ``seconds``; each step's x, y and largest wall contact force."""
+    """Command (v, w) for ``seconds``; each step's x, y and largest single contact force on the hull."""
     out = []
     for _ in range(int(round(seconds / 0.1))):
         sim.step(v, w)
         x, y, _ = sim.pose2d()
-        out.append((x, y, sim.contact_report()[1]))
+        out.append((x, y, sim.contact_report()[2]))
     return np.array(out)
 
 
@@ -117,3 +117,26 @@ def test_turning_on_the_spot_draws_the_traction_the_skid_steer_moment_predicts(p
     assert load == pytest.approx(9.81 * float(sim.model.body_subtreemass[sim._base]), rel=0.05)
     assert np.std(rates) < 0.02 and np.mean(rates) > 0.5  # a steady spin
     np.testing.assert_allclose(np.abs(np.mean(forces, axis=0)), moment / robot.WIDTH_M, rtol=0.05)
+
+
+def test_the_contact_log_counts_what_a_drive_into_a_wall_did():
+    """2 s of open floor, then 3 s pushing a wall at full command: 3 s of contact, nearly all of it
+    wedged, the peak force on the hull about the tracks' traction, and the tracks slipping; the same drive
+    without the wall is clean."""
+    from gapperc.sim.contact_log import ContactLog
+
+    p = PHYSICS_PRESETS["nominal"]
+    logs = {}
+    for name, boxes in (("wall", [((1.6, -4, 0), (1.8, 4, 2.5))]), ("open", [])):
+        sim = RobotSim(box_world(boxes), p)
+        sim.reset((0.0, 0.0, 0.0))
+        log = logs[name] = ContactLog()
+        for _ in range(50):
+            sim.step(0.5, 0.0)
+            log.record(sim)
+    wall, free = logs["wall"].stats(), logs["open"].stats()
+    traction = 2 * p.mu_long * 9.81 * float(sim.model.body_subtreemass[sim._base]) / 2
+    assert 2.5 <= wall.contact_s <= 3.5 and wall.wedged_s >= wall.contact_s - 0.5 and not wall.clean
+    assert 0.7 * traction < wall.peak_force_n < 2 * traction and wall.mean_slip > 0.1
+    assert free.contact_s == 0 and free.wedged_s == 0 and free.peak_force_n == 0 and free.clean
+    assert free.mean_slip < 0.05

@@ -21,7 +21,7 @@ def condition_summary(res: dict) -> dict:
     k, n = sum(e["success"] for e in eps), len(eps)
     lo, hi = wilson(k, n)
     return {"success_rate": k / n, "successes": k, "episodes": n, "interval_95": [lo, hi],
-            "failures": res["failures"], "mean_contact_steps": res["mean_contact_steps"],
+            "failures": res["failures"], "mean_contact_steps": res["mean_contact_steps"], "contact": res["contact"],
             "mean_time_s": res["mean_time_s"],
             "by_door_type": {t: {"success_rate": sum(v) / len(v), "episodes": len(v)}
                              for t, v in by_door_type(eps).items()},
@@ -72,8 +72,11 @@ def suite_html(res: dict) -> str:
     rows = [[lab, f"{c['success_rate']:.1%}", f"{c['interval_95'][0]:.1%}-{c['interval_95'][1]:.1%}",
              f"{c['successes']}/{c['episodes']}",
              ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none",
-             f"{c['mean_contact_steps']:.1f}"] for lab, c in res["conditions"].items()]
-    table = html_table(["condition", "success", "95 % interval", "episodes", "failures", "mean contact steps"], rows)
+             f"{c['contact']['clean_success_rate']:.1%}", f"{c['contact']['mean_contact_s']:.1f}",
+             f"{c['contact']['mean_wedged_s']:.1f}", f"{c['contact']['max_peak_force_n']:.0f}"]
+            for lab, c in res["conditions"].items()]
+    table = html_table(["condition", "success", "95 % interval", "episodes", "failures", "clean success",
+                        "mean contact (s)", "mean wedged (s)", "peak force (N)"], rows)
     title = f"Robustness suite '{res['suite']}': {res['checkpoint']}"
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"

@@ -136,6 +136,15 @@ table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding
 th{background:#eee}img{max-width:100%}h2{border-bottom:1px solid #ccc}"""
 
 
+
+def _contact_cells(c: dict) -> list[str]:
+    """A mode's clean success, contact and wedged time and peak force (summaries older than the
+    contact figures have none: dashes)."""
+    if not c:
+        return ["–"] * 4
+    return [_pct(c["clean_success_rate"]), _num(c["mean_contact_s"]), _num(c["mean_wedged_s"]),
+            _num(c["max_peak_force_n"], ".0f")]
+
 def report_html(summary: dict, rows: list[Trial], traces: list[Trace], worlds: list) -> str:
     """The page as a string (see the module docstring)."""
     import matplotlib
@@ -149,18 +158,21 @@ def report_html(summary: dict, rows: list[Trial], traces: list[Trace], worlds: l
                     [[MODE_NAMES[m], _pct(s["success_rate"]), f"{_pct(s['ci95'][0])}–{_pct(s['ci95'][1])}",
                       _num(s["mean_time_s"]), _num(s["mean_time_success_s"]), _num(s["operator_actions"], ".0f"),
                       _pct(s["reached_m1_rate"]), PAPER[m][0], PAPER[m][1]] for m, s in ms.items()])
-    behaviour = _table(["mode", *BEHAVIOURS, "switches", "contact steps"],
+    behaviour = _table(["mode", *BEHAVIOURS, "switches", "contact steps", "clean success %", "contact (s)",
+                        "wedged (s)", "peak force (N)"],
                        [[m, *(_num(s["behaviour_s"][b]) for b in BEHAVIOURS), _num(s["mean_switches"]),
-                         _num(s["mean_contact_steps"])] for m, s in ms.items()])
+                         _num(s["mean_contact_steps"]), *_contact_cells(s.get("contact") or {})]
+                        for m, s in ms.items()])
     blocked = {m: s.get("impassable", {}) for m, s in ms.items()}
     refusals = _table(["mode", "impassable trials", "refusals", "wedges", "refusal %", "false refusals on passable %"],
                       [[m, b.get("trials", 0), b.get("refusals", "–"), b.get("wedges", "–"),
                         _pct(b.get("refusal_rate")), _pct(ms[m].get("false_refusal_rate"))]
                        for m, b in blocked.items()])
     trial_rows = _table(["mode", "trial", "world", "door", "width", "success", "time", "cause", "actions", "switches",
-                         "gap behaviour s", "decollide s", "contacts"],
+                         "gap behaviour s", "decollide s", "contacts", "contact s", "peak force N"],
                         [[r.mode, r.trial, r.world, r.door_type, f"{r.width:.3f}", r.success, r.time_s, r.cause,
-                          r.operator_actions, r.switches, r.gap_behaviour_s, r.decollide_s, r.contact_steps]
+                          r.operator_actions, r.switches, r.gap_behaviour_s, r.decollide_s, r.contact_steps,
+                          r.contact_s, f"{r.peak_force_n:.0f}"]
                          for r in rows])
     traj = "".join(f"<h3>{html.escape(MODE_NAMES[m])}</h3>{_trajectory_figure(rows, traces, by_name, m)}"
                    for m in modes)

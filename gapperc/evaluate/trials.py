@@ -31,6 +31,7 @@ from gapperc.grid import GAP_ENTRY
 from gapperc.choices import GRID_SOURCES
 from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.conditions import Condition
+from gapperc.sim.contact_log import ContactLog, contact_summary
 from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
 from gapperc.stats import wilson
@@ -124,6 +125,13 @@ class Trial:
     gap_behaviour_s: float
     wedged: bool
     """Ended (unsuccessfully) with the robot touching the frame or leaves, or part of it inside the wall."""
+    contact_s: float
+    """Time touching walls, jambs, leaves or clutter, s (:class:`~gapperc.sim.contact_log.ContactStats`)."""
+    peak_force_n: float
+    mean_slip: float
+    wedged_s: float
+    clean: bool
+    """A success with at most 0.5 s of contact."""
 
 
 @dataclass(frozen=True)
@@ -241,7 +249,7 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
         guard.reset()
     world, m4 = env.world, np.asarray(env.world.meta.markers[3])[:2]
     m2_depth = float(wall_depth(world, world.meta.markers[GAP_ENTRY]))
-    poses, names, contacts = [env.sim.pose2d()], [], 0
+    poses, names, log = [env.sim.pose2d()], [], ContactLog()
     best, last_progress = float(np.hypot(*(poses[0][:2] - m4))), 0
     stall, limit = round(cfg.stall_s / CONTROL_DT), round(cfg.time_limit_s / CONTROL_DT)
     reached_m1 = passed = early = False
@@ -262,7 +270,7 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
         if was_on and names[-1] != "gap_behaviour" and not through_gap(world, poses[-1]) \
                 and depth > m2_depth - robot.MARKER_REACH_M:
             early = True  # handed back at the gap, before the robot was through
-        contacts += env.sim.contacts_with() > 0
+        log.record(env.sim)
         poses.append(pose)
         reached_m1 |= env.target > 0
         passed |= through_gap(world, pose)
@@ -284,9 +292,11 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
                           late_switch=late, no_path_end=no_path_end, wedged=wedged, gave_up=gave_up,
                           refused=guard is not None and guard.refused)
     counts = {b: sum(n == b for n in names) for b in BEHAVIOURS}
+    c = log.stats()
     row = Trial(mode, trial, world.name, m.door_type, round(float(m.width), 4), bool(m.passable), seed, success,
                 round(env.steps * CONTROL_DT, 1), cause, choose.actions, sum(a != b for a, b in zip(names, names[1:])),
-                reached_m1, passed, int(contacts), *(round(counts[b] * CONTROL_DT, 1) for b in BEHAVIOURS), wedged)
+                reached_m1, passed, log.touching, *(round(counts[b] * CONTROL_DT, 1) for b in BEHAVIOURS), wedged,
+                c.contact_s, c.peak_force_n, c.mean_slip, c.wedged_s, success and c.clean)
     trace = Trace(np.array(poses, np.float32), np.array([BEHAVIOURS.index(n) for n in names], np.uint8))
     return row, trace
 
@@ -414,6 +424,7 @@ def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
             "reached_m1_rate": float(np.mean([r.reached_m1 for r in mine])),
             "mean_switches": float(np.mean([r.switches for r in mine])),
             "mean_contact_steps": float(np.mean([r.contact_steps for r in mine])),
+            "contact": contact_summary(mine),
             "causes": {c: n for c in CAUSES if (n := sum(r.cause == c for r in mine))},
             "behaviour_s": {b: float(np.mean([getattr(r, f"{b}_s") for r in mine])) for b in BEHAVIOURS},
             "door_types": {d: _rate([r for r in passable if r.door_type == d])

@@ -17,6 +17,7 @@ from gapperc.seeds import child_seed
 from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy, sampled_action
 from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.conditions import Condition
+from gapperc.sim.contact_log import ContactLog, contact_summary
 from gapperc.sim.physics import CONTROL_DT
 
 STACKS = ("stack", "go_to_goal")
@@ -42,6 +43,13 @@ class EpisodeResult:
     contact_steps: int
     episode_return: float
     gap_behaviour_steps: int
+    contact_s: float
+    """Time touching walls, jambs, leaves or clutter, s (:class:`~gapperc.sim.contact_log.ContactStats`)."""
+    peak_force_n: float
+    mean_slip: float
+    wedged_s: float
+    clean: bool
+    """A success with at most 0.5 s of contact; False for a failure."""
 
 
 def derived_seed(seed: int, index: int) -> int:
@@ -81,24 +89,26 @@ def run_episode(net, env, episode: int, seed: int, sampled: bool = False) -> Epi
     gen = torch.Generator().manual_seed(s) if sampled else None
     wi = episode % len(env.worlds)
     obs, info = env.reset(seed=s, options={"world_index": wi})
-    trail, contacts, ret, gap_steps = [env.sim.pose2d()[:2]], 0, 0.0, 0
+    trail, log, ret, gap_steps = [env.sim.pose2d()[:2]], ContactLog(), 0.0, 0
     term = trunc = False
     while not (term or trunc):
         obs, r, term, trunc, info = env.step(sampled_action(net, obs, gen) if sampled else greedy_action(net, obs))
         ret += float(r)
-        contacts += env.sim.contacts_with() > 0
+        log.record(env.sim)
         gap_steps += bool(info.get("gap_behaviour", net.kind == "gap_policy"))
         trail.append(env.sim.pose2d()[:2])
     success = bool(info["success"])
     moved = float(np.hypot(*(trail[-1] - trail[max(0, len(trail) - 1 - STUCK_WINDOW)])))
     cause = "success" if success else "tipped" if term else "stuck" if moved < STUCK_M else "timeout"
-    m = env.world.meta
+    m, c = env.world.meta, log.stats()
     return EpisodeResult(episode, env.world.name, m.door_type, float(m.width), s, success, env.steps,
-                         round(env.steps * CONTROL_DT, 1), cause, int(contacts), ret, gap_steps)
+                         round(env.steps * CONTROL_DT, 1), cause, log.touching, ret, gap_steps, c.contact_s,
+                         c.peak_force_n, c.mean_slip, c.wedged_s, success and c.clean)
 
 
 def summarise(results: list[EpisodeResult]) -> dict:
-    """``success_rate``, ``mean_time_s`` (of the successes; None without any), failure causes counted."""
+    """``success_rate``, ``mean_time_s`` (of the successes; None without any), failure causes
+    counted, and :func:`contact_summary`."""
     ok = [r for r in results if r.success]
     causes: dict[str, int] = {}
     for r in results:
@@ -107,7 +117,7 @@ def summarise(results: list[EpisodeResult]) -> dict:
     return {"n_episodes": len(results), "success_rate": len(ok) / len(results) if results else None,
             "mean_time_s": float(np.mean([r.time_s for r in ok])) if ok else None,
             "mean_contact_steps": float(np.mean([r.contact_steps for r in results])) if results else None,
-            "failures": causes}
+            "failures": causes, "contact": contact_summary(results)}
 
 
 _EVAL: dict = {}
@@ -173,6 +183,11 @@ def summary_lines(res: dict) -> list[str]:
              + (f", mean time {mean:.1f} s" if mean is not None else ""),
              "failures: " + (", ".join(f"{c} {m}" for c, m in sorted(res["failures"].items())) or "none")]
     lines.append("by door type: " + ", ".join(f"{t} {sum(v)}/{len(v)}" for t, v in by_door_type(eps).items()))
+    c = res.get("contact") or {}
+    if c:
+        lines.append(f"contact: clean success {c['clean_success_rate']:.1%} (no more than 0.5 s touching), "
+                     f"mean contact {c['mean_contact_s']:.1f} s, wedged {c['mean_wedged_s']:.1f} s, peak force "
+                     f"{c['max_peak_force_n']:.0f} N, mean track slip {c['mean_slip']:.3f} m/s")
     return lines
 
 

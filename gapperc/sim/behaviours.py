@@ -146,8 +146,10 @@ class PathFollow:
     def __post_init__(self):
         self.planner = HybridAStar(self.config)
         self.plan = None
+        self._spin = 0.0
 
     def decide(self, s):
+        spin, self._spin = self._spin, 0.0
         if s.goal is None:
             return Decision(self.name, False, "no goal")
         if math.hypot(*s.goal) < self.config.goal_tolerance:
@@ -160,9 +162,13 @@ class PathFollow:
         if not self.plan.found:
             return Decision(self.name, True, "no contact-free path", np.zeros(2))
         p = self.plan.poses
-        spin = len(p) > 1 and np.hypot(*p[1, :2]) < 1e-6
-        return Decision(self.name, True, "turn on the spot" if spin else f"following a {len(p)}-pose path",
-                        np.array(pursuit(p, self.lookahead)))
+        action = np.array(pursuit(p, self.lookahead))
+        turning = len(p) > 1 and np.hypot(*p[1, :2]) < 1e-6
+        if turning and spin and np.sign(action[1]) != spin:
+            action[1] = -action[1]  # go on turning the way it began: replans that flip sides would dither
+        self._spin = float(np.sign(action[1])) if turning else 0.0
+        return Decision(self.name, True, "turn on the spot" if turning else f"following a {len(p)}-pose path",
+                        action)
 
 
 def pursuit(path: np.ndarray, lookahead: float) -> tuple[float, float]:

@@ -189,16 +189,16 @@ class RobotSim:
         """Number of contacts between the robot and world parts of the given kinds."""
         return self.contact_report(kinds)[0]
 
-    def contact_report(self, kinds: tuple[str, ...] = OBSTACLES) -> tuple[int, float]:
-        """The robot's contacts with world parts of the given kinds now: their number and the largest
-        normal force among them, N."""
+    def contact_report(self, kinds: tuple[str, ...] = OBSTACLES) -> tuple[int, float, float]:
+        """The robot's contacts with world parts of the given kinds now: their number, the sum of
+        their normal forces and the largest of them, N."""
         ids = self._geoms_of.get(kinds)
         if ids is None:
             names = {p.name for p in self.world.parts if p.kind in kinds}
             ids = self._geoms_of[kinds] = frozenset(
                 i for i in range(self.model.ngeom)
                 if mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, i) in names)
-        n, peak, out = 0, 0.0, np.zeros(6)
+        n, total, peak, out = 0, 0.0, 0.0, np.zeros(6)
         bodies = self.model.geom_bodyid
         for i, c in enumerate(self.data.contact[: self.data.ncon]):
             g1, g2 = c.geom1, c.geom2
@@ -206,8 +206,9 @@ class RobotSim:
             if self._base in (b1, b2) and (g2 if b1 == self._base else g1) in ids:
                 n += 1
                 mujoco.mj_contactForce(self.model, self.data, i, out)
+                total += abs(float(out[0]))
                 peak = max(peak, abs(float(out[0])))
-        return n, peak
+        return n, total, peak
 
     def track_slip(self) -> np.ndarray:
         """(2,) each track's commanded speed minus its speed over the ground, m/s (left, right): how
