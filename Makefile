@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: setup demo test test-fast clean
+.PHONY: setup demo test test-fast bench clean
 
 setup: $(STAMP)
 
@@ -27,6 +27,9 @@ test: setup
 test-fast: setup
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -m "not slow and not ray"
+
+bench: setup
+	$(PY) tools/bench_history.py
 
 clean:
 	rm -rf $(DEMO_OUT) .pytest_cache

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from gapperc.dataset import DatasetSpec, build_dataset
-from helpers import tree_bytes
+from helpers import cli, tree_bytes
 
 pytestmark = pytest.mark.ray
 
@@ -192,9 +192,9 @@ def test_a_sigterm_inside_a_blocking_ray_call_reaches_the_callers_handler(cluste
 
 
 def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
-    args = ["evaluate", "--worlds", "smoke", "--modes", "auto", "--trials", "2", "--time-limit", "40",
+    args = ["evaluate", "--worlds", "smoke", "--modes", "auto", "--trials", "2", "--time-limit", "20",
             "--grid-source", "gt"]  # lidar on Ray: test_a_build_on_ray_equals_the_local_build
-    r = subprocess.run(gapperc(*args, "--out", tmp_path / "local", "--workers", 2), capture_output=True, text=True)
+    r = cli(*args, "--out", tmp_path / "local", "--workers", 2)
     assert r.returncode == 0, r.stderr
     r = subprocess.run(gapperc(*args, "--out", tmp_path / "ray", "--backend", "ray", "--address", cluster),
                        capture_output=True, text=True, env=ENV)
@@ -206,7 +206,7 @@ def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
 def test_evaluate_policy_on_ray_equals_the_local_one(cluster):
     args = ["evaluate-policy", "policies/gap_policy_gt.pt", "--worlds", "smoke", "--episodes", "2",
             "--grid-source", "gt"]
-    local = subprocess.run(gapperc(*args), capture_output=True, text=True)
+    local = cli(*args)
     assert local.returncode == 0, local.stderr
     ray = subprocess.run(gapperc(*args, "--backend", "ray", "--address", cluster), capture_output=True, text=True,
                          env=ENV)

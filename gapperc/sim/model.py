@@ -144,14 +144,47 @@ def _quat(rot: np.ndarray) -> np.ndarray:
     return q
 
 
+FLOOR_SLAB_M = 0.02
+"""A convex piece of a free-form mesh whose top is this close to the mesh's lowest point is floor:
+the plane under the robot stands for it."""
+
+
+def _mesh_geoms(world: World, part, p: RobotParams) -> tuple[list[str], list[str]]:
+    """MJCF mesh assets and static geoms of a free-form part: its convex pieces (named
+    ``PART#i``), less the floor slab."""
+    import trimesh
+
+    from gapperc.sim.decompose import convex_pieces
+
+    start, count = part.faces
+    sub = trimesh.Trimesh(world.mesh.vertices, world.mesh.faces[start:start + count], process=False)
+    sub.remove_unreferenced_vertices()
+    ground = float(world.mesh.bounds[0][2])
+    assets, geoms = [], []
+    for k, piece in enumerate(convex_pieces(sub)):
+        if piece.bounds[1][2] <= ground + FLOOR_SLAB_M:
+            continue
+        name = f"{part.name}#{k}"
+        faces = " ".join(map(str, np.ravel(piece.faces)))
+        assets.append(f'<mesh name="{name}" vertex="{_fmt(piece.vertices)}" face="{faces}"/>')
+        geoms.append(f'<geom name="{name}" type="mesh" mesh="{name}" friction="{p.wall_friction} 0.005 0.0001" '
+                     'rgba="0.7 0.7 0.7 1"/>')
+    return assets, geoms
+
+
 def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
-    """MJCF XML of ``world`` (its box parts: static geoms; leaves: hinged bodies) and the robot."""
+    """MJCF XML of ``world`` (its box parts: static geoms; leaves: hinged bodies; a free-form mesh:
+    its convex pieces, :mod:`gapperc.sim.decompose`) and the robot."""
     p = params
     static, leaves = [], []
     floor_sol = f'solref="{p.floor_solref[0]:g} {p.floor_solref[1]:g}" ' if p.floor_solref else ""
+    assets = []
     for i, part in enumerate(world.parts):
         if part.kind == "mesh" or part.size is None:
-            raise ConfigError(f"{world.name}: part {part.name!r} is a free-form mesh; the physics needs box parts")
+            a, g = _mesh_geoms(world, part, p)
+            assets += a
+            static += g
+            continue
         tf = np.asarray(part.transform, float)
         half = np.asarray(part.size) / 2
         fr = p.floor_friction if part.kind in ("floor", "threshold") else p.wall_friction
@@ -180,6 +213,9 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
                 f'rgba="0.6 0.4 0.2 1"/></body>')
         else:
             static.append(geom)
+    if not any(part.kind == "floor" for part in world.parts):  # a free-form scene stands on its lowest point
+        static.append(f'<geom name="floor" type="plane" size="50 50 1" pos="0 0 {world.mesh.bounds[0][2]:.6g}" '
+                      f'{floor_sol}friction="{p.floor_friction} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
     L, W, H = robot.LENGTH_M, robot.WIDTH_M, robot.HEIGHT_M
     r = 0.10
     hull_mass = p.mass * 0.8
@@ -189,6 +225,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
   <option timestep="{p.timestep}" integrator="implicitfast" cone="{p.cone}" impratio="{p.impratio:g}"
           noslip_iterations="{p.noslip_iterations}"/>
   <default><geom condim="3" solref="0.01 1" solimp="{_fmt(p.wall_solimp)}"/></default>
+  <asset>{''.join(assets)}</asset>
   <worldbody>
     {''.join(static)}
     {''.join(leaves)}

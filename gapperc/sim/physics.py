@@ -182,7 +182,7 @@ class RobotSim:
         """(n_leaves,) how far each leaf has swung from its initial angle, rad."""
         return np.array([self.data.qpos[self.model.jnt_qposadr[j]] for j in self.leaf_joints])
 
-    OBSTACLES = ("wall", "jamb", "leaf", "clutter", "lintel")
+    OBSTACLES = ("wall", "jamb", "leaf", "clutter", "lintel", "mesh")
     """The world part kinds a contact with counts as touching (not floor or threshold)."""
 
     def contacts_with(self, kinds: tuple[str, ...] = OBSTACLES) -> int:
@@ -195,9 +195,9 @@ class RobotSim:
         ids = self._geoms_of.get(kinds)
         if ids is None:
             names = {p.name for p in self.world.parts if p.kind in kinds}
-            ids = self._geoms_of[kinds] = frozenset(
+            ids = self._geoms_of[kinds] = frozenset(  # a free-form part's convex pieces are PART#k
                 i for i in range(self.model.ngeom)
-                if mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, i) in names)
+                if (mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, i) or "").split("#")[0] in names)
         n, total, peak, out = 0, 0.0, 0.0, np.zeros(6)
         bodies = self.model.geom_bodyid
         for i, c in enumerate(self.data.contact[: self.data.ncon]):
