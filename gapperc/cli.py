@@ -69,7 +69,8 @@ BACKEND = dict(help="Where the tasks run: local processes, or Ray tasks (pip ins
                     "bytes either way.")
 ADDRESS = dict(help="--backend ray: the cluster's address (host:port of `ray start --head`, or 'auto') [default: "
                     "a local Ray cluster for this run].")
-PHYSICS = dict(help="Robot physics: as modelled, worn tracks, a slippery floor, a heavy high payload.")
+PHYSICS = dict(help="Robot physics: as modelled (traction from the contact), worn tracks, a slippery floor, a "
+                    "heavy high payload, or legacy (the fixed-traction model of every figure before 2026-12-20).")
 DRIVE = dict(help="Command path: as modelled, 0.5 s lag and half the acceleration, 10 % noise.")
 NOISE = dict(help="Lidar noise preset of the lidar grids.")
 ODOMETRY = dict(help="Odometry error preset of the lidar grids.")
@@ -418,6 +419,8 @@ def noise_report(
                                                 "regressor, selector or gap policy; repeat for more) to measure on "
                                                 "each test grid source."),
     ablation: bool = typer.Option(True, help="Roll out each lidar noise source alone and each one off."),
+    physics: Physics = typer.Option(Physics.nominal, **PHYSICS),
+    drive: Drive = typer.Option(Drive.nominal, **DRIVE),
     overwrite: bool = typer.Option(False, help="Replace an earlier report folder."),
 ) -> None:
     """The perception gap: every grid source against ground truth on the same episodes, what each
@@ -434,7 +437,8 @@ def noise_report(
 
         path = run_noise_report(worlds, out, episodes=episodes, max_steps=max_steps, seed=seed,
                                 backend=_backend(backend, workers, address), real=real, models=models or (),
-                                ablation=ablation, overwrite=overwrite, progress=progress)
+                                ablation=ablation, overwrite=overwrite, progress=progress,
+                                condition=_condition(physics, drive, LidarPreset.default, Preset.none, Start.nominal))
     typer.echo(f"wrote {path / 'report.html'}")
 
 

@@ -133,3 +133,21 @@ def test_committed_checkpoints_load_and_predict(name, built):
     assert ((tau >= 0) & (tau <= 1)).all()
     card = path.with_suffix(".md").read_text()
     assert "Made by" in card and "parameters" in card and path.with_suffix(".metrics.json").is_file()
+
+
+def test_a_specs_physics_moves_its_episodes_and_an_unknown_one_is_refused(tmp_path):
+    """The same spec under the contact and the legacy physics: the same starts, other poses (the
+    scripted driver turns slower on the contact model's skid-steer moment)."""
+    from gapperc.dataset.episode import rollout
+    from gapperc.dataset.spec import DatasetSpec
+    from gapperc.world import make_world_set
+    from helpers import refused
+
+    worlds = make_world_set("smoke")
+    poses = {p: rollout(DatasetSpec(grid_sources=("gt",), max_steps=30, physics=p), 0, worlds)["pose"]
+             for p in ("nominal", "legacy")}
+    np.testing.assert_array_equal(poses["nominal"][0], poses["legacy"][0])
+    assert np.abs(poses["nominal"][-1] - poses["legacy"][-1]).max() > 0.01
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[dataset]\nphysics = "icy"\n')
+    refused(cli("build-dataset", bad, "--out", tmp_path / "ds"), "icy")

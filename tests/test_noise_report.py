@@ -36,6 +36,7 @@ def test_numbers_recompute_from_the_reports_own_episodes(report):
     with np.load(report / "episodes.npz") as ep:
         names, states, gt = list(ep["names"]), ep["states"], ep["gt"]
     assert set(names) == set(rep["sources"]) and rep["meta"]["steps"] == len(gt) == 50
+    assert rep["meta"]["condition"]["presets"]["physics"] == "nominal"
     lidar = states[names.index("lidar")] != FREE
     for name, s in zip(names, states):
         r = rep["sources"][name]

@@ -9,6 +9,7 @@ from gapperc.grid import FREE, GRID_SIZE, tau_label
 from gapperc.perception import ground_truth_grids
 from gapperc.seeds import child_seed
 from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
+from gapperc.sim.physics import DRIVE_PRESETS, PHYSICS_PRESETS
 from gapperc.sim.grid_source import LidarGridSource, make_noise_model
 from gapperc.sim.labels import aux_labels
 from gapperc.sim.scripted import Context, scripted_gap
@@ -66,10 +67,12 @@ def rollout(spec: DatasetSpec, index: int, worlds, lidar_setup: dict | None = No
     setup = {"noise": spec.noise, "odometry": spec.odometry, **(lidar_setup or {})}
     source = LidarGridSource(**setup, seed=seed) if lidar else "gt"
     stack = "stack" if spec.driver == "stack" else "go_to_goal"
+    kw = dict(worlds=worlds, grid_source=source, max_steps=spec.max_steps, physics=PHYSICS_PRESETS[spec.physics],
+              drive=DRIVE_PRESETS[spec.drive])
     if spec.env == "selection":
-        env = BehaviourSelectionEnv(worlds=worlds, grid_source=source, behaviour_stack=stack, max_steps=spec.max_steps)
+        env = BehaviourSelectionEnv(**kw, behaviour_stack=stack)
     else:
-        env = GapBehaviourEnv(worlds=worlds, grid_source=source, max_steps=spec.max_steps)
+        env = GapBehaviourEnv(**kw)
     obs, info = env.reset(seed=seed, options={"world_index": wi})
     noisy = make_noise_model(spec.noise_model).episode(env.sim.pose2d()) if "gt+noise" in spec.grid_sources else None
     rows: dict[str, list] = {k: [] for k in FIELDS}

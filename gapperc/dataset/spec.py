@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from gapperc.choices import GRID_SOURCES
+from gapperc.choices import GRID_SOURCES, Drive, Physics, values
 from gapperc.config import build_config, check_fields
 from gapperc.errors import ConfigError
 from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESET_NAMES
@@ -34,6 +34,11 @@ class DatasetSpec:
     noise: str = "default"
     """Lidar noise preset of the lidar grids."""
     odometry: str = "none"
+    physics: str = "nominal"
+    """The robot's physics preset (``gapperc/sim/physics.py``; ``legacy``: the fixed-traction model
+    every dataset before 2026-12-20 was rolled out under)."""
+    drive: str = "nominal"
+    """How commands reach the tracks (``DRIVE_PRESETS``)."""
     noise_model: str = "default"
     """The ``gt+noise`` grids' corruption: ``default`` (the fitted model shipped with gapperc),
     ``handset`` (the first, hand-set one) or the path of a ``gapperc fit-noise`` model."""
@@ -56,6 +61,9 @@ class DatasetSpec:
         if self.noise not in PRESET_NAMES or self.odometry not in ODOMETRY_PRESETS:
             raise ConfigError(f"noise must be one of {', '.join(PRESET_NAMES)} and odometry one of "
                               f"{', '.join(ODOMETRY_PRESETS)}, got {self.noise!r} and {self.odometry!r}")
+        if self.physics not in values(Physics) or self.drive not in values(Drive):
+            raise ConfigError(f"physics must be one of {', '.join(values(Physics))} and drive one of "
+                              f"{', '.join(values(Drive))}, got {self.physics!r} and {self.drive!r}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.bags:

@@ -28,6 +28,7 @@ from gapperc.perception.metrics import BANDS_M, gap_coordinates, read_gap, score
 from gapperc.evaluate.page import html_table, png_img
 from gapperc.evaluate.sim_to_real import RANGE_BANDS_M
 from gapperc.sensors import NoiseConfig, OdometryNoise, SensorConfig, odometry_preset, preset
+from gapperc.sim.conditions import Condition
 from gapperc.sim.grid_source import HandSetCorruption
 from gapperc.sim.noise_model import default_noise_model
 
@@ -190,7 +191,7 @@ def score_sources(sources: dict[str, np.ndarray], gt: np.ndarray, poses: np.ndar
 
 
 def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed: int, backend: Backend,
-            ablation: bool = True, progress=None) -> dict:
+            ablation: bool = True, progress=None, physics: str = "nominal", drive: str = "nominal") -> dict:
     """Roll the episodes out under every lidar variant (and, with ``ablation``, every source of
     :func:`ablation_setups`; a setup two names share is rolled out once) and draw the gt+noise
     sources along them: ``{"sources": {name: (N, 80, 80) states}, "ablation": {name: states},
@@ -203,7 +204,7 @@ def collect(worlds_name: str, worlds: list, episodes: int, max_steps: int, seed:
         if setup not in unique:
             unique.append(setup)
     spec = DatasetSpec(world_set=str(worlds_name), episodes=episodes, grid_sources=("gt", "lidar"), three_state=True,
-                       max_steps=max_steps, seed=seed)
+                       max_steps=max_steps, seed=seed, physics=physics, drive=drive)
     rolled = []
     for setup in unique:
         eps: list = [None] * episodes
@@ -298,11 +299,12 @@ def load_models(paths: list) -> list[dict]:
     return out
 
 
-def model_table(models: list[dict], data: dict, worlds, episodes: int, backend: Backend) -> dict:
+def model_table(models: list[dict], data: dict, worlds, episodes: int, backend: Backend,
+                condition: Condition = Condition()) -> dict:
     """Each model of :func:`load_models` on each test grid source. An offline model is scored on the
     report's own steps, with the grid each source gives the policy (τ accuracy, width error, ...);
     a PPO policy is rolled out ``episodes`` times on each of the environments' grid sources
-    (``evaluate-policy --seed`` :data:`POLICY_SEED`)."""
+    (``evaluate-policy --seed`` :data:`POLICY_SEED`) under ``condition``'s physics and drive."""
     from gapperc.learn.offline import evaluate
     from gapperc.learn.policy_eval import evaluate_policy
 
@@ -314,7 +316,7 @@ def model_table(models: list[dict], data: dict, worlds, episodes: int, backend: 
             test = {}
             for env_source, name in POLICY_SOURCES.items():
                 res = evaluate_policy(m["path"], worlds=worlds, grid_source=env_source, episodes=episodes,
-                                      seed=POLICY_SEED, backend=backend)
+                                      seed=POLICY_SEED, backend=backend, condition=condition)
                 test[name] = {k: v for k, v in res.items()
                               if k not in ("episodes", "checkpoint", "grid_source", "kind")}
         out[m["path"]] = {"kind": m["kind"], "trained_on": m["trained_on"], "test": test}
@@ -491,14 +493,20 @@ def real_panel(real: dict | None) -> str:
 
 def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None = None, max_steps: int = 150,
                      seed: int = 3, backend: Backend | None = None, real=None, models=(), ablation: bool = True,
-                     overwrite: bool = False, progress=None) -> Path:
+                     overwrite: bool = False, progress=None, condition: Condition = Condition()) -> Path:
     """Roll out, score and write ``out/`` (report.html, report.json, episodes.npz). With ``real`` (a
     recording's bag paths) the recording's twin and the fitted preset are compared and written too
     (``out/twin/``, ``out/real-MODEL.json``, e.g. ``real-vlp16.json``); ``models`` (checkpoints) fill the model table;
-    ``ablation`` rolls out each noise source alone and each one off."""
+    ``ablation`` rolls out each noise source alone and each one off. ``condition``'s physics and
+    drive move the robot in every episode and every model's rollouts (its lidar noise and
+    odometry are the report's own variants; its start, the episodes')."""
     from gapperc.files import atomic_output, claim_output, write_json, write_text
     from gapperc.world import SETS, load_world_set, make_world_set
 
+    if (condition.noise, condition.odometry, condition.start) != (Condition().noise, Condition().odometry,
+                                                                   Condition().start):
+        raise ConfigError("noise-report rolls out every lidar noise and odometry preset itself and starts where "
+                          "its episodes do: give it --physics and --drive only")
     real = [Path(p) for p in real] if real else None
     out = claim_output(out, inputs=[*(real or ()), *models, worlds_name], overwrite=overwrite, folder=True,
                        what="report folder")
@@ -513,7 +521,8 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     worlds = make_world_set(worlds_name) if worlds_name in SETS else load_world_set(worlds_name)
     episodes = episodes or len(worlds)
     backend = backend or Backend()
-    data = collect(worlds_name, worlds, episodes, max_steps, seed, backend, ablation=ablation, progress=progress)
+    data = collect(worlds_name, worlds, episodes, max_steps, seed, backend, ablation=ablation, progress=progress,
+                   physics=condition.physics, drive=condition.drive)
     metas = [worlds[int(w)].meta for w in data["world"]]
     sources, gt, poses = data["sources"], data["gt"], data["pose"].astype(float)
     scored = score_sources(sources, gt, poses, metas)
@@ -523,12 +532,12 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     report = {"meta": {"worlds": worlds_name, "episodes": episodes, "steps": int(len(gt)), "max_steps": max_steps,
                        "seed": seed, "episode_seeds": seeds, "policy_seed": POLICY_SEED,
                        "lidar_variants": {k: {"noise": v[0], "odometry": v[1]} for k, v in LIDAR_VARIANTS.items()},
-                       "noise_model": default_noise_model().source},
+                       "noise_model": default_noise_model().source, "condition": condition.record()},
               "goal": {"gt_vs_lidar": plain, "calibrated_vs_lidar": cal, "ratio": _div(cal, plain)},
               "sources": scored,
               "ablation": ({**score_ablation(data["ablation"], gt, poses, metas),
                             "setups": {k: asdict(v) for k, v in data["setups"].items()}} if ablation else None),
-              "models": model_table(loaded, data, worlds, episodes, backend),
+              "models": model_table(loaded, data, worlds, episodes, backend, condition),
               "real": real_section}
     with atomic_output(out, folder=True) as tmp:
         write_json(tmp / "report.json", report)
