@@ -106,12 +106,13 @@ def test_turning_on_the_spot_draws_the_traction_the_skid_steer_moment_predicts(p
     sim = RobotSim(box_world([]), p)
     sim.reset((0.0, 0.0, 0.0))
     drive(sim, 0.0, 1.0, 3.0)
-    rates, forces = [], []
+    rates, forces, loads = [], [], []
     for _ in range(10):
         sim.step(0.0, 1.0)
         rates.append(sim.robot_state()[6])
         forces.append(sim.data.actuator_force[:2].copy())
-    load = sim.track_loads().sum()
+        loads.append(sim.track_loads().sum())
+    load = float(np.mean(loads))  # one step's mean still wanders by about 10 %
     ends = np.hypot(robot.LENGTH_M / 2 - 0.1, robot.WIDTH_M / 2 - 0.1)  # the sprockets' floor contacts
     moment = p.turn_scale * p.mu_lat * load * p.track_length / 4 + p.floor_friction * load * ends
     assert load == pytest.approx(9.81 * float(sim.model.body_subtreemass[sim._base]), rel=0.05)

@@ -76,7 +76,7 @@ class RobotSim:
         self._load = self.model.sensor_adr[self.model.sensor("load_left").id]
         self._base = self.model.body("base_link").id
         self._geoms_of: dict[tuple[str, ...], frozenset[int]] = {}
-        self._static_load = np.full(2, float(self.model.body_subtreemass[self.model.body("base_link").id]) * 9.81 / 2)
+        self._static_load = np.full(2, float(self.model.body_subtreemass[self._base]) * 9.81 / 2)
         self._load_mean = self._static_load
         if params.contact_traction:
             self._apply_limits(self._static_load)
@@ -98,8 +98,7 @@ class RobotSim:
         q = self.data.qpos
         q[self._qadr:self._qadr + 7] = [x, y, 0.0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         mujoco.mj_forward(self.model, self.data)
-        # until a step has measured it: the resting load, shared
-        self._load_mean = np.full(2, self.data.sensordata[self._load:self._load + 2].sum() / 2)
+        self._load_mean = None  # until a step has measured it: see _resting_load
         self._pose = None
         self.ref[:] = 0.0
         self.time = 0.0
@@ -117,7 +116,7 @@ class RobotSim:
         self.data.ctrl[:3] = [ref[0] - ref[1] * half, ref[0] + ref[1] * half, 0.0]
         self._prev = self.pose6()
         if self.params.contact_traction:
-            self._apply_limits(self._load_mean)
+            self._apply_limits(self.track_loads())
             self._load_mean = self._step_measuring_load()
         else:
             mujoco.mj_step(self.model, self.data, nstep=self._nsub)
@@ -131,7 +130,16 @@ class RobotSim:
         model, which does not use it, reads the sensors at the last physics step."""
         if not self.params.contact_traction:
             return self.data.sensordata[self._load:self._load + 2].copy()
+        if self._load_mean is None:
+            return self._resting_load()
         return self._load_mean.copy()
+
+    def _resting_load(self) -> np.ndarray:
+        """Before the first step: the weight, shared, if anything is under the tracks now, else
+        nothing (a first solve from rest reports only part of the weight)."""
+        mujoco.mj_forward(self.model, self.data)
+        touching = self.data.sensordata[self._load:self._load + 2].sum() > 0
+        return self._static_load.copy() if touching else np.zeros(2)
 
     def _step_measuring_load(self) -> np.ndarray:
         """One control step of physics steps; the mean of the two load sensors over them, N."""
