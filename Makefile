@@ -22,11 +22,11 @@ demo: setup
 
 test: setup
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 test-fast: setup
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q -m "not slow and not ray"
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow and not ray"
 
 bench: setup
 	$(PY) tools/bench_history.py
