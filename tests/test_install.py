@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def dev_only_modules() -> list[str]:
     """Import names of the ``[dev]`` extra's packages that the runtime dependencies do not bring."""
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    names = {"pytest": "pytest", "pytest-timeout": "pytest_timeout", "embreex": "embreex",
+    names = {"pytest": "pytest", "pytest-timeout": "pytest_timeout", "pytest-xdist": "xdist", "embreex": "embreex",
              "mcap-ros2-support": "mcap_ros2", "pyoctomap": "pyoctomap",
              "rtree": "rtree", "ruff": "ruff"}
     dev = [re.split(r"[<>=\[ ]", d)[0] for d in meta["optional-dependencies"]["dev"]]
