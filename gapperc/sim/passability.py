@@ -48,3 +48,11 @@ def attempt_gap(world: World, *, seed: int = 0, max_steps: int = 300, start=None
 def success_rate(worlds: list[World], *, seed: int = 0, max_steps: int = 300) -> float:
     """Fraction of ``worlds`` the scripted behaviour passes, one attempt each."""
     return float(np.mean([attempt_gap(w, seed=seed + i, max_steps=max_steps).success for i, w in enumerate(worlds)]))
+
+
+def certify(world: World, *, max_steps: int = 300) -> bool:
+    """Whether the privileged scripted gap behaviour, started on the gap's axis 1.5 m before m2 and
+    facing it, drives the robot through in the physics (pushing leaves as it must). A world it
+    fails is not proven impassable: a cleverer manoeuvre may pass it."""
+    start = robot.start_pose(world.meta.markers, world.meta.normal, marker=GAP_ENTRY)
+    return world.meta.passable and attempt_gap(world, start=start, max_steps=max_steps).success

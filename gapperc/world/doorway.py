@@ -46,6 +46,23 @@ class DoorwayConfig:
     clutter_clearance: float = 2.0
     room_x: tuple[float, float] = (-10.0, 8.0)
     room_y: tuple[float, float] = (-6.0, 6.0)
+    side_obstacle_p: float = 0.0
+    """Chance of a side wall's return or a piece of furniture against the entrance face beside the
+    opening (buildings; 0 in the paper's worlds)."""
+    side_gap: tuple[float, float] = (0.05, 0.30)
+    """Clear distance from the opening's edge to that obstacle, m."""
+    side_depth: tuple[float, float] = (0.3, 0.9)
+    """How far it reaches out from the wall, m."""
+    architrave_p: float = 0.0
+    """Chance of architraves (trims standing proud of the entrance face round the opening) and door
+    stops (strips inside it, behind where the leaf closes)."""
+    architrave: tuple[float, float] = (0.015, 0.03)
+    """How far the trims stand proud of the face, m (each 7 cm wide)."""
+    door_stop: tuple[float, float] = (0.01, 0.02)
+    """How far the stops stand into the opening, m; the clear width between them is ``width``."""
+    one_leaf_shut_p: float = 0.0
+    """Chance that a double door has one leaf shut: the opening is twice ``width`` and the gap is
+    its open half."""
     marker_offset: float = robot.LENGTH_M / 2
     """m2 (m3) lies this far before (after) the wall's entrance (exit) face, on the gap's axis."""
     marker_spacing: float = 1.5
@@ -95,6 +112,47 @@ def _leaf(name, hinge, length, thickness, height, closed_dir, angle, z0):
     return name, "leaf", size, tf, 0.6, ((hinge[0], hinge[1], z0), (0.0, 0.0, 1.0), float(sign * angle))
 
 
+def _building_features(c: DoorwayConfig, seed: int, dtype: str) -> dict:
+    """What a building adds to this doorway, drawn from a stream of its own so that worlds without
+    any of it keep every draw they had: ``door_stop`` and ``architrave`` (m), ``shut_leaf`` (left
+    or right: a double door's leaf bolted shut), ``side`` (the obstacle's side, gap, depth,
+    width, height, kind)."""
+    if not (c.side_obstacle_p or c.architrave_p or c.one_leaf_shut_p):
+        return {}
+    f = np.random.default_rng([seed, 8])
+    out: dict = {}
+    if f.random() < c.architrave_p:
+        out.update(door_stop=float(f.uniform(*c.door_stop)), architrave=float(f.uniform(*c.architrave)))
+    if dtype == "double" and f.random() < c.one_leaf_shut_p:
+        out["shut_leaf"] = "left" if f.random() < 0.5 else "right"
+    if f.random() < c.side_obstacle_p:
+        wall = bool(f.random() < 0.5)
+        out["side"] = ("left" if f.random() < 0.5 else "right", float(f.uniform(*c.side_gap)),
+                       float(f.uniform(*c.side_depth)), float(f.uniform(0.4, 1.0)),
+                       c.wall_height if wall else float(f.uniform(0.7, 1.2)), "wall" if wall else "clutter")
+    return out
+
+
+def _building_boxes(b: dict, t: float, yl: float, yr: float, hd: float, H: float) -> list:
+    """The boxes of :func:`_building_features`' draws, for a wall of thickness ``t`` with its hole
+    between ``yr`` and ``yl`` up to ``hd``."""
+    boxes = []
+    if "door_stop" in b:
+        s, a, w = b["door_stop"], b["architrave"], 0.07
+        boxes += [_box("stop_left", "jamb", (t / 2 - 0.03, yl - s, 0), (t / 2, yl, hd), 0.7),
+                  _box("stop_right", "jamb", (t / 2 - 0.03, yr, 0), (t / 2, yr + s, hd), 0.7),
+                  _box("architrave_left", "jamb", (-t / 2 - a, yl, 0), (-t / 2, yl + w, hd + w), 0.7),
+                  _box("architrave_right", "jamb", (-t / 2 - a, yr - w, 0), (-t / 2, yr, hd + w), 0.7),
+                  _box("architrave_top", "jamb", (-t / 2 - a, yr, hd), (-t / 2, yl, hd + w), 0.7)]
+    if "side" in b:
+        side, gap, depth, width, height, kind = b["side"]
+        trim = b.get("architrave", 0.0) and 0.07
+        y0, y1 = ((yl + trim + gap, yl + trim + gap + width) if side == "left" else
+                  (yr - trim - gap - width, yr - trim - gap))
+        boxes.append(_box("side_obstacle", kind, (-t / 2 - depth, y0, 0), (-t / 2, y1, height), 0.8))
+    return boxes
+
+
 def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_type: str | None = None,
                  name: str | None = None) -> World:
     """Generate one doorway world, a pure function of ``config`` and ``seed``.
@@ -110,7 +168,9 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
     t = float(rng.uniform(*c.wall_thickness))
     yc = float(rng.uniform(*c.gap_offset))
     prot = float(rng.uniform(*c.frame_protrusion)) if dtype == "frame" else 0.0
-    hole = width + 2 * prot
+    b = _building_features(c, seed, dtype)
+    stop = b.get("door_stop", 0.0)
+    hole = (2 * width if "shut_leaf" in b else width) + 2 * prot + 2 * stop
     (x0, x1), (y0, y1) = c.room_x, c.room_y
     H, hd, wt = c.wall_height, c.door_height, 0.15
     yl, yr = yc + hole / 2, yc - hole / 2  # left (+y) and right (-y) edges of the wall's hole
@@ -147,10 +207,23 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
             params.update(leaf_angle=a, hinge_side="left" if left else "right")
         else:
             a1, a2 = (float(np.deg2rad(rng.uniform(*c.leaf_angle_deg))) for _ in range(2))
-            boxes.append(_leaf("leaf_left", (t / 2, yl), hole / 2, lt, hd - 0.01, -1, a1, 0.01))
-            boxes.append(_leaf("leaf_right", (t / 2, yr), hole / 2, lt, hd - 0.01, +1, a2, 0.01))
-            params.update(leaf_angles=[a1, a2])
+            shut = b.get("shut_leaf")
+            if shut == "left":  # bolted shut across its half of the opening: part of the wall
+                boxes.append(_box("leaf_left", "wall", (t / 2, yl - hole / 2, 0.01), (t / 2 + lt, yl, hd), 0.6))
+            else:
+                boxes.append(_leaf("leaf_left", (t / 2, yl), hole / 2, lt, hd - 0.01, -1, a1, 0.01))
+            if shut == "right":
+                boxes.append(_box("leaf_right", "wall", (t / 2, yr, 0.01), (t / 2 + lt, yr + hole / 2, hd), 0.6))
+            else:
+                boxes.append(_leaf("leaf_right", (t / 2, yr), hole / 2, lt, hd - 0.01, +1, a2, 0.01))
+            params.update(leaf_angles=[0.0 if shut == "left" else a1, 0.0 if shut == "right" else a2])
 
+    boxes += _building_boxes(b, t, yl, yr, hd, H)
+    if "shut_leaf" in b:  # the gap: the open half, between the shut leaf's edge and the far stop
+        yc += (-1 if b["shut_leaf"] == "left" else 1) * (hole / 4 - stop / 2)
+    params.update({k: v for k, v in b.items() if k != "side"})
+    if "side" in b:
+        params["side_obstacle"] = dict(zip(("side", "gap", "depth", "width", "height", "kind"), b["side"]))
     n_clutter = int(rng.integers(c.clutter[0], c.clutter[1] + 1))
     placed = 0
     for _ in range(50 * n_clutter):

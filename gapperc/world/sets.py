@@ -1,8 +1,9 @@
 """Named world sets, each from its own seed stream: ``train`` (98, as in the paper); ``val`` (30) for
 everything done while developing (training curves, choosing a run); ``test`` (30 unseen) only for
 the figures reported; ``benchmark`` (100: every door type in turn, 0.80–0.85 m) for the headline
-figures; ``smoke`` (3); and two beyond the paper: ``narrow`` (20 gaps of 0.70–0.77 m, too narrow to
-pass) and ``sweep`` (18 gaps from 0.78 to 0.95 m, evenly spaced)."""
+figures; ``smoke`` (3); and three beyond the paper: ``narrow`` (20 gaps of 0.70–0.77 m, too narrow
+to pass), ``sweep`` (18 gaps from 0.78 to 0.95 m, evenly spaced) and ``building`` (100 doorways as
+buildings have them, :data:`BUILDING`)."""
 from __future__ import annotations
 
 import numpy as np
@@ -21,7 +22,13 @@ SETS = {
     "sweep": (18, 20210005, None, (0.78, 0.95)),
     "val": (30, 20210006, None, None),
     "benchmark": (100, 20210007, tuple(DOOR_TYPES[i % len(DOOR_TYPES)] for i in range(100)), (0.80, 0.85)),
+    "building": (100, 20210008, tuple(DOOR_TYPES[i % len(DOOR_TYPES)] for i in range(100)), (0.80, 0.85)),
 }
+BUILDING = dict(leaf_angle_deg=(60.0, 150.0), side_obstacle_p=0.5, architrave_p=0.5, one_leaf_shut_p=0.5)
+"""What the ``building`` set adds to the generator's doorways: leaves open only 60–150° (partly in
+the way), a side wall or furniture 5–30 cm beside the opening (half of them), architraves and door
+stops (half), and double doors with one leaf bolted shut (half of them)."""
+SET_CONFIG = {"building": BUILDING}
 EVEN_WIDTHS = {"sweep"}
 """Sets whose widths are spaced evenly over their range instead of drawn."""
 
@@ -36,6 +43,7 @@ def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[W
     if name not in SETS:
         raise WorldError(f"unknown world set {name!r}; known: {', '.join(SETS)}")
     count, stream, types, widths = SETS[name]
+    config = config.replace(**SET_CONFIG.get(name, {}))
     if widths is None:
         configs = [config] * count
     elif name in EVEN_WIDTHS:

@@ -1,0 +1,96 @@
+"""The ``building`` world set: door stops, architraves, a leaf bolted shut and obstacles beside the
+opening, each where its parameters say, measured with rays cast across the doorway (open3d); the
+paper's worlds unchanged; the privileged behaviour gets through."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gapperc.world import DoorwayConfig, make_doorway, make_world_set
+from gapperc.world.io import mesh_digest
+from gapperc.world.measure import raycasting_scene
+
+ALL = DoorwayConfig(leaf_angle_deg=(60.0, 150.0), side_obstacle_p=1.0, architrave_p=1.0, one_leaf_shut_p=1.0)
+
+
+def cast(world, origins, directions) -> np.ndarray:
+    """Distances to the first hit of rays (n, 3) from ``origins`` along unit ``directions``."""
+    import open3d as o3d
+
+    rays = np.hstack([np.asarray(origins, np.float32), np.asarray(directions, np.float32)])
+    return raycasting_scene(world).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+
+
+def clear_span(world, x: float, y: float, z: float = 1.0) -> tuple[float, float]:
+    """From (x, y, z), the free span along y: how far to the first surface towards -y and +y."""
+    d = cast(world, [(x, y, z), (x, y, z)], [(0, -1, 0), (0, 1, 0)])
+    return y - float(d[0]), y + float(d[1])
+
+
+def test_worlds_without_building_features_keep_every_draw():
+    for seed in range(6):
+        plain = make_doorway(DoorwayConfig(), seed=seed)
+        off = make_doorway(DoorwayConfig(side_obstacle_p=0.0, architrave_p=0.0, one_leaf_shut_p=0.0), seed=seed)
+        assert mesh_digest(plain.mesh) == mesh_digest(off.mesh) and plain.meta == off.meta
+
+
+@pytest.mark.parametrize("door_type", ["plain", "double"])
+def test_door_stops_leave_the_clear_width_and_architraves_stand_proud(door_type):
+    """Level with the stops the opening is ``width`` clear (a double door with a leaf shut: twice
+    that, the whole opening); mid-wall it is wider by the stops; the architrave stands proud."""
+    w = make_doorway(ALL, seed=3, door_type=door_type)
+    m = w.meta
+    p, t, yc = m.params, m.wall_thickness, m.gap_centre[1]
+    halves = 2 if "shut_leaf" in p else 1
+    lo, hi = clear_span(w, t / 2 - 0.015, yc)  # level with the stops, behind where a leaf closes
+    assert hi - lo == pytest.approx(halves * m.width, abs=2e-3)
+    lo_mid, hi_mid = clear_span(w, 0.0, yc)  # mid-wall: the stops are not there
+    assert hi_mid - lo_mid == pytest.approx(p["hole_width"], abs=2e-3)
+    assert p["hole_width"] == pytest.approx(halves * m.width + 2 * p["door_stop"])
+    face = cast(w, [(-1.0, hi_mid + 0.03, 1.0)], [(1, 0, 0)])[0]  # onto the left architrave
+    assert 1.0 - face == pytest.approx(t / 2 + p["architrave"], abs=2e-3)
+
+
+def test_a_leaf_bolted_shut_blocks_its_half_and_the_gap_is_the_other():
+    """The narrowest clear width of the open half, from the shut leaf's free edge to the stop on the
+    far jamb, is ``width``, and the gap's centre is its middle."""
+    w = make_doorway(ALL, seed=3, door_type="double")
+    m, p = w.meta, w.meta.params
+    t, yc = m.wall_thickness, m.gap_centre[1]
+    towards = 1.0 if p["shut_leaf"] == "left" else -1.0  # the shut leaf's side (left: +y)
+    to_leaf = cast(w, [(t / 2 + 0.02, yc, 1.0)], [(0, towards, 0)])[0]  # in the leaf's thickness
+    to_stop = cast(w, [(t / 2 - 0.015, yc, 1.0)], [(0, -towards, 0)])[0]  # level with the stops
+    assert to_leaf + to_stop == pytest.approx(m.width, abs=2e-3)
+    assert to_leaf == pytest.approx(to_stop, abs=2e-3)
+    shut = next(part for part in w.parts if part.name == f"leaf_{p['shut_leaf']}")
+    assert shut.kind == "wall"  # bolted: the physics cannot push it
+    other = next(part for part in w.parts if part.name != shut.name and part.name.startswith("leaf_"))
+    assert other.kind == "leaf"
+
+
+def test_the_side_obstacle_stands_its_gap_beside_the_opening_against_the_face():
+    w = make_doorway(ALL, seed=5, door_type="plain")
+    m, s = w.meta, w.meta.params["side_obstacle"]
+    x = -m.wall_thickness / 2 - s["depth"] / 2  # before the wall, through the obstacle's depth
+    lo, hi = clear_span(w, x, m.gap_centre[1], z=0.3)
+    edge = m.params["hole_width"] / 2 + 0.07 + s["gap"]  # the opening's edge, the architrave, then the gap
+    assert (hi if s["side"] == "left" else -lo) - (m.gap_centre[1] if s["side"] == "left" else -m.gap_centre[1]) \
+        == pytest.approx(edge, abs=3e-3)
+    front = cast(w, [(-3.0, m.gap_centre[1] + (1 if s["side"] == "left" else -1) * (edge + 0.05), 0.3)],
+                 [(1, 0, 0)])[0]
+    assert -3.0 + front == pytest.approx(-m.wall_thickness / 2 - s["depth"], abs=2e-3)
+
+
+@pytest.mark.slow
+def test_the_building_set_has_every_feature_and_its_doorways_are_certified_passable():
+    from gapperc.sim.passability import certify
+
+    worlds = make_world_set("building")
+    assert len(worlds) == 100 and {w.meta.door_type for w in worlds} == {"plain", "single", "double", "frame",
+                                                                          "threshold"}
+    params = [w.meta.params for w in worlds]
+    assert all(any(k in p for p in params) for k in ("door_stop", "shut_leaf", "side_obstacle"))
+    assert any(w.meta.door_type == "single" and w.meta.params["leaf_angle"] < np.pi / 2 for w in worlds)
+    assert all(0.80 <= w.meta.width <= 0.85 and w.meta.passable for w in worlds)
+    assert all(certify(w) for w in worlds[:10])
+    assert not certify(make_doorway(DoorwayConfig(width=(0.74, 0.74)), seed=1, door_type="plain"))
