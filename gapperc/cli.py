@@ -100,8 +100,9 @@ def _backend(kind: BackendKind, workers: int, address: Optional[str]):
 @guarded
 def make_world(
     out: Path = typer.Option(..., "--out", help="Output folder of the world set (written atomically)."),
-    set_name: Optional[str] = typer.Option(None, "--set", help="Named world set: train (98), test (30), smoke "
-                                                               "(3), narrow (20 impassable), sweep (18, 0.78-0.95 m)."),
+    set_name: Optional[str] = typer.Option(None, "--set", help="Named world set: train (98), val (30), test (30), "
+                                           "benchmark (100), building (100), smoke (3), narrow (20 impassable), "
+                                           "sweep (18, 0.78-0.95 m)."),
     seed: int = typer.Option(0, min=0, help="Seed of a custom world (or of the first of --count custom worlds)."),
     count: int = typer.Option(1, min=1, help="Number of custom worlds, seeds seed..seed+count-1."),
     door_type: Optional[str] = typer.Option(None, help="Force a door type: plain, single, double, frame, threshold."),
