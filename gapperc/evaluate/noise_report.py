@@ -503,8 +503,7 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     from gapperc.files import atomic_output, claim_output, write_json, write_text
     from gapperc.world import SETS, load_world_set, make_world_set
 
-    if (condition.noise, condition.odometry, condition.start) != (Condition().noise, Condition().odometry,
-                                                                   Condition().start):
+    if condition != Condition(physics=condition.physics, drive=condition.drive):
         raise ConfigError("noise-report rolls out every lidar noise and odometry preset itself and starts where "
                           "its episodes do: give it --physics and --drive only")
     real = [Path(p) for p in real] if real else None

@@ -115,8 +115,8 @@ def _leaf(name, hinge, length, thickness, height, closed_dir, angle, z0):
 def _building_features(c: DoorwayConfig, seed: int, dtype: str) -> dict:
     """What a building adds to this doorway, drawn from a stream of its own so that worlds without
     any of it keep every draw they had: ``door_stop`` and ``architrave`` (m), ``shut_leaf`` (left
-    or right: a double door's leaf bolted shut), ``side`` (the obstacle's side, gap, depth,
-    width, height, kind)."""
+    or right: a double door's leaf bolted shut), ``side_obstacle`` (its side, gap, depth, width,
+    height and kind)."""
     if not (c.side_obstacle_p or c.architrave_p or c.one_leaf_shut_p):
         return {}
     f = np.random.default_rng([seed, 8])
@@ -127,29 +127,34 @@ def _building_features(c: DoorwayConfig, seed: int, dtype: str) -> dict:
         out["shut_leaf"] = "left" if f.random() < 0.5 else "right"
     if f.random() < c.side_obstacle_p:
         wall = bool(f.random() < 0.5)
-        out["side"] = ("left" if f.random() < 0.5 else "right", float(f.uniform(*c.side_gap)),
-                       float(f.uniform(*c.side_depth)), float(f.uniform(0.4, 1.0)),
-                       c.wall_height if wall else float(f.uniform(0.7, 1.2)), "wall" if wall else "clutter")
+        out["side_obstacle"] = dict(side="left" if f.random() < 0.5 else "right", gap=float(f.uniform(*c.side_gap)),
+                                    depth=float(f.uniform(*c.side_depth)), width=float(f.uniform(0.4, 1.0)),
+                                    height=c.wall_height if wall else float(f.uniform(0.7, 1.2)),
+                                    kind="wall" if wall else "clutter")
     return out
 
 
-def _building_boxes(b: dict, t: float, yl: float, yr: float, hd: float, H: float) -> list:
+ARCHITRAVE_WIDTH = 0.07
+"""Width of an architrave's trim on the wall's face, m."""
+
+
+def _building_boxes(b: dict, t: float, yl: float, yr: float, hd: float) -> list:
     """The boxes of :func:`_building_features`' draws, for a wall of thickness ``t`` with its hole
     between ``yr`` and ``yl`` up to ``hd``."""
     boxes = []
     if "door_stop" in b:
-        s, a, w = b["door_stop"], b["architrave"], 0.07
+        s, a, w = b["door_stop"], b["architrave"], ARCHITRAVE_WIDTH
         boxes += [_box("stop_left", "jamb", (t / 2 - 0.03, yl - s, 0), (t / 2, yl, hd), 0.7),
                   _box("stop_right", "jamb", (t / 2 - 0.03, yr, 0), (t / 2, yr + s, hd), 0.7),
                   _box("architrave_left", "jamb", (-t / 2 - a, yl, 0), (-t / 2, yl + w, hd + w), 0.7),
                   _box("architrave_right", "jamb", (-t / 2 - a, yr - w, 0), (-t / 2, yr, hd + w), 0.7),
                   _box("architrave_top", "jamb", (-t / 2 - a, yr, hd), (-t / 2, yl, hd + w), 0.7)]
-    if "side" in b:
-        side, gap, depth, width, height, kind = b["side"]
-        trim = b.get("architrave", 0.0) and 0.07
-        y0, y1 = ((yl + trim + gap, yl + trim + gap + width) if side == "left" else
-                  (yr - trim - gap - width, yr - trim - gap))
-        boxes.append(_box("side_obstacle", kind, (-t / 2 - depth, y0, 0), (-t / 2, y1, height), 0.8))
+    if "side_obstacle" in b:
+        o = b["side_obstacle"]
+        inner = (ARCHITRAVE_WIDTH if "architrave" in b else 0.0) + o["gap"]  # from the opening's edge
+        y0, y1 = ((yl + inner, yl + inner + o["width"]) if o["side"] == "left" else
+                  (yr - inner - o["width"], yr - inner))
+        boxes.append(_box("side_obstacle", o["kind"], (-t / 2 - o["depth"], y0, 0), (-t / 2, y1, o["height"]), 0.8))
     return boxes
 
 
@@ -218,12 +223,10 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
                 boxes.append(_leaf("leaf_right", (t / 2, yr), hole / 2, lt, hd - 0.01, +1, a2, 0.01))
             params.update(leaf_angles=[0.0 if shut == "left" else a1, 0.0 if shut == "right" else a2])
 
-    boxes += _building_boxes(b, t, yl, yr, hd, H)
+    boxes += _building_boxes(b, t, yl, yr, hd)
     if "shut_leaf" in b:  # the gap: the open half, between the shut leaf's edge and the far stop
         yc += (-1 if b["shut_leaf"] == "left" else 1) * (hole / 4 - stop / 2)
-    params.update({k: v for k, v in b.items() if k != "side"})
-    if "side" in b:
-        params["side_obstacle"] = dict(zip(("side", "gap", "depth", "width", "height", "kind"), b["side"]))
+    params.update(b)
     n_clutter = int(rng.integers(c.clutter[0], c.clutter[1] + 1))
     placed = 0
     for _ in range(50 * n_clutter):
