@@ -19,7 +19,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from gapperc.choices import BackendKind
@@ -45,8 +45,13 @@ class Backend:
     run."""
 
     kind: str = "local"
-    workers: int = 1
+    """Where the tasks run: local processes, or Ray tasks (pip install 'gapperc[ray]'); the same bytes either
+    way."""
+    workers: int = field(default=1, metadata={"min": 1})
+    """Processes running the tasks (with --backend ray and no --address: the local Ray cluster's CPUs)."""
     address: str | None = None
+    """--backend ray: the cluster's address (host:port of `ray start --head`, or 'auto') [default: a local Ray
+    cluster for this run]."""
 
     def __post_init__(self):
         if self.kind not in BACKENDS:

@@ -74,7 +74,7 @@ def test_stages_import_only_upstream():
 
     order = ["world", "sensors", "perception", "sim", "bags", "dataset", "learn", "evaluate"]
     bottom = {"robot", "grid", "limits", "files", "render", "errors", "config", "choices", "parallel", "stats",
-              "seeds", "workers", "models"}
+              "seeds", "workers", "models", "options", "console"}
     edges: dict[str, set[str]] = {}
     for path in sorted((ROOT / "gapperc").rglob("*.py")):
         rel = path.relative_to(ROOT / "gapperc")
@@ -89,8 +89,9 @@ def test_stages_import_only_upstream():
                 imported |= {a.name.split(".")[1] for a in node.names if a.name.startswith("gapperc.")}
                 modules |= {a.name for a in node.names if a.name.startswith("gapperc.")}
         edges[module] = modules - {module}
-        if stage not in ("evaluate", "cli"):
-            assert not imported & {"evaluate", "cli"}, f"{rel} imports {imported & {'evaluate', 'cli'}}"
+        if stage not in ("evaluate", "cli", "commands"):
+            assert not imported & {"evaluate", "cli", "commands"}, \
+                f"{rel} imports {imported & {'evaluate', 'cli', 'commands'}}"
         if stage in bottom:
             assert imported <= bottom, f"{rel} (bottom of the package) imports the stage(s) {imported - bottom}"
         if stage in order:
@@ -122,7 +123,7 @@ def test_help_text_keeps_its_brackets():
     import sys
 
     for cmd, needles in ((["build-dataset"], ["pip install 'gapperc[ray]'", "[default: a local Ray"]),
-                         (["evaluate"], ["[default: the recommended one for --grid-source]"])):
+                         (["evaluate"], ["[default: the recommended one for the grid source]", "[default: 30]"])):
         r = subprocess.run([sys.executable, "-m", "gapperc.cli", *cmd, "--help"], capture_output=True, text=True,
                            env={**os.environ, "COLUMNS": "200"})
         assert r.returncode == 0, r.stderr

@@ -49,28 +49,37 @@ as oscillation."""
 @dataclass(frozen=True)
 class EvalConfig:
     modes: tuple[str, ...] = MODES
+    """Modes run, each on the same trials: stack, manual, auto."""
     worlds: str = "test"
     """World sets (names or folders), comma-separated, taken together; trial k runs on world k mod
     their total size."""
     grid_source: str = "lidar"
+    """Grids the stack and the policies see: gt, gt+noise or lidar."""
     trials: int = 30
+    """Trials per mode (trial k on world k mod the set's size)."""
     seed: int = 0
+    """Seed of every random draw."""
     gap_policy: str | None = None
-    """A gap policy checkpoint or registry name; None: the registry's recommended one for the grid
-    source, ``scripted``: the privileged scripted gap behaviour."""
+    """The gap policy: a checkpoint, a registry name (`gapperc models`; a grid source names its
+    recommended one), or 'scripted' (the privileged scripted gap behaviour) [default: the recommended
+    one for the grid source]."""
     selector: str | None = None
-    """A selector checkpoint (RL or supervised) or registry name; None: the recommended one for the
-    grid source."""
+    """The selector of auto mode (RL or supervised): a checkpoint or registry name [default: the
+    recommended one for the grid source]."""
     time_limit_s: float = 90.0
+    """Seconds a trial may take."""
     stall_s: float = 30.0
+    """Seconds without progress_m of progress after which a trial gives up."""
     progress_m: float = 0.1
     refuse_after_s: float | None = 10.0
     """The gap behaviour's guard (:class:`GapGuard`): seconds of it running without progress after
-    which it backs out and stops, refusing the gap; None runs it unguarded, as the paper did."""
+    which it backs out and stops, refusing the gap; 0 or None runs it unguarded, as the paper did."""
     condition: Condition = Condition()
     """Physics, drive, lidar noise, odometry and start of every trial (:mod:`gapperc.sim.conditions`)."""
 
     def __post_init__(self):
+        if self.refuse_after_s == 0:
+            object.__setattr__(self, "refuse_after_s", None)
         bad = [m for m in self.modes if m not in MODES]
         if bad or not self.modes:
             raise ConfigError(f"unknown mode {', '.join(map(repr, bad)) or '(none given)'}; known: {', '.join(MODES)}")

@@ -106,6 +106,7 @@ class OnlineConfig:
     stack: str = "stack"
     """Selector: the behaviour stack underneath, ``stack`` (Hybrid A*) or ``go_to_goal``."""
     seed: int = 0
+    """Seed of every random draw: the weights, the episodes, the actions sampled."""
     threads: int = 2
     """Torch threads of the learner."""
     checkpoint_s: float = 120.0
@@ -113,6 +114,7 @@ class OnlineConfig:
     eval_every: int = 10
     """Iterations between measurements on the validation doorways (0: only at the end)."""
     eval_episodes: int = 30
+    """Episodes of each measurement and of the final test, per grid source."""
     eval_worlds: str = "val"
     """World set measured on during training: what a run is chosen by (never the test set)."""
     test_worlds: str = "test"

@@ -18,13 +18,16 @@ class SensorConfig:
     """A Velodyne (the VLP-16 unless ``model`` says otherwise) on its gimbal. Every default in one place."""
 
     model: str = "VLP-16"
-    """A model of :data:`gapperc.sensors.models.MODELS`: its laser table and firing timing."""
+    """The Velodyne simulated, its laser table and firing timing: VLP-16, Puck Hi-Res, VLP-32A, VLP-32B, VLP-32C,
+    HDL-32E, HDL-64E S1/S2/S3, VLS-128 (:data:`gapperc.sensors.models.MODELS`)."""
     rpm: float = 600.0
     """Puck spin, 300-1200 RPM; sets the azimuth step (0.2° at 600)."""
     return_mode: str = "strongest"
     """``strongest`` (``single`` is an alias), ``last`` or ``dual``."""
     range_min: float = 0.3
+    """Minimum range, m: nearer returns are dropped."""
     range_max: float = 100.0
+    """Maximum range, m."""
     tilt_deg: float = 45.0
     """Tilt of the puck's spin axis from vertical, about the mount's y axis."""
     gimbal_rev_s: float = 0.5

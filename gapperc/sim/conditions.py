@@ -47,10 +47,16 @@ class Condition:
     """One evaluation condition, by preset names (``noise`` and ``odometry`` shape the lidar grids)."""
 
     physics: str = "nominal"
+    """Robot physics: as modelled (traction from the contact), worn tracks, a slippery floor, a heavy high
+    payload, or legacy (the fixed-traction model of every figure before 2026-12-20)."""
     drive: str = "nominal"
+    """Command path: as modelled, 0.5 s lag and half the acceleration, 10 % noise."""
     noise: str = "default"
+    """Lidar noise preset of the lidar grids."""
     odometry: str = "none"
+    """Odometry error preset of the lidar grids."""
     start: str = "nominal"
+    """Start distribution: the environment's, 0.5 m closer in a smaller disc, headings 0.5 rad wider, both."""
 
     def __post_init__(self):
         self.record()  # resolves every name: an unknown one fails here, before any episode
