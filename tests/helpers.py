@@ -124,6 +124,13 @@ def tree_bytes(folder: Path) -> dict:
     return {str(p.relative_to(folder)): p.read_bytes() for p in files if p.is_file()}
 
 
+def tiny_spec():
+    """The spec of the shared tiny dataset (conftest's ``tiny_dataset``): 3 smoke episodes, gt and gt+noise."""
+    from gapperc.dataset import DatasetSpec
+
+    return DatasetSpec(world_set="smoke", episodes=3, grid_sources=("gt", "gt+noise"), max_steps=60, seed=5)
+
+
 def spec_file(path: Path, **fields) -> Path:
     """A dataset spec TOML at ``path`` with ``fields`` in its ``[dataset]`` table."""
     import json

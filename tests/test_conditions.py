@@ -81,14 +81,6 @@ def test_close_and_wide_starts_are_closer_and_wider(smoke_worlds):
     assert spread["wide"] > spread["nominal"] + 0.2
 
 
-@pytest.fixture(scope="module")
-def untrained(tmp_path_factory):
-    from gapperc.learn.networks import GapActorCritic
-    from gapperc.learn.policies import save_policy
-
-    return save_policy(GapActorCritic(), tmp_path_factory.mktemp("p") / "fresh.pt", train={}, info={})
-
-
 def test_the_condition_is_recorded_and_unknown_presets_refused(untrained):
     r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "1", "--physics", "worn", "--drive",
             "laggy", "--start", "close")

@@ -16,16 +16,14 @@ from gapperc.dataset.torch_dataset import GapDataset
 from gapperc.errors import ConfigError
 from gapperc.perception import ground_truth_grids
 from gapperc.world import make_world_set
-from helpers import cli, tree_bytes
+from helpers import cli, tiny_spec, tree_bytes
 
-SPEC = DatasetSpec(world_set="smoke", episodes=3, grid_sources=("gt", "gt+noise"), max_steps=60, seed=5)
+SPEC = tiny_spec()
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds") / "smoke"
-    build_dataset(SPEC, out, workers=1)
-    return out
+def built(tiny_dataset):
+    return tiny_dataset
 
 
 def test_labels_equal_world_geometry(built):
@@ -117,7 +115,7 @@ def test_bad_specs_outputs_and_checkpoints(built, tmp_path):
         load_checkpoint(tmp_path / "other.pt")
 
 
-@pytest.mark.parametrize("name", ["aux_regressor", "selector_supervised"])
+@pytest.mark.parametrize("name", ["aux_regressor", "selector_calibrated"])
 def test_committed_checkpoints_load_and_predict(name, built):
     import torch
 

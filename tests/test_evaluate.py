@@ -44,8 +44,8 @@ class Forced:
 
 
 @pytest.mark.slow
-def test_a_trial_replays_byte_for_byte_from_its_seed(test_worlds):
-    cfg = EvalConfig(grid_source="gt", time_limit_s=20, stall_s=5)
+def test_a_trial_replays_byte_for_byte_from_its_seed(test_worlds, untrained):
+    cfg = EvalConfig(grid_source="gt", time_limit_s=20, stall_s=5, gap_policy=str(untrained))
     a_env, b_env = _env(test_worlds), _env(test_worlds)
     run_trial(b_env, "stack", Operator("stack"), 1, 7, cfg)  # another trial first: nothing may carry over
     a, ta = run_trial(a_env, "manual", Operator("manual"), 0, 11, cfg)
@@ -181,7 +181,7 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path):
     refused(cli("evaluate", "--out", out, "--modes", "stack,fly"), "unknown mode 'fly'")
     refused(cli("evaluate", "--out", out, "--worlds", "narrow", "--modes", "auto", "--grid-source", "gt"),
             "no passable gap")
-    refused(cli("evaluate", "--out", out, "--modes", "auto", "--selector", "policies/gap_policy.pt"),
+    refused(cli("evaluate", "--out", out, "--modes", "auto", "--selector", "policies/gap_policy_lidar.pt"),
             "expected a selector")
     refused(cli("evaluate", "--out", out, "--modes", "manual", "--gap-policy", "policies/selector_rl.pt"),
             "expected a gap_policy")

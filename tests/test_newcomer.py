@@ -5,18 +5,8 @@ from __future__ import annotations
 import csv
 import json
 
-import pytest
 
 from helpers import cli, refused, sqlite_drive_bag
-
-
-@pytest.fixture(scope="module")
-def untrained(tmp_path_factory):
-    """A fresh gap policy, saved as training saves one (its episodes end quickly and deterministically)."""
-    from gapperc.learn.networks import GapActorCritic
-    from gapperc.learn.policies import save_policy
-
-    return save_policy(GapActorCritic(), tmp_path_factory.mktemp("p") / "fresh.pt", train={}, info={})
 
 
 def test_evaluate_policy_summarises_for_a_person_and_writes_its_episodes(untrained, tmp_path):

@@ -240,7 +240,7 @@ def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
     rising.write_text("log_std_final = 0.5\n")
     refused(cli("train", "gap-policy", "--out", tmp_path / "w", "--config", rising, *TINY), "falling ceiling")
     refused(cli("train", "selector", "--rl", "--out", tmp_path / "z", "--gap-policy",
-                "policies/selector_supervised.pt", *TINY), "expected a gap_policy")
+                "selector_supervised", *TINY), "expected a gap_policy")
     assert digest(tiny_policy.parent) == before
     assert not list(tmp_path.iterdir())
 
@@ -366,15 +366,15 @@ def test_the_command_input_reaches_the_heads_and_older_policies_load_or_widen_un
         rest, _, v_rest = net(obs)
         pushing, _, v_push = net({**obs, "command": torch.tensor([[1.0, 0.0]] * 3)})
     assert not torch.allclose(rest, pushing) and not torch.allclose(v_rest, v_push)
-    old, _ = load_policy("policies/gap_policy_gt_fast.pt", "gap_policy")  # written before the input
+    old, _ = load_policy("policies/archive/gap_policy_gt.pt", "gap_policy")  # written before the input
     assert old.command is False and old.pi[0].in_features == 256 + 35
     assert make_net(OnlineConfig(command_input=True)).pi[0].in_features == 256 + 37
     with pytest.raises(ConfigError, match="command_input is for the gap policy"):
         OnlineConfig(task="selector", command_input=True)
     with pytest.raises(ConfigError, match="with the command input, but command_input is false"):
-        make_net(OnlineConfig(init="policies/gap_policy_gt_cmd.pt"))
+        make_net(OnlineConfig(init="policies/gap_policy_gt_cmd_long.pt"))
     # an older policy fine-tuned with the input starts out acting as it did, whatever the command
-    wide = make_net(OnlineConfig(init="policies/gap_policy_gt_fast.pt", command_input=True)).eval()
+    wide = make_net(OnlineConfig(init="policies/archive/gap_policy_gt.pt", command_input=True)).eval()
     assert wide.command and wide.pi[0].in_features == 256 + 37
     with torch.no_grad():
         ref, _, v_ref = old(obs)

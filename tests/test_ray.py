@@ -191,9 +191,10 @@ def test_a_sigterm_inside_a_blocking_ray_call_reaches_the_callers_handler(cluste
         assert r.returncode == 1 and "awake" not in r.stdout, (r.returncode, r.stdout, r.stderr)
 
 
-def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
+def test_an_evaluation_on_ray_equals_the_local_one(cluster, untrained, untrained_selector, tmp_path):
     args = ["evaluate", "--worlds", "smoke", "--modes", "auto", "--trials", "2", "--time-limit", "20",
-            "--grid-source", "gt"]  # lidar on Ray: test_a_build_on_ray_equals_the_local_build
+            "--grid-source", "gt", "--gap-policy", untrained, "--selector", untrained_selector]
+    # lidar on Ray: test_a_build_on_ray_equals_the_local_build
     r = cli(*args, "--out", tmp_path / "local", "--workers", 2)
     assert r.returncode == 0, r.stderr
     r = subprocess.run(gapperc(*args, "--out", tmp_path / "ray", "--backend", "ray", "--address", cluster),
@@ -203,8 +204,8 @@ def test_an_evaluation_on_ray_equals_the_local_one(cluster, tmp_path):
         assert (tmp_path / "ray" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
 
 
-def test_evaluate_policy_on_ray_equals_the_local_one(cluster):
-    args = ["evaluate-policy", "policies/gap_policy_gt.pt", "--worlds", "smoke", "--episodes", "2",
+def test_evaluate_policy_on_ray_equals_the_local_one(cluster, untrained):
+    args = ["evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "2",
             "--grid-source", "gt"]
     local = cli(*args)
     assert local.returncode == 0, local.stderr
@@ -222,11 +223,11 @@ def test_a_local_ray_cluster_is_started_when_no_address_is_given(local, spec_fil
     assert tree_bytes(out) == tree_bytes(local)
 
 
-def test_a_client_with_another_token_is_refused_in_one_line(cluster, tmp_path):
+def test_a_client_with_another_token_is_refused_in_one_line(cluster, untrained_selector, tmp_path):
     """A driver whose token is not the cluster's (a token-authenticated head) gets one line, exit 2."""
     wrong = tmp_path / "auth_token"
     wrong.write_text(secrets.token_hex(32))
-    args = ["evaluate-policy", "policies/selector_rl.pt", "--worlds", "smoke", "--episodes", "1"]
+    args = ["evaluate-policy", untrained_selector, "--worlds", "smoke", "--episodes", "1"]
     r = subprocess.run(gapperc(*args, "--backend", "ray", "--address", cluster), capture_output=True, text=True,
                        env={**ENV, "RAY_AUTH_TOKEN_PATH": str(wrong)}, timeout=300)
     assert r.returncode == 2, r.stderr

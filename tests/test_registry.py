@@ -17,24 +17,36 @@ POLICIES = Path(__file__).resolve().parents[1] / "policies"
 SOURCES = ("gt", "gt+noise", "lidar")
 
 
-def _chain(name: str) -> list[str]:
-    """The ``init`` chain of a model's TOML, oldest first."""
-    out, cur = [], name
-    while (POLICIES / f"{cur}.toml").is_file():
-        init = tomllib.loads((POLICIES / f"{cur}.toml").read_text()).get("init", "")
-        if not init:
-            break
+def _toml(name: str) -> Path:
+    return next((p for p in (POLICIES / f"{name}.toml", POLICIES / "archive" / f"{name}.toml") if p.is_file()),
+                POLICIES / f"{name}.toml")
+
+
+def _chain(name: str, ck: dict) -> list[str]:
+    """The ``init`` chain, oldest first: the checkpoint's own training config, then each ancestor's
+    TOML while the tree still has one."""
+    out, init = [], ck["train"].get("init", "")
+    while init:
         cur = Path(init).stem
         out.insert(0, cur)
+        init = tomllib.loads(_toml(cur).read_text()).get("init", "") if _toml(cur).is_file() else ""
     return out
 
 
 def test_every_committed_model_is_in_the_index_as_its_card_describes_it():
+    """policies/ holds the recommended models, policies/archive/ the ones a committed result needs, and the
+    index lists exactly these, each where it lies, as its checkpoint and card describe it."""
     committed = sorted(p.stem for p in POLICIES.glob("*.pt"))
-    assert sorted(m.name for m in models()) == committed
+    archived = sorted(p.stem for p in (POLICIES / "archive").glob("*.pt"))
+    assert sorted(m.name for m in models() if not m.archived) == committed
+    assert sorted(m.name for m in models() if m.archived) == archived
+    assert all(m.recommended for m in models() if not m.archived)
+    assert not list(POLICIES.rglob("*.run")), "a run's resumable state is the user's, not the package's"
     for m in models():
-        ck = torch.load(POLICIES / f"{m.name}.pt", map_location="cpu", weights_only=True)
-        card = json.loads((POLICIES / f"{m.name}.metrics.json").read_text())["test"]
+        folder = POLICIES / ("archive" if m.archived else "")
+        assert m.checkpoint == folder / f"{m.name}.pt"
+        ck = torch.load(m.checkpoint, map_location="cpu", weights_only=True)
+        card = json.loads((folder / f"{m.name}.metrics.json").read_text())["test"]
         if "format" in ck:  # a PPO policy
             assert m.role == ("gap_policy" if ck["kind"] == "gap_policy" else "selector"), m.name
             assert {s: pytest.approx(v["success_rate"], abs=5e-5) for s, v in card.items()} == m.figures, m.name
@@ -45,7 +57,9 @@ def test_every_committed_model_is_in_the_index_as_its_card_describes_it():
                 assert m.figures[s]["tau_accuracy"] == pytest.approx(v["tau_accuracy"], abs=5e-5), m.name
                 assert m.figures[s]["width_error_cm"] == pytest.approx(v["width_error_cm"], abs=5e-4), m.name
         assert m.grid_source == ck["train"]["grid_source"], m.name
-        assert list(m.lineage) == _chain(m.name), m.name
+        if "format" in ck:  # the chain the tree still holds ends the lineage (a dropped ancestor's TOML is gone)
+            chain = _chain(m.name, ck)
+            assert bool(m.lineage) == bool(chain) and list(m.lineage)[len(m.lineage) - len(chain):] == chain, m.name
         assert m.card is not None and m.summary
 
 

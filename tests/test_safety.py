@@ -317,7 +317,7 @@ def test_damaged_episode_is_rolled_out_again(tmp_path):
     assert ep.read_bytes() == whole and m.episodes == 2
 
 
-def test_json_outputs_parse_strictly(clouds, world_dir, tmp_path):
+def test_json_outputs_parse_strictly(clouds, world_dir, tiny_dataset, tmp_path):
     """metrics.json (NaN where a class is absent from a band) and the dataset's JSON parse under a
     strict parser, as a browser's JSON.parse would: no NaN or Infinity tokens."""
     def strict(text):
@@ -331,8 +331,5 @@ def test_json_outputs_parse_strictly(clouds, world_dir, tmp_path):
     metrics = strict((tmp_path / "g.metrics.json").read_text())
     values = json.dumps(metrics)
     assert "null" in values  # the absent classes, written as null
-    from gapperc.dataset import DatasetSpec, build_dataset
-
-    build_dataset(DatasetSpec(world_set="smoke", episodes=1, grid_sources=("gt",), max_steps=5), tmp_path / "ds")
     for name in ("manifest.json", "spec.json"):
-        strict((tmp_path / "ds" / name).read_text())
+        strict((tiny_dataset / name).read_text())

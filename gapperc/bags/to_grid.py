@@ -25,9 +25,8 @@ from gapperc.bags.reader import BagSet
 from gapperc.bags.sources import LIDAR_SOURCES, VelodyneScanSource, cloud_model
 from gapperc.bags.types import BagError, LidarModelError
 from gapperc.choices import PoseSource, values
-from gapperc.grid import FREE
 from gapperc.limits import MAX_BAG_SPAN_S, MAX_COORD_M, MAX_POINT_RANGE_M, MAX_TIME_S
-from gapperc.perception import PerceptionStack
+from gapperc.perception.run import fuse_scans, grids_arrays
 from gapperc.sensors.models import AMBIGUOUS
 from gapperc.sensors.models import lidar_model as find_model
 from gapperc.sensors.mount import SensorConfig
@@ -665,38 +664,35 @@ def bag_to_grid(paths, out: str | os.PathLike, *, lidar_topic=None, pose_topic=N
         claim_output(clouds_out, inputs=paths, overwrite=overwrite, folder=True, what="--clouds-out")
     if bag_out is not None:
         claim_output(bag_out, inputs=paths, overwrite=False, folder=True, what="--bag-out (a bag is never overwritten)")
-    written, states, times = [], [], []
+    written = []
     with open_bag(paths, lidar_topic=lidar_topic, pose_topic=pose_topic, pose_source=pose_source,
                   sensor_height=sensor_height, progress=progress, lidar_model=lidar_model) as stream, \
             contextlib.ExitStack() as outputs:
         tmp = outputs.enter_context(atomic_output(out))
         folder = outputs.enter_context(atomic_output(clouds_out, folder=True)) if clouds_out is not None else None
         traj, sensor, summary = stream.trajectory, stream.sensor, stream.summary
-        stack = PerceptionStack(sensor=sensor)
-        for i, s in enumerate(stream):
-            stack.update(s, traj)
-            states.append(stack.states(traj.pose2d(np.array([s.end])))[0])
-            times.append(s.end)
-            if folder is not None:
-                write_cloud(s.xyz, s.points["intensity"], folder / f"scan_{i:05d}.pcd")
-                written.append(Path(clouds_out) / f"scan_{i:05d}.pcd")
-        states, times = np.array(states), np.array(times)
-        if stack.stats.rejected_non_finite:
-            summary.warn(f"{stack.stats.rejected_non_finite} non-finite points rejected")
-        if stack.stats.rejected_out_of_range:
-            summary.warn(f"{stack.stats.rejected_out_of_range} points rejected: farther than "
+
+        def keep_cloud(i, s):
+            write_cloud(s.xyz, s.points["intensity"], folder / f"scan_{i:05d}.pcd")
+            written.append(Path(clouds_out) / f"scan_{i:05d}.pcd")
+
+        fused = fuse_scans(stream, traj, sensor=sensor, each=keep_cloud if folder is not None else None)
+        states, times = fused.states, fused.times
+        if fused.stats["rejected_non_finite"]:
+            summary.warn(f"{fused.stats['rejected_non_finite']} non-finite points rejected")
+        if fused.stats["rejected_out_of_range"]:
+            summary.warn(f"{fused.stats['rejected_out_of_range']} points rejected: farther than "
                          f"{MAX_POINT_RANGE_M:.0f} m, or timed outside their scan")
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, times=times, poses=traj.pose2d(times), states=states,
-                                grids=np.packbits((states != FREE).astype(np.uint8), axis=-1))
+            np.savez_compressed(f, **grids_arrays(fused))
         if bag_out is not None:
             written.append(_copy_with_grids(paths, bag_out, storage, times, states, summary))
     written.insert(0, out)
-    if preview and len(states):
+    if preview:
         from gapperc.render import write_strip
 
-        written += write_strip(states, out.with_suffix(""), times=np.array(times))
-    return BagGrids(states, np.array(times), sensor, summary, written)
+        written += write_strip(states, out.with_suffix(""), times=times)
+    return BagGrids(states, times, sensor, summary, written)
 
 
 def _copy_with_grids(paths, bag_out, storage, times, states, summary: BagSummary) -> Path:

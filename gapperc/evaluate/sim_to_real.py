@@ -138,12 +138,9 @@ def simulate(world: World, sensor: SensorConfig, noise: NoiseConfig, rec: Record
 
 def last_grid(scans, trajectory, sensor: SensorConfig) -> np.ndarray:
     """The three-state grid (80, 80) the perception stack fuses from ``scans``, at the last pose."""
-    from gapperc.perception import PerceptionStack
+    from gapperc.perception.run import fuse_scans
 
-    stack = PerceptionStack(sensor=sensor)
-    for s in scans:
-        stack.update(s, trajectory)
-    return stack.states(trajectory.pose2d(np.array([scans[-1].end])))[0]
+    return fuse_scans(scans, trajectory, sensor=sensor).states[-1]
 
 
 def fit_noise(rec: Recording, world: World, real_m: dict, base: NoiseConfig) -> tuple[NoiseConfig, dict]:

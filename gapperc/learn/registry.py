@@ -36,6 +36,9 @@ class Model:
     over: str = ""
     """An RL selector's gap policy underneath (its training's ``gap_policy``)."""
     figures: dict = field(default_factory=dict)
+    archived: bool = False
+    """Kept in ``policies/archive/`` of the repository, for a committed result or a lineage; never
+    shipped in the package."""
 
     @property
     def checkpoint(self) -> Path | None:
@@ -47,8 +50,13 @@ class Model:
     def card(self) -> Path | None:
         return self._file(".md")
 
+    @property
+    def repository_path(self) -> str:
+        """Where the repository keeps the checkpoint."""
+        return f"policies/{'archive/' if self.archived else ''}{self.name}.pt"
+
     def _file(self, suffix: str) -> Path | None:
-        p = shipped_dir() / f"{self.name}{suffix}"
+        p = shipped_dir() / ("archive" if self.archived else "") / f"{self.name}{suffix}"
         return p if p.is_file() else None
 
 
@@ -65,7 +73,7 @@ def models() -> tuple[Model, ...]:
     for name, e in doc.items():
         out.append(Model(name=name, role=e["role"], grid_source=e["grid_source"], recommended=e["recommended"],
                          summary=e["summary"], lineage=tuple(e.get("lineage", ())), over=e.get("over", ""),
-                         figures=dict(e.get("figures", {}))))
+                         figures=dict(e.get("figures", {})), archived=e.get("archived", False)))
     return tuple(out)
 
 
@@ -106,7 +114,7 @@ def resolve(spec: str | Path | None, role: str | None, grid_source: str = "lidar
         raise ConfigError(f"model {m.name!r} is a {m.role}, not a {role}")
     if m.checkpoint is None:
         raise ConfigError(f"model {m.name!r} is not shipped with this install; its checkpoint is "
-                          f"policies/{m.name}.pt in the gapperc repository")
+                          f"{m.repository_path} in the gapperc repository")
     return str(m.checkpoint)
 
 
@@ -118,7 +126,7 @@ def listing() -> list[str]:
         for m in sorted((m for m in models() if m.role == role), key=lambda m: (not m.recommended, m.name)):
             fig = ", ".join(f"{s} {v:.0%}" if isinstance(v, float) else f"{s} {v}" for s, v in _headline(m).items())
             mark = "*" if m.recommended else " "
-            where = "" if m.checkpoint else "  (repository only)"
+            where = ("  (archive)" if m.archived else "") + ("" if m.checkpoint else "  (repository only)")
             lines.append(f" {mark} {m.name:30s} {m.grid_source:9s} {fig}{where}")
     lines.append("* the recommended model of its role for its grid source; pass a name, or a grid source for the "
                  "recommended one, wherever a checkpoint is asked for (`--gap-policy lidar`)")
@@ -147,6 +155,6 @@ def show(name: str) -> str:
         head.append("lineage: " + " -> ".join([*m.lineage, m.name]))
     if m.over:
         head.append(f"trained over the gap policy {m.over}")
-    head.append(f"checkpoint: {m.checkpoint or f'policies/{m.name}.pt (repository only)'}")
+    head.append(f"checkpoint: {m.checkpoint or f'{m.repository_path} (repository only)'}")
     card = m.card.read_text() if m.card else "(no card in this install)\n"
     return "\n".join(head) + "\n\n" + card

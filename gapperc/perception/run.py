@@ -5,12 +5,13 @@ import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
 from gapperc.errors import PerceptionError
 from gapperc.files import atomic_output, write_json
-from gapperc.grid import FREE, GRID_SIZE
+from gapperc.grid import FREE
 from gapperc.perception.ground_truth import ground_truth_grids
 from gapperc.perception.mapper import PerceptionConfig, PerceptionStack
 from gapperc.perception.metrics import compare, read_gap
@@ -22,13 +23,14 @@ from gapperc.world.world import World
 
 @dataclass(frozen=True, eq=False)
 class FusedGrids:
-    """Per scan: ``times`` (T,) end of the scan, s; ``believed`` / ``true`` poses (T, 3);
-    ``states`` (T, 80, 80) three-state and ``grids`` (T, 80, 80) policy encoding at the believed
-    pose; ``gt`` (T, 80, 80) ground truth at the true pose (None without a world)."""
+    """Per scan: ``times`` (T,) end of the scan, s; ``poses`` (T, 3) x, y, yaw where each grid is
+    cropped (the believed pose); ``true`` (T, 3) the true pose (None where there is none: a bag);
+    ``states`` (T, 80, 80) three-state and ``grids`` (T, 80, 80) policy encoding; ``gt``
+    (T, 80, 80) ground truth at the true pose (None without a world)."""
 
     times: np.ndarray
-    believed: np.ndarray
-    true: np.ndarray
+    poses: np.ndarray
+    true: np.ndarray | None
     states: np.ndarray
     grids: np.ndarray
     gt: np.ndarray | None
@@ -36,28 +38,33 @@ class FusedGrids:
     stats: dict
 
 
-def fuse_scans(scans: list[Scan], believed: Trajectory, *, true: Trajectory | None = None,
+def fuse_scans(scans: Iterable[Scan], believed: Trajectory, *, true: Trajectory | None = None,
                sensor: SensorConfig = SensorConfig(), config: PerceptionConfig = PerceptionConfig(),
-               world: World | None = None, progress=None) -> FusedGrids:
-    """Run the perception stack over ``scans``; crop after each at the believed pose. With a
-    ``world``, also the ground truth at the true pose and the metrics of each grid against it."""
-    if not scans:
-        raise PerceptionError("no scans to fuse")
-    true = true or believed
+               world: World | None = None, progress=None, each=None) -> FusedGrids:
+    """Run the perception stack over ``scans`` (any iterable: a bag is streamed scan by scan), cropping
+    after each at the believed pose; ``each(i, scan)`` sees each scan once it is fused. With a
+    ``world``, also the ground truth at the true pose (the believed one without ``true``) and the
+    metrics of each grid against it."""
     stack = PerceptionStack(config, sensor)
-    times = np.array([s.end for s in scans])
-    states = np.empty((len(scans), GRID_SIZE, GRID_SIZE), np.uint8)
+    times, states = [], []
     for i, s in enumerate(scans):
         stack.update(s, believed)
-        states[i] = stack.states(believed.pose2d(times[i:i + 1]))[0]
+        states.append(stack.states(believed.pose2d(np.array([s.end])))[0])
+        times.append(s.end)
+        if each is not None:
+            each(i, s)
         if progress is not None:
             progress(1)
-    pb, pt = believed.pose2d(times), true.pose2d(times)
+    if not times:
+        raise PerceptionError("no scans to fuse")
+    times, states = np.array(times), np.stack(states)
+    pb = believed.pose2d(times)
+    pt = true.pose2d(times) if true is not None else None
     gt = metrics = None
     if world is not None:
-        gt = ground_truth_grids(world, pt)
+        gt = ground_truth_grids(world, pb if pt is None else pt)
         metrics = []
-        for st, g, p in zip(states, gt, pt):
+        for st, g, p in zip(states, gt, pb if pt is None else pt):
             m = compare(st, g)
             m["gap"] = asdict(read_gap(st == FREE, p, world.meta))
             m["gap_truth"] = asdict(read_gap(g == 0, p, world.meta))
@@ -84,15 +91,23 @@ def load_clouds(path: str | os.PathLike) -> tuple[list[Scan], Trajectory, Trajec
     return scans, believed, true, sensor
 
 
-def save_fused(result: FusedGrids, out: str | os.PathLike) -> Path:
-    """Write the grids (``.npz``, bit-packed grids) atomically; the metrics as strict JSON beside it."""
-    out = Path(out)
-    arrays = dict(times=result.times, believed=result.believed, true=result.true, states=result.states,
+def grids_arrays(result: FusedGrids) -> dict[str, np.ndarray]:
+    """The one grids ``.npz`` layout (docs/formats.md): ``times``, ``poses``, ``states``, bit-packed
+    ``grids`` (T, 80, 10), and where known ``true`` and bit-packed ``gt``."""
+    arrays = dict(times=result.times, poses=result.poses, states=result.states,
                   grids=np.packbits(result.grids, axis=-1))
+    if result.true is not None:
+        arrays["true"] = result.true
     if result.gt is not None:
         arrays["gt"] = np.packbits(result.gt, axis=-1)
+    return arrays
+
+
+def save_fused(result: FusedGrids, out: str | os.PathLike) -> Path:
+    """Write the grids (:func:`grids_arrays`) atomically; the metrics as strict JSON beside it."""
+    out = Path(out)
     with atomic_output(out) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+        np.savez_compressed(f, **grids_arrays(result))
     if result.metrics is not None:
         write_json(metrics_path(out), {"stats": result.stats, "per_scan": result.metrics})
     return out
