@@ -147,10 +147,15 @@ def _is_dataclass(module: str, name: str) -> bool:
         for d in node.decorator_list)
 
 
+def _nested(f: Field) -> Optional[str]:
+    """The config class a field nests (flattened into its fields), if it nests one."""
+    return f.metadata.get("overrides") or (f.annotation if _is_dataclass(f.module, f.annotation) else None)
+
+
 def _type(annotation: str, name: str) -> Any:
     """The parsed type of a field: a preset's name as its choice, a list of names as one
     comma-separated string."""
-    hint = eval(annotation, dict(_NAMESPACE))  # the package's own source, never user input
+    hint = eval(annotation, dict(_NAMESPACE))  # an annotation of the package's own source, never user input
     optional = isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union
     if optional:
         (hint,) = [a for a in typing.get_args(hint) if a is not type(None)]
@@ -168,14 +173,14 @@ def options_of(module: str, cls: str, path: tuple[str, ...] = (), only=None, fla
     for f in fields_of(module, cls)[1]:
         if only is not None and f.name not in only:
             continue
-        nested = f.metadata.get("overrides") or (f.annotation if _is_dataclass(f.module, f.annotation) else None)
+        nested = _nested(f)
         if nested:
             out += options_of(f.module, nested, path + (f.name,), f.metadata.get("only"), f.metadata.get("flags"),
                               overrides=bool(f.metadata.get("overrides")))
             continue
         kind, default, doc = _type(f.annotation, f.name), f.default, f.doc
         if overrides:
-            shown = default.value if isinstance(default, Enum) else default
+            shown = default.value if isinstance(default, Enum) else default if default != "" else "none"
             doc = f"{doc} [default: the config's, else {shown}]".strip()
             kind, default = (kind if typing.get_origin(kind) is typing.Union else Optional[kind]), None
         elif isinstance(default, tuple) and kind is str:
@@ -222,8 +227,7 @@ def build(module: str, cls: str, values: dict) -> Any:
         where, fields = fields_of(mod, name)
         kwargs = {}
         for f in fields:
-            key = path + (f.name,)
-            nested = f.metadata.get("overrides") or (f.annotation if _is_dataclass(f.module, f.annotation) else None)
+            key, nested = path + (f.name,), _nested(f)
             if f.metadata.get("overrides"):
                 kinds = {g.name: g.annotation for g in fields_of(f.module, nested)[1]}
                 kwargs[f.name] = {k[-1]: _plain(v, kinds[k[-1]]) for k, v in values.items()

@@ -79,8 +79,9 @@ def test_every_option_default_is_its_config_fields_own():
                 default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
                 where = (target, opt.path)
                 if {g.name: g for g in dataclasses.fields(top)}[opt.path[0]].metadata.get("overrides"):
-                    shown = default.value if isinstance(default, Enum) else default
-                    assert opt.default is None and f"else {shown}]" in opt.help, where
+                    shown = str(default.value if isinstance(default, Enum) else default)
+                    assert opt.default is None and "[default: the config's, else" in opt.help, where
+                    assert f"else {shown}]" in opt.help or not shown, (where, opt.help)
                 elif default is dataclasses.MISSING:
                     assert opt.default is REQUIRED, where
                 elif isinstance(default, tuple) and isinstance(opt.default, str):

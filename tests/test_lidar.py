@@ -335,3 +335,39 @@ def test_a_fixed_per_laser_bias_alone_moves_each_lasers_ranges_by_it(wall):
     laser = np.argsort(vlp16.RING)[scans[1].points["ring"]]
     assert len(r0) == len(r1)
     np.testing.assert_allclose(r1 - r0, np.asarray(bias)[laser], atol=1e-5)
+
+
+def test_a_firing_stride_simulates_exactly_every_kth_firing_cycle(smoke_worlds):
+    """A stride of 2 gives, in noise-free simulation, exactly the returns of the full table's even
+    firing cycles (the same point at the same time), and half of its beams (rounded up)."""
+    w = smoke_worlds[0]
+    traj = Trajectory.static((-2.5, 0.1, 0.2))
+    full = LidarSimulator(w, seed=3).scan(traj, 0.0)
+    half = LidarSimulator(w, SensorConfig(firing_stride=2), seed=3).scan(traj, 0.0)
+    cycle = SensorConfig().lidar.cycle_s  # a point's time is its cycle's start plus its laser's offset
+    kept = np.floor(full.points["time"] / cycle + 1e-3).astype(int) % 2 == 0
+    cycles = (len(full.points) + len(full.no_return)) // SensorConfig().lidar.lasers
+    assert len(half.points) + len(half.no_return) == (cycles + 1) // 2 * SensorConfig().lidar.lasers
+    np.testing.assert_array_equal(np.sort(full.points[kept], order=["time", "ring"]),
+                                  np.sort(half.points, order=["time", "ring"]))
+    with pytest.raises(Exception, match="firing_stride"):
+        SensorConfig(firing_stride=0)
+
+
+def test_the_training_profile_casts_fewer_rays_whatever_noise_is_drawn():
+    """``profile="train"`` (the central ray of every 4th firing cycle, no jitter) applies to the noise
+    the source holds when it builds its simulator (a randomised episode's too); ``full`` changes nothing."""
+    from gapperc.sim.grid_source import LIDAR_PROFILES, LidarGridSource
+
+    harsh = preset("harsh")
+    noise, sensor = LIDAR_PROFILES["train"].apply(harsh, SensorConfig())
+    assert noise.subrays == 1 and noise.angle_sigma == 0 and noise.range_sigma == harsh.range_sigma
+    assert sensor.firing_stride == 4
+    assert LIDAR_PROFILES["full"].apply(harsh, SensorConfig()) == (harsh, SensorConfig())
+    src = LidarGridSource(noise="default", profile="train")
+    src.noise = harsh  # as a randomised episode sets it before the reset
+    src.world, src._seed = box_world([]), 0
+    sim = src._simulator()
+    assert sim.noise.subrays == 1 and sim.noise.drop_rate == harsh.drop_rate and sim.sensor.firing_stride == 4
+    with pytest.raises(Exception, match="unknown lidar profile"):
+        LidarGridSource(profile="fastest")

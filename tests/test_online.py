@@ -240,7 +240,7 @@ def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
     rising.write_text("log_std_final = 0.5\n")
     refused(cli("train", "gap-policy", "--out", tmp_path / "w", "--config", rising, *TINY), "falling ceiling")
     refused(cli("train", "selector", "--rl", "--out", tmp_path / "z", "--gap-policy",
-                "selector_supervised", *TINY), "expected a gap_policy")
+                "policies/archive/selector_supervised.pt", *TINY), "expected a gap_policy")
     assert digest(tiny_policy.parent) == before
     assert not list(tmp_path.iterdir())
 
@@ -277,6 +277,25 @@ def test_mix_gives_each_member_its_grid_source(smoke_worlds):
     # the lidar member's grid shows its unknown near field, the ground-truth members' do not
     near = obs["grid"][:, 0, 30:50, 30:50].mean(axis=(1, 2))
     assert near[2] > near[0] + 0.05 and near[0] == near[3] == 0
+
+
+def test_the_lidar_training_profile_reaches_the_training_members_only(smoke_worlds):
+    """``lidar_profile = "train"``: the lidar members of the sampler cast the training profile's rays,
+    the gt ones are untouched, and a measurement's env (``evaluate_policy``'s condition) is full."""
+    from gapperc.learn.online import OnlineConfig, make_sampler
+    from gapperc.sim.conditions import Condition
+    from gapperc.sim.grid_source import LIDAR_PROFILES
+
+    cfg = OnlineConfig(grid_source="mix", envs=3, workers=1, lidar_profile="train")
+    sampler = make_sampler(cfg, smoke_worlds)
+    try:
+        lidar = [e.source for e, name in zip(sampler.env.envs, cfg.sources()) if name == "lidar"]
+        assert len(lidar) == 1 and lidar[0].profile == LIDAR_PROFILES["train"]
+    finally:
+        sampler.close()
+    assert Condition().env_kwargs("lidar")["grid_source"].profile == LIDAR_PROFILES["full"]
+    with pytest.raises(ConfigError, match="unknown lidar profile"):
+        OnlineConfig(lidar_profile="fastest")
 
 
 @pytest.mark.slow

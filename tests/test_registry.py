@@ -3,6 +3,7 @@ names every command that takes a checkpoint accepts."""
 from __future__ import annotations
 
 import json
+import subprocess
 import tomllib
 from pathlib import Path
 
@@ -41,7 +42,8 @@ def test_every_committed_model_is_in_the_index_as_its_card_describes_it():
     assert sorted(m.name for m in models() if not m.archived) == committed
     assert sorted(m.name for m in models() if m.archived) == archived
     assert all(m.recommended for m in models() if not m.archived)
-    assert not list(POLICIES.rglob("*.run")), "a run's resumable state is the user's, not the package's"
+    tracked = subprocess.run(["git", "ls-files", "policies"], cwd=POLICIES.parent, capture_output=True, text=True)
+    assert ".run/" not in tracked.stdout, "a run's resumable state is the user's, not the repository's"
     for m in models():
         folder = POLICIES / ("archive" if m.archived else "")
         assert m.checkpoint == folder / f"{m.name}.pt"

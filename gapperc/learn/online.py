@@ -34,6 +34,7 @@ from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import STACKS, derived_seed
 from gapperc.sim.conditions import randomisation
+from gapperc.sim.grid_source import LIDAR_PROFILES
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = (*GRID_SOURCES, "mix")
@@ -43,7 +44,8 @@ INFERENCE = ("workers", "learner")
 RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sources")
 """Fields a resumed run may change: how long it runs, how often it saves and measures."""
 
-NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0, "command_input": False, "inference": "learner"}
+NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0, "command_input": False, "inference": "learner",
+              "lidar_profile": "full"}
 """Fields added after runs were saved, with the values that reproduce those runs: their checkpoints resume."""
 
 
@@ -125,6 +127,10 @@ class OnlineConfig:
     from ("" = the nominal condition). Measurements stay nominal."""
     eval_sources: tuple[str, ...] = ("gt",)
     """Grid sources measured during training (all three at the end)."""
+    lidar_profile: str = "full"
+    """How much of the lidar the training episodes' lidar grids simulate: ``full``, or ``train`` (the
+    central ray of every 4th firing cycle, no angular jitter: :data:`gapperc.sim.grid_source.LIDAR_PROFILES`).
+    Every measurement uses the full lidar."""
 
     def __post_init__(self):
         check_fields(self)
@@ -140,6 +146,8 @@ class OnlineConfig:
         if self.stack not in STACKS:
             raise ConfigError(f"unknown behaviour stack {self.stack!r}; known: {', '.join(STACKS)}")
         randomisation(self.randomise)
+        if self.lidar_profile not in LIDAR_PROFILES:
+            raise ConfigError(f"unknown lidar profile {self.lidar_profile!r}; known: {', '.join(LIDAR_PROFILES)}")
         if self.log_std_final is not None and self.log_std_final > self.log_std_init:
             raise ConfigError(f"log_std_final ({self.log_std_final}) must be at most log_std_init "
                               f"({self.log_std_init}): it is a falling ceiling")
@@ -236,6 +244,8 @@ def make_sampler(cfg: OnlineConfig, worlds):
         kw = {"gap_behaviour": gap_behaviour(cfg.gap_policy), "behaviour_stack": cfg.stack}
     if cfg.randomise:
         kw["randomise"] = randomisation(cfg.randomise)
+    if cfg.lidar_profile != "full":
+        kw["lidar_profile"] = cfg.lidar_profile
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     max_steps = cfg.n_steps if cfg.task == "gap" else None
     if cfg.inference == "workers":

@@ -98,6 +98,9 @@ class LidarSimulator:
         if key not in self._tables:
             m = self.model
             rel, laser = m.firing_times(0.0, window)
+            if self.sensor.firing_stride > 1:
+                kept = (np.arange(len(rel)) // m.lasers) % self.sensor.firing_stride == 0
+                rel, laser = rel[kept], laser[kept]
             el = self._elev[laser]
             az = self.sensor.puck_azimuth(rel) + np.deg2rad(m.azimuth_offset_deg)[laser]
             ce = np.cos(el)

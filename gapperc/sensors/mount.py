@@ -38,6 +38,9 @@ class SensorConfig:
     """Gimbal origin in base_link, m (above the payload)."""
     puck_azimuth0: float = 0.0
     """Puck azimuth at t = 0, rad."""
+    firing_stride: int = 1
+    """Simulate every k-th firing cycle only (all lasers of each): a simulation economy, the lidar
+    training profile's (:data:`gapperc.sim.grid_source.LIDAR_PROFILES`); a real sensor fires every one."""
 
     def __post_init__(self):
         check_fields(self)
@@ -57,6 +60,8 @@ class SensorConfig:
             raise ConfigError(f"gimbal_rev_s must be within ±20 rev/s, got {self.gimbal_rev_s}")
         if not max(map(abs, self.mount_xyz)) <= 10:
             raise ConfigError(f"mount_xyz must lie within 10 m of base_link, got {self.mount_xyz}")
+        if not 1 <= self.firing_stride <= 64:
+            raise ConfigError(f"firing_stride must be in 1-64, got {self.firing_stride}")
         if self.range_max > 1000:
             raise ConfigError(f"range_max must be <= 1000 m, got {self.range_max}")
 

@@ -36,7 +36,7 @@ from gapperc import robot
 from gapperc.errors import ConfigError
 from gapperc.grid import GAP_ENTRY, GAP_EXIT, GRID_SIZE, tau_label
 from gapperc.sim.conditions import Randomisation, StartConfig
-from gapperc.sim.grid_source import GridSource, make_grid_source
+from gapperc.sim.grid_source import GridSource, LidarProfile, make_grid_source
 from gapperc.sim.labels import aux_labels, passed_gap, polar, reached, sample_start
 from gapperc.sim.model import RobotParams
 from gapperc.sim.physics import DriveParams, RobotSim
@@ -65,16 +65,18 @@ class _Base(gym.Env):
     def __init__(self, worlds=None, grid_source: str | GridSource = "gt", drive: DriveParams = DriveParams(),
                  max_steps: int | None = None, render_mode: str | None = None, grid_provided: bool = False,
                  physics: RobotParams = RobotParams(), start: StartConfig = StartConfig(),
-                 randomise: Randomisation | None = None):
+                 randomise: Randomisation | None = None, lidar_profile: str | LidarProfile = "full"):
         """``grid_provided``: a step leaves the grid to :meth:`provide_grid` (a vector env that
         crops its members' ground-truth grids in one batch), the reset still observes it.
         ``physics``, ``drive`` and ``start``: the robot's model, its command path and the start
         distribution (:mod:`gapperc.sim.conditions`); with ``randomise`` each episode draws them (and
-        the lidar's noise and odometry) anew."""
+        the lidar's noise and odometry) anew. ``lidar_profile``: how much of the lidar a ``lidar``
+        grid source simulates (:data:`~gapperc.sim.grid_source.LIDAR_PROFILES`; training only)."""
         self.grid_provided = grid_provided
         self.physics, self.start, self.randomise = physics, start, randomise
         self.worlds = _worlds(worlds)
-        self.source = make_grid_source(grid_source) if isinstance(grid_source, str) else grid_source
+        self.source = (make_grid_source(grid_source, **({"profile": lidar_profile} if grid_source == "lidar" else {}))
+                       if isinstance(grid_source, str) else grid_source)
         self.drive = drive
         self.max_steps = max_steps or self.max_steps
         self.render_mode = render_mode

@@ -20,6 +20,35 @@ from gapperc.world.world import World
 if TYPE_CHECKING:  # the sensors stage is imported when a lidar source is made
     from gapperc.sensors import NoiseConfig, OdometryNoise, Scan, SensorConfig, Trajectory
 
+@dataclass(frozen=True)
+class LidarProfile:
+    """How much of the lidar a lidar grid source simulates. ``full`` is the sensor as modelled, the
+    reference of every evaluation; a training profile casts fewer rays where the grid does not show
+    it (``tools/bench_lidar_profile.py`` measures its speed and its disagreement with ``full``)."""
+
+    subrays: int | None = None
+    """Sub-rays per axis of the divergence footprint (None: the noise preset's; 1: the central ray)."""
+    angular_jitter: bool = True
+    """Keep the preset's angular jitter of each beam (False: exact beam directions)."""
+    firing_stride: int = 1
+    """Every k-th firing cycle simulated (:attr:`SensorConfig.firing_stride`)."""
+
+    def apply(self, noise: NoiseConfig, sensor: SensorConfig) -> tuple[NoiseConfig, SensorConfig]:
+        from dataclasses import replace
+
+        if self.subrays is not None:
+            noise = replace(noise, subrays=self.subrays)
+        if not self.angular_jitter:
+            noise = replace(noise, angle_sigma=0.0)
+        return noise, replace(sensor, firing_stride=self.firing_stride)
+
+
+LIDAR_PROFILES = {"full": LidarProfile(), "train": LidarProfile(subrays=1, angular_jitter=False, firing_stride=4)}
+"""The named lidar profiles (``OnlineConfig.lidar_profile``). ``train`` keeps the range noise, the
+per-laser bias, the dropout, the odometry error and the body's blind zone, and casts a quarter of
+the central rays: 1.0 % of the grid's cells differ from the full lidar's on the same poses, at
+2.6 times its steps per second (docs/experiments.md, tools/bench_lidar_profile.py)."""
+
 LEAF_RESYNC_RAD = np.deg2rad(2.0)
 """A leaf that swung further than this is moved in the lidar's and ground truth's world too."""
 
@@ -101,10 +130,12 @@ class LidarGridSource(_LeafTracking):
 
     def __init__(self, noise: str | NoiseConfig = "default", odometry: str | OdometryNoise = "none", warmup: int = 5,
                  seed: int = 0, on_revolution: Callable[[Revolution], None] | None = None,
-                 sensor: SensorConfig | None = None, self_occlusion: bool = True):
+                 sensor: SensorConfig | None = None, self_occlusion: bool = True,
+                 profile: str | LidarProfile = "full"):
         """``noise`` and ``odometry``: a preset's name or the config itself; ``sensor`` (default
         :class:`SensorConfig`) and ``self_occlusion`` (the robot's body blocks beams) as in
-        :class:`LidarSimulator`: what ``noise-report``'s ablation varies."""
+        :class:`LidarSimulator`: what ``noise-report``'s ablation varies. ``profile``: a
+        :data:`LIDAR_PROFILES` name or a profile, applied to whatever noise an episode draws."""
         from gapperc.sensors import SensorConfig, odometry_preset, preset
 
         self.sensor = sensor or SensorConfig()
@@ -113,11 +144,15 @@ class LidarGridSource(_LeafTracking):
         self.self_occlusion = self_occlusion
         self.warmup, self.seed = warmup, seed
         self.on_revolution = on_revolution
+        if isinstance(profile, str) and profile not in LIDAR_PROFILES:
+            raise ConfigError(f"unknown lidar profile {profile!r}; known: {', '.join(LIDAR_PROFILES)}")
+        self.profile = LIDAR_PROFILES[profile] if isinstance(profile, str) else profile
 
     def _simulator(self):
         from gapperc.sensors import LidarSimulator
 
-        return LidarSimulator(self.world, self.sensor, self.noise, seed=self._seed, self_occlusion=self.self_occlusion,
+        noise, sensor = self.profile.apply(self.noise, self.sensor)
+        return LidarSimulator(self.world, sensor, noise, seed=self._seed, self_occlusion=self.self_occlusion,
                               threads=1)
 
     def reset(self, world, sim, rng):
