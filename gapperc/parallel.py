@@ -313,3 +313,37 @@ def _run_ray(fn, items, backend, init, init_args):
                 with _signals_held():
                     for ref in pending:
                         ray.cancel(ref, force=True)
+
+
+@contextmanager
+def ray_actors(cls: type, args: list[tuple], backend: Backend) -> Iterator[list]:
+    """One Ray actor of ``cls`` (1 CPU) per tuple of constructor ``args`` on ``backend``'s cluster,
+    for the block; every one is killed when the block ends, however it ends."""
+    ray = _import_ray()
+    with connected(backend):
+        remote = ray.remote(num_cpus=1, max_restarts=0)(cls)
+        with _signals_held():
+            actors = [remote.remote(*a) for a in args]
+        try:
+            yield actors
+        finally:
+            if ray.is_initialized():
+                for actor in actors:
+                    ray.kill(actor)
+
+
+def ray_results(refs: list) -> list:
+    """The values of ``refs``, in order: an exception raised on the cluster is raised here as it was,
+    a lost actor or node is one :class:`ClusterError`."""
+    ray = _import_ray()
+    try:
+        with _signals_held():
+            return ray.get(refs)
+    except ray.exceptions.RayTaskError as err:
+        cause = getattr(err, "cause", None)
+        if isinstance(cause, Exception):
+            raise cause from None
+        raise ClusterError(f"an actor failed on the cluster: {err}") from None
+    except ray.exceptions.RayError as err:
+        raise ClusterError(f"an actor was lost on the cluster ({type(err).__name__}); the Ray logs are in "
+                           f"/tmp/ray/session_latest/logs") from None

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from gapperc.dataset import DatasetSpec, build_dataset
-from helpers import cli, tree_bytes
+from helpers import cli, refused, tree_bytes
 
 pytestmark = pytest.mark.ray
 
@@ -251,3 +251,29 @@ def test_refusals_are_one_line_and_write_nothing(spec_file, tmp_path, case):
     assert r.returncode == 2, r.stderr
     assert expect in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not out.exists()
+
+
+def test_training_on_ray_actors_gives_the_local_workers_weights(cluster, tmp_path):
+    """`train gap-policy --backend ray`: the rollout workers are Ray actors with the same member split
+    as 2 local worker processes, and the trained weights are the same, tensor for tensor."""
+    import torch
+
+    tiny = 'n_steps = 20\nminibatch = 40\nepochs = 1\neval_every = 0\neval_episodes = 1\n' \
+           'eval_worlds = "smoke"\ntest_worlds = "smoke"\nthreads = 1\n'
+    (tmp_path / "workers.toml").write_text(tiny + 'inference = "workers"\n')
+    (tmp_path / "learner.toml").write_text(tiny + 'inference = "learner"\n')
+    args = ["train", "gap-policy", "--config", tmp_path / "workers.toml", "--worlds", "smoke", "--steps", "160",
+            "--envs", "4", "--workers", "2", "--test-episodes", "1"]
+    r = cli(*args, "--out", tmp_path / "local")
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(gapperc(*args, "--out", tmp_path / "ray", "--backend", "ray", "--address", cluster),
+                       capture_output=True, text=True, env=ENV)
+    assert r.returncode == 0, r.stderr
+    local, ray = (torch.load(tmp_path / f"{n}.pt", weights_only=True) for n in ("local", "ray"))
+    assert local["info"]["steps"] == ray["info"]["steps"] == 160
+    for name, tensor in local["state_dict"].items():
+        assert torch.equal(tensor, ray["state_dict"][name]), name
+    args[3] = tmp_path / "learner.toml"  # the policy in the learner: no actors to hold it
+    refused(cli(*args, "--out", tmp_path / "learner", "--backend", "ray", "--address", cluster),
+            'inference = "workers"')
+    assert not (tmp_path / "learner.pt").exists()

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Optional
 
 from gapperc.console import bar, command_line, say
 from gapperc.learn.offline import TrainConfig
+from gapperc.parallel import Backend
 
 if TYPE_CHECKING:
     from gapperc.learn.online import OnlineConfig  # noqa: F401 (the options of a run's overrides)
@@ -18,7 +19,8 @@ ONLINE = ("worlds", "grid_source", "steps", "envs", "workers", "seed", "eval_epi
 
 @dataclass(frozen=True, kw_only=True)
 class Run:
-    """An online run: a checkpoint stem, its config, and how an earlier run of it is treated."""
+    """An online run: a checkpoint stem, its config, how an earlier run of it is treated, and where
+    its rollout workers run (``--workers`` of them: processes here, or Ray actors)."""
 
     out: Path
     """Checkpoint stem: STEM.pt, .md (model card), .metrics.json, .png, and the resumable run STEM.run/."""
@@ -28,6 +30,8 @@ class Run:
     """TOML of OnlineConfig keys (gapperc/learn/online.py)."""
     overwrite: bool = False
     """Replace an existing checkpoint (and run) of that stem."""
+    backend: Backend = field(default_factory=Backend, metadata={"only": ("kind", "address"),
+                                                                "flags": {"kind": "--backend"}})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -72,7 +76,7 @@ def _train_online(a: Run, **values) -> None:
 
     try:
         metrics = train_online(cfg, a.out, resume=a.resume, progress=progress, test_progress=test_progress,
-                               command=command_line())
+                               command=command_line(), backend=dataclasses.replace(a.backend, workers=cfg.workers))
     finally:
         for b in bars + test_bars:
             b.close()

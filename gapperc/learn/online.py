@@ -33,6 +33,7 @@ from gapperc.learn.checkpoint import load_weights, read_checkpoint
 from gapperc.learn.offline import aux_loss
 from gapperc.learn.policies import gap_behaviour, load_policy, save_policy
 from gapperc.learn.policy_eval import STACKS, derived_seed
+from gapperc.parallel import Backend
 from gapperc.sim.conditions import randomisation
 from gapperc.sim.grid_source import LIDAR_PROFILES
 
@@ -232,9 +233,10 @@ def log_std_ceiling(cfg: OnlineConfig, step: int) -> float | None:
     return cfg.log_std_init + frac * (cfg.log_std_final - cfg.log_std_init)
 
 
-def make_sampler(cfg: OnlineConfig, worlds):
+def make_sampler(cfg: OnlineConfig, worlds, backend: Backend | None = None):
     """The rollout sampler of ``cfg.inference`` over ``cfg.envs`` members of the task's env
-    (:mod:`gapperc.learn.rollout`)."""
+    (:mod:`gapperc.learn.rollout`), its ``cfg.workers`` rollout workers Ray actors with a Ray
+    ``backend``."""
     from gapperc.learn.rollout import LearnerSampler, WorkerSampler
     from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
     from gapperc.sim.vector import make_vector_env
@@ -248,9 +250,13 @@ def make_sampler(cfg: OnlineConfig, worlds):
         kw["lidar_profile"] = cfg.lidar_profile
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     max_steps = cfg.n_steps if cfg.task == "gap" else None
+    ray = backend is not None and backend.kind == "ray"
+    if ray and cfg.inference != "workers":
+        raise ConfigError("--backend ray rolls out in Ray actors, each with its copy of the policy: it needs "
+                          'inference = "workers"')
     if cfg.inference == "workers":
         return WorkerSampler(cfg.envs, cfg.workers, cfg.n_steps, cfg.gamma, env_cls, worlds, cfg.sources(),
-                             max_steps=max_steps, **kw)
+                             backend=backend, max_steps=max_steps, **kw)
     env = make_vector_env(cfg.envs, workers=cfg.workers, env_cls=env_cls, worlds=worlds, grid_source=cfg.sources(),
                           max_steps=max_steps, **kw)
     return LearnerSampler(env, cfg.n_steps, cfg.gamma)
@@ -340,10 +346,12 @@ def _open_run(paths: dict, resume: bool, history: list[dict]) -> None:
 
 
 def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, progress=None, test_progress=None,
-                 command: str = "") -> dict:
+                 command: str = "", backend: Backend | None = None) -> dict:
     """Train, checkpointing under ``STEM.run``; returns the final metrics. ``progress(dict)`` is called
     after every iteration with steps, steps/s and success so far, ``test_progress(1)`` after each
-    episode of the final test. The caller has :func:`claim_run`."""
+    episode of the final test. A Ray ``backend`` rolls out on its cluster's actors (the same bytes
+    as local workers for the same member split; ``inference = "workers"`` only). The caller has
+    :func:`claim_run`."""
     from torch.utils.tensorboard import SummaryWriter
 
     from gapperc.world import world_set
@@ -367,7 +375,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
                               f"({type(err).__name__})") from None
         it, step, wall_s, history, evals, recent = (st[k] for k in ("iteration", "global_step", "wall_s", "history",
                                                                     "evals", "recent"))
-    sampler = make_sampler(cfg, worlds)  # a bad gap policy fails here, before the run folder is touched
+    sampler = make_sampler(cfg, worlds, backend)  # a bad gap policy or cluster fails here, before the run folder
     try:
         _open_run(paths, resume, history)
         writer = SummaryWriter(str(paths["tb"]), purge_step=step if resume else None)

@@ -5,16 +5,20 @@ Two samplers, one buffer (:class:`Rollout`):
 - :class:`LearnerSampler` (``inference = "learner"``): the policy runs in the learner process and
   the members are stepped in worker processes, one round trip per step. All members' actions are
   drawn from the learner's generator.
-- :class:`WorkerSampler` (``inference = "workers"``): each worker process holds a copy of the policy
-  next to its share of the members and rolls all ``n_steps`` without a round trip; the learner sends
-  the weights once per iteration and gathers the buffers. Member ``i``'s actions are drawn from its
-  own generator, seeded from (iteration seed, ``i``). On 2 cores the rollout is about 1.5 times as
-  fast (tools/bench_train.py): inference and stepping no longer wait on each other.
+- :class:`WorkerSampler` (``inference = "workers"``): each worker process (or, with ``--backend ray``,
+  each Ray actor) holds a copy of the policy next to its share of the members and rolls all
+  ``n_steps`` without a round trip; the learner sends the weights once per iteration and gathers the
+  buffers. Member ``i``'s actions are drawn from its own generator, seeded from (iteration seed,
+  ``i``). On 2 cores the rollout is about 1.5 times as fast (tools/bench_train.py): inference and
+  stepping no longer wait on each other.
 
 A truncated episode's reward gets γ V(final observation) added (bootstrapping the time limit), and
 ``last_value`` is V of the observation after the last step.
 """
 from __future__ import annotations
+
+import contextlib
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -22,6 +26,9 @@ import torch
 from gapperc.learn.networks import POLICIES
 from gapperc.learn.policies import as_tensors, draw
 from gapperc.learn.policy_eval import derived_seed
+
+if TYPE_CHECKING:
+    from gapperc.parallel import Backend
 
 
 class Rollout:
@@ -125,53 +132,76 @@ class LearnerSampler:
         self.env.close()
 
 
-def _worker(conn, members: range, env_cls, worlds, env_kwargs, n_steps: int, gamma: float) -> None:
-    """Roll ``members`` on request (``sim.vector.start_workers``)."""
-    from gapperc.sim.vector import GapVectorEnv
+class MemberRoller:
+    """``members`` of the vector env next to a copy of the policy: what a rollout worker holds, a
+    process of this machine or a Ray actor, so that both roll the same bytes."""
+
+    def __init__(self, members: range, env_cls, worlds, env_kwargs: dict, n_steps: int, gamma: float):
+        from gapperc.sim.vector import GapVectorEnv
+
+        torch.set_num_threads(1)
+        self.members, self.n_steps, self.gamma, self.net = members, n_steps, gamma, None
+        self.env = GapVectorEnv(len(members), env_cls, worlds, **env_kwargs)
+
+    def collect(self, kind: str, config: dict, weights: dict, seed: int) -> Rollout:
+        """Reset the members from ``seed`` (member ``i`` from ``seed + i``) and roll the policy of
+        ``weights``, member ``i``'s actions drawn from its own generator."""
+        if self.net is None:
+            self.net = POLICIES[kind](**config).to(memory_format=torch.channels_last).eval()
+        self.net.load_state_dict(weights)
+        obs, info = self.env.reset(seed=[seed + i for i in self.members])
+        return roll(self.net, self.env, obs, info, self.n_steps, self.gamma,
+                    member_draw(member_generators(seed, self.members)), self.members.start)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _worker(conn, *job) -> None:
+    """A :class:`MemberRoller` of ``job`` rolling on request (``sim.vector.start_workers``)."""
     from gapperc.workers import requests
 
-    torch.set_num_threads(1)
-    net = None
     try:
-        env = GapVectorEnv(len(members), env_cls, worlds, **env_kwargs)
+        roller = MemberRoller(*job)
     except Exception as err:  # reported at the first collect
-        env, failed = None, f"{type(err).__name__}: {err}"
+        roller, failed = None, f"{type(err).__name__}: {err}"
     for _, arg in requests(conn):
         try:
-            if env is None:
+            if roller is None:
                 raise RuntimeError(failed)
-            kind, config, weights, seed = arg
-            if net is None:
-                net = POLICIES[kind](**config).to(memory_format=torch.channels_last).eval()
-            net.load_state_dict(weights)
-            obs, info = env.reset(seed=[seed + i for i in members])
-            conn.send(("ok", roll(net, env, obs, info, n_steps, gamma, member_draw(member_generators(seed, members)),
-                                  members.start)))
+            conn.send(("ok", roller.collect(*arg)))
         except Exception as err:
             conn.send(("error", f"{type(err).__name__}: {err}"))
-    if env is not None:
-        env.close()
+    if roller is not None:
+        roller.close()
     conn.close()
 
 
 class WorkerSampler:
-    """A copy of the policy in each of ``workers`` processes, each rolling its consecutive share of
-    the ``num_envs`` members (``workers == 1``: in this process, with the learner's network)."""
+    """A copy of the policy in each of ``workers`` rollout workers, each rolling its consecutive share
+    of the ``num_envs`` members: processes of this machine (``workers == 1``: this process, with the
+    learner's network), or, with a Ray ``backend``, actors on its cluster. The member split alone
+    decides the bytes."""
 
     def __init__(self, num_envs: int, workers: int, n_steps: int, gamma: float, env_cls, worlds, sources: list,
-                 **env_kwargs):
+                 backend: Backend | None = None, **env_kwargs):
         from gapperc.sim.vector import GapVectorEnv, member_slices
         from gapperc.workers import start_workers
 
         self.n_steps, self.gamma, self.num_envs = n_steps, gamma, num_envs
         slices = member_slices(num_envs, workers)
-        self.conns, self.procs, self.env = [], [], None
-        if len(slices) == 1:
+        self.conns, self.procs, self.env, self.actors = [], [], None, []
+        self._cluster = contextlib.ExitStack()
+        jobs = [(s, env_cls, worlds, {**env_kwargs, "grid_source": sources[s.start:s.stop]}, n_steps, gamma)
+                for s in slices]
+        if backend is not None and backend.kind == "ray":
+            from gapperc.parallel import ray_actors
+
+            self.actors = self._cluster.enter_context(ray_actors(MemberRoller, jobs, backend))
+        elif len(slices) == 1:
             self.env = GapVectorEnv(num_envs, env_cls, worlds, grid_source=sources, **env_kwargs)
-            return
-        self.conns, self.procs = start_workers(_worker, [
-            (s, env_cls, worlds, {**env_kwargs, "grid_source": sources[s.start:s.stop]}, n_steps, gamma)
-            for s in slices])
+        else:
+            self.conns, self.procs = start_workers(_worker, jobs)
 
     def collect(self, net, seed: int, gen: torch.Generator | None = None) -> Rollout:
         """Reset every member from ``seed`` (member ``i`` from ``seed + i``) and roll; ``gen`` is not
@@ -181,9 +211,13 @@ class WorkerSampler:
             obs, info = self.env.reset(seed=[seed + i for i in members])
             return roll(net, self.env, obs, info, self.n_steps, self.gamma,
                         member_draw(member_generators(seed, members)))
-        weights = {k: v.detach() for k, v in net.state_dict().items()}
+        job = (net.kind, net.config, {k: v.detach() for k, v in net.state_dict().items()}, seed)
+        if self.actors:
+            from gapperc.parallel import ray_results
+
+            return Rollout.join(ray_results([a.collect.remote(*job) for a in self.actors]))
         for c in self.conns:
-            c.send(("collect", (net.kind, net.config, weights, seed)))
+            c.send(("collect", job))
         parts = []
         for c in self.conns:
             try:
@@ -201,3 +235,4 @@ class WorkerSampler:
         if self.env is not None:
             self.env.close()
         stop_workers(self.conns, self.procs)
+        self._cluster.close()
