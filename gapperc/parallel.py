@@ -295,19 +295,8 @@ def _run_ray(fn, items, backend, init, init_args):
                     time.sleep(POLL_S)
                     continue
                 ref, pending = ready[0], ready[1:] + pending
-                try:
-                    with _signals_held():
-                        result = ray.get(ref)
-                except ray.exceptions.RayTaskError as err:
-                    cause = getattr(err, "cause", None)
-                    if isinstance(cause, Exception):
-                        raise cause from None
-                    raise ClusterError(f"task {where[ref]} failed on the cluster: {err}") from None
-                except ray.exceptions.RayError as err:
-                    raise ClusterError(f"task {where[ref]} could not finish on the cluster after {RAY_RETRIES} "
-                                       f"retries ({type(err).__name__}); the Ray logs are in "
-                                       f"/tmp/ray/session_latest/logs") from None
-                yield where[ref], result
+                yield where[ref], _ray_get(ray, ref, f"task {where[ref]}",
+                                           f"could not finish on the cluster after {RAY_RETRIES} retries")
         finally:
             if ray.is_initialized():
                 with _signals_held():
@@ -333,9 +322,21 @@ def ray_actors(cls: type, args: list[tuple], backend: Backend) -> Iterator[list]
 
 
 def ray_results(refs: list) -> list:
-    """The values of ``refs``, in order: an exception raised on the cluster is raised here as it was,
-    a lost actor or node is one :class:`ClusterError`."""
+    """The values of ``refs``, in order (:func:`_ray_get`), polled for rather than blocked on, so that
+    a signal is never held for long."""
     ray = _import_ray()
+    pending = list(refs)
+    while pending:
+        with _signals_held():
+            _, pending = ray.wait(pending, num_returns=len(pending), timeout=0)
+        if pending:
+            time.sleep(POLL_S)
+    return _ray_get(ray, refs, "an actor", "was lost on the cluster")
+
+
+def _ray_get(ray, refs, what: str, lost: str):
+    """``ray.get(refs)`` with signals held: an exception raised on the cluster is raised here as it
+    was; a failure of the cluster itself (a lost actor, node or task) is one :class:`ClusterError`."""
     try:
         with _signals_held():
             return ray.get(refs)
@@ -343,7 +344,7 @@ def ray_results(refs: list) -> list:
         cause = getattr(err, "cause", None)
         if isinstance(cause, Exception):
             raise cause from None
-        raise ClusterError(f"an actor failed on the cluster: {err}") from None
+        raise ClusterError(f"{what} failed on the cluster: {err}") from None
     except ray.exceptions.RayError as err:
-        raise ClusterError(f"an actor was lost on the cluster ({type(err).__name__}); the Ray logs are in "
+        raise ClusterError(f"{what} {lost} ({type(err).__name__}); the Ray logs are in "
                            f"/tmp/ray/session_latest/logs") from None

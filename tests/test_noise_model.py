@@ -142,3 +142,35 @@ def test_fit_noise_on_lidar_grids_explains_them_better_than_ground_truth(tmp_pat
     refused(cli("fit-noise", tmp_path / "n", "--out", tmp_path / "m2.json"), "without lidar")
     assert not (tmp_path / "m2.json").exists()
     refused(cli("fit-noise", ds, "--out", model), "--overwrite")
+
+
+def test_a_coherent_field_keeps_each_cells_chance_and_draws_neighbours_and_steps_alike(gt_episodes):
+    """``coherent_uniforms``: each value uniform (the table's chances kept), neighbours correlated
+    over the length asked; an episode drawn from it gives the same grid twice at the same pose and
+    step, where the cell-by-cell draw does not, and its chance of a non-free cell stays the table's."""
+    from gapperc.sim.noise_model import coherent_uniforms, default_noise_model
+
+    u = coherent_uniforms(3.0, np.random.default_rng(0))
+    for q in (0.1, 0.5, 0.9):
+        assert abs((u < q).mean() - q) < 0.03
+    corr = np.corrcoef(u[:, :-1].ravel(), u[:, 1:].ravel())[0, 1]
+    white = np.random.default_rng(1).random(u.shape)
+    assert corr > 0.8 and abs(np.corrcoef(white[:, :-1].ravel(), white[:, 1:].ravel())[0, 1]) < 0.02
+    model = default_noise_model()
+    gt, steps, poses = gt_episodes[0]
+    coherent = model.episode(poses[0], 0.3, np.random.default_rng(2))
+    again = [coherent.draw(gt[5], poses[5], 5, np.random.default_rng(3)) for _ in range(2)]
+    assert np.array_equal(*again)
+    plain = model.episode(poses[0])
+    rng = np.random.default_rng(3)
+    assert not np.array_equal(plain.draw(gt[5], poses[5], 5, rng), plain.draw(gt[5], poses[5], 5, rng))
+    # over many fields, a cell's chance of being shown not free is the table's
+    index = model.episode(poses[0]).index(gt[5], poses[5], 5)
+    want = model.p_nonfree.ravel()[index]
+    got = np.mean([model.episode(poses[0], 0.3, np.random.default_rng(10 + k)).draw(gt[5], poses[5], 5, rng) != 0
+                   for k in range(200)], axis=0)
+    assert np.abs(got - want).mean() < 0.02
+    with pytest.raises(ConfigError, match="coherence_m"):
+        from gapperc.sim.grid_source import NoisyGroundTruthSource
+
+        NoisyGroundTruthSource("handset", coherence_m=0.3)

@@ -126,7 +126,9 @@ def listing() -> list[str]:
         for m in sorted((m for m in models() if m.role == role), key=lambda m: (not m.recommended, m.name)):
             fig = ", ".join(f"{s} {v:.0%}" if isinstance(v, float) else f"{s} {v}" for s, v in _headline(m).items())
             mark = "*" if m.recommended else " "
-            where = ("  (archive)" if m.archived else "") + ("" if m.checkpoint else "  (repository only)")
+            where = "  (repository only)" if not m.checkpoint else ""
+            if m.archived:
+                where = "  (archive, repository only)" if not m.checkpoint else "  (archive)"
             lines.append(f" {mark} {m.name:30s} {m.grid_source:9s} {fig}{where}")
     lines.append("* the recommended model of its role for its grid source; pass a name, or a grid source for the "
                  "recommended one, wherever a checkpoint is asked for (`--gap-policy lidar`)")

@@ -262,13 +262,20 @@ class NoisyGroundTruthSource(GroundTruthSource):
     :class:`~gapperc.sim.noise_model.NoiseModel` (``gapperc fit-noise``), drawn per cell from what
     ground truth shows around it, the episode's step and what the lidar has had in view so far."""
 
-    def __init__(self, noise_model: str | os.PathLike | NoiseModel = "default"):
+    def __init__(self, noise_model: str | os.PathLike | NoiseModel = "default", coherence_m: float = 0.0):
+        """``coherence_m`` > 0 (a fitted model only): each episode draws from one world-fixed field
+        of uniforms correlated over that length, so errors lie along walls and stay put from step
+        to step as the lidar's do (:func:`~gapperc.sim.noise_model.coherent_uniforms`)."""
         self.model = make_noise_model(noise_model)
+        if coherence_m < 0 or (coherence_m > 0 and not isinstance(self.model, NoiseModel)):
+            raise ConfigError(f"coherence_m must be >= 0, and needs a fitted noise model; got {coherence_m}")
+        self.coherence_m = coherence_m
 
     def reset(self, world, sim, rng):
         super().reset(world, sim, rng)
         self.rng = rng
-        self.episode = self.model.episode(sim.pose2d())
+        self.episode = (self.model.episode(sim.pose2d(), self.coherence_m, rng) if self.coherence_m > 0
+                        else self.model.episode(sim.pose2d()))
         self.step = 0
 
     def observe(self, sim):

@@ -114,14 +114,30 @@ _BX, _BY = np.meshgrid(CELL_X, CELL_Y, indexing="ij")
 _BXC, _BYC = _BX / GRID_RES, _BY / GRID_RES
 
 
+def coherent_uniforms(length_cells: float, rng: np.random.Generator) -> np.ndarray:
+    """A (MEMORY_CELLS, MEMORY_CELLS) float32 raster of uniforms on [0, 1) correlated over about
+    ``length_cells`` (Gaussian white noise blurred by that sigma, standardised, through the normal
+    CDF): each value is still uniform, so a cell keeps the table's chances, but neighbours and
+    consecutive steps draw alike, as the lidar's map errors lie along its walls and stay put."""
+    from scipy.ndimage import gaussian_filter
+    from scipy.special import ndtr
+
+    z = gaussian_filter(rng.standard_normal((MEMORY_CELLS, MEMORY_CELLS)), length_cells, mode="wrap")
+    return ndtr(z / z.std()).astype(np.float32)
+
+
 class SeenMemory:
     """The world-frame cells an episode's lidar has had in view (unshadowed inside ``reach``
-    (80, 80) bool, robot frame), on a raster of MEMORY_CELLS square centred on the first pose."""
+    (80, 80) bool, robot frame), on a raster of MEMORY_CELLS square centred on the first pose;
+    ``field``, where the episode draws coherently, its uniforms on the same raster."""
 
-    def __init__(self, reach: np.ndarray, origin: np.ndarray):
+    def __init__(self, reach: np.ndarray, origin: np.ndarray, field: np.ndarray | None = None):
         self.reach = reach
         self.origin = np.asarray(origin, float)[:2]
         self.seen = np.zeros((MEMORY_CELLS, MEMORY_CELLS), bool)
+        self.field = field
+        self.uniforms: np.ndarray | None = None
+        """The field under the grid of the last update (80, 80)."""
 
     def update(self, pose: np.ndarray, shadow: np.ndarray) -> np.ndarray:
         """Mark what is in view at ``pose`` (3,), given this grid's ``shadow`` (80, 80); returns
@@ -146,6 +162,8 @@ def update_memories(memories: list[SeenMemory], poses: np.ndarray, shadows: np.n
         flat = m.seen.reshape(-1)
         flat[k[b][view[b] & m.reach]] = True
         out[b] = flat[k[b]]
+        if m.field is not None:
+            m.uniforms = m.field.reshape(-1)[k[b]]
     return out & inside
 
 
@@ -171,18 +189,24 @@ class NoiseModel:
         """(prod(SHAPE),) the chance a cell is unknown: ``p_nonfree * p_unknown``, flat."""
         return (self.p_nonfree * self.p_unknown).ravel()
 
-    def sample(self, index: np.ndarray, rngs: list) -> np.ndarray:
+    def sample(self, index: np.ndarray, rngs: list, uniforms: list | None = None) -> np.ndarray:
         """Three-state grids (B, 80, 80) uint8 for table indices ``index`` (B, 80, 80), grid b
-        drawn from ``rngs[b]``: one uniform per cell, unknown below ``p_nonfree * p_unknown``,
-        occupied below ``p_nonfree``, free above."""
-        u = np.stack([r.random(index.shape[1:]) for r in rngs])
+        drawn from ``rngs[b]`` (or read from ``uniforms[b]`` (80, 80) where that is not None): one
+        uniform per cell, unknown below ``p_nonfree * p_unknown``, occupied below ``p_nonfree``,
+        free above."""
+        uniforms = uniforms or [None] * len(rngs)
+        u = np.stack([r.random(index.shape[1:]) if f is None else f for r, f in zip(rngs, uniforms)])
         out = np.where(u < self.p_nonfree.ravel()[index], OCCUPIED, FREE).astype(np.uint8)
         out[u < self.p_unknown_abs[index]] = UNKNOWN
         return out
 
-    def episode(self, pose: np.ndarray) -> "NoiseEpisode":
-        """A fresh episode starting at ``pose`` (3,): its memory of seen cells empty."""
-        return NoiseEpisode(self, SeenMemory(_DIST >= self.reach_inner_m, pose))
+    def episode(self, pose: np.ndarray, coherence_m: float = 0.0,
+                rng: np.random.Generator | None = None) -> "NoiseEpisode":
+        """A fresh episode starting at ``pose`` (3,): its memory of seen cells empty. With
+        ``coherence_m`` > 0 its draws come from one world-fixed field of uniforms correlated over
+        that length (:func:`coherent_uniforms`, drawn from ``rng``), not from fresh ones each step."""
+        field = coherent_uniforms(coherence_m / GRID_RES, rng) if coherence_m > 0 else None
+        return NoiseEpisode(self, SeenMemory(_DIST >= self.reach_inner_m, pose, field))
 
     def to_json(self) -> dict:
         return {"format": FORMAT, "block": BLOCK, "step_edges": list(STEP_EDGES), "edge_classes": EDGE_CLASSES,
@@ -212,7 +236,8 @@ class NoiseEpisode:
 
     def draw(self, gt: np.ndarray, pose: np.ndarray, step: int, rng: np.random.Generator) -> np.ndarray:
         """Three-state grid (80, 80) uint8 drawn for ground truth ``gt`` at ``pose`` and ``step``."""
-        return self.model.sample(self.index(gt, pose, step)[None], [rng])[0]
+        index = self.index(gt, pose, step)
+        return self.model.sample(index[None], [rng], [self.memory.uniforms])[0]
 
 
 def draw_many(episodes: list[NoiseEpisode], gt: np.ndarray, poses: np.ndarray, steps, rngs: list) -> np.ndarray:
@@ -221,7 +246,8 @@ def draw_many(episodes: list[NoiseEpisode], gt: np.ndarray, poses: np.ndarray, s
     occ = np.asarray(gt).astype(bool)
     shadow, edge = shadowed(occ), edge_class(occ)
     seen = update_memories([ep.memory for ep in episodes], poses, shadow)
-    return episodes[0].model.sample(table_index(edge, shadow, np.asarray(steps), seen), rngs)
+    return episodes[0].model.sample(table_index(edge, shadow, np.asarray(steps), seen), rngs,
+                                    [ep.memory.uniforms for ep in episodes])
 
 
 def load_noise_model(path: str | Path) -> NoiseModel:

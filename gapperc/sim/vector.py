@@ -49,7 +49,8 @@ class GapVectorEnv(gym.vector.VectorEnv):
     def __init__(self, num_envs: int, env_cls=GapBehaviourEnv, worlds=None, **env_kwargs):
         worlds = _worlds(worlds)
         sources = member_sources(env_kwargs.pop("grid_source", "gt"), num_envs)
-        self._batched = [s in BATCHED for s in sources]  # cropped (and corrupted) for all at once
+        self._batched = [s in BATCHED if isinstance(s, str) else hasattr(type(s), "observe_many")
+                         for s in sources]  # cropped (and corrupted) for all at once
         self.envs = [env_cls(worlds=worlds, grid_provided=b, grid_source=s, **env_kwargs)
                      for s, b in zip(sources, self._batched)]
         self.num_envs = num_envs
