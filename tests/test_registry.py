@@ -35,13 +35,15 @@ def _chain(name: str, ck: dict) -> list[str]:
 
 
 def test_every_committed_model_is_in_the_index_as_its_card_describes_it():
-    """policies/ holds the recommended models, policies/archive/ the ones a committed result needs, and the
-    index lists exactly these, each where it lies, as its checkpoint and card describe it."""
+    """policies/ holds the recommended models and the gap policies recommended selectors run over,
+    policies/archive/ the ones a committed result needs, and the index lists exactly these, each where
+    it lies, as its checkpoint and card describe it."""
     committed = sorted(p.stem for p in POLICIES.glob("*.pt"))
     archived = sorted(p.stem for p in (POLICIES / "archive").glob("*.pt"))
     assert sorted(m.name for m in models() if not m.archived) == committed
     assert sorted(m.name for m in models() if m.archived) == archived
-    assert all(m.recommended for m in models() if not m.archived)
+    needed = {m.over for m in models() if m.recommended and m.over}
+    assert all(m.recommended or m.name in needed for m in models() if not m.archived)  # what is shipped
     tracked = subprocess.run(["git", "ls-files", "policies"], cwd=POLICIES.parent, capture_output=True, text=True)
     assert ".run/" not in tracked.stdout, "a run's resumable state is the user's, not the repository's"
     for m in models():
