@@ -120,6 +120,7 @@ def test_cli_py_writes_no_default_and_stays_small():
     (("evaluate", "--out", "x", "--trials", "0"), "need at least one trial"),
     (("raycast-world", "w.json", "--out", "x.npz", "--rpm", "nan"), "must be a finite number"),
     (("evaluate", "--out", "x", "--physics", "icy"), "'icy' is not one of"),
+    (("train", "gap-policy", "--out", "x", "--steps", "0"), "steps, envs, workers"),
 ])
 def test_a_bad_value_is_one_line(argv, needle, tmp_path):
     """A value the config refuses, a non-finite float and an unknown choice: one line, exit 2."""

@@ -156,12 +156,12 @@ class OnlineConfig:
             raise ConfigError("command_input is for the gap policy; the selector's network takes grid, state and goal")
         if self.log_std_final is not None and self.task != "gap":
             raise ConfigError("log_std_final is for the gap policy's Gaussian actions; the selector's τ is Bernoulli")
+        if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
+            raise ConfigError("steps, envs, workers, n_steps, epochs, minibatch and threads must be >= 1")
         if not 0 <= self.sharpen_from < self.ceiling_end:
             raise ConfigError(f"sharpen_from must be >= 0 and before the ceiling's end, got {self.sharpen_from}")
         if self.anneal_steps < 0:
             raise ConfigError(f"anneal_steps must be >= 0, got {self.anneal_steps}")
-        if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
-            raise ConfigError("steps, envs, workers, n_steps, epochs, minibatch and threads must be >= 1")
         if self.workers > self.envs:
             raise ConfigError(f"{self.workers} workers for {self.envs} environments: at most one per environment")
         if not (self.lr > 0 and 0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0):
