@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import numpy as np
 
@@ -25,24 +24,12 @@ from gapperc.evaluate.noise_report import gap_visibility
 from gapperc.grid import FREE, OCCUPIED, UNKNOWN
 from gapperc.sim.grid_source import NoisyGroundTruthSource
 from gapperc.sim.noise_model import default_noise_model, edge_class, shadowed
-from gapperc.sim.vector import make_vector_env
 from gapperc.world import make_world_set
+
+from bench_lidar_profile import vector_rate  # a sibling script: tools/ is on the path
 
 LENGTHS_M = (0.0, 0.1, 0.2, 0.4, 0.8)
 """Coherence lengths tried (0: the cell-by-cell draw)."""
-
-
-def vector_rate(worlds, steps: int, envs: int, **kw) -> float:
-    venv = make_vector_env(envs, workers=2, worlds=worlds, **kw)
-    acts = np.random.default_rng(0).uniform(-1, 1, (envs, 2))
-    venv.reset(seed=0)
-    venv.step(acts)
-    t = time.perf_counter()
-    for _ in range(steps):
-        venv.step(acts)
-    rate = steps * envs / (time.perf_counter() - t)
-    venv.close()
-    return rate
 
 
 def main() -> None:

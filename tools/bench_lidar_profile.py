@@ -30,10 +30,10 @@ CANDIDATES = {"full": LidarProfile(), "central ray": LidarProfile(subrays=1), "s
                  for k in (1, 3, 4, 5)}}
 
 
-def vector_rate(worlds, profile: LidarProfile, steps: int, envs: int = 4) -> float:
-    venv = make_vector_env(envs, workers=2, worlds=worlds, grid_source="lidar", lidar_profile=profile)
-    rng = np.random.default_rng(0)
-    acts = rng.uniform(-1, 1, (envs, 2))
+def vector_rate(worlds, steps: int, envs: int = 4, **env_kwargs) -> float:
+    """Steps per second of a vector env of ``envs`` members on 2 workers, random actions."""
+    venv = make_vector_env(envs, workers=2, worlds=worlds, **env_kwargs)
+    acts = np.random.default_rng(0).uniform(-1, 1, (envs, 2))
     venv.reset(seed=0)
     venv.step(acts)
     t = time.perf_counter()
@@ -57,23 +57,24 @@ def main() -> None:
         grids[name] = np.concatenate([np.unpackbits(e["grid_lidar"], axis=-1) for e in eps])
         poses[name] = np.concatenate([e["pose"] for e in eps])
     out = {"bench": "lidar_profile", "episodes": args.episodes, "grids": len(grids["full"])}
-    full_rate = vector_rate(worlds, CANDIDATES["full"], args.steps)
+    full_rate = vector_rate(worlds, args.steps, grid_source="lidar", lidar_profile=CANDIDATES["full"])
     out["full_vector4_w2_steps_per_s"] = full_rate
     for name in CANDIDATES:
         assert np.array_equal(poses[name], poses["full"]), f"{name}: other poses than the full lidar's"
         key = name.replace(", ", "_").replace(" ", "_")
         if name != "full":
             out[f"{key}_disagreement"] = float((grids[name] != grids["full"]).mean())
-            rate = vector_rate(worlds, CANDIDATES[name], args.steps)
+            rate = vector_rate(worlds, args.steps, grid_source="lidar", lidar_profile=CANDIDATES[name])
             out[f"{key}_vector4_w2_steps_per_s"] = rate
             out[f"{key}_ratio_vs_full"] = rate / full_rate
     train = next(k for k, v in CANDIDATES.items() if v == LIDAR_PROFILES["train"] and k != "train")
     tk = train.replace(", ", "_").replace(" ", "_")
     out["train_profile"] = train
     out["train_disagreement"], out["train_ratio_vs_full"] = out[f"{tk}_disagreement"], out[f"{tk}_ratio_vs_full"]
-    full16 = vector_rate(worlds, CANDIDATES["full"], args.steps // 2, envs=16)  # as training steps them
+    full16 = vector_rate(worlds, args.steps // 2, 16, grid_source="lidar", lidar_profile=CANDIDATES["full"])
     out["full_vector16_w2_steps_per_s"] = full16
-    out["train_vector16_w2_steps_per_s"] = vector_rate(worlds, LIDAR_PROFILES["train"], args.steps // 2, envs=16)
+    out["train_vector16_w2_steps_per_s"] = vector_rate(worlds, args.steps // 2, 16, grid_source="lidar",
+                                                       lidar_profile=LIDAR_PROFILES["train"])  # as training steps them
     out["train_vector16_ratio_vs_full"] = out["train_vector16_w2_steps_per_s"] / full16
     for k, v in out.items():
         print(f"{k:44s} {v:12.4f}" if isinstance(v, float) else f"{k:44s} {v}")
