@@ -157,8 +157,10 @@ def test_an_install_elsewhere_has_the_registry_and_evaluates_on_its_defaults(tmp
                        env=env)
     assert r.returncode == 0, r.stderr
     recommended = [ln.split()[1] for ln in r.stdout.splitlines() if ln.startswith(" * ")]
-    assert sorted(f"{n}.pt" for n in recommended) == shipped
-    assert "(repository only)" in r.stdout  # the others are listed, not shipped
+    index = tomllib.loads((ROOT / "policies" / "index.toml").read_text())
+    kept = {n for n, e in index.items() if not e["recommended"] and not e.get("archived")}  # a selector's gap policy
+    assert sorted(f"{n}.pt" for n in {*recommended, *kept}) == shipped
+    assert "(archive, repository only)" in r.stdout  # the others are listed, not shipped
     r = subprocess.run([sys.executable, "-m", "gapperc.cli", "evaluate", "--modes", "auto", "--worlds", "test",
                         "--trials", "2", "--grid-source", "gt", "--out", "x"], capture_output=True, text=True, cwd=work,
                        env=env)
