@@ -55,7 +55,7 @@ def main() -> None:
         for i, e in enumerate(eps):
             rng = np.random.default_rng([spec.seed, i, 1])
             p = e["pose"].astype(float)
-            ep = model.episode(p[0], length, rng) if length > 0 else model.episode(p[0])
+            ep = model.episode(p[0], length, rng)
             g = np.unpackbits(e["grid_gt"], axis=-1)
             drawn.append(np.stack([ep.draw(g[t], p[t], int(e["step"][t]), rng) for t in range(len(g))]))
         states = np.concatenate(drawn)

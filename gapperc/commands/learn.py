@@ -95,13 +95,13 @@ class Offline:
     """Test dataset folder, unseen worlds."""
 
 
-def _train_offline(cfg: TrainConfig, a, overwrite: bool) -> None:
+def _train_offline(cfg: TrainConfig, a) -> None:
     from gapperc.errors import ConfigError
     from gapperc.learn.offline import train_supervised
 
     if a.data is None or a.test_data is None:
         raise ConfigError("supervised training needs --data and --test-data")
-    path, test = train_supervised(cfg, a.data, a.test_data, a.out, command=command_line(), overwrite=overwrite,
+    path, test = train_supervised(cfg, a.data, a.test_data, a.out, command=command_line(), overwrite=a.overwrite,
                                   progress=lambda e, loss: say(f"epoch {e + 1}/{cfg.epochs}: loss {loss:.4f}"))
     for src, m in test.items():
         say(f"test {src}: width {m['width_error_cm']:.2f} cm, distance {m['marker_distance_error_m']:.3f} m, "
@@ -120,7 +120,7 @@ class TrainAux(Offline):
 
 def train_aux(a: TrainAux) -> None:
     """Train the auxiliary regressor alone (w, m2_dist, m2_angle, m3_dist, m3_angle; MSE)."""
-    _train_offline(dataclasses.replace(a.train, mode="aux"), a, a.overwrite)
+    _train_offline(dataclasses.replace(a.train, mode="aux"), a)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -143,4 +143,4 @@ def train_selector(a: TrainSelector) -> None:
         return
     cfg = build_config(TrainConfig, mode="selector", epochs=a.epochs, grid_source=a.online.get("grid_source"),
                        seed=a.online.get("seed"))
-    _train_offline(cfg, a, a.overwrite)
+    _train_offline(cfg, a)

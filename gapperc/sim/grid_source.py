@@ -47,7 +47,8 @@ LIDAR_PROFILES = {"full": LidarProfile(), "train": LidarProfile(subrays=1, angul
 """The named lidar profiles (``OnlineConfig.lidar_profile``). ``train`` keeps the range noise, the
 per-laser bias, the dropout, the odometry error and the body's blind zone, and casts a quarter of
 the central rays: 1.0 % of the grid's cells differ from the full lidar's on the same poses, at
-2.6 times its steps per second (docs/experiments.md, tools/bench_lidar_profile.py)."""
+2.6-3.0 times its vector env's steps per second with 4 members and 3.0-4.1 with 16 (three runs;
+docs/experiments.md, tools/bench_lidar_profile.py)."""
 
 LEAF_RESYNC_RAD = np.deg2rad(2.0)
 """A leaf that swung further than this is moved in the lidar's and ground truth's world too."""
@@ -275,7 +276,7 @@ class NoisyGroundTruthSource(GroundTruthSource):
         super().reset(world, sim, rng)
         self.rng = rng
         self.episode = (self.model.episode(sim.pose2d(), self.coherence_m, rng) if self.coherence_m > 0
-                        else self.model.episode(sim.pose2d()))
+                        else self.model.episode(sim.pose2d()))  # the hand-set corruption takes the pose alone
         self.step = 0
 
     def observe(self, sim):
