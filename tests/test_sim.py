@@ -298,3 +298,21 @@ def test_the_lidar_grid_source_fuses_with_the_presets_pose_error(preset, smoke_w
     # each revolution starts where the last one's believed pose ended
     for a, b in zip(revs[1:], revs[2:]):
         np.testing.assert_allclose(a.believed.poses[-1], b.believed.poses[0])
+
+
+def test_the_lidar_grid_source_fuses_each_revolution_once(smoke_worlds):
+    """The warm-up's revolutions, then one per control step: none fused twice (the reset's
+    observation used to re-simulate the warm-up's last revolution and fuse it again)."""
+    from gapperc.sim.grid_source import LidarGridSource
+
+    revs = []
+    src = LidarGridSource(noise="none", warmup=3, on_revolution=revs.append)
+    env = GapBehaviourEnv(worlds=smoke_worlds[:1], grid_source=src)
+    env.reset(seed=1)
+    assert len(revs) == 3
+    first = env.grid.copy()
+    for _ in range(4):
+        env.step([0.5, 0.0])
+    stamps = np.array([r.scan.stamp for r in revs])
+    np.testing.assert_allclose(stamps, np.arange(7) * 0.1, atol=1e-9)
+    assert np.array_equal(first, (revs[2].states != 0).astype(np.uint8))

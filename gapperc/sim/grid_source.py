@@ -178,6 +178,7 @@ class LidarGridSource(_LeafTracking):
         still = Trajectory.static(sim.pose2d())
         for k in range(self.warmup):
             self._fuse(self.lidar.scan(still, k * CONTROL_DT, (k + 1) * CONTROL_DT), still, still)
+        self._states = self.states_at(self._last_believed[[0, 1, 5]])
 
     def _fuse(self, scan, true, believed) -> None:
         self.stack.update(scan, believed)
@@ -188,6 +189,8 @@ class LidarGridSource(_LeafTracking):
     def observe(self, sim):
         from gapperc.sensors import Trajectory
 
+        if sim.time <= 0.0:  # the reset's observation: the warm-up has fused up to now
+            return (self._states != FREE).astype(np.uint8)
         if self.sync(sim):
             self.lidar = self._simulator()
         now = sim.pose6()
