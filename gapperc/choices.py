@@ -82,11 +82,13 @@ class PoseSource(str, Enum):
 
 
 class GridSource(str, Enum):
-    """Where grids come from: ground truth, ground truth with lidar-like errors, or the lidar stack."""
+    """Where grids come from: ground truth, ground truth with lidar-like errors, the lidar stack, or
+    ground truth as a 2-D lidar would have it in view (``gapperc.sim.view_source``)."""
 
     gt = "gt"
     gt_noise = "gt+noise"
     lidar = "lidar"
+    gt_view = "gt+view"
 
 
 class Physics(str, Enum):

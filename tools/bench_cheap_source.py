@@ -1,7 +1,8 @@
 """Cheap grid sources against the lidar, on the same poses: the calibrated ``gt+noise`` drawn cell
 by cell (as it is), and drawn from one world-fixed field of uniforms correlated over a length
 (``coherence_m``), for several lengths; ground truth where the fitted model's memory has had it
-in view (unknown elsewhere); and that with the coherent draw on the cells at walls only. For each:
+in view (unknown elsewhere); that with the coherent draw on the cells at walls only; and ``gt+view``,
+the 2-D raycast on the ground-truth raster (its default, and with the lidar's 2 cm range noise). For each:
 the per-cell disagreement of the policy's grid with the lidar's, the fraction of steps on which
 ``read_gap`` reads the gap open (the lidar's is the reference), and the vector env's steps per
 second (32 members, 2 workers) next to the lidar's.
@@ -24,6 +25,9 @@ from gapperc.evaluate.noise_report import gap_visibility
 from gapperc.grid import FREE, OCCUPIED, UNKNOWN
 from gapperc.sim.grid_source import NoisyGroundTruthSource
 from gapperc.sim.noise_model import default_noise_model, edge_class, shadowed
+from gapperc.sim.view_source import ViewConfig, ViewMap
+from gapperc.perception.crop import crop_many
+from gapperc.perception.ground_truth import world_raster
 from gapperc.world import make_world_set
 
 from bench_lidar_profile import vector_rate  # a sibling script: tools/ is on the path
@@ -78,6 +82,10 @@ def main() -> None:
         mixed = np.where(near, draws[length], viewed)
         out[f"in_view_edges_{length:g}m_disagreement_vs_lidar"] = float(((mixed != FREE) != seen_lidar).mean())
         out[f"in_view_edges_{length:g}m_gap_open"] = gap_visibility(mixed, poses, metas)["all"]["open_fraction"]
+    for key, cfg in (("gt_view", ViewConfig()), ("gt_view_noisy", ViewConfig(range_sigma_m=0.02))):
+        states = np.concatenate([_viewed(e, worlds, cfg, i) for i, e in enumerate(eps)])
+        out[f"{key}_disagreement_vs_lidar"] = float(((states != FREE) != seen_lidar).mean())
+        out[f"{key}_gap_open"] = gap_visibility(states, poses, metas)["all"]["open_fraction"]
     out["gt_disagreement_vs_lidar"] = float((gt.astype(bool) != seen_lidar).mean())
     out["gt_gap_open"] = gap_visibility(gt, poses, metas)["all"]["open_fraction"]
     lidar_rate = vector_rate(worlds, 10, 4, grid_source="lidar")
@@ -87,9 +95,26 @@ def main() -> None:
         rate = vector_rate(worlds, args.steps, 32, grid_source=src)
         out[f"coherence_{length:g}m_vector32_w2_steps_per_s"] = rate
         out[f"coherence_{length:g}m_ratio_vs_lidar"] = rate / lidar_rate
+    rate = vector_rate(worlds, args.steps, 32, grid_source="gt+view")
+    out["gt_view_vector32_w2_steps_per_s"] = rate
+    out["gt_view_ratio_vs_lidar"] = rate / lidar_rate
     for k, v in out.items():
         print(f"{k:44s} {v:12.4f}" if isinstance(v, float) else f"{k:44s} {v}")
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in out.items()}))
+
+
+def _viewed(e: dict, worlds, cfg: ViewConfig, i: int) -> np.ndarray:
+    """``gt+view``'s grids (T, 80, 80) along an episode's recorded poses (its warm-up at the first)."""
+    world, poses = worlds[int(e["world"][0])], e["pose"].astype(float)
+    view, rng = ViewMap(world_raster(world), cfg), np.random.default_rng([9, i])
+    for _ in range(cfg.warmup):
+        view.scan(world, poses[0], rng)
+    out = []
+    for t, pose in enumerate(poses):
+        if t:
+            view.scan(world, pose, rng)
+        out.append(crop_many([view.states()], pose[None])[0])
+    return np.stack(out)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,6 @@ def train_gap_policy(a: TrainGapPolicy) -> None:
 
 
 def _train_online(a: Run, **values) -> None:
-    from gapperc.choices import GRID_SOURCES
     from gapperc.config import build_config
     from gapperc.learn.online import OnlineConfig, claim_run, train_online
 
@@ -70,7 +69,7 @@ def _train_online(a: Run, **values) -> None:
         if not test_bars:
             for b in bars:
                 b.close()
-            test_bars.append(bar(total=len(GRID_SOURCES) * cfg.eval_episodes, unit="ep",
+            test_bars.append(bar(total=len(cfg.test_sources) * cfg.eval_episodes, unit="ep",
                                  desc=f"final test on {cfg.test_worlds}"))
         test_bars[0].update(n)
 

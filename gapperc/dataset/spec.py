@@ -4,11 +4,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from gapperc.choices import GRID_SOURCES, Drive, Physics, values
+from gapperc.choices import Drive, Physics, values
 from gapperc.config import build_config, check_fields
 from gapperc.errors import ConfigError
 from gapperc.sensors.noise import ODOMETRY_PRESETS, PRESET_NAMES
 
+DATASET_SOURCES = ("gt", "lidar", "gt+noise")
+"""The grid sources a dataset stores (``gt+view`` is a simulation source only)."""
 DRIVERS = ("scripted", "stack", "go_to_goal", "random")
 ENVS = ("selection", "gap")
 
@@ -55,9 +57,9 @@ class DatasetSpec:
             raise ConfigError(f"driver must be one of {', '.join(DRIVERS)}, got {self.driver!r}")
         if self.env not in ENVS:
             raise ConfigError(f"env must be one of {', '.join(ENVS)}, got {self.env!r}")
-        bad = set(self.grid_sources) - set(GRID_SOURCES)
+        bad = set(self.grid_sources) - set(DATASET_SOURCES)
         if bad:
-            raise ConfigError(f"unknown grid source(s) {sorted(bad)}; known: {', '.join(GRID_SOURCES)}")
+            raise ConfigError(f"unknown grid source(s) {sorted(bad)}; known: {', '.join(DATASET_SOURCES)}")
         if self.noise not in PRESET_NAMES or self.odometry not in ODOMETRY_PRESETS:
             raise ConfigError(f"noise must be one of {', '.join(PRESET_NAMES)} and odometry one of "
                               f"{', '.join(ODOMETRY_PRESETS)}, got {self.noise!r} and {self.odometry!r}")

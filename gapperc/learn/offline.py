@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from gapperc.config import check_fields
-from gapperc.choices import GRID_SOURCES
+from gapperc.dataset.torch_dataset import GRID_FIELDS
 from gapperc.errors import ConfigError
 from gapperc.files import atomic_output, write_json, write_text
 from gapperc.grid import AUX_ANGLES, AUX_DISTANCES, AUX_WIDTH, wrap_angle
@@ -50,8 +50,8 @@ class TrainConfig:
         check_fields(self)
         if self.mode not in MODES:
             raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
-        if self.grid_source not in GRID_SOURCES:
-            raise ConfigError(f"grid_source must be one of {', '.join(GRID_SOURCES)}, got {self.grid_source!r}")
+        if self.grid_source not in GRID_FIELDS:
+            raise ConfigError(f"grid_source must be one of {', '.join(GRID_FIELDS)}, got {self.grid_source!r}")
         if self.epochs < 1 or self.batch < 1 or not self.lr > 0 or self.aux_weight < 0 or self.seed < 0:
             raise ConfigError("need epochs >= 1, batch >= 1, lr > 0, aux_weight >= 0 and seed >= 0")
 

@@ -39,7 +39,7 @@ from gapperc.sim.grid_source import LIDAR_PROFILES
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = (*GRID_SOURCES, "mix")
-MIX = GRID_SOURCES
+MIX = ("gt", "gt+noise", "lidar")
 """The members' grid sources under ``mix``, in turn (gt, gt+noise, lidar)."""
 INFERENCE = ("workers", "learner")
 RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sources")
@@ -127,7 +127,7 @@ class OnlineConfig:
     whose ranges each training episode draws its physics, drive, lidar noise, odometry and start
     from ("" = the nominal condition). Measurements stay nominal."""
     eval_sources: tuple[str, ...] = ("gt",)
-    """Grid sources measured during training (all three at the end)."""
+    """Grid sources measured during training (at the end: :attr:`test_sources`)."""
     lidar_profile: str = "full"
     """How much of the lidar the training episodes' lidar grids simulate: ``full``, or ``train`` (the
     central ray of every 4th firing cycle, no angular jitter: :data:`gapperc.sim.grid_source.LIDAR_PROFILES`).
@@ -139,9 +139,9 @@ class OnlineConfig:
             raise ConfigError(f"task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.grid_source not in TRAIN_SOURCES:
             raise ConfigError(f"unknown grid source {self.grid_source!r}; known: {', '.join(TRAIN_SOURCES)}")
-        bad = [s for s in self.eval_sources if s not in MIX]
+        bad = [s for s in self.eval_sources if s not in GRID_SOURCES]
         if bad:
-            raise ConfigError(f"unknown evaluation grid source {bad[0]!r}; known: {', '.join(MIX)}")
+            raise ConfigError(f"unknown evaluation grid source {bad[0]!r}; known: {', '.join(GRID_SOURCES)}")
         if self.inference not in INFERENCE:
             raise ConfigError(f"unknown inference {self.inference!r}; known: {', '.join(INFERENCE)}")
         if self.stack not in STACKS:
@@ -184,6 +184,11 @@ class OnlineConfig:
     @property
     def iterations(self) -> int:
         return -(-self.steps // (self.envs * self.n_steps))
+
+    @property
+    def test_sources(self) -> tuple[str, ...]:
+        """Grid sources of the final test: gt, gt+noise and lidar, and the one trained on."""
+        return MIX + tuple(s for s in (self.grid_source,) if s not in (*MIX, "mix"))
 
     def sources(self) -> list[str]:
         if self.grid_source == "mix":
@@ -434,7 +439,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
     # --resume, whose state is past the last iteration, runs the final test again)
     staged = paths["run"] / "final.pt"
     save_policy(net, staged, train=asdict(cfg), info={"steps": step, "train_wall_s": wall_s})
-    final = measure_saved(staged, cfg, test_worlds, it, step, wall_s, progress=test_progress)
+    final = measure_saved(staged, cfg, test_worlds, it, step, wall_s, cfg.test_sources, progress=test_progress)
     metrics = {"task": cfg.task, "kind": cfg.kind, "steps": step, "iterations": it, "train_wall_s": round(wall_s, 1),
                "train": {"success_rate_last_200": float(np.mean(recent)) if recent else None},
                "test": final["test"], "test_worlds": cfg.test_worlds,

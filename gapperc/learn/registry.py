@@ -84,8 +84,13 @@ def model(name: str) -> Model:
     raise ConfigError(f"no model {name!r} in the registry; `gapperc models` lists them")
 
 
+STANDS_IN = {"gt+view": "lidar"}
+"""Grid sources without models of their own, and the source whose recommended models they take."""
+
+
 def recommended(role: str, grid_source: str) -> Model:
     """The recommended model of ``role`` for ``grid_source``."""
+    grid_source = STANDS_IN.get(grid_source, grid_source)
     found = [m for m in models() if m.role == role and m.grid_source == grid_source and m.recommended]
     if not found:
         raise ConfigError(f"no recommended {role} for {grid_source} grids in the registry")

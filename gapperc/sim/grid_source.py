@@ -306,7 +306,10 @@ class NoisyGroundTruthSource(GroundTruthSource):
 
 
 def make_grid_source(name: str, **kw) -> GridSource:
-    sources = {"gt": GroundTruthSource, "lidar": LidarGridSource, "gt+noise": NoisyGroundTruthSource}
+    from gapperc.sim.view_source import ViewedGroundTruthSource
+
+    sources = {"gt": GroundTruthSource, "lidar": LidarGridSource, "gt+noise": NoisyGroundTruthSource,
+               "gt+view": ViewedGroundTruthSource}
     if name not in sources:
         raise ConfigError(f"unknown grid source {name!r}; known: {', '.join(sources)}")
     return sources[name](**kw)
