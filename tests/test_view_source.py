@@ -6,8 +6,8 @@ import trimesh
 
 from gapperc.grid import FREE, OCCUPIED, UNKNOWN
 from gapperc.sim.physics import RobotSim
-from gapperc.sim.view_source import (ViewConfig, ViewedGroundTruthSource, band_rectangles, floor_masks,
-                                     rectangle_ranges)
+from gapperc.sim.grid_source import ViewedGroundTruthSource
+from gapperc.sim.view_source import ViewConfig, band_rectangles, floor_masks, rectangle_ranges
 from gapperc.world.doorway import assemble
 from gapperc.world.world import scene_meta
 

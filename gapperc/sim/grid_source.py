@@ -1,6 +1,7 @@
 """Where an environment's grids come from: ``gt`` (the paper's training map), ``lidar`` (the full
-simulated VLP-16 and perception stack) or ``gt+noise`` (ground truth corrupted the way lidar
-grids are wrong). All follow one protocol, so an environment takes any of them."""
+simulated VLP-16 and perception stack), ``gt+noise`` (ground truth corrupted the way lidar grids are
+wrong) or ``gt+view`` (a 2-D raycast on ground truth, :mod:`gapperc.sim.view_source`). All follow
+one protocol, so an environment takes any of them."""
 from __future__ import annotations
 
 import os
@@ -11,9 +12,11 @@ import numpy as np
 
 from gapperc.errors import ConfigError
 from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
-from gapperc.perception.ground_truth import ground_truth_grids, ground_truth_grids_many
+from gapperc.perception.crop import crop_many
+from gapperc.perception.ground_truth import ground_truth_grids, ground_truth_grids_many, world_raster
 from gapperc.sim.noise_model import NoiseModel, default_noise_model, draw_many, load_noise_model, shadowed
 from gapperc.sim.physics import CONTROL_DT, RobotSim
+from gapperc.sim.view_source import ViewConfig, ViewMap
 from gapperc.world.doorway import swing_leaves
 from gapperc.world.world import World
 
@@ -305,9 +308,43 @@ class NoisyGroundTruthSource(GroundTruthSource):
         return out
 
 
-def make_grid_source(name: str, **kw) -> GridSource:
-    from gapperc.sim.view_source import ViewedGroundTruthSource
+class ViewedGroundTruthSource(GroundTruthSource):
+    """``gt+view``: ground truth as a lidar would have it in view (:mod:`gapperc.sim.view_source`)."""
 
+    def __init__(self, view: ViewConfig | None = None):
+        self.view = view or ViewConfig()
+
+    def reset(self, world, sim, rng):
+        super().reset(world, sim, rng)
+        self.rng = np.random.default_rng(int(rng.integers(2**63)))
+        self.map = ViewMap(world_raster(world), self.view)
+        for _ in range(self.view.warmup):
+            self.map.scan(self.world, sim.pose2d(), self.rng)
+        self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
+
+    def observe(self, sim):
+        if sim.time > 0.0:  # the reset's observation is the warm-up's
+            self.sync(sim)
+            self.map.scan(self.world, sim.pose2d(), self.rng)
+            self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
+        return (self._states != FREE).astype(np.uint8)
+
+    @staticmethod
+    def observe_many(sources: list[ViewedGroundTruthSource], sims) -> list[np.ndarray]:
+        """:meth:`observe` of many (source, sim) pairs after a step, the crops as one batch."""
+        for src, sim in zip(sources, sims):
+            src.sync(sim)
+            src.map.scan(src.world, sim.pose2d(), src.rng)
+        states = crop_many([s.map.states() for s in sources], np.stack([m.pose2d() for m in sims]),
+                           np.arange(len(sources)))
+        out = []
+        for src, st in zip(sources, states):
+            src._states = st
+            out.append((st != FREE).astype(np.uint8))
+        return out
+
+
+def make_grid_source(name: str, **kw) -> GridSource:
     sources = {"gt": GroundTruthSource, "lidar": LidarGridSource, "gt+noise": NoisyGroundTruthSource,
                "gt+view": ViewedGroundTruthSource}
     if name not in sources:

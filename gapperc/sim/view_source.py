@@ -28,9 +28,8 @@ from gapperc import robot
 from gapperc.config import check_fields
 from gapperc.errors import ConfigError
 from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
-from gapperc.perception.crop import Raster, crop_many
+from gapperc.perception.crop import Raster
 from gapperc.perception.ground_truth import Z_MAX_M, Z_MIN_M, world_raster
-from gapperc.sim.grid_source import GroundTruthSource
 from gapperc.sim.physics import CONTROL_DT
 from gapperc.world.world import World
 
@@ -252,39 +251,3 @@ class ViewMap:
         """The map as a FREE / OCCUPIED / UNKNOWN raster (UNKNOWN outside)."""
         v = np.where(self.band > 0, OCCUPIED, np.where(self.floor, FREE, UNKNOWN)).astype(np.uint8)
         return Raster(v.reshape(self.lattice.values.shape), self.lattice.origin, self.lattice.res, fill=UNKNOWN)
-
-
-class ViewedGroundTruthSource(GroundTruthSource):
-    """``gt+view``: ground truth as a lidar would have it in view (:mod:`gapperc.sim.view_source`)."""
-
-    def __init__(self, view: ViewConfig | None = None):
-        self.view = view or ViewConfig()
-
-    def reset(self, world, sim, rng):
-        super().reset(world, sim, rng)
-        self.rng = np.random.default_rng(int(rng.integers(2**63)))
-        self.map = ViewMap(world_raster(world), self.view)
-        for _ in range(self.view.warmup):
-            self.map.scan(self.world, sim.pose2d(), self.rng)
-        self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
-
-    def observe(self, sim):
-        if sim.time > 0.0:  # the reset's observation is the warm-up's
-            self.sync(sim)
-            self.map.scan(self.world, sim.pose2d(), self.rng)
-            self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
-        return (self._states != FREE).astype(np.uint8)
-
-    @staticmethod
-    def observe_many(sources: list[ViewedGroundTruthSource], sims) -> list[np.ndarray]:
-        """:meth:`observe` of many (source, sim) pairs after a step, the crops as one batch."""
-        for src, sim in zip(sources, sims):
-            src.sync(sim)
-            src.map.scan(src.world, sim.pose2d(), src.rng)
-        states = crop_many([s.map.states() for s in sources], np.stack([m.pose2d() for m in sims]),
-                           np.arange(len(sources)))
-        out = []
-        for src, st in zip(sources, states):
-            src._states = st
-            out.append((st != FREE).astype(np.uint8))
-        return out
