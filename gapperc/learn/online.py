@@ -188,7 +188,7 @@ class OnlineConfig:
     @property
     def test_sources(self) -> tuple[str, ...]:
         """Grid sources of the final test: gt, gt+noise and lidar, and the one trained on."""
-        return MIX + tuple(s for s in (self.grid_source,) if s not in (*MIX, "mix"))
+        return MIX if self.grid_source in (*MIX, "mix") else (*MIX, self.grid_source)
 
     def sources(self) -> list[str]:
         if self.grid_source == "mix":

@@ -322,10 +322,14 @@ class ViewedGroundTruthSource(GroundTruthSource):
             self.map.scan(self.world, sim.pose2d(), self.rng)
         self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
 
+    def _scan(self, sim) -> None:
+        """Fuse the scan of the step just taken, leaves where the physics has them."""
+        self.sync(sim)
+        self.map.scan(self.world, sim.pose2d(), self.rng)
+
     def observe(self, sim):
         if sim.time > 0.0:  # the reset's observation is the warm-up's
-            self.sync(sim)
-            self.map.scan(self.world, sim.pose2d(), self.rng)
+            self._scan(sim)
             self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
         return (self._states != FREE).astype(np.uint8)
 
@@ -333,8 +337,7 @@ class ViewedGroundTruthSource(GroundTruthSource):
     def observe_many(sources: list[ViewedGroundTruthSource], sims) -> list[np.ndarray]:
         """:meth:`observe` of many (source, sim) pairs after a step, the crops as one batch."""
         for src, sim in zip(sources, sims):
-            src.sync(sim)
-            src.map.scan(src.world, sim.pose2d(), src.rng)
+            src._scan(sim)
         states = crop_many([s.map.states() for s in sources], np.stack([m.pose2d() for m in sims]),
                            np.arange(len(sources)))
         out = []

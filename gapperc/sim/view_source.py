@@ -30,12 +30,9 @@ from gapperc.errors import ConfigError
 from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
 from gapperc.perception.crop import Raster
 from gapperc.perception.ground_truth import Z_MAX_M, Z_MIN_M, world_raster
+from gapperc.perception.mapper import logit
 from gapperc.sim.physics import CONTROL_DT
 from gapperc.world.world import World
-
-
-def _logit(p: float) -> float:
-    return float(np.log(p / (1 - p)))
 
 
 @dataclass(frozen=True)
@@ -152,17 +149,20 @@ def cast(world: World, occ: Raster, pose: np.ndarray, cfg: ViewConfig,
     lies inside that cell (the raster marks every cell a part touches), plus the range noise.
     Vectorised over rays and samples."""
     d, r, dx, dy = _rays(cfg)
-    k, kin = _cells(occ, pose[0] + dx, pose[1] + dy)  # every sample's cell (A, S)
     flat = occ.values.reshape(-1)
-    hit = np.where(kin, flat[np.where(kin, k, 0)] != 0, occ.fill != 0)
+
+    def occupied(k, inside):  # outside the raster: its fill
+        return np.where(inside, flat[np.where(inside, k, 0)] != 0, occ.fill != 0)
+
+    k, kin = _cells(occ, pose[0] + dx, pose[1] + dy)  # every sample's cell (A, S)
+    hit = occupied(k, kin)
     ends = hit.any(1)
     first = np.argmax(hit, 1)
     lo, hi = np.where(first > 0, r[first - 1], 0.0), r[first]
     for _ in range(4):  # the occupied cell's edge to within step / 16
         mid = (lo + hi) / 2
-        mk, min_ = _cells(occ, pose[0] + mid * d[:, 0], pose[1] + mid * d[:, 1])
-        inside = np.where(min_, flat[np.where(min_, mk, 0)] != 0, occ.fill != 0)
-        lo, hi = np.where(inside, lo, mid), np.where(inside, mid, hi)
+        blocked = occupied(*_cells(occ, pose[0] + mid * d[:, 0], pose[1] + mid * d[:, 1]))
+        lo, hi = np.where(blocked, lo, mid), np.where(blocked, mid, hi)
     exact, cos = rectangle_ranges(np.asarray(pose[:2], float), d, band_rectangles(world))
     on_face = exact <= hi + occ.res * np.sqrt(2)
     end = np.where(ends, np.where(on_face, np.maximum(exact, lo), hi), cfg.max_range_m)
@@ -218,8 +218,8 @@ class ViewMap:
         self.scans = 0
         self.band = np.zeros(lattice.values.size, np.float32)
         self.floor = np.zeros(lattice.values.size, bool)
-        self.l_hit, self.l_miss = _logit(cfg.prob_hit), _logit(cfg.prob_miss)
-        self.l_min, self.l_max = _logit(cfg.clamp_min), _logit(cfg.clamp_max)
+        self.l_hit, self.l_miss = logit(cfg.prob_hit), logit(cfg.prob_miss)
+        self.l_min, self.l_max = logit(cfg.clamp_min), logit(cfg.clamp_max)
 
     def scan(self, world: World, pose: np.ndarray, rng: np.random.Generator) -> None:
         """Fuse the next revolution's 2-D scan of ``world`` (as it is now: its raster shares the
