@@ -50,6 +50,42 @@ def test_rays_end_where_trimesh_finds_the_faces():
     np.testing.assert_allclose(cos[hit], expect_cos[hit], atol=1e-6)
 
 
+def test_the_grid_walk_marks_the_cells_a_dense_march_finds():
+    """``fuse_scan`` on a random raster, no faces and no losses: each ray ends where a march in
+    0.1 mm steps first meets an occupied cell (or the raster's edge), the band's hits are those
+    cells, its misses the cells the march crosses before the end less half the margin."""
+    from gapperc.perception.mapper import logit
+    from gapperc.sim.view_kernels import fuse_scan
+
+    rng = np.random.default_rng(3)
+    nx, ny, res, origin = 40, 30, 0.1, np.array([-2.0, -1.5])
+    occ = (rng.random((nx, ny)) < 0.04).astype(np.uint8)
+    px, py = 0.137, -0.052
+    occ[int((px - origin[0]) / res), int((py - origin[1]) / res)] = 0
+    a = rng.uniform(-np.pi, np.pi, 200)
+    d = np.stack([np.cos(a), np.sin(a)], -1)
+    band, floor = np.zeros(nx * ny, np.float32), np.zeros(nx * ny, bool)
+    l_miss, l_hit = float(logit(0.4)), float(logit(0.7))
+    zeros, empty = np.zeros(len(d)), np.zeros((0, 2))
+    end = fuse_scan(occ.reshape(-1), nx, ny, *origin, res, True, px, py, 0.0, d, 6.0, 0.05, empty,
+                    np.zeros((0, 2, 2)), empty, zeros, np.ones(len(d)), zeros, 0.0, 0.0, np.zeros((0, 4)), empty,
+                    band, floor, np.zeros(nx * ny, np.uint8), np.empty(nx * ny, np.intp), l_miss, l_hit, -2.0, 3.5)
+    t = np.arange(0, 6.0, 1e-4)
+    i = np.floor((px + t[None, :] * d[:, :1] - origin[0]) / res).astype(int)
+    j = np.floor((py + t[None, :] * d[:, 1:] - origin[1]) / res).astype(int)
+    inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+    blocked = ~inside | (occ[np.clip(i, 0, nx - 1), np.clip(j, 0, ny - 1)] == 1)
+    first = blocked.argmax(1)
+    np.testing.assert_allclose(end, t[first], atol=2e-4)
+    hit_cells = {(i[r, f], j[r, f]) for r, f in enumerate(first) if inside[r, f]}
+    crossed = {(i[r, k], j[r, k]) for r in range(len(d)) for k in np.flatnonzero(t < end[r] - 0.025 - 2e-4)}
+    hits = {tuple(c) for c in np.argwhere(band.reshape(nx, ny) == l_hit)}
+    misses = {tuple(c) for c in np.argwhere(band.reshape(nx, ny) == l_miss)}
+    assert hits == hit_cells and len(hits) > 10
+    assert crossed - hit_cells <= misses <= crossed | {(i[r, k], j[r, k]) for r in range(len(d)) for k in
+                                                       np.flatnonzero(t < end[r] - 0.025 + 2e-4)}
+
+
 def _still(world, pose, source, steps):
     """``source``'s grids of a robot standing at ``pose`` for ``steps`` control steps."""
     sim = RobotSim(world)

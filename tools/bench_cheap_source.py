@@ -26,7 +26,6 @@ from gapperc.grid import FREE, OCCUPIED, UNKNOWN
 from gapperc.sim.grid_source import NoisyGroundTruthSource
 from gapperc.sim.noise_model import default_noise_model, edge_class, shadowed
 from gapperc.sim.view_source import ViewConfig, ViewMap
-from gapperc.perception.crop import crop_many
 from gapperc.perception.ground_truth import world_raster
 from gapperc.world import make_world_set
 
@@ -113,7 +112,7 @@ def _viewed(e: dict, worlds, cfg: ViewConfig, i: int) -> np.ndarray:
     for t, pose in enumerate(poses):
         if t:
             view.scan(world, pose, rng)
-        out.append(crop_many([view.states()], pose[None])[0])
+        out.append(view.grid(pose))
     return np.stack(out)
 
 

@@ -12,7 +12,6 @@ import numpy as np
 
 from gapperc.errors import ConfigError
 from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
-from gapperc.perception.crop import crop_many
 from gapperc.perception.ground_truth import ground_truth_grids, ground_truth_grids_many, world_raster
 from gapperc.sim.noise_model import NoiseModel, default_noise_model, draw_many, load_noise_model, shadowed
 from gapperc.sim.physics import CONTROL_DT, RobotSim
@@ -308,43 +307,33 @@ class NoisyGroundTruthSource(GroundTruthSource):
         return out
 
 
-class ViewedGroundTruthSource(GroundTruthSource):
-    """``gt+view``: ground truth as a lidar would have it in view (:mod:`gapperc.sim.view_source`)."""
+class ViewedGroundTruthSource(_LeafTracking):
+    """``gt+view``: ground truth as a lidar would have it in view (:mod:`gapperc.sim.view_source`).
+    Each member fuses and reads its own map in a few hundred microseconds, so a vector env does
+    not batch it."""
 
     def __init__(self, view: ViewConfig | None = None):
         self.view = view or ViewConfig()
 
     def reset(self, world, sim, rng):
-        super().reset(world, sim, rng)
+        self._base_world = self.world = world
+        self._angles = np.zeros(len(sim.leaf_joints))
         self.rng = np.random.default_rng(int(rng.integers(2**63)))
         self.map = ViewMap(world_raster(world), self.view)
         for _ in range(self.view.warmup):
             self.map.scan(self.world, sim.pose2d(), self.rng)
-        self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
-
-    def _scan(self, sim) -> None:
-        """Fuse the scan of the step just taken, leaves where the physics has them."""
-        self.sync(sim)
-        self.map.scan(self.world, sim.pose2d(), self.rng)
+        self._states = self.map.grid(sim.pose2d())
 
     def observe(self, sim):
-        if sim.time > 0.0:  # the reset's observation is the warm-up's
-            self._scan(sim)
-            self._states = crop_many([self.map.states()], sim.pose2d()[None])[0]
+        if sim.time > 0.0:  # the reset's observation is the warm-up's: fuse the scan of the step just taken
+            self.sync(sim)
+            pose = sim.pose2d()
+            self.map.scan(self.world, pose, self.rng)
+            self._states = self.map.grid(pose)
         return (self._states != FREE).astype(np.uint8)
 
-    @staticmethod
-    def observe_many(sources: list[ViewedGroundTruthSource], sims) -> list[np.ndarray]:
-        """:meth:`observe` of many (source, sim) pairs after a step, the crops as one batch."""
-        for src, sim in zip(sources, sims):
-            src._scan(sim)
-        states = crop_many([s.map.states() for s in sources], np.stack([m.pose2d() for m in sims]),
-                           np.arange(len(sources)))
-        out = []
-        for src, st in zip(sources, states):
-            src._states = st
-            out.append((st != FREE).astype(np.uint8))
-        return out
+    def states(self):
+        return self._states
 
 
 def make_grid_source(name: str, **kw) -> GridSource:

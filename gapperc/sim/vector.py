@@ -14,7 +14,7 @@ from gymnasium.vector.utils import batch_space
 
 from gapperc.sim.envs import GapBehaviourEnv, _worlds
 from gapperc.workers import requests, start_workers, stop_workers
-BATCHED = ("gt", "gt+noise", "gt+view")
+BATCHED = ("gt", "gt+noise")
 """Grid sources whose members a vector env observes in one batch."""
 
 

@@ -10,7 +10,7 @@ the floor was seen. The floor seen is what the real lidar and perception stack s
 floor in this revolution of the gimbal's turn (:func:`floor_masks`: the body's blind ring and the
 sweep history), where a ray reaches past it. So walls come out whole, what lies behind an
 obstacle stays unknown, the floor near the robot is known only once the gimbal has swept it, and
-what the robot has passed stays known. The robot-centric grid is the map cropped at the pose.
+what the robot has passed stays known. The robot-centric grid is the map read at the pose.
 
 The range noise is off by default: with the ``default`` preset's 2 cm, end points at grazing
 incidence on a jamb's end face fall into the gap's cells, and ``read_gap`` reads the gap open on
@@ -27,11 +27,12 @@ import numpy as np
 from gapperc import robot
 from gapperc.config import check_fields
 from gapperc.errors import ConfigError
-from gapperc.grid import CELL_X, CELL_Y, FREE, OCCUPIED, UNKNOWN
+from gapperc.grid import CELL_X, CELL_Y, FREE, GRID_SIZE, OCCUPIED, UNKNOWN
 from gapperc.perception.crop import Raster
 from gapperc.perception.ground_truth import Z_MAX_M, Z_MIN_M, world_raster
 from gapperc.perception.mapper import logit
 from gapperc.sim.physics import CONTROL_DT
+from gapperc.sim.view_kernels import crop_map, fuse_scan, rectangle_hits
 from gapperc.world.world import World
 
 
@@ -43,7 +44,8 @@ class ViewConfig:
     """Rays per scan, evenly over 360° (1°: 10 cm apart at the grid's 5.7 m corner; 720 gave the same
     grids on the bench's poses at twice the cost)."""
     step_m: float = 0.05
-    """Spacing of a ray's samples on the raster (half a cell, so no cell a ray crosses is skipped)."""
+    """Margin short of a ray's end, m: the band cells it enters up to half of this before its end
+    keep their evidence, and the floor it sees ends this much before its end."""
     max_range_m: float = 6.0
     """How far a ray reaches (the grid's corners are 5.66 m away)."""
     range_sigma_m: float = 0.0
@@ -75,8 +77,8 @@ _FOOT = np.stack(np.meshgrid(np.arange(-robot.LENGTH_M / 2, robot.LENGTH_M / 2 +
                              indexing="ij"), -1).reshape(-1, 2)
 """Points of the robot's footprint (P, 2), robot frame, m: the floor it stands on is free."""
 _CX, _CY = np.meshgrid(CELL_X, CELL_Y, indexing="ij")
-_RANGE, _AZIMUTH = np.hypot(_CX, _CY), np.arctan2(_CY, _CX)
-"""Each grid cell's centre in the robot frame (80, 80): x, y, range (m) and azimuth (rad)."""
+_CELLS = np.stack([_CX, _CY, np.hypot(_CX, _CY), np.arctan2(_CY, _CX)], -1)
+"""Each grid cell's centre in the robot frame (80, 80, 4): x, y, range (m) and azimuth (rad)."""
 
 
 @functools.lru_cache(maxsize=512)
@@ -101,80 +103,17 @@ def band_rectangles(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def rectangle_ranges(origin: np.ndarray, d: np.ndarray, rects) -> tuple[np.ndarray, np.ndarray]:
     """Range (A,) from ``origin`` (2,) along unit directions ``d`` (A, 2) to the first rectangle face
-    (slab test, all rays against all rectangles at once), inf where a ray meets none, 0 from inside;
-    and the cosine of the incidence on that face (A,) (1 where none)."""
+    (slab test), inf where a ray meets none, 0 from inside; and the cosine of the incidence on that
+    face (A,) (1 where none)."""
     c, ax, h = rects
-    if not len(c):
-        return np.full(len(d), np.inf), np.ones(len(d))
-    o = (ax @ (origin - c)[:, :, None])[..., 0]  # (B, 2): the origin in each box's frame
-    dd = (ax.reshape(-1, 2) @ d.T).T.reshape(len(d), len(c), 2)  # (A, B, 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1, t2 = (-h - o) / dd, (h - o) / dd
-    t1 = np.where(np.isnan(t1), -np.inf, t1)
-    t2 = np.where(np.isnan(t2), np.inf, t2)
-    near = np.minimum(t1, t2)
-    face = near.argmax(-1)  # (A, B): the axis whose slab the ray enters last is the face it hits
-    tmin = np.take_along_axis(near, face[..., None], -1)[..., 0]
-    tmax = np.maximum(t1, t2).min(-1)
-    t = np.where(tmax >= np.maximum(tmin, 0.0), np.maximum(tmin, 0.0), np.inf)
-    first = t.argmin(1)
-    rows = np.arange(len(d))
-    cos = np.abs(np.take_along_axis(dd[rows, first], face[rows, first, None], -1)[:, 0])
-    return t[rows, first], cos
-
-
-def _cells(raster: Raster, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Raster indices of world points and whether each lies inside the raster."""
-    i = np.floor((x - raster.origin[0]) / raster.res).astype(np.intp)
-    j = np.floor((y - raster.origin[1]) / raster.res).astype(np.intp)
-    nx, ny = raster.values.shape
-    return i * ny + j, (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+    return rectangle_hits(float(origin[0]), float(origin[1]), np.ascontiguousarray(d, float), c, ax, h)
 
 
 @functools.lru_cache(maxsize=8)
-def _rays(cfg: ViewConfig) -> tuple[np.ndarray, ...]:
-    """A scan's ray directions (A, 2), sample ranges (S,) and sample offsets x, y (A, S), m."""
-    a = np.arange(cfg.azimuths) * (2 * np.pi / cfg.azimuths)
-    d = np.stack([np.cos(a), np.sin(a)], -1)
-    r = np.arange(1, int(np.ceil(cfg.max_range_m / cfg.step_m)) + 1) * cfg.step_m
-    return d, r, r * d[:, :1], r * d[:, 1:]
-
-
-def cast(world: World, occ: Raster, pose: np.ndarray, cfg: ViewConfig,
-         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One 2-D scan from ``pose`` (3,) of ``world``, whose occupancy raster is ``occ``: each ray's
-    range (A,) (``max_range_m`` where it meets nothing), the flat raster indices of the hit cells
-    and those of the cells the rays cross before their ends (inside the raster, with repeats). A
-    ray ends at the first occupied cell of the raster, or on the exact face of a box part where one
-    lies inside that cell (the raster marks every cell a part touches), plus the range noise.
-    Vectorised over rays and samples."""
-    d, r, dx, dy = _rays(cfg)
-    flat = occ.values.reshape(-1)
-
-    def occupied(k, inside):  # outside the raster: its fill
-        return np.where(inside, flat[np.where(inside, k, 0)] != 0, occ.fill != 0)
-
-    k, kin = _cells(occ, pose[0] + dx, pose[1] + dy)  # every sample's cell (A, S)
-    hit = occupied(k, kin)
-    ends = hit.any(1)
-    first = np.argmax(hit, 1)
-    lo, hi = np.where(first > 0, r[first - 1], 0.0), r[first]
-    for _ in range(4):  # the occupied cell's edge to within step / 16
-        mid = (lo + hi) / 2
-        blocked = occupied(*_cells(occ, pose[0] + mid * d[:, 0], pose[1] + mid * d[:, 1]))
-        lo, hi = np.where(blocked, lo, mid), np.where(blocked, mid, hi)
-    exact, cos = rectangle_ranges(np.asarray(pose[:2], float), d, band_rectangles(world))
-    on_face = exact <= hi + occ.res * np.sqrt(2)
-    end = np.where(ends, np.where(on_face, np.maximum(exact, lo), hi), cfg.max_range_m)
-    if cfg.range_sigma_m:
-        end = np.where(ends, np.maximum(end + rng.normal(0.0, cfg.range_sigma_m, len(end)), 0.0), end)
-    keep = rng.random(len(end)) >= cfg.drop_rate
-    if cfg.drop_grazing:
-        keep &= ~on_face | (rng.random(len(end)) < 1 - np.exp(-cos / cfg.drop_grazing))
-    ends &= keep  # a dropped return leaves no hit; its ray still clears the cells before the face
-    hits, inside = _cells(occ, pose[0] + end[ends] * d[ends, 0], pose[1] + end[ends] * d[ends, 1])
-    path = k[kin & (r[None, :] < end[:, None] - cfg.step_m / 2)]
-    return end, hits[inside], path
+def _directions(azimuths: int) -> np.ndarray:
+    """A scan's ray directions (A, 2), unit."""
+    a = np.arange(azimuths) * (2 * np.pi / azimuths)
+    return np.stack([np.cos(a), np.sin(a)], -1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -214,40 +153,39 @@ class ViewMap:
 
     def __init__(self, lattice: Raster, cfg: ViewConfig, sensor=None):
         self.cfg, self.lattice = cfg, lattice
-        self.masks = floor_masks(sensor)
+        self.sweeps = [np.ascontiguousarray(_CELLS[m]) for m in floor_masks(sensor)]
+        """Each revolution's floor cells (S, 4) as :data:`_CELLS` has them."""
         self.scans = 0
         self.band = np.zeros(lattice.values.size, np.float32)
         self.floor = np.zeros(lattice.values.size, bool)
-        self.l_hit, self.l_miss = logit(cfg.prob_hit), logit(cfg.prob_miss)
-        self.l_min, self.l_max = logit(cfg.clamp_min), logit(cfg.clamp_max)
+        self._mark = np.zeros(lattice.values.size, np.uint8)
+        self._touched = np.empty(lattice.values.size, np.intp)
+        self.logits = tuple(float(logit(p)) for p in (cfg.prob_miss, cfg.prob_hit, cfg.clamp_min, cfg.clamp_max))
+        """The band's log-odds of a miss, a hit and its clamps."""
 
-    def scan(self, world: World, pose: np.ndarray, rng: np.random.Generator) -> None:
+    def scan(self, world: World, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Fuse the next revolution's 2-D scan of ``world`` (as it is now: its raster shares the
-        map's lattice) from ``pose`` (3,). The floor this revolution of the gimbal sweeps
-        (:func:`floor_masks`) is seen where a ray reaches past it, and so is the floor under the
-        robot; in the band, one update per cell, a hit wins."""
-        pose = np.asarray(pose, float)
-        occ = world_raster(world)
-        end, hits, path = cast(world, occ, pose, self.cfg, rng)
-        sweep = self.masks[self.scans % len(self.masks)]
+        map's lattice) from ``pose`` (3,) and return each ray's range (A,), m
+        (:func:`~gapperc.sim.view_kernels.fuse_scan`). The floor this revolution of the gimbal
+        sweeps (:func:`floor_masks`) is seen where a ray reaches past it, and so is the floor under
+        the robot; in the band, one update per cell, a hit wins."""
+        cfg, occ = self.cfg, world_raster(world)
+        d = _directions(cfg.azimuths)
+        noise = rng.normal(0.0, cfg.range_sigma_m, len(d)) if cfg.range_sigma_m else np.zeros(len(d))
+        u_drop = rng.random(len(d))
+        u_graze = rng.random(len(d)) if cfg.drop_grazing else u_drop
+        sweep = self.sweeps[self.scans % len(self.sweeps)]
         self.scans += 1
-        az = np.round((_AZIMUTH[sweep] + pose[2]) * (self.cfg.azimuths / (2 * np.pi))).astype(np.intp)
-        az %= self.cfg.azimuths
-        seen = _RANGE[sweep] < end[az] - self.cfg.step_m
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        x, y = _CX[sweep][seen], _CY[sweep][seen]
-        k, inside = _cells(occ, pose[0] + c * x - s * y, pose[1] + s * x + c * y)
-        fx, fy = _FOOT[:, 0], _FOOT[:, 1]
-        fk, finside = _cells(occ, pose[0] + c * fx - s * fy, pose[1] + s * fx + c * fy)
-        self.floor[k[inside]] = True
-        self.floor[fk[finside]] = True
-        update = np.zeros(self.band.size, np.float32)
-        update[path] = self.l_miss
-        update[hits] = self.l_hit
-        self.band += update
-        np.clip(self.band, self.l_min, self.l_max, out=self.band)
+        return fuse_scan(occ.values.reshape(-1), *occ.values.shape, float(occ.origin[0]), float(occ.origin[1]),
+                         float(occ.res), occ.fill != 0, *(float(v) for v in pose[:3]), d, cfg.max_range_m,
+                         cfg.step_m, *band_rectangles(world), noise, u_drop, u_graze, cfg.drop_rate,
+                         cfg.drop_grazing, sweep, _FOOT, self.band, self.floor, self._mark, self._touched,
+                         *self.logits)
 
-    def states(self) -> Raster:
-        """The map as a FREE / OCCUPIED / UNKNOWN raster (UNKNOWN outside)."""
-        v = np.where(self.band > 0, OCCUPIED, np.where(self.floor, FREE, UNKNOWN)).astype(np.uint8)
-        return Raster(v.reshape(self.lattice.values.shape), self.lattice.origin, self.lattice.res, fill=UNKNOWN)
+    def grid(self, pose: np.ndarray) -> np.ndarray:
+        """The map's robot-centric FREE / OCCUPIED / UNKNOWN grid at ``pose`` (3,) → (80, 80) uint8
+        (UNKNOWN outside the lattice), as :func:`~gapperc.perception.crop.crop` reads a raster."""
+        nx, ny = self.lattice.values.shape
+        return crop_map(self.band, self.floor, nx, ny, float(self.lattice.origin[0]), float(self.lattice.origin[1]),
+                        float(self.lattice.res), *(float(v) for v in pose[:3]), CELL_X, CELL_Y, FREE, OCCUPIED,
+                        UNKNOWN, np.empty((GRID_SIZE, GRID_SIZE), np.uint8))
