@@ -82,6 +82,30 @@ def test_pushed_leaf_swings_and_springs_back():
     assert abs(sim.leaf_angles()[0]) < abs(pushed) * 0.5
 
 
+def test_a_leaf_holds_against_its_closer_as_its_parameters_say():
+    """A torque about the hinge below the hinge's dry friction does not move a leaf; a larger one
+    holds it where the closer's spring and the friction balance it, (torque - friction) / stiffness,
+    and it gets there at the rate the damping allows."""
+    from gapperc.sim.model import RobotParams
+
+    w = make_doorway(DoorwayConfig(leaf_angle_deg=(90, 90)), seed=2, door_type="single")
+    leaf = next(p for p in w.parts if p.kind == "leaf")
+    prm = RobotParams()
+    for torque, expect in ((0.8 * prm.leaf_friction, 0.0), (20.0, (20.0 - prm.leaf_friction) / prm.leaf_stiffness)):
+        sim = RobotSim(w)
+        sim.reset((-4.0, 0.0, 0.0))  # far from the door
+        body = sim.model.body(leaf.name).id
+        axis = np.asarray(leaf.hinge[1], float)
+        sim.data.xfrc_applied[body, 3:] = np.sign(leaf.hinge[2]) * torque * axis  # further open (its angle grows)
+        sim.step(0.0, 0.0)
+        early = abs(sim.leaf_angles()[0])
+        for _ in range(200):
+            sim.step(0.0, 0.0)
+        assert abs(abs(sim.leaf_angles()[0]) - expect) < 0.03, (torque, sim.leaf_angles(), expect)
+    # from rest, 0.1 s in, the damping has let it move at most (torque - friction) / damping rad/s
+    assert early <= (20.0 - prm.leaf_friction) / prm.leaf_damping * 0.1 + 1e-3
+
+
 def test_narrow_gap_blocked_wide_gap_passed():
     narrow = make_doorway(DoorwayConfig(width=(0.72, 0.74)), seed=5, door_type="plain")
     wide = make_doorway(DoorwayConfig(width=(0.85, 0.85)), seed=5, door_type="plain")

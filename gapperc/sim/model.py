@@ -79,11 +79,16 @@ class RobotParams:
     """Sliding friction of the hull on the floor (the tracks' rolling)."""
     wall_friction: float = 0.6
     """Friction of walls, jambs, leaves and clutter against the robot."""
-    leaf_damping: float = 20.0
-    """Hinge damping of door leaves, N m s/rad."""
-    leaf_stiffness: float = 15.0
-    """Spring-back of door leaves towards their initial angle, N m/rad."""
-    leaf_mass: float = 15.0
+    leaf_mass: float = 30.0
+    """Mass of a door leaf, kg (a solid-core interior door of 0.8 x 2.0 m: 25-35 kg)."""
+    leaf_stiffness: float = 25.0
+    """The door closer's spring, holding the leaf at its initial angle (a hold-open closer), N m/rad:
+    pushed 0.5 rad further it pushes back with 12.5 N m, about 20 N at the leaf's middle."""
+    leaf_damping: float = 40.0
+    """The closer's hydraulic damping and the hinge's, N m s/rad: a leaf swung at 1 rad/s resists
+    with 40 N m more."""
+    leaf_friction: float = 3.0
+    """Dry friction of the hinge and closer, N m: a leaf does not move under less torque."""
     payload_mass: float = 0.5
     """Mass of the payload box on top, kg."""
     payload_z: float = robot.HEIGHT_M + 0.125
@@ -100,8 +105,9 @@ class RobotParams:
 
 
 LEGACY = RobotParams(contact_traction=False, impratio=1.0, cone="pyramidal", wall_solimp=(0.95, 0.99, 0.001),
-                     floor_solref=None)
-"""The first model: fixed traction whatever the load, 40 N m of turning resistance, a pyramidal cone."""
+                     floor_solref=None, leaf_mass=15.0, leaf_stiffness=15.0, leaf_damping=20.0, leaf_friction=0.0)
+"""The first model: fixed traction whatever the load, 40 N m of turning resistance, a pyramidal cone,
+leaves of 15 kg that a push of about 10 N swings."""
 
 
 @dataclass(frozen=True)
@@ -206,7 +212,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
             leaves.append(
                 f'<body name="{part.name}" pos="{_fmt(hp)}">'
                 f'<joint name="{part.name}_hinge" type="hinge" axis="{_fmt(axis)}" damping="{p.leaf_damping}" '
-                f'stiffness="{p.leaf_stiffness}" range="{lo:.4f} {hi:.4f}" limited="true"/>'
+                f'stiffness="{p.leaf_stiffness}" frictionloss="{p.leaf_friction}" range="{lo:.4f} {hi:.4f}" limited="true"/>'
                 f'<geom name="{part.name}" type="box" size="{_fmt(half)}" pos="{_fmt(rel)}" '
                 f'quat="{_fmt(_quat(tf[:3, :3]))}" mass="{p.leaf_mass}" friction="{p.wall_friction} 0.005 0.0001" '
                 f'contype="2" conaffinity="2" '
