@@ -67,8 +67,9 @@ def test_the_grid_walk_marks_the_cells_a_dense_march_finds():
     band, floor = np.zeros(nx * ny, np.float32), np.zeros(nx * ny, bool)
     l_miss, l_hit = float(logit(0.4)), float(logit(0.7))
     zeros, empty = np.zeros(len(d)), np.zeros((0, 2))
-    end = fuse_scan(occ.reshape(-1), nx, ny, *origin, res, True, px, py, 0.0, d, 6.0, 0.05, empty,
-                    np.zeros((0, 2, 2)), empty, zeros, np.ones(len(d)), zeros, 0.0, 0.0, np.zeros((0, 4)), empty,
+    end = fuse_scan(occ.reshape(-1), nx, ny, *origin, res, True, px, py, 0.0, np.array([px, py, 0.0]), d, 6.0,
+                    0.05, empty, np.zeros((0, 2, 2)), empty, zeros, np.ones(len(d)), zeros, 0.0, 0.0, np.zeros((0, 4)),
+                    empty,
                     band, floor, np.zeros(nx * ny, np.uint8), np.empty(nx * ny, np.intp), l_miss, l_hit, -2.0, 3.5)
     t = np.arange(0, 6.0, 1e-4)
     i = np.floor((px + t[None, :] * d[:, :1] - origin[0]) / res).astype(int)
@@ -117,6 +118,50 @@ def test_a_wall_at_a_known_distance_its_shadow_and_the_blind_ring():
     assert np.all(cells(1.9, 3.5) == FREE)
     assert np.all(last[np.ix_(np.abs(CELL_X) < 0.6, np.abs(CELL_Y) < 0.35)] == FREE)  # under the body
     assert np.all(cells(0.9, 1.7) == UNKNOWN)
+
+
+def test_a_scan_goes_into_the_map_at_the_pose_odometry_believes():
+    """Scans fused at a believed pose 0.3 m (three cells) ahead of the true one put the wall 0.3 m
+    further in the map, and the grid read at the believed pose is the grid the true pose gives."""
+    from gapperc.perception.ground_truth import world_raster
+    from gapperc.sim.view_source import ViewMap
+
+    world = _world([(3.63, 0.0, 0.2, 4.0, 0.0)])
+    true, believed = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.0, 0.0])
+    maps = [ViewMap(world_raster(world), ViewConfig(drop_rate=0.0, drop_grazing=0.0)) for _ in range(2)]
+    for _ in range(20):
+        maps[0].scan(world, true, np.random.default_rng(0))
+        maps[1].scan(world, true, np.random.default_rng(0), believed)
+    lattice = maps[0].lattice
+    wall_x = [lattice.origin[0] + (np.flatnonzero((m.band > 0).reshape(lattice.values.shape).any(1)) + 0.5) * 0.1
+              for m in maps]
+    np.testing.assert_allclose(wall_x[1], wall_x[0] + 0.3, atol=1e-9)
+    assert (maps[0].grid(true) == maps[1].grid(believed)).mean() > 0.99
+    assert (maps[0].grid(true) != maps[1].grid(true)).mean() > 0.05
+
+
+def test_the_source_fuses_at_the_pose_its_odometry_preset_reports():
+    """Driving 30 steps: with ``none`` the believed pose is the true one; with ``harsh`` it has
+    drifted about ``drift_per_m`` per metre driven (within its jitter), and the grids differ."""
+    from gapperc.sensors.noise import odometry_preset
+
+    world = _world([(4.0, 0.0, 0.2, 4.0, 0.0)])
+    out = {}
+    for name in ("none", "harsh"):
+        sim = RobotSim(world)
+        sim.reset(np.zeros(3), seed=0)
+        src = ViewedGroundTruthSource(odometry=name)
+        src.reset(world, sim, np.random.default_rng(4))
+        for _ in range(30):
+            sim.step(0.6, 0.0)
+            src.observe(sim)
+        out[name] = (src.believed - sim.pose2d(), float(np.hypot(*sim.pose2d()[:2])), src.states().copy())
+    np.testing.assert_array_equal(out["none"][0], 0.0)
+    err, dist, grid = out["harsh"]
+    n = odometry_preset("harsh")
+    assert dist > 1.0
+    assert abs(np.hypot(*err[:2]) - n.drift_per_m * dist) < 4 * n.jitter_xy
+    assert (grid != out["none"][2]).mean() > 0.01
 
 
 def test_the_floor_sweep_is_the_lidars_on_an_empty_floor():

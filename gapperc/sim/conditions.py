@@ -82,11 +82,12 @@ class Condition:
         return odometry_preset(self.odometry)
 
     def env_kwargs(self, grid_source: str) -> dict:
-        """The environment arguments of this condition with grids from ``grid_source`` (its noise and
-        odometry shape only the lidar's)."""
+        """The environment arguments of this condition with grids from ``grid_source`` (its noise
+        shapes only the lidar's, its odometry the lidar's and ``gt+view``'s)."""
         from gapperc.sim.grid_source import make_grid_source
 
-        extra = {"noise": self.noise_config, "odometry": self.odometry_noise} if grid_source == "lidar" else {}
+        extra = ({"noise": self.noise_config, "odometry": self.odometry_noise} if grid_source == "lidar" else
+                 {"odometry": self.odometry_noise} if grid_source == "gt+view" else {})
         return {"grid_source": make_grid_source(grid_source, **extra), "physics": self.robot_params,
                 "drive": self.drive_params, "start": self.start_config}
 

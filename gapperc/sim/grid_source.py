@@ -308,28 +308,42 @@ class NoisyGroundTruthSource(GroundTruthSource):
 
 
 class ViewedGroundTruthSource(_LeafTracking):
-    """``gt+view``: ground truth as a lidar would have it in view (:mod:`gapperc.sim.view_source`).
-    Each member fuses and reads its own map in a few hundred microseconds, so a vector env does
-    not batch it."""
+    """``gt+view``: ground truth as a lidar would have it in view (:mod:`gapperc.sim.view_source`),
+    each scan fused at the pose ``odometry`` (a preset's name or config) reports, as the lidar
+    source does. Each member fuses and reads its own map in a few hundred microseconds, so a vector
+    env does not batch it."""
 
-    def __init__(self, view: ViewConfig | None = None):
+    def __init__(self, view: ViewConfig | None = None, odometry: str | OdometryNoise = "none"):
+        from gapperc.sensors import odometry_preset
+
         self.view = view or ViewConfig()
+        self.odometry = odometry_preset(odometry) if isinstance(odometry, str) else odometry
 
     def reset(self, world, sim, rng):
+        from gapperc.sensors.noise import OdometryRun
+
         self._base_world = self.world = world
         self._angles = np.zeros(len(sim.leaf_joints))
         self.rng = np.random.default_rng(int(rng.integers(2**63)))
+        self._odometry = OdometryRun(self.odometry, np.random.default_rng([int(rng.integers(2**31)), 2]),
+                                     direction=rng.uniform(-np.pi, np.pi))
+        self._last, self._odo = sim.pose2d(), 0.0
         self.map = ViewMap(world_raster(world), self.view)
         for _ in range(self.view.warmup):
-            self.map.scan(self.world, sim.pose2d(), self.rng)
-        self._states = self.map.grid(sim.pose2d())
+            self.map.scan(self.world, self._last, self.rng)
+        self.believed = self._last
+        self._states = self.map.grid(self.believed)
 
     def observe(self, sim):
         if sim.time > 0.0:  # the reset's observation is the warm-up's: fuse the scan of the step just taken
             self.sync(sim)
-            pose = sim.pose2d()
-            self.map.scan(self.world, pose, self.rng)
-            self._states = self.map.grid(pose)
+            now = sim.pose6()
+            pose = now[[0, 1, 5]]
+            self._odo += float(np.hypot(*(pose[:2] - self._last[:2])))
+            self._last = pose
+            self.believed = self._odometry.believed(now, self._odo)[[0, 1, 5]]
+            self.map.scan(self.world, pose, self.rng, self.believed)
+            self._states = self.map.grid(self.believed)
         return (self._states != FREE).astype(np.uint8)
 
     def states(self):

@@ -19,7 +19,7 @@ def _walk(flat, nx, ny, gx, gy, dx, dy, t_max, fill_occ, cells, ts):
     """Walk the ray (gx, gy) + t (dx, dy) cell by cell until it enters an occupied cell (outside
     the raster: ``fill_occ``) or ``t_max``. Returns where it entered that cell (inf if none) and how
     many free cells of the raster it entered before then, whose flat indices and entry t it writes
-    to ``cells`` and ``ts``."""
+    to ``cells`` and ``ts``. An empty ``flat``: no cell is occupied."""
     ix, iy = int(math.floor(gx)), int(math.floor(gy))
     sx = 1 if dx > 0.0 else -1
     sy = 1 if dy > 0.0 else -1
@@ -31,7 +31,7 @@ def _walk(flat, nx, ny, gx, gy, dx, dy, t_max, fill_occ, cells, ts):
     while t < t_max:
         if 0 <= ix < nx and 0 <= iy < ny:
             k = ix * ny + iy
-            if flat[k] != 0:
+            if len(flat) and flat[k] != 0:
                 return t, n
             cells[n], ts[n] = k, t
             n += 1
@@ -77,12 +77,14 @@ def rectangle_hits(ox, oy, d, centres, axes, half):
 
 
 @njit(**_JIT)
-def fuse_scan(flat, nx, ny, ox, oy, res, fill_occ, px, py, yaw, d, max_range, margin, centres, axes, half,
-              noise, u_drop, u_graze, drop_rate, drop_grazing, sweep, foot, band, floor, mark, touched,
+def fuse_scan(flat, nx, ny, ox, oy, res, fill_occ, px, py, yaw, believed, d, max_range, margin, centres, axes,
+              half, noise, u_drop, u_graze, drop_rate, drop_grazing, sweep, foot, band, floor, mark, touched,
               l_miss, l_hit, l_min, l_max):
     """Cast one 2-D scan from the pose (px, py, yaw) (m, rad) along ``d`` (A, 2) over the raster
-    ``flat`` (origin ``ox, oy``, cell ``res`` m) and fuse it into a map on the raster's lattice:
-    ``band`` (n,) log-odds, ``floor`` (n,) seen. Returns each ray's range (A,), m.
+    ``flat`` (origin ``ox, oy``, cell ``res`` m) and fuse it into a map on the raster's lattice,
+    ``band`` (n,) log-odds and ``floor`` (n,) seen, as seen from the pose the robot believes it
+    has, ``believed`` (3,) (odometry's error moves the scan in the map). Returns each ray's range
+    (A,), m.
 
     A ray ends where it enters the first occupied cell (outside the raster: ``fill_occ``), or on a
     rectangle's face inside that cell (``max_range`` where none), plus ``noise`` (A,) m; its return
@@ -90,15 +92,16 @@ def fuse_scan(flat, nx, ny, ox, oy, res, fill_occ, px, py, yaw, d, max_range, ma
     ``u_graze`` (A,) < 1 - exp(-c / drop_grazing). Band: each cell a kept return ends in gets
     ``l_hit``, each free cell a ray enters up to ``margin`` / 2 before its end ``l_miss``, once a
     scan and a hit winning, clamped to [l_min, l_max]. Floor: each robot-frame cell of ``sweep``
-    (S, 4: x, y, range, azimuth; m, rad) nearer than its azimuth's ray's end less ``margin`` is
-    seen, and so is each point of ``foot`` (P, 2). ``mark`` (n,) uint8 zeros and ``touched`` (n,)
-    are scratch (``mark`` left zero)."""
+    (S, 4: x, y, range, azimuth; m, rad in the robot frame) nearer than its azimuth's ray's end
+    less ``margin`` is seen, and so is each point of ``foot`` (P, 2). ``mark`` (n,) uint8 zeros and
+    ``touched`` (n,) are scratch (``mark`` left zero)."""
     a_n = len(d)
     exact, cos = rectangle_hits(px, py, d, centres, axes, half)
     gx, gy = (px - ox) / res, (py - oy) / res
     end = np.empty(a_n)
     most = 2 * int(max_range / res) + 4  # cells a walk can enter: one per x and per y boundary
     cells, ts, walked = np.empty((a_n, most), np.intp), np.empty((a_n, most)), np.empty(a_n, np.intp)
+    keep = np.zeros(a_n, np.bool_)
     n_touched = 0
     for a in range(a_n):
         enter, walked[a] = _walk(flat, nx, ny, gx, gy, d[a, 0], d[a, 1], max_range / res, fill_occ, cells[a], ts[a])
@@ -113,7 +116,19 @@ def fuse_scan(flat, nx, ny, ox, oy, res, fill_occ, px, py, yaw, d, max_range, ma
             kept = u_drop[a] >= drop_rate
             if kept and on_face and drop_grazing > 0.0:
                 kept = u_graze[a] < 1.0 - math.exp(-cos[a] / drop_grazing)
-        if kept:
+        keep[a] = kept
+    bx, by, byaw = believed[0], believed[1], believed[2]
+    exact_pose = bx == px and by == py and byaw == yaw
+    empty = np.zeros(0, flat.dtype)
+    if not exact_pose:  # the rays as the believed pose lays them on the map
+        c, s = math.cos(byaw - yaw), math.sin(byaw - yaw)
+        turned = np.empty_like(d)
+        for a in range(a_n):
+            turned[a, 0], turned[a, 1] = c * d[a, 0] - s * d[a, 1], s * d[a, 0] + c * d[a, 1]
+        d = turned
+        gx, gy = (bx - ox) / res, (by - oy) / res
+    for a in range(a_n):
+        if keep[a]:
             reach = end[a] + 1e-5  # a face on a cell's edge hits the cell behind it
             i = int(math.floor(gx + reach * d[a, 0] / res))
             j = int(math.floor(gy + reach * d[a, 1] / res))
@@ -125,6 +140,8 @@ def fuse_scan(flat, nx, ny, ox, oy, res, fill_occ, px, py, yaw, d, max_range, ma
                 mark[k] = 2
     for a in range(a_n):  # the misses, after every hit is marked: a hit wins
         limit = (end[a] - margin / 2) / res
+        if not exact_pose:  # along the believed ray, to its end whatever the map holds there
+            _, walked[a] = _walk(empty, nx, ny, gx, gy, d[a, 0], d[a, 1], limit, False, cells[a], ts[a])
         for q in range(walked[a]):
             k = cells[a, q]
             if ts[a, q] < limit and mark[k] == 0:
@@ -135,10 +152,10 @@ def fuse_scan(flat, nx, ny, ox, oy, res, fill_occ, px, py, yaw, d, max_range, ma
         k = touched[n]
         band[k] = min(max(band[k] + (l_hit if mark[k] == 2 else l_miss), l_min), l_max)
         mark[k] = 0
-    c, s = math.cos(yaw), math.sin(yaw)
+    c, s = math.cos(byaw), math.sin(byaw)
     per_rad = a_n / (2.0 * math.pi)
     for q in range(len(sweep)):
-        b = int(math.floor((sweep[q, 3] + yaw) * per_rad + 0.5)) % a_n
+        b = int(math.floor((sweep[q, 3] + yaw) * per_rad + 0.5)) % a_n  # the ray the sensor cast that way
         if sweep[q, 2] < end[b] - margin:
             _see(gx + (c * sweep[q, 0] - s * sweep[q, 1]) / res, gy + (s * sweep[q, 0] + c * sweep[q, 1]) / res,
                  nx, ny, floor)

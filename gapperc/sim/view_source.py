@@ -163,10 +163,12 @@ class ViewMap:
         self.logits = tuple(float(logit(p)) for p in (cfg.prob_miss, cfg.prob_hit, cfg.clamp_min, cfg.clamp_max))
         """The band's log-odds of a miss, a hit and its clamps."""
 
-    def scan(self, world: World, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def scan(self, world: World, pose: np.ndarray, rng: np.random.Generator,
+             believed: np.ndarray | None = None) -> np.ndarray:
         """Fuse the next revolution's 2-D scan of ``world`` (as it is now: its raster shares the
         map's lattice) from ``pose`` (3,) and return each ray's range (A,), m
-        (:func:`~gapperc.sim.view_kernels.fuse_scan`). The floor this revolution of the gimbal
+        (:func:`~gapperc.sim.view_kernels.fuse_scan`). The scan goes into the map at ``believed``
+        (3,), the pose odometry reports (None: ``pose``). The floor this revolution of the gimbal
         sweeps (:func:`floor_masks`) is seen where a ray reaches past it, and so is the floor under
         the robot; in the band, one update per cell, a hit wins."""
         cfg, occ = self.cfg, world_raster(world)
@@ -177,7 +179,8 @@ class ViewMap:
         sweep = self.sweeps[self.scans % len(self.sweeps)]
         self.scans += 1
         return fuse_scan(occ.values.reshape(-1), *occ.values.shape, float(occ.origin[0]), float(occ.origin[1]),
-                         float(occ.res), occ.fill != 0, *(float(v) for v in pose[:3]), d, cfg.max_range_m,
+                         float(occ.res), occ.fill != 0, *(float(v) for v in pose[:3]),
+                         np.asarray(pose if believed is None else believed, float)[:3], d, cfg.max_range_m,
                          cfg.step_m, *band_rectangles(world), noise, u_drop, u_graze, cfg.drop_rate,
                          cfg.drop_grazing, sweep, _FOOT, self.band, self.floor, self._mark, self._touched,
                          *self.logits)
