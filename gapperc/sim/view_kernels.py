@@ -1,5 +1,6 @@
-"""The inner loops of ``gt+view``'s 2-D raycast (:mod:`.view_source`), compiled with numba: a
-grid walk over the raster's cells (Amanatides & Woo) and the slab test against the box faces.
+"""The inner loops of ``gt+view`` (:mod:`.view_source`), compiled with numba: a grid walk over
+the raster's cells (Amanatides & Woo), the slab test against the box faces, a scan's fusion into
+the map and the map's robot-centric read.
 
 Rasters are flat, row ``i`` (x) of ``ny`` cells; positions and ranges are in cells of the raster,
 measured from its origin, unless a name says m.
