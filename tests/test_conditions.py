@@ -92,6 +92,12 @@ def test_the_condition_is_recorded_and_unknown_presets_refused(untrained):
     assert cond["drive"]["lag_s"] == 0.5 and cond["start"]["closer_m"] == 0.5
     refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--physics", "icy"), "icy")
     refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--suite", "robust"), "--out")
+    # a condition the grids cannot show: refused, not measured without it and recorded with it
+    refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--noise", "harsh"), "--noise harsh cannot shape gt")
+    refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--grid-source", "gt+view", "--noise", "harsh"),
+            "gt+view grids")
+    refused(cli("evaluate", "--worlds", "smoke", "--grid-source", "gt+noise", "--odometry", "harsh", "--out",
+                "never"), "--odometry harsh cannot shape gt+noise")
 
 
 @pytest.mark.slow
@@ -116,10 +122,14 @@ def test_the_robust_suite_runs_the_same_episodes_under_each_condition_and_render
         assert worlds is None or seen == worlds  # the same episodes in every condition
         worlds = seen
         assert f"  {label}" in r.stderr
+        cond = SUITES["robust"][label]
+        expect = [f"--noise {cond.noise}"] * (cond.noise != "default") + [f"--odometry {cond.odometry}"] * (
+            cond.odometry != "none")  # gt grids take neither
+        assert c["unreached"] == expect, label
     worst = res["conditions"]["worst case"]["condition"]
     assert worst["physics"]["turn_scale"] == PHYSICS_PRESETS["worn"].turn_scale
     page = (out / "report.html").read_text()
-    assert page.count("data:image/png;base64,") == 1 and "worst case" in page
+    assert page.count("data:image/png;base64,") == 1 and "worst case" in page and "not on gt grids" in page
     img = screenshot(out / "report.html", tmp_path / "page.png", height=1200)
     assert img.shape[0] >= 1000 and (img.std(axis=2) > 30).mean() > 0.01  # the coloured heat map is drawn
 

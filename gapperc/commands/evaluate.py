@@ -60,6 +60,8 @@ def evaluate_policy(a: EvaluatePolicy) -> None:
             raise ConfigError("--suite sets every condition itself: leave out --physics, --drive, --noise, "
                               "--odometry and --start")
         n_conditions = len(suite_conditions(suite))
+    else:
+        a.condition.check(a.grid_source)
     if a.out is not None:
         claim_output(a.out, overwrite=a.overwrite, folder=True, what="--out")
     kw = dict(worlds=world_set(a.worlds), grid_source=a.grid_source, episodes=a.episodes, seed=a.seed,

@@ -36,7 +36,7 @@ def run_suite(path, name: str = "robust", *, progress=None, **kw) -> dict:
     for label, cond in conditions.items():
         res = evaluate_policy(path, condition=cond, progress=progress, **kw)
         out.update(kind=res["kind"], grid_source=res["grid_source"], seed=res["seed"], actions=res["actions"])
-        out["conditions"][label] = condition_summary(res)
+        out["conditions"][label] = {**condition_summary(res), "unreached": cond.unreached(res["grid_source"])}
     return out
 
 
@@ -73,10 +73,12 @@ def suite_html(res: dict) -> str:
              f"{c['successes']}/{c['episodes']}",
              ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none",
              f"{c['contact']['clean_success_rate']:.1%}", f"{c['contact']['mean_contact_s']:.1f}",
-             f"{c['contact']['mean_wedged_s']:.1f}", f"{c['contact']['max_peak_force_n']:.0f}"]
+             f"{c['contact']['mean_wedged_s']:.1f}", f"{c['contact']['max_peak_force_n']:.0f}",
+             ", ".join(c.get("unreached", ())) or "–"]
             for lab, c in res["conditions"].items()]
     table = html_table(["condition", "success", "95 % interval", "episodes", "failures", "clean success",
-                        "mean contact (s)", "mean wedged (s)", "peak force (N)"], rows)
+                        "mean contact (s)", "mean wedged (s)", "peak force (N)",
+                        f"not on {res['grid_source']} grids"], rows)
     title = f"Robustness suite '{res['suite']}': {res['checkpoint']}"
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
@@ -104,5 +106,6 @@ def suite_lines(res: dict) -> list[str]:
     for lab, c in res["conditions"].items():
         lo, hi = c["interval_95"]
         fails = ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none"
-        out.append(f"  {lab:22s} {c['success_rate']:6.1%} ({lo:.0%}-{hi:.0%})  failures: {fails}")
+        moot = f"  ({' and '.join(c['unreached'])}: not on {res['grid_source']} grids)" if c.get("unreached") else ""
+        out.append(f"  {lab:22s} {c['success_rate']:6.1%} ({lo:.0%}-{hi:.0%})  failures: {fails}{moot}")
     return out

@@ -87,6 +87,7 @@ class EvalConfig:
             raise ConfigError(f"a mode is named twice in {','.join(self.modes)}")
         if self.grid_source not in GRID_SOURCES:
             raise ConfigError(f"unknown grid source {self.grid_source!r}; known: {', '.join(GRID_SOURCES)}")
+        self.condition.check(self.grid_source)
         if self.trials < 1:
             raise ConfigError(f"need at least one trial, got {self.trials}")
         if not (self.time_limit_s > 0 and self.stall_s > 0 and self.progress_m >= 0) or \

@@ -81,6 +81,23 @@ class Condition:
     def odometry_noise(self) -> OdometryNoise:
         return odometry_preset(self.odometry)
 
+    def unreached(self, grid_source: str) -> list[str]:
+        """The presets of this condition that cannot shape ``grid_source``'s grids (the lidar noise
+        shapes only the lidar's, the odometry the lidar's and ``gt+view``'s), as options."""
+        out = []
+        if self.noise != "default" and grid_source != "lidar":
+            out.append(f"--noise {self.noise}")
+        if self.odometry != "none" and grid_source not in ("lidar", "gt+view"):
+            out.append(f"--odometry {self.odometry}")
+        return out
+
+    def check(self, grid_source: str) -> None:
+        """Refuse a condition part of which would not reach these grids (a result that says harsh
+        noise and was measured without it)."""
+        if self.unreached(grid_source):
+            raise ConfigError(f"{' and '.join(self.unreached(grid_source))} cannot shape {grid_source} grids "
+                              "(noise shapes lidar grids, odometry lidar and gt+view grids)")
+
     def env_kwargs(self, grid_source: str) -> dict:
         """The environment arguments of this condition with grids from ``grid_source`` (its noise
         shapes only the lidar's, its odometry the lidar's and ``gt+view``'s)."""
