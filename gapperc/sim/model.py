@@ -212,7 +212,8 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
             leaves.append(
                 f'<body name="{part.name}" pos="{_fmt(hp)}">'
                 f'<joint name="{part.name}_hinge" type="hinge" axis="{_fmt(axis)}" damping="{p.leaf_damping}" '
-                f'stiffness="{p.leaf_stiffness}" frictionloss="{p.leaf_friction}" range="{lo:.4f} {hi:.4f}" limited="true"/>'
+                f'stiffness="{p.leaf_stiffness}" frictionloss="{p.leaf_friction}" '
+                f'range="{lo:.4f} {hi:.4f}" limited="true"/>'
                 f'<geom name="{part.name}" type="box" size="{_fmt(half)}" pos="{_fmt(rel)}" '
                 f'quat="{_fmt(_quat(tf[:3, :3]))}" mass="{p.leaf_mass}" friction="{p.wall_friction} 0.005 0.0001" '
                 f'contype="2" conaffinity="2" '
