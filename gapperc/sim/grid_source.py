@@ -72,6 +72,11 @@ class GridSource(Protocol):
 class _LeafTracking:
     """Keeps a copy of the world whose leaves follow the physics."""
 
+    def track(self, world: World, sim: RobotSim) -> None:
+        """Start an episode in ``world`` with its leaves where it has them."""
+        self._base_world = self.world = world
+        self._angles = np.zeros(len(sim.leaf_joints))
+
     def sync(self, sim: RobotSim) -> bool:
         """Move the leaves of this source's ``world`` to where the physics has them (when one swung
         further than LEAF_RESYNC_RAD); whether the world changed."""
@@ -90,8 +95,7 @@ class GroundTruthSource(_LeafTracking):
     are the grid itself."""
 
     def reset(self, world, sim, rng):
-        self._base_world = self.world = world
-        self._angles = np.zeros(len(sim.leaf_joints))
+        self.track(world, sim)
 
     def observe(self, sim):
         self.sync(sim)
@@ -162,8 +166,7 @@ class LidarGridSource(_LeafTracking):
         from gapperc.perception import PerceptionStack
         from gapperc.sensors import Trajectory
 
-        self._base_world = self.world = world
-        self._angles = np.zeros(len(sim.leaf_joints))
+        self.track(world, sim)
         self._seed = int(rng.integers(2**31))
         self.lidar = self._simulator()
         self.stack = PerceptionStack(sensor=self.sensor)
@@ -322,8 +325,7 @@ class ViewedGroundTruthSource(_LeafTracking):
     def reset(self, world, sim, rng):
         from gapperc.sensors.noise import OdometryRun
 
-        self._base_world = self.world = world
-        self._angles = np.zeros(len(sim.leaf_joints))
+        self.track(world, sim)
         self.rng = np.random.default_rng(int(rng.integers(2**63)))
         self._odometry = OdometryRun(self.odometry, np.random.default_rng([int(rng.integers(2**31)), 2]),
                                      direction=rng.uniform(-np.pi, np.pi))
