@@ -74,7 +74,7 @@ def suite_html(res: dict) -> str:
              ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none",
              f"{c['contact']['clean_success_rate']:.1%}", f"{c['contact']['mean_contact_s']:.1f}",
              f"{c['contact']['mean_wedged_s']:.1f}", f"{c['contact']['max_peak_force_n']:.0f}",
-             ", ".join(c.get("unreached", ())) or "–"]
+             ", ".join(c["unreached"]) or "–"]
             for lab, c in res["conditions"].items()]
     table = html_table(["condition", "success", "95 % interval", "episodes", "failures", "clean success",
                         "mean contact (s)", "mean wedged (s)", "peak force (N)",
@@ -106,6 +106,6 @@ def suite_lines(res: dict) -> list[str]:
     for lab, c in res["conditions"].items():
         lo, hi = c["interval_95"]
         fails = ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none"
-        moot = f"  ({' and '.join(c['unreached'])}: not on {res['grid_source']} grids)" if c.get("unreached") else ""
+        moot = f"  ({' and '.join(c['unreached'])}: not on {res['grid_source']} grids)" if c["unreached"] else ""
         out.append(f"  {lab:22s} {c['success_rate']:6.1%} ({lo:.0%}-{hi:.0%})  failures: {fails}{moot}")
     return out

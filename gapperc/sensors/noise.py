@@ -167,6 +167,18 @@ class OdometryRun:
         self.noise, self.rng = noise, rng
         self.direction = float(rng.uniform(-np.pi, np.pi) if direction is None else direction)
         self.yaw_sign = float(rng.choice([-1.0, 1.0]))
+        self.distance, self._at = 0.0, None
+
+    def begin(self, pose6: np.ndarray) -> None:
+        """Start the run's travel at the true ``pose6`` (6,), where odometry is exact."""
+        self.distance, self._at = 0.0, np.asarray(pose6, float)[:2].copy()
+
+    def travel(self, pose6: np.ndarray) -> np.ndarray:
+        """The pose (6,) odometry reports on reaching the true ``pose6`` from the last pose
+        travelled to (or :meth:`begin`'s), the distance between them added to the run's."""
+        self.distance += float(np.linalg.norm(pose6[:2] - self._at))
+        self._at = np.asarray(pose6, float)[:2].copy()
+        return self.believed(pose6, self.distance)
 
     def believed(self, pose6: np.ndarray, distance: float) -> np.ndarray:
         """The pose (6,) odometry reports for the true ``pose6`` after ``distance`` m of travel."""

@@ -42,6 +42,10 @@ def _pick(table: dict, name: str, what: str):
     return table[name]
 
 
+REACHES = {"noise": ("lidar",), "odometry": ("lidar", "gt+view")}
+"""The grid sources each of a condition's lidar noise and odometry shapes (others ignore them)."""
+
+
 @dataclass(frozen=True)
 class Condition:
     """One evaluation condition, by preset names (``noise`` and ``odometry`` shape the lidar grids)."""
@@ -82,29 +86,25 @@ class Condition:
         return odometry_preset(self.odometry)
 
     def unreached(self, grid_source: str) -> list[str]:
-        """The presets of this condition that cannot shape ``grid_source``'s grids (the lidar noise
-        shapes only the lidar's, the odometry the lidar's and ``gt+view``'s), as options."""
-        out = []
-        if self.noise != "default" and grid_source != "lidar":
-            out.append(f"--noise {self.noise}")
-        if self.odometry != "none" and grid_source not in ("lidar", "gt+view"):
-            out.append(f"--odometry {self.odometry}")
-        return out
+        """The presets of this condition that cannot shape ``grid_source``'s grids (:data:`REACHES`),
+        as options."""
+        asked = {"noise": self.noise != "default", "odometry": self.odometry != "none"}
+        return [f"--{k} {getattr(self, k)}" for k, on in asked.items() if on and grid_source not in REACHES[k]]
 
     def check(self, grid_source: str) -> None:
         """Refuse a condition part of which would not reach these grids (a result that says harsh
         noise and was measured without it)."""
-        if self.unreached(grid_source):
-            raise ConfigError(f"{' and '.join(self.unreached(grid_source))} cannot shape {grid_source} grids "
+        if unreached := self.unreached(grid_source):
+            raise ConfigError(f"{' and '.join(unreached)} cannot shape {grid_source} grids "
                               "(noise shapes lidar grids, odometry lidar and gt+view grids)")
 
     def env_kwargs(self, grid_source: str) -> dict:
         """The environment arguments of this condition with grids from ``grid_source`` (its noise
-        shapes only the lidar's, its odometry the lidar's and ``gt+view``'s)."""
+        and odometry where :data:`REACHES` says they shape them)."""
         from gapperc.sim.grid_source import make_grid_source
 
-        extra = ({"noise": self.noise_config, "odometry": self.odometry_noise} if grid_source == "lidar" else
-                 {"odometry": self.odometry_noise} if grid_source == "gt+view" else {})
+        given = {"noise": self.noise_config, "odometry": self.odometry_noise}
+        extra = {k: v for k, v in given.items() if grid_source in REACHES[k]}
         return {"grid_source": make_grid_source(grid_source, **extra), "physics": self.robot_params,
                 "drive": self.drive_params, "start": self.start_config}
 

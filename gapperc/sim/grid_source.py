@@ -178,7 +178,7 @@ class LidarGridSource(_LeafTracking):
                                      direction=rng.uniform(-np.pi, np.pi))
         self._last = sim.pose6()
         self._last_believed = self._last.copy()
-        self._odo = 0.0
+        self._odometry.begin(self._last)
         self._t0 = self.warmup * CONTROL_DT  # lidar time = simulation time + warm-up
         still = Trajectory.static(sim.pose2d())
         for k in range(self.warmup):
@@ -201,8 +201,7 @@ class LidarGridSource(_LeafTracking):
         now = sim.pose6()
         t0, t1 = self._t0 + sim.time - CONTROL_DT, self._t0 + sim.time
         true = Trajectory(np.array([t0, t1]), np.stack([self._last, now]))
-        self._odo += float(np.linalg.norm(now[:2] - self._last[:2]))
-        now_believed = self._odometry.believed(now, self._odo)
+        now_believed = self._odometry.travel(now)
         believed = Trajectory(np.array([t0, t1]), np.stack([self._last_believed, now_believed]))
         self._fuse(self.lidar.scan(true, t0, t1), true, believed)
         self._last, self._last_believed = now, now_believed
@@ -329,22 +328,19 @@ class ViewedGroundTruthSource(_LeafTracking):
         self.rng = np.random.default_rng(int(rng.integers(2**63)))
         self._odometry = OdometryRun(self.odometry, np.random.default_rng([int(rng.integers(2**31)), 2]),
                                      direction=rng.uniform(-np.pi, np.pi))
-        self._last, self._odo = sim.pose2d(), 0.0
+        self._odometry.begin(sim.pose6())
+        self.believed = sim.pose2d()
         self.map = ViewMap(world_raster(world), self.view)
         for _ in range(self.view.warmup):
-            self.map.scan(self.world, self._last, self.rng)
-        self.believed = self._last
+            self.map.scan(self.world, self.believed, self.rng)
         self._states = self.map.grid(self.believed)
 
     def observe(self, sim):
         if sim.time > 0.0:  # the reset's observation is the warm-up's: fuse the scan of the step just taken
             self.sync(sim)
             now = sim.pose6()
-            pose = now[[0, 1, 5]]
-            self._odo += float(np.hypot(*(pose[:2] - self._last[:2])))
-            self._last = pose
-            self.believed = self._odometry.believed(now, self._odo)[[0, 1, 5]]
-            self.map.scan(self.world, pose, self.rng, self.believed)
+            self.believed = self._odometry.travel(now)[[0, 1, 5]]
+            self.map.scan(self.world, now[[0, 1, 5]], self.rng, self.believed)
             self._states = self.map.grid(self.believed)
         return (self._states != FREE).astype(np.uint8)
 
