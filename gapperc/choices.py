@@ -98,6 +98,7 @@ class Physics(str, Enum):
     worn = "worn"
     slippery = "slippery"
     heavy = "heavy"
+    box_hull = "box-hull"
     legacy = "legacy"
 
 

@@ -15,11 +15,24 @@ MASS_KG = 90.0
 MARKER_REACH_M = 0.5
 """Reaching a marker means coming within this distance of it."""
 
+TRACK_WIDTH_M = 0.20
+"""Width of each track module (the belt and its frame) at the robot's sides; the hull lies between."""
+SPROCKET_RADIUS_M = 0.20
+"""Radius of the belt's turn round the front and rear sprockets (the track modules' rounded ends), m."""
+SPROCKET_X_M = LENGTH_M / 2 - SPROCKET_RADIUS_M
+"""The sprockets' axles lie at x = ±this in base_link, m."""
+HUB_PROTRUSION_M = 0.015
+"""How far each sprocket's hub (its axle housing, fixed to the track frame) stands out of the track
+module's side, m: the hubs are the robot's widest points, the belt's side lies this far inside."""
+HUB_SIZE_M = 0.12
+"""Side of a hub's square face, m."""
+
 BODY_BOXES = np.array([
     [[-LENGTH_M / 2, -WIDTH_M / 2, 0.0], [LENGTH_M / 2, WIDTH_M / 2, HEIGHT_M]],
     [[-0.35, -0.30, HEIGHT_M], [0.35, 0.30, 0.75]],
 ])
-"""(2, 2, 3) body and payload boxes (lo, hi) in base_link, m: what occludes the lidar."""
+"""(2, 2, 3) body and payload boxes (lo, hi) in base_link, m: what occludes the lidar. The first is the
+envelope of the track modules, hubs and hull (the physics' hull, :mod:`gapperc.sim.model`)."""
 BODY_BOXES.flags.writeable = False
 
 FOOTPRINT = np.array([[LENGTH_M / 2, WIDTH_M / 2], [LENGTH_M / 2, -WIDTH_M / 2],

@@ -27,12 +27,13 @@ def _drive(physics="nominal", drive="nominal", v=0.0, w=0.0, seconds=1.0) -> Rob
 
 
 def test_worn_tracks_turn_slower_and_each_preset_reaches_the_model():
-    """Spinning on the spot from rest for 0.5 s: worn tracks (60 % of the traction against 75 % of
-    the turning resistance) leave the robot at least 10 % behind. Every preset's limits are the
-    compiled model's actuator limits and yaw friction, for the load the last step measured."""
+    """Spinning on the spot from rest for 0.3 s: worn tracks (60 % of the traction against 75 % of
+    the turning resistance) leave the robot at least 10 % behind (later, both follow the command).
+    Every preset's limits are the compiled model's actuator limits and yaw friction, for the load the
+    last step measured."""
     from gapperc.sim.model import track_limits
 
-    nominal, worn = (_drive(p, w=1.0, seconds=0.5).robot_state()[6] for p in ("nominal", "worn"))
+    nominal, worn = (_drive(p, w=1.0, seconds=0.3).robot_state()[6] for p in ("nominal", "worn"))
     assert worn < 0.9 * nominal, (worn, nominal)
     for name, params in PHYSICS_PRESETS.items():
         sim = _drive(name, v=0.3, seconds=0.3)

@@ -53,10 +53,10 @@ def test_a_mesh_frame_stops_the_robot_at_its_post_and_lets_it_through_its_openin
     post = _drive_straight(world, y=0.8)  # the right half of the hull meets the post
     front = post.pose2d()[0] + robot.LENGTH_M / 2
     assert -0.03 < front < 0.01, front
-    assert post.contacts_with() > 0 and abs(post.robot_state()[0]) < 0.05
+    assert post.touched and abs(post.robot_state()[0]) < 0.05
     through = _drive_straight(world, y=0.0)  # 11 cm a side: the convex hull of the frame would block it
     assert through.pose2d()[0] - robot.LENGTH_M / 2 > 0.3
-    assert through.contacts_with() == 0
+    assert not through.touched
 
 
 def test_the_pieces_are_cached_by_the_meshs_hash_and_read_back(frame_world, monkeypatch):

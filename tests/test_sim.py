@@ -50,7 +50,7 @@ def test_drives_into_wall_and_stops():
         sim.step(1.0, 0.0)
     front = sim.pose2d()[0] + robot.LENGTH_M / 2
     assert wall_x - 0.05 < front < wall_x + 0.01  # at the wall, not through it
-    assert abs(sim.robot_state()[0]) < 0.05 and sim.contacts_with(("clutter",)) > 0
+    assert abs(sim.robot_state()[0]) < 0.05 and sim.touched
 
 
 def test_pure_yaw_rate_turns_on_the_spot():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from gapperc import robot
+from gapperc.sim.model import CAPSULE_X_M
 from gapperc.sim.physics import PHYSICS_PRESETS, RobotSim
 from helpers import box_world
 
@@ -34,13 +35,17 @@ def drive(sim: RobotSim, v: float, w: float, seconds: float):
 @pytest.mark.parametrize("physics", ["nominal", "legacy"])
 def test_a_lifted_robot_cannot_accelerate(physics):
     """Held 0.3 m above the floor (no gravity, so it stays there), a full command for 2 s: nothing
-    under the tracks, so no traction. The legacy model pushes it to over 1 m/s."""
+    under the tracks, so no traction: its centre of mass stays put (the belts spinning up turn the body
+    the other way, about its centre). The legacy model pushes it to over 1 m/s."""
+    import mujoco
+
     sim = RobotSim(box_world([]), PHYSICS_PRESETS[physics])
     sim.model.opt.gravity[:] = 0
     sim.reset((0.0, 0.0, 0.0))
     sim.data.qpos[sim._qadr + 2] = 0.3
     drive(sim, 1.0, 0.0, 2.0)
-    speed = float(np.linalg.norm(sim.data.qvel[sim._dadr:sim._dadr + 2]))
+    mujoco.mj_subtreeVel(sim.model, sim.data)
+    speed = float(np.linalg.norm(sim.data.subtree_linvel[sim._base][:2]))
     assert sim.track_loads().sum() < 1e-3
     if physics == "legacy":
         assert speed > 1.0
@@ -56,12 +61,12 @@ def test_a_gap_half_a_centimetre_too_narrow_never_lets_the_robot_through(physics
     sim = RobotSim(gap_world(robot.WIDTH_M - 0.005), PHYSICS_PRESETS[physics])
     sim.reset((WALL_X - robot.LENGTH_M / 2 - 0.8, 0.0, 0.0))
     track = drive(sim, 1.0, 0.0, 30.0)
-    front = track[:, 0] + robot.LENGTH_M / 2
+    hubs = track[:, 0] + robot.SPROCKET_X_M + robot.HUB_SIZE_M / 2  # the front hubs: the widest points
     steady = track[-100:, 2].max()
     if physics == "legacy":
         assert steady > 20e3
         return
-    assert front.max() < WALL_X + 0.05 and abs(track[-1, 0] - track[-100, 0]) < 0.001
+    assert hubs.max() < WALL_X + 0.05 and abs(track[-1, 0] - track[-100, 0]) < 0.001
     assert 100 < steady < 20e3, steady  # pressed against the wall, not at an exploding force
 
 
@@ -82,25 +87,70 @@ def test_a_wedged_robot_creeps_at_most_a_centimetre_a_second(physics):
     assert steady < 20e3, steady
 
 
-def test_a_robot_pushing_a_wall_slips_its_tracks_at_the_traction_limit():
+def wall_force(sim: RobotSim) -> np.ndarray:
+    """(3,) the world's total force on the robot through every contact but the floor's, in map, N."""
+    import mujoco
+
+    total, f = np.zeros(3), np.zeros(6)
+    ours = sim._robot_body[sim.model.geom_bodyid]
+    for i, c in enumerate(sim.data.contact[: sim.data.ncon]):
+        g1, g2 = c.geom1, c.geom2
+        if ours[g1] == ours[g2] or sim.model.geom_type[g1 if ours[g2] else g2] == mujoco.mjtGeom.mjGEOM_PLANE:
+            continue
+        mujoco.mj_contactForce(sim.model, sim.data, i, f)
+        world = c.frame.reshape(3, 3).T @ f[:3]  # force on geom2 (the contact frame's rows are its axes)
+        total += world if ours[g2] else -world
+    return total
+
+
+@pytest.mark.parametrize("physics", ["nominal", "legacy"])
+def test_a_robot_pushing_a_wall_slips_its_tracks_at_the_traction_limit(physics):
     """Against a wall at full command: the robot stops, each track spins about 1 m/s faster than the
-    ground moves, and its force is the traction μ_long × its load (at least the weight: the wall's
-    friction can press it down too)."""
-    sim = RobotSim(box_world([((1.0, -4, 0), (1.2, 4, 2.5))]), PHYSICS_PRESETS["nominal"])
+    ground moves, and its force is the traction μ_long × its load. The belt runs down the wall, so
+    the wall's friction holds part of the weight up (at most μ_wall × the push): load and that
+    friction carry the weight. The legacy box only slides on the wall: the floor carries it all."""
+    p = PHYSICS_PRESETS[physics]
+    sim = RobotSim(box_world([((1.0, -4, 0), (1.2, 4, 2.5))]), p)
     sim.reset((0.0, 0.0, 0.0))
-    drive(sim, 1.0, 0.0, 4.0)
-    p = PHYSICS_PRESETS["nominal"]
-    load = sim.track_loads()
+    drive(sim, 1.0, 0.0, 3.0)
+    loads, walls = [], []
+    for _ in range(20):  # one step's load chatters: means over 2 s
+        sim.step(1.0, 0.0)
+        loads.append(sim.track_loads())
+        walls.append(wall_force(sim))
+    load, wall = np.mean(loads, axis=0), np.mean(walls, axis=0)
+    weight = 9.81 * float(sim.model.body_subtreemass[sim._base])
     assert sim.robot_state()[0] == pytest.approx(0.0, abs=0.02)
+    if physics == "legacy":
+        assert abs(wall[2]) < 0.05 * weight and load.sum() > 0.95 * weight
+        return
     assert np.all(sim.track_slip() > 0.9)
-    np.testing.assert_allclose(sim.data.actuator_force[:2], p.mu_long * load, rtol=0.05)
-    assert load.sum() > 0.95 * 9.81 * float(sim.model.body_subtreemass[sim._base])
+    np.testing.assert_allclose(sim.data.actuator_force[:2], p.mu_long * sim.track_loads(), rtol=0.05)
+    assert 0.1 * weight < wall[2] <= p.wall_friction * -wall[0] * 1.05
+    assert load.sum() + wall[2] == pytest.approx(weight, rel=0.05)
+
+
+@pytest.mark.parametrize("offset", [0.035, 0.005])
+def test_a_jamb_struck_off_centre_catches_a_hub(offset):
+    """Driven straight at a 0.80 m opening ``offset`` m off its centre. 3.5 cm off, the belt's corner
+    and the front hub strike the jamb's face (1 and 2.5 cm of them): the robot swings on them and stays
+    caught, its front hubs no further than the face. 0.5 cm off, the hubs clear the jambs by 0.5 cm
+    and it drives through. (Between, 1.5-2.5 cm off, the hub alone strikes, and whether the robot
+    swings free depends on how it yaws.)"""
+    sim = RobotSim(gap_world(0.80), PHYSICS_PRESETS["nominal"])
+    sim.reset((WALL_X - 1.5, offset, 0.0))
+    track = drive(sim, 0.5, 0.0, 8.0)
+    if offset < 0.01:
+        assert track[-1, 0] > WALL_X + 1.0
+        return
+    hub = robot.SPROCKET_X_M + robot.HUB_SIZE_M / 2
+    assert track[:, 0].max() < WALL_X - hub + 0.05
 
 
 @pytest.mark.parametrize("physics", ["nominal", "worn", "slippery", "heavy"])
 def test_turning_on_the_spot_draws_the_traction_the_skid_steer_moment_predicts(physics):
     """Steady spin on the spot: the two tracks' forces balance the skid-steer moment
-    turn_scale × μ_lat × load × L / 4 and the floor's rolling friction at the four sprocket ends
+    turn_scale × μ_lat × load × L / 4 and the floor's rolling friction at the four capsule ends
     (floor_friction × load × their distance from the centre), so each pushes M / W, within 5 %."""
     p = PHYSICS_PRESETS[physics]
     sim = RobotSim(box_world([]), p)
@@ -113,7 +163,7 @@ def test_turning_on_the_spot_draws_the_traction_the_skid_steer_moment_predicts(p
         forces.append(sim.data.actuator_force[:2].copy())
         loads.append(sim.track_loads().sum())
     load = float(np.mean(loads))  # one step's mean still wanders by about 10 %
-    ends = np.hypot(robot.LENGTH_M / 2 - 0.1, robot.WIDTH_M / 2 - 0.1)  # the sprockets' floor contacts
+    ends = np.hypot(CAPSULE_X_M, robot.WIDTH_M / 2 - robot.HUB_PROTRUSION_M - 0.1)  # the capsules' floor contacts
     moment = p.turn_scale * p.mu_lat * load * p.track_length / 4 + p.floor_friction * load * ends
     assert load == pytest.approx(9.81 * float(sim.model.body_subtreemass[sim._base]), rel=0.05)
     assert np.std(rates) < 0.02 and np.mean(rates) > 0.5  # a steady spin
@@ -138,6 +188,6 @@ def test_the_contact_log_counts_what_a_drive_into_a_wall_did():
     wall, free = logs["wall"].stats(), logs["open"].stats()
     traction = 2 * p.mu_long * 9.81 * float(sim.model.body_subtreemass[sim._base]) / 2
     assert 2.5 <= wall.contact_s <= 3.5 and wall.wedged_s >= wall.contact_s - 0.5 and not wall.clean
-    assert 0.7 * traction < wall.peak_force_n < 2 * traction and wall.mean_slip > 0.1
+    assert 0.7 * traction < wall.peak_force_n < 2.5 * traction and wall.mean_slip > 0.1
     assert free.contact_s == 0 and free.wedged_s == 0 and free.peak_force_n == 0 and free.clean
     assert free.mean_slip < 0.05

@@ -23,7 +23,7 @@ class EvaluatePolicy(Conditioned):
     worlds: str = "test"
     """World set (a name or a folder)."""
     grid_source: str = "gt"
-    """Grids the policy sees: gt, gt+noise or lidar."""
+    """Grids the policy sees: gt, gt+noise, gt+view or lidar."""
     episodes: int = field(default=30, metadata={"min": 1})
     """Episodes (episode k on world k mod the set's size)."""
     seed: int = field(default=0, metadata={"min": 0})

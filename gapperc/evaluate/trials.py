@@ -296,7 +296,7 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     early = early and not passed
     tail = reasons[-stall // 2:]
     no_path_end = names[-1] != "gap_behaviour" and sum(r == "no contact-free path" for r in tail) > len(tail) / 2
-    wedged = not success and (env.sim.contacts_with() > 0 or in_wall(world, poses[-1]))
+    wedged = not success and (env.sim.touched or in_wall(world, poses[-1]))
     m = world.meta
     cause = failure_cause(success=success, tipped=term and not success, names=names, early_switch=early,
                           late_switch=late, no_path_end=no_path_end, wedged=wedged, gave_up=gave_up,

@@ -51,8 +51,9 @@ class Condition:
     """One evaluation condition, by preset names (``noise`` and ``odometry`` shape the lidar grids)."""
 
     physics: str = "nominal"
-    """Robot physics: as modelled (traction from the contact), worn tracks, a slippery floor, a heavy high
-    payload, or legacy (the fixed-traction model of every figure before 2026-12-20)."""
+    """Robot physics: as modelled (traction from the contact, track modules and hubs), worn tracks, a
+    slippery floor, a heavy high payload, box-hull (as modelled with a smooth box for a hull: the
+    figures of 2026-12-20 and 21), or legacy (the fixed-traction model of every figure before 2026-12-20)."""
     drive: str = "nominal"
     """Command path: as modelled, 0.5 s lag and half the acceleration, 10 % noise."""
     noise: str = "default"

@@ -19,7 +19,7 @@ class ContactStats:
     """One episode's contact with walls, jambs, leaves and clutter (not the floor)."""
 
     contact_s: float
-    """Time with at least one contact, s."""
+    """Time in steps that touched the world at any physics step, s."""
     peak_force_n: float
     """Largest total normal force of the world on the hull at the end of a step, N."""
     mean_slip: float
@@ -43,11 +43,11 @@ class ContactLog:
         """Note this step; returns the number of contacts now."""
         n, peak, _ = sim.contact_report()
         self.steps += 1
-        self.touching += n > 0
+        self.touching += sim.touched
         self.peak = max(self.peak, peak)
         self.slip += float(np.abs(sim.track_slip()).mean())
         moving = abs(float(sim.robot_state()[0])) >= WEDGED_SPEED
-        self.wedged += n > 0 and abs(float(sim.ref[0])) > 0.1 and not moving
+        self.wedged += sim.touched and abs(float(sim.ref[0])) > 0.1 and not moving
         return n
 
     def stats(self) -> ContactStats:

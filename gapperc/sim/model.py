@@ -1,9 +1,16 @@
 """The MuJoCo model of the robot in a world, built from the world's own parts (no second copy).
 
-Robot (base_link at track height 0, x forward): a free body of 90 kg; collision hull box
-1.40 x 0.78 x 0.40 m from 0.10 m up, and under it two capsules across the full width at the
-front and rear sprockets (radius 0.10 m), so the tracks ride up a threshold and the body pitches.
-Payload box on top (visual and lidar only: it is in the raycaster's robot boxes too).
+Robot (base_link at track height 0, x forward): a free body of 90 kg. Under it two capsules across
+the width near the front and rear sprockets (radius 0.10 m) carry it on the floor, so the tracks ride
+up a threshold and the body pitches. Above them, with ``hull="tracks"`` (the default), a track module
+down each side (:data:`gapperc.robot.TRACK_WIDTH_M` wide, 0.01-0.41 m up, its ends rounded by the
+belt's turn round each sprocket), the hull box between them up to 0.50 m and 5 cm shorter at each
+end, and on each module's side the two sprocket hubs, 1.5 cm proud of the belt: the robot's widest
+points, which a jamb struck off-centre catches. Each belt turn is a roller on a hinge, servoed to its
+track's commanded speed, so that what it touches is dragged the way the belt runs: down the front, up
+the rear (a track pushed against a jamb tries to climb it). ``hull="box"`` (the legacy model) is one
+smooth box 1.40 x 0.78 x 0.40 m from 0.10 m up. Payload box on top (visual and lidar only: it is in
+the raycaster's robot boxes too).
 
 Leaves collide with the robot only (not with the jamb they hang on); their hinge range keeps them
 on the exit side. Tracks, inside MuJoCo: two velocity servos (``track_left``, ``track_right``) push
@@ -37,6 +44,12 @@ class RobotParams:
     """Every physical parameter of the robot model, documented in one place."""
 
     mass: float = robot.MASS_KG
+    hull: str = "tracks"
+    """The robot's collision shape: ``tracks`` (track modules with belts that drag what they touch,
+    sprocket hubs, the hull between; the module docstring) or ``box`` (one smooth box, the legacy model)."""
+    belt_gain: float = 500.0
+    """Velocity servo gain of each belt turn (a sprocket's roller), N m s/rad: the belt keeps its speed
+    against what it drags (a 60 N m drag slows its surface by 2.4 cm/s)."""
     contact_traction: bool = True
     """Traction, lateral grip and turning resistance from each track's normal load (False: the fixed
     limits below, the model the figures before 2026-12-20 were measured under)."""
@@ -97,6 +110,8 @@ class RobotParams:
     """Physics step, s (10 per 0.1 s control step; implicit integration keeps the servos stable)."""
 
     def __post_init__(self):
+        if self.hull not in ("tracks", "box"):
+            raise ConfigError(f"hull must be tracks or box, got {self.hull!r}")
         if self.cone not in ("elliptic", "pyramidal"):
             raise ConfigError(f"friction cone must be elliptic or pyramidal, got {self.cone!r}")
         for f in ("mu_long", "mu_lat", "track_length", "turn_scale", "slip_speed", "motor_force", "impratio"):
@@ -104,10 +119,11 @@ class RobotParams:
                 raise ConfigError(f"physics {f} must be > 0, got {getattr(self, f)}")
 
 
-LEGACY = RobotParams(contact_traction=False, impratio=1.0, cone="pyramidal", wall_solimp=(0.95, 0.99, 0.001),
-                     floor_solref=None, leaf_mass=15.0, leaf_stiffness=15.0, leaf_damping=20.0, leaf_friction=0.0)
-"""The first model: fixed traction whatever the load, 40 N m of turning resistance, a pyramidal cone,
-leaves of 15 kg that a push of about 10 N swings."""
+LEGACY = RobotParams(hull="box", contact_traction=False, impratio=1.0, cone="pyramidal",
+                     wall_solimp=(0.95, 0.99, 0.001), floor_solref=None, leaf_mass=15.0, leaf_stiffness=15.0,
+                     leaf_damping=20.0, leaf_friction=0.0)
+"""The first model: a smooth box for a hull, fixed traction whatever the load, 40 N m of turning
+resistance, a pyramidal cone, leaves of 15 kg that a push of about 10 N swings."""
 
 
 @dataclass(frozen=True)
@@ -178,6 +194,70 @@ def _mesh_geoms(world: World, part, p: RobotParams) -> tuple[list[str], list[str
     return assets, geoms
 
 
+GROUND = ("floor", "threshold")
+"""The part kinds the robot stands and drives on; a contact with any other part is touching the world
+(the ``robot_contacts`` sensor counts the robot's contacts, one ``ground_PART`` sensor each those
+with a ground part)."""
+BELTS = ("belt_front_left", "belt_rear_left", "belt_front_right", "belt_rear_right")
+"""The belt turns of a ``tracks`` hull: bodies, hinges and servos (actuators 3-6), in this order."""
+_CLEAR_M = 0.01
+"""Gap under a track module and its belt turns: the capsules carry the robot on the floor."""
+_HULL_INSET_M = 0.05
+"""How far the hull's front and rear stand back from the belts' (the belts meet a wall first)."""
+CAPSULE_X_M = robot.LENGTH_M / 2 - 0.13
+"""The floor capsules' axes of a ``tracks`` hull lie at x = ±this, m: 3 cm further in than the box
+hull's, so that above 0.1 m the belts lead."""
+
+
+def _geom(name: str, kind: str, p: RobotParams, mass: float, **attrs) -> str:
+    """A collision geom of the robot (collides with walls and leaves: contype 3)."""
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    return (f'<geom name="{name}" type="{kind}" contype="3" conaffinity="3" mass="{mass:.3f}" {extra} '
+            f'friction="{p.floor_friction} 0.005 0.0001" rgba="0.2 0.3 0.2 1"/>')
+
+
+def _hull(p: RobotParams) -> str:
+    """MJCF of the robot's collision geoms and belt bodies inside base_link (the module docstring)."""
+    L, W, H, r = robot.LENGTH_M, robot.WIDTH_M, robot.HEIGHT_M, 0.10
+    if p.hull == "box":
+        return "".join([
+            _geom("hull", "box", p, 0.8 * p.mass, size=f"{L / 2:.4f} {W / 2:.4f} {(H - r) / 2:.4f}",
+                  pos=f"0 0 {r + (H - r) / 2:.4f}"),
+            *(_geom(f"sprocket_{end}", "capsule", p, 0.1 * p.mass, size=r,
+                    fromto=f"{x:.4f} {-W / 2 + r:.4f} {r} {x:.4f} {W / 2 - r:.4f} {r}")
+              for end, x in (("front", L / 2 - r), ("rear", -L / 2 + r)))])
+    R, xs, hub, proud = robot.SPROCKET_RADIUS_M, robot.SPROCKET_X_M, robot.HUB_SIZE_M, robot.HUB_PROTRUSION_M
+    face, inner = W / 2 - proud, W / 2 - robot.TRACK_WIDTH_M
+    zc, yc, hw = _CLEAR_M + R, (face + inner) / 2, (face - inner) / 2
+    out = [_geom("hull", "box", p, 0.5 * p.mass, size=f"{L / 2 - _HULL_INSET_M:.4f} {inner:.4f} {(H - r) / 2:.4f}",
+                 pos=f"0 0 {r + (H - r) / 2:.4f}")]
+    out += [_geom(f"sprocket_{end}", "capsule", p, 0.05 * p.mass, size=r,
+                  fromto=f"{x:.4f} {-face + r:.4f} {r} {x:.4f} {face - r:.4f} {r}")
+            for end, x in (("front", CAPSULE_X_M), ("rear", -CAPSULE_X_M))]
+    for side, sy in (("left", 1.0), ("right", -1.0)):
+        out.append(_geom(f"track_{side}", "box", p, 0.15 * p.mass, size=f"{xs:.4f} {hw:.4f} {R:.4f}",
+                         pos=f"0 {sy * yc:.4f} {zc:.4f}"))
+        for end, sx in (("front", 1.0), ("rear", -1.0)):
+            out.append(_geom(f"hub_{end}_{side}", "box", p, 0.005 * p.mass,
+                             size=f"{hub / 2:.4f} {proud / 2:.4f} {hub / 2:.4f}",
+                             pos=f"{sx * xs:.4f} {sy * (face + proud / 2):.4f} {zc:.4f}"))
+            name = f"belt_{end}_{side}"
+            out.append(f'<body name="{name}" pos="{sx * xs:.4f} {sy * yc:.4f} {zc:.4f}">'
+                       f'<joint name="{name}" type="hinge" axis="0 1 0"/>'
+                       + _geom(name, "cylinder", p, 0.02 * p.mass, size=R, fromto=f"0 {-hw:.4f} 0 0 {hw:.4f} 0")
+                       + '</body>')
+    return "".join(out)
+
+
+def _belt_servos(p: RobotParams) -> str:
+    """MJCF velocity servos of the belt turns (:data:`BELTS`). Unlimited: the drive holds a belt's
+    speed (what it drags is limited by the contact's friction), and a clamped servo would leave the
+    implicit integrator's damping and chatter."""
+    if p.hull == "box":
+        return ""
+    return "".join(f'<velocity name="{b}" joint="{b}" kv="{p.belt_gain:g}" ctrllimited="false"/>' for b in BELTS)
+
+
 def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     """MJCF XML of ``world`` (its box parts: static geoms; leaves: hinged bodies; a free-form mesh:
     its convex pieces, :mod:`gapperc.sim.decompose`) and the robot."""
@@ -223,10 +303,11 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     if not any(part.kind == "floor" for part in world.parts):  # a free-form scene stands on its lowest point
         static.append(f'<geom name="floor" type="plane" size="50 50 1" pos="0 0 {world.mesh.bounds[0][2]:.6g}" '
                       f'{floor_sol}friction="{p.floor_friction} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
-    L, W, H = robot.LENGTH_M, robot.WIDTH_M, robot.HEIGHT_M
-    r = 0.10
-    hull_mass = p.mass * 0.8
-    caps_mass = p.mass * 0.1
+    ground = [part.name for part in world.parts if part.kind in GROUND and part.size is not None]
+    if not any(part.kind == "floor" for part in world.parts):
+        ground.append("floor")
+    touch = "".join(f'<contact name="ground_{g}" subtree1="base_link" geom2="{g}" data="found"/>' for g in ground)
+    L, W, r = robot.LENGTH_M, robot.WIDTH_M, 0.10
     return f"""<mujoco model="gapperc_{world.name}">
   <compiler angle="radian"/>
   <option timestep="{p.timestep}" integrator="implicitfast" cone="{p.cone}" impratio="{p.impratio:g}"
@@ -238,15 +319,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     {''.join(leaves)}
     <body name="base_link" pos="0 0 0">
       <freejoint name="root"/>
-      <geom name="hull" type="box" contype="3" conaffinity="3" size="{L / 2:.4f} {W / 2:.4f} {(H - r) / 2:.4f}"
-            pos="0 0 {r + (H - r) / 2:.4f}"
-            mass="{hull_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001" rgba="0.2 0.3 0.2 1"/>
-      <geom name="sprocket_front" type="capsule" contype="3" conaffinity="3"
-            fromto="{L / 2 - r:.4f} {-W / 2 + r:.4f} {r} {L / 2 - r:.4f} {W / 2 - r:.4f} {r}"
-            size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
-      <geom name="sprocket_rear" type="capsule" contype="3" conaffinity="3"
-            fromto="{-L / 2 + r:.4f} {-W / 2 + r:.4f} {r} {-L / 2 + r:.4f} {W / 2 - r:.4f} {r}"
-            size="{r}" mass="{caps_mass:.3f}" friction="{p.floor_friction} 0.005 0.0001"/>
+      {_hull(p)}
       <geom name="payload" type="box" size="0.35 0.30 0.125" pos="0 0 {p.payload_z}" mass="{p.payload_mass}" contype="0"
             conaffinity="0" rgba="0.3 0.3 0.3 1"/>
       <site name="track_left" pos="0 {W / 2:.4f} {r}"/>
@@ -263,10 +336,12 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
               forcelimited="true" forcerange="{-p.track_force:.2f} {p.track_force:.2f}" ctrllimited="false"/>
     <velocity name="lateral_grip" site="centre" gear="0 1 0 0 0 0" kv="{p.lateral_gain}"
               forcelimited="true" forcerange="{-p.lateral_force:.2f} {p.lateral_force:.2f}" ctrllimited="false"/>
+    {_belt_servos(p)}
   </actuator>
   <sensor>
     <touch name="load_left" site="load_left"/>
     <touch name="load_right" site="load_right"/>
+    <contact name="robot_contacts" subtree1="base_link" data="found"/>{touch}
   </sensor>
 </mujoco>
 """

@@ -39,7 +39,7 @@ def attempt_gap(world: World, *, seed: int = 0, max_steps: int = 300, start=None
     for step in range(1, max_steps + 1):
         a = scripted_gap(None, Context(world, sim.pose2d(), m3))
         sim.step(a[0] * sim.drive.v_max, a[1] * sim.drive.w_max)
-        touched += sim.contacts_with() > 0
+        touched += sim.touched
         if passed_gap(world, sim.pose2d()):
             return GapAttempt(True, step, sim.pose2d(), int(touched))
     return GapAttempt(False, max_steps, sim.pose2d(), int(touched))

@@ -51,12 +51,15 @@ PHYSICS_PRESETS = {
                                 turn_scale=1.5),
     Physics.slippery.value: replace(_NOMINAL, mu_long=0.4 * _NOMINAL.mu_long, mu_lat=0.4 * _NOMINAL.mu_lat),
     Physics.heavy.value: replace(_NOMINAL, payload_mass=30.0, payload_z=robot.HEIGHT_M + 0.35),
+    Physics.box_hull.value: replace(_NOMINAL, hull="box"),
     Physics.legacy.value: LEGACY,
 }
 """The robot's physics: as modelled; worn tracks (60 % of the longitudinal friction, half the
 lateral, a skid-steer moment 1.5 times what that grip gives: 75 % of nominal's, against 60 % of the
 traction); a slippery floor (40 % of both frictions); a heavy payload (30 kg, its centre 0.35 m
-above the hull); legacy, the fixed-traction model the figures before 2026-12-20 were measured under."""
+above the hull); box-hull, the contact physics with the smooth box for a hull that the figures of
+2026-12-20 and 21 were measured under; legacy, the fixed-traction model the figures before
+2026-12-20 were measured under."""
 
 STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""
@@ -64,7 +67,10 @@ STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 
 class RobotSim:
     """The Titan in ``world``. ``reset(pose)`` places it at (x, y, yaw); ``step(v, w)`` commands a
-    forward speed (m/s) and yaw rate (rad/s) for one control step."""
+    forward speed (m/s) and yaw rate (rad/s) for one control step. ``touched``: whether the robot
+    touched anything but the floor and thresholds during the last step (at any physics step: a belt
+    chattering on a wall leaves it by tenths of a millimetre between them; the legacy model looks at
+    the step's end)."""
 
     def __init__(self, world: World, params: RobotParams = RobotParams(), drive: DriveParams = DriveParams(),
                  *, seed: int = 0):
@@ -75,7 +81,15 @@ class RobotSim:
         self._qadr, self._dadr = self.model.jnt_qposadr[jid], self.model.jnt_dofadr[jid]
         self._load = self.model.sensor_adr[self.model.sensor("load_left").id]
         self._base = self.model.body("base_link").id
+        self._belts = params.hull == "tracks"
+        self._robot_body = np.zeros(self.model.nbody, bool)  # base_link and its belt turns
+        self._robot_body[self._base] = True
+        self._robot_body[self.model.body_rootid == self._base] = True
         self._geoms_of: dict[tuple[str, ...], frozenset[int]] = {}
+        # load_left, load_right, robot_contacts, ground_*: one slice of sensordata, summed per physics step
+        self._nsens = self.model.nsensordata - self._load
+        assert self.model.sensor_adr[self.model.sensor("robot_contacts").id] == self._load + 2
+        self.touched = False
         self._static_load = np.full(2, float(self.model.body_subtreemass[self._base]) * 9.81 / 2)
         self._load_mean = self._static_load
         if params.contact_traction:
@@ -99,6 +113,7 @@ class RobotSim:
         q[self._qadr:self._qadr + 7] = [x, y, 0.0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         mujoco.mj_forward(self.model, self.data)
         self._load_mean = None  # until a step has measured it: see _resting_load
+        self.touched = False
         self._pose = None
         self.ref[:] = 0.0
         self.time = 0.0
@@ -113,13 +128,17 @@ class RobotSim:
         self.ref = np.array([r + min(max(a * (c - r), -m), m) for c, r, m in zip(cmd, self.ref.tolist(), lim)])
         ref = self.ref * (1 + d.noise * self.rng.standard_normal(2)) if d.noise > 0 else self.ref
         half = robot.WIDTH_M / 2
-        self.data.ctrl[:3] = [ref[0] - ref[1] * half, ref[0] + ref[1] * half, 0.0]
+        left, right = ref[0] - ref[1] * half, ref[0] + ref[1] * half
+        self.data.ctrl[:3] = [left, right, 0.0]
+        if self._belts:  # each belt turns at its track's commanded speed
+            self.data.ctrl[3:7] = np.array([left, left, right, right]) / robot.SPROCKET_RADIUS_M
         self._prev = self.pose6()
         if self.params.contact_traction:
             self._apply_limits(self.track_loads())
             self._load_mean = self._step_measuring_load()
         else:
             mujoco.mj_step(self.model, self.data, nstep=self._nsub)
+            self.touched = self._touching()
         self.time += CONTROL_DT
         self._pose = None
 
@@ -142,13 +161,22 @@ class RobotSim:
         return self._static_load.copy() if touching else np.zeros(2)
 
     def _step_measuring_load(self) -> np.ndarray:
-        """One control step of physics steps; the mean of the two load sensors over them, N."""
-        m, d, a = self.model, self.data, self._load
-        total = np.zeros(2)
+        """One control step of physics steps; the mean of the two load sensors over them, N. Notes in
+        :attr:`touched` whether the robot touched the world at any of them: the robot's contacts less
+        those with the ground, summed over the steps, are positive exactly when one step had any."""
+        m, d, a, n = self.model, self.data, self._load, self._nsens
+        total = np.zeros(n)
         for _ in range(self._nsub):
             mujoco.mj_step(m, d)
-            total += d.sensordata[a:a + 2]
-        return total / self._nsub
+            total += d.sensordata[a:a + n]
+        self.touched = bool(total[2] > total[3:].sum())
+        return total[:2] / self._nsub
+
+    def _touching(self) -> bool:
+        """Whether the robot touches any part but the floor and thresholds now (MuJoCo's contact
+        sensors: the robot's contacts less those with the ground)."""
+        sd = self.data.sensordata[self._load + 2:self._load + self._nsens]
+        return bool(sd[0] > sd[1:].sum())
 
     def _apply_limits(self, load) -> None:
         """The tracks' force ranges, servo gains and the yaw friction for ``load`` (2,), N."""
@@ -207,11 +235,10 @@ class RobotSim:
                 i for i in range(self.model.ngeom)
                 if (mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, i) or "").split("#")[0] in names)
         n, total, peak, out = 0, 0.0, 0.0, np.zeros(6)
-        bodies = self.model.geom_bodyid
+        ours = self._robot_body[self.model.geom_bodyid]
         for i, c in enumerate(self.data.contact[: self.data.ncon]):
             g1, g2 = c.geom1, c.geom2
-            b1, b2 = bodies[g1], bodies[g2]
-            if self._base in (b1, b2) and (g2 if b1 == self._base else g1) in ids:
+            if (ours[g1] or ours[g2]) and (g2 if ours[g1] else g1) in ids:
                 n += 1
                 mujoco.mj_contactForce(self.model, self.data, i, out)
                 total += abs(float(out[0]))
