@@ -1,6 +1,7 @@
 """Environment steps per second with ground-truth and lidar grids, single and vectorised, next to
 the raw ``mujoco.mj_step`` rate of the same model in the same run, and the gt vector env under the
-legacy (fixed-traction) physics, which steps MuJoCo ten physics steps a call instead of one.
+legacy (fixed-traction) physics, which steps MuJoCo ten physics steps a call instead of one, and
+under the box-hull physics (the smooth box in place of track modules, hubs and belt turns).
 
     .venv/bin/python tools/bench_env.py [--envs 32] [--steps 200]
 """
@@ -62,15 +63,19 @@ def main() -> None:
         steps = args.steps if source != "lidar" else 10
         out[f"vector{k}_w{workers}_{source}_steps_per_s"] = rate(lambda: venv.step(acts), steps) * k
         venv.close()
-    venv = make_vector_env(args.envs, workers=2, worlds=worlds, grid_source="gt", physics=PHYSICS_PRESETS["legacy"])
-    venv.reset(seed=0)
-    acts = rng.uniform(-1, 1, (args.envs, 2))
-    out[f"vector{args.envs}_w2_gt_legacy_physics_steps_per_s"] = rate(lambda: venv.step(acts), args.steps) * args.envs
-    venv.close()
+    for preset in ("legacy", "box-hull"):
+        venv = make_vector_env(args.envs, workers=2, worlds=worlds, grid_source="gt", physics=PHYSICS_PRESETS[preset])
+        venv.reset(seed=0)
+        acts = rng.uniform(-1, 1, (args.envs, 2))
+        key = f"vector{args.envs}_w2_gt_{preset.replace('-', '_')}_physics_steps_per_s"
+        out[key] = rate(lambda: venv.step(acts), args.steps) * args.envs
+        venv.close()
     out["ratio_vector_gt_noise_vs_gt"] = out["vector32_w2_gt+noise_steps_per_s"] / out["vector32_w2_gt_steps_per_s"]
     out["ratio_vector_gt_vs_raw_bound"] = out["vector32_w2_gt_steps_per_s"] / out["raw_env_steps_per_s_bound"]
     out["ratio_contact_vs_legacy_physics"] = (out["vector32_w2_gt_steps_per_s"]
                                               / out["vector32_w2_gt_legacy_physics_steps_per_s"])
+    out["ratio_tracks_vs_box_hull"] = (out["vector32_w2_gt_steps_per_s"]
+                                       / out["vector32_w2_gt_box_hull_physics_steps_per_s"])
     for k, v in out.items():
         if k != "bench":
             print(f"{k:38s} {v:12.3f}" if k.startswith("ratio") else f"{k:38s} {v:12,.0f}")
