@@ -92,7 +92,7 @@ def wall_force(sim: RobotSim) -> np.ndarray:
     import mujoco
 
     total, f = np.zeros(3), np.zeros(6)
-    ours = sim._robot_body[sim.model.geom_bodyid]
+    ours = sim._robot_geom
     for i, c in enumerate(sim.data.contact[: sim.data.ncon]):
         g1, g2 = c.geom1, c.geom2
         if ours[g1] == ours[g2] or sim.model.geom_type[g1 if ours[g2] else g2] == mujoco.mjtGeom.mjGEOM_PLANE:

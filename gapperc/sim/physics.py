@@ -65,6 +65,13 @@ STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""
 
 
+def _touches(sensors) -> bool:
+    """Whether ``sensors`` (RobotSim's slice of sensordata: load_left, load_right, robot_contacts,
+    ground_*; one physics step's or a sum over several) show a contact with anything but the floor
+    and thresholds: the robot's contacts less those with the ground."""
+    return bool(sensors[2] > sensors[3:].sum())
+
+
 class RobotSim:
     """The Titan in ``world``. ``reset(pose)`` places it at (x, y, yaw); ``step(v, w)`` commands a
     forward speed (m/s) and yaw rate (rad/s) for one control step. ``touched``: whether the robot
@@ -82,9 +89,8 @@ class RobotSim:
         self._load = self.model.sensor_adr[self.model.sensor("load_left").id]
         self._base = self.model.body("base_link").id
         self._belts = params.hull == "tracks"
-        self._robot_body = np.zeros(self.model.nbody, bool)  # base_link and its belt turns
-        self._robot_body[self._base] = True
-        self._robot_body[self.model.body_rootid == self._base] = True
+        # the robot's geoms: those of base_link and of its belt turns (bodies rooted at base_link)
+        self._robot_geom = self.model.body_rootid[self.model.geom_bodyid] == self._base
         self._geoms_of: dict[tuple[str, ...], frozenset[int]] = {}
         # load_left, load_right, robot_contacts, ground_*: one slice of sensordata, summed per physics step
         self._nsens = self.model.nsensordata - self._load
@@ -138,7 +144,7 @@ class RobotSim:
             self._load_mean = self._step_measuring_load()
         else:
             mujoco.mj_step(self.model, self.data, nstep=self._nsub)
-            self.touched = self._touching()
+            self.touched = _touches(self.data.sensordata[self._load:self._load + self._nsens])
         self.time += CONTROL_DT
         self._pose = None
 
@@ -169,14 +175,8 @@ class RobotSim:
         for _ in range(self._nsub):
             mujoco.mj_step(m, d)
             total += d.sensordata[a:a + n]
-        self.touched = bool(total[2] > total[3:].sum())
+        self.touched = _touches(total)
         return total[:2] / self._nsub
-
-    def _touching(self) -> bool:
-        """Whether the robot touches any part but the floor and thresholds now (MuJoCo's contact
-        sensors: the robot's contacts less those with the ground)."""
-        sd = self.data.sensordata[self._load + 2:self._load + self._nsens]
-        return bool(sd[0] > sd[1:].sum())
 
     def _apply_limits(self, load) -> None:
         """The tracks' force ranges, servo gains and the yaw friction for ``load`` (2,), N."""
@@ -235,7 +235,7 @@ class RobotSim:
                 i for i in range(self.model.ngeom)
                 if (mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, i) or "").split("#")[0] in names)
         n, total, peak, out = 0, 0.0, 0.0, np.zeros(6)
-        ours = self._robot_body[self.model.geom_bodyid]
+        ours = self._robot_geom
         for i, c in enumerate(self.data.contact[: self.data.ncon]):
             g1, g2 = c.geom1, c.geom2
             if (ours[g1] or ours[g2]) and (g2 if ours[g1] else g1) in ids:
