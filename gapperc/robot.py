@@ -44,10 +44,11 @@ START_BACK_M = 1.5
 """How far before its first marker an episode starts, m (docs/paper.md)."""
 
 
-def start_pose(markers, normal, *, marker: int = 0, back_m: float = START_BACK_M) -> np.ndarray:
-    """(3,) x, y, yaw: ``back_m`` before marker ``marker`` (0..3 = m1..m4) of ``markers`` (4, 3),
-    facing along the gap's ``normal`` (3,): where the default drives and episodes start."""
-    n = np.asarray(normal, float)
+def start_pose(markers, direction, *, marker: int = 0, back_m: float = START_BACK_M) -> np.ndarray:
+    """(3,) x, y, yaw: ``back_m`` before marker ``marker`` (0..3 = m1..m4) of ``markers`` (4, 3)
+    along ``direction`` (3,), facing it: where the default drives and episodes start. Pass the
+    world's approach (``DoorwayMeta.approach``: its normal unless a corridor comes in at an angle)."""
+    n = np.asarray(direction, float)
     p = np.asarray(markers, float)[marker] - back_m * n
     return np.array([p[0], p[1], np.arctan2(n[1], n[0])])
 

@@ -33,7 +33,7 @@ def main() -> None:
     cfg = replace(OnlineConfig(**load_policy(args.policy)[1]["train"]), workers=args.workers)
     metrics_path, card_path = args.policy.with_suffix(".metrics.json"), args.policy.with_suffix(".md")
     metrics = json.loads(metrics_path.read_text())
-    fresh = measure_saved(args.policy, cfg, world_set(cfg.eval_worlds), 0, 0, 0.0, args.sources)["test"]
+    fresh = measure_saved(args.policy, cfg, world_set(cfg.test_worlds), 0, 0, 0.0, args.sources)["test"]
     test = {src: fresh.get(src, metrics["test"].get(src)) for src in MIX if src in fresh or src in metrics["test"]}
     for src, m in fresh.items():
         before = metrics["test"].get(src, {}).get("success_rate")

@@ -83,7 +83,7 @@ def record_episode(world: World, out: str | Path, *, storage: str = "mcap", dist
     source = LidarGridSource(noise=noise, odometry=odometry, warmup=warmup, seed=seed, on_revolution=revolutions.append)
     env = BehaviourSelectionEnv(worlds=[world], grid_source=source, behaviour_stack="go_to_goal",
                                 max_steps=int(round(seconds / CONTROL_DT)))
-    start = robot.start_pose(world.meta.markers, world.meta.normal) if start is None else np.asarray(start, float)
+    start = robot.start_pose(world.meta.markers, world.meta.approach) if start is None else np.asarray(start, float)
     steps = []
 
     def write_pending(command, tau=None):

@@ -52,7 +52,7 @@ def _run_demo(out: Path, *, world_set: str, lidar_s: float) -> list[Path]:
     written = []
     images = []
     for w in worlds:
-        pose = robot.start_pose(w.meta.markers, w.meta.normal)
+        pose = robot.start_pose(w.meta.markers, w.meta.approach)
         g = ground_truth_grids(w, pose[None])[0]
         img = grid_image(g)
         written.append(write_png(out / f"gt_{w.name}.png", img))

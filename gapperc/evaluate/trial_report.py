@@ -14,7 +14,8 @@ from gapperc.evaluate.trials import BEHAVIOURS, CAUSES, MODE_NAMES, PAPER, Trace
 
 COLOURS = {"path_follow": "#1f77b4", "decollide": "#d62728", "orientation_correction": "#9467bd",
            "gap_behaviour": "#2ca02c"}
-CAUSE_COLOURS = {"success": "#2ca02c", "tipped": "#8c564b", "refused": "#98df8a", "oscillation": "#e377c2",
+CAUSE_COLOURS = {"success": "#2ca02c", "diverged": "#000000", "tipped": "#8c564b", "refused": "#98df8a",
+                 "oscillation": "#e377c2",
                  "switched_too_early": "#ff7f0e", "switched_too_late": "#bcbd22", "no_path": "#1f77b4",
                  "collision": "#d62728", "stuck": "#7f7f7f", "timeout": "#17becf"}
 """One colour per cause of :data:`CAUSES`, by name."""

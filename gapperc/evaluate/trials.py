@@ -38,8 +38,8 @@ from gapperc.stats import wilson
 
 MODES = ("stack", "manual", "auto")
 BEHAVIOURS = ("path_follow", "decollide", "orientation_correction", "gap_behaviour")
-CAUSES = ("success", "tipped", "refused", "oscillation", "switched_too_early", "switched_too_late", "no_path",
-          "collision", "stuck", "timeout")
+CAUSES = ("success", "diverged", "tipped", "refused", "oscillation", "switched_too_early", "switched_too_late",
+          "no_path", "collision", "stuck", "timeout")
 """Why a trial ended, the first rule that holds (see :func:`failure_cause`)."""
 OSCILLATION_SWITCHES = 5
 """Hand-overs to decollide (from the gap behaviour or path follow) in one trial from which it counts
@@ -204,15 +204,18 @@ class Operator:
 
 
 def failure_cause(*, success: bool, tipped: bool, names: list[str], early_switch: bool, late_switch: bool,
-                  no_path_end: bool, wedged: bool, gave_up: bool, refused: bool = False) -> str:
-    """The first rule that holds, in the order of :data:`CAUSES`: tipped; the gap guard refused the
-    gap and the robot is clear of it; ``OSCILLATION_SWITCHES`` hand-overs to decollide; the gap
+                  no_path_end: bool, wedged: bool, gave_up: bool, refused: bool = False,
+                  diverged: bool = False) -> str:
+    """The first rule that holds, in the order of :data:`CAUSES`: the physics diverged; tipped; the
+    gap guard refused the gap and the robot is clear of it; ``OSCILLATION_SWITCHES`` hand-overs to decollide; the gap
     behaviour handed back to the stack at the gap (within reach of m2 or past it) before the robot
     was through, and it never got through; the stack, not the gap behaviour, ran when the robot
     arrived there and the gap behaviour only later; the stack ran at the end with no contact-free
     path; the robot wedged against the frame or leaves; gave up without progress; out of time."""
     if success:
         return "success"
+    if diverged:
+        return "diverged"
     if tipped:
         return "tipped"
     if refused and not wedged:
@@ -300,7 +303,7 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     m = world.meta
     cause = failure_cause(success=success, tipped=term and not success, names=names, early_switch=early,
                           late_switch=late, no_path_end=no_path_end, wedged=wedged, gave_up=gave_up,
-                          refused=guard is not None and guard.refused)
+                          refused=guard is not None and guard.refused, diverged=env.sim.diverged)
     counts = {b: sum(n == b for n in names) for b in BEHAVIOURS}
     c = log.stats()
     row = Trial(mode, trial, world.name, m.door_type, round(float(m.width), 4), bool(m.passable), seed, success,

@@ -23,7 +23,8 @@ def curve_png(history: list[dict], curve: list[dict], worlds: str = "val") -> by
     steps = [h["step"] for h in history if h.get("success_rate") is not None]
     ax.plot(steps, [h["success_rate"] for h in history if h.get("success_rate") is not None], color="0.6", lw=1,
             label="training episodes (sampled actions)")
-    sources = sorted({k for c in curve for k in c if k.startswith("test.")})
+    # curves written before 2026-12-21 name their eval_worlds points test.*
+    sources = sorted({k for c in curve for k in c if k.startswith(("eval.", "test."))})
     for key in sources:
         pts = [(c["step"], c[key]) for c in curve if c.get(key) is not None]
         if pts:

@@ -421,7 +421,7 @@ def train_online(cfg: OnlineConfig, out: str | Path, *, resume: bool = False, pr
                    "episodes": len(buf.episodes), **asdict(stats)}
             if cfg.eval_every and it % cfg.eval_every == 0 and it < cfg.iterations:
                 evals.append(_measure(net, cfg, val_worlds, it, step, wall_s, cfg.eval_sources))
-                row["test"] = evals[-1]["test"]
+                row["eval"], row["eval_worlds"] = evals[-1]["eval"], cfg.eval_worlds
             history.append(row)
             _log(writer, row)
             with open(paths["history"], "a") as f:
@@ -468,7 +468,8 @@ def measure_saved(policy: Path, cfg, worlds, it, step, wall_s, sources=MIX, prog
 
 
 def _measure(net, cfg, worlds, it, step, wall_s, sources) -> dict:
-    """Deterministic success on the test doorways, per grid source (policy_eval's episodes)."""
+    """Deterministic success on ``worlds`` (the run's ``eval_worlds``, ``val``: what it is judged by
+    while it trains), per grid source (policy_eval's episodes), under the key ``eval``."""
     from gapperc.learn.policy_eval import make_env, run_episode, summarise
 
     gap = load_policy(cfg.gap_policy, "gap_policy")[0] if cfg.task == "selector" and cfg.gap_policy else None
@@ -480,19 +481,25 @@ def _measure(net, cfg, worlds, it, step, wall_s, sources) -> dict:
         test[src] = summarise(res)
         env.close()
     net.train()
-    return {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "test": test}
+    return {"iteration": it, "step": step, "wall_s": round(wall_s, 2), "eval": test}
+
+
+def _during(e: dict) -> dict:
+    """A measurement during training, per grid source (a run's state from before 2026-12-21 keeps it
+    under ``test``, though it was measured on ``eval_worlds``)."""
+    return e["eval"] if "eval" in e else e["test"]
 
 
 def _curve_point(e: dict) -> dict:
     return {"step": e["step"], "wall_s": e["wall_s"],
-            **{f"test.{s}.success_rate": m["success_rate"] for s, m in e["test"].items()}}
+            **{f"eval.{s}.success_rate": m["success_rate"] for s, m in _during(e).items()}}
 
 
 def _time_to(evals: list[dict], rate: float) -> dict:
-    """Per grid source, the first (step, training wall s) at which test success reached ``rate``."""
+    """Per grid source, the first (step, training wall s) at which success on ``eval_worlds`` reached ``rate``."""
     out = {}
     for e in evals:
-        for src, m in e["test"].items():
+        for src, m in _during(e).items():
             if src not in out and (m["success_rate"] or 0) >= rate:
                 out[src] = {"step": e["step"], "wall_s": e["wall_s"]}
     return out
@@ -507,6 +514,6 @@ def _log(writer, row: dict) -> None:
                      ("steps_per_s", "time/steps_per_s"), ("rollout_steps_per_s", "time/rollout_steps_per_s")):
         if row.get(key) is not None:
             writer.add_scalar(tag, row[key], s)
-    for src, m in row.get("test", {}).items():
-        writer.add_scalar(f"test/{src}/success_rate", m["success_rate"], s)
+    for src, m in row.get("eval", {}).items():
+        writer.add_scalar(f"eval/{row['eval_worlds']}/{src}/success_rate", m["success_rate"], s)
     writer.flush()

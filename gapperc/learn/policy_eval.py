@@ -39,7 +39,8 @@ class EpisodeResult:
     steps: int
     time_s: float
     cause: str
-    """``success``, ``tipped`` (roll or pitch past the limit), ``stuck`` or ``timeout``."""
+    """``success``, ``diverged`` (the physics blew up: ``RobotSim.diverged``), ``tipped`` (roll or
+    pitch past the limit), ``stuck`` or ``timeout``."""
     contact_steps: int
     episode_return: float
     gap_behaviour_steps: int
@@ -99,7 +100,8 @@ def run_episode(net, env, episode: int, seed: int, sampled: bool = False) -> Epi
         trail.append(env.sim.pose2d()[:2])
     success = bool(info["success"])
     moved = float(np.hypot(*(trail[-1] - trail[max(0, len(trail) - 1 - STUCK_WINDOW)])))
-    cause = "success" if success else "tipped" if term else "stuck" if moved < STUCK_M else "timeout"
+    cause = ("success" if success else "diverged" if env.sim.diverged else "tipped" if term
+             else "stuck" if moved < STUCK_M else "timeout")
     m, c = env.world.meta, log.stats()
     return EpisodeResult(episode, env.world.name, m.door_type, float(m.width), s, success, env.steps,
                          round(env.steps * CONTROL_DT, 1), cause, log.touching, ret, gap_steps, c.contact_s,

@@ -31,7 +31,7 @@ def render_world_grids(world: str | os.PathLike, out: str | os.PathLike, *, x: f
     done = []
     with atomic_output(out, folder=several) as tmp:
         for w in worlds:
-            start = robot.start_pose(w.meta.markers, w.meta.normal)
+            start = robot.start_pose(w.meta.markers, w.meta.approach)
             pose = np.array([start[0] if x is None else x, start[1] if y is None else y,
                              start[2] if yaw is None else yaw])
             write_png(tmp / f"{w.name}.png" if several else tmp, grid_image(ground_truth_grids(w, pose[None])[0]))

@@ -44,7 +44,7 @@ def _available_bytes() -> int:
 
 def default_trajectory(world: World, speed: float = 0.5) -> Trajectory:
     """A straight drive along the gap's axis from the start pose (1.5 m before m1) to m4."""
-    start = robot.start_pose(world.meta.markers, world.meta.normal)
+    start = robot.start_pose(world.meta.markers, world.meta.approach)
     end = np.asarray(world.meta.markers)[3]
     dist = float(np.linalg.norm(end[:2] - start[:2]))
     return Trajectory.straight(start[:2], float(start[2]), speed, dist / speed)

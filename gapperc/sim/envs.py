@@ -6,9 +6,11 @@ float32}`` (robot state rs_t of the last 5 steps, newest first; the last command
 show); action ``[v, w]`` in [-1, 1] scaled by
 ``DriveParams.v_max`` (1.0 m/s) and ``w_max`` (1.0 rad/s). It works from the gap's entrance to
 its exit, world m2 → m3 (the paper's m1 and m2). Start uniform in a 1.5 m disc centred 1.5 m
-before m2, heading within ±1.5 rad of the gap's normal. Target m2, then m3 once within 0.5 m of
+before m2, heading within ±1.5 rad of the approach (``DoorwayMeta.approach``: the gap's normal, or
+a corridor's axis, along which every start backs off from m2). Target m2, then m3 once within 0.5 m of
 m2; success (terminated) on reaching m3 with the whole footprint past the wall's exit face; also
-terminated if the robot tips over (roll or pitch beyond 1.2 rad); truncated after 180 steps of
+terminated if the robot tips over (roll or pitch beyond 1.2 rad) or the physics diverges
+(``RobotSim.diverged``, ``info["diverged"]``; that step's reward 0); truncated after 180 steps of
 0.1 s. Reward as docs/paper.md, each term in ``info["reward_terms"]``. ``info["target"]`` names the
 world marker (``"m2"``, ``"m3"``).
 
@@ -20,7 +22,8 @@ orientation correction, planning on the grid source's three states so that unkno
 does not block; ``"go_to_goal"`` for a plain controller). Targets m1 → m2 → m3 → m4,
 each reached within 0.5 m; reward 1 - τ² while the target is m1 or m4, 1 - (τ - 1)² while m2 or m3. Start
 uniform in a 1.5 m disc centred 4.5 m before m2, heading uniform. Success (terminated) on
-reaching m4; truncated after 300 steps (30 s). ``info`` carries ``aux`` [w, m2_dist, m2_angle,
+reaching m4; terminated on tipping over or a diverged physics as above; truncated after 300
+steps (30 s). ``info`` carries ``aux`` [w, m2_dist, m2_angle,
 m3_dist, m3_angle], ``tau_label`` and, after a step, ``behaviour``: the one that ran (``gap_behaviour``
 or the stack's ``path_follow``, ``decollide``, ``orientation_correction``).
 """
@@ -164,7 +167,7 @@ class GapBehaviourEnv(_Base):
 
     def _start_pose(self):
         st = self.start
-        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=GAP_ENTRY,
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.approach, marker=GAP_ENTRY,
                                   back_m=robot.START_BACK_M - st.closer_m)
         return sample_start(self.world, self.np_random, centre=centre[:2], radius=st.radius_m, heading=float(centre[2]),
                             heading_spread=min(1.5 + st.extra_heading_rad, np.pi))
@@ -176,7 +179,7 @@ class GapBehaviourEnv(_Base):
 
     def _info(self, terms=None, success=False):
         info = {"target": f"m{self.target + 1}", "success": success, "world": self.world.name,
-                "pose": self.sim.pose2d().astype(np.float32)}
+                "pose": self.sim.pose2d().astype(np.float32), "diverged": self.sim.diverged}
         if terms is not None:
             info["reward_terms"] = terms
         return info
@@ -190,10 +193,11 @@ class GapBehaviourEnv(_Base):
         tgt = np.asarray(self.world.meta.markers[self.target])[:2]
         terms = gap_reward_terms(prev_xy, p[:2], p[5], tgt, self.states[0, 6], p[3], p[4], a, prev_command,
                                  self.states[0, 0])
-        success = self.target == GAP_EXIT and passed_gap(self.world, self.sim.pose2d())
-        terminated = bool(success or self._tipped())
+        success = self.target == GAP_EXIT and passed_gap(self.world, self.sim.pose2d()) and not self.sim.diverged
+        terminated = bool(success or self._tipped() or self.sim.diverged)
         truncated = bool(not terminated and self.steps >= self.max_steps)
-        return self._obs(), gap_reward(terms), terminated, truncated, self._info(terms, success)
+        reward = 0.0 if self.sim.diverged else gap_reward(terms)
+        return self._obs(), reward, terminated, truncated, self._info(terms, success)
 
 
 Controller = Callable[[dict, Context], np.ndarray]
@@ -221,7 +225,7 @@ class BehaviourSelectionEnv(_Base):
 
     def _start_pose(self):
         st = self.start
-        centre = robot.start_pose(self.world.meta.markers, self.world.meta.normal, marker=1, back_m=4.5 - st.closer_m)
+        centre = robot.start_pose(self.world.meta.markers, self.world.meta.approach, marker=1, back_m=4.5 - st.closer_m)
         return sample_start(self.world, self.np_random, centre=centre[:2], radius=st.radius_m, heading=0.0,
                             heading_spread=min(np.pi + st.extra_heading_rad, np.pi))
 
@@ -235,7 +239,7 @@ class BehaviourSelectionEnv(_Base):
         pose = self.sim.pose2d()
         info = {"aux": aux_labels(self.world, pose), "tau_label": tau_label(self.target),
                 "target": f"m{self.target + 1}", "world": self.world.name, "pose": pose.astype(np.float32),
-                "success": False}
+                "success": False, "diverged": self.sim.diverged}
         info.update(extra or {})
         return info
 
@@ -259,9 +263,9 @@ class BehaviourSelectionEnv(_Base):
         self._drive(a)
         while self.target < 3 and self._reached(self.target):
             self.target += 1
-        success = self.target == 3 and self._reached(3)
-        reward = 1.0 - (tau - label) ** 2
-        terminated = bool(success or self._tipped())
+        success = self.target == 3 and self._reached(3) and not self.sim.diverged
+        reward = 0.0 if self.sim.diverged else 1.0 - (tau - label) ** 2
+        terminated = bool(success or self._tipped() or self.sim.diverged)
         truncated = bool(not terminated and self.steps >= self.max_steps)
         return self._obs(), reward, terminated, truncated, self._info(
             {"success": success, "gap_behaviour": use_gap, "behaviour": ran, "command": a.astype(np.float32)})

@@ -1,6 +1,7 @@
 """One robot in one world in MuJoCo: commands in, poses and robot state out, 0.1 s per step."""
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, replace
 
@@ -65,6 +66,23 @@ STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""
 
 
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's warnings (a state not finite, a contact buffer full) as log records, which reach
+    stderr, in place of its default: stdout and a MUJOCO_LOG.TXT written into the working directory."""
+    logging.getLogger("gapperc.sim.physics").warning("MuJoCo: %s", message)
+
+
+mujoco.set_mju_user_warning(_mujoco_warning)
+
+MAX_STEP_M = 0.5
+"""A control step that moves the robot further than this (five times its top speed) has left
+physics behind: MuJoCo's solver diverged."""
+
+
+_BAD_STATE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+"""MuJoCo's warnings that it found the state not finite (or huge) and reset it."""
+
+
 def _touches(sensors) -> bool:
     """Whether ``sensors`` (RobotSim's slice of sensordata: load_left, load_right, robot_contacts,
     ground_*; one physics step's or a sum over several) show a contact with anything but the floor
@@ -77,7 +95,9 @@ class RobotSim:
     forward speed (m/s) and yaw rate (rad/s) for one control step. ``touched``: whether the robot
     touched anything but the floor and thresholds during the last step (at any physics step: a belt
     chattering on a wall leaves it by tenths of a millimetre between them; the legacy model looks at
-    the step's end)."""
+    the step's end). ``diverged``: whether MuJoCo's solver has blown up since the reset (it warned of
+    a state not finite and reset it, or a step threw the robot further than
+    :data:`MAX_STEP_M`); what follows is not physics, and an episode must end there, unsuccessful."""
 
     def __init__(self, world: World, params: RobotParams = RobotParams(), drive: DriveParams = DriveParams(),
                  *, seed: int = 0):
@@ -95,7 +115,7 @@ class RobotSim:
         # load_left, load_right, robot_contacts, ground_*: one slice of sensordata, summed per physics step
         self._nsens = self.model.nsensordata - self._load
         assert self.model.sensor_adr[self.model.sensor("robot_contacts").id] == self._load + 2
-        self.touched = False
+        self.touched = self.diverged = False
         self._static_load = np.full(2, float(self.model.body_subtreemass[self._base]) * 9.81 / 2)
         self._load_mean = self._static_load
         if params.contact_traction:
@@ -119,7 +139,7 @@ class RobotSim:
         q[self._qadr:self._qadr + 7] = [x, y, 0.0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         mujoco.mj_forward(self.model, self.data)
         self._load_mean = None  # until a step has measured it: see _resting_load
-        self.touched = False
+        self.touched = self.diverged = False
         self._pose = None
         self.ref[:] = 0.0
         self.time = 0.0
@@ -147,6 +167,10 @@ class RobotSim:
             self.touched = _touches(self.data.sensordata[self._load:self._load + self._nsens])
         self.time += CONTROL_DT
         self._pose = None
+        if not self.diverged:
+            p = self.pose6()
+            self.diverged = bool(any(self.data.warning[k].number for k in _BAD_STATE)
+                                 or not np.all(np.isfinite(p)) or np.linalg.norm(p[:3] - self._prev[:3]) > MAX_STEP_M)
 
     def track_loads(self) -> np.ndarray:
         """(2,) the ground's normal force on the left and right track, N, averaged over the last control

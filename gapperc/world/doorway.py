@@ -63,6 +63,16 @@ class DoorwayConfig:
     one_leaf_shut_p: float = 0.0
     """Chance that a double door has one leaf shut: the opening is twice ``width`` and the gap is
     its open half."""
+    corridor_p: float = 0.0
+    """Chance that a corridor leads to the door (buildings); such a world has no side obstacle and
+    no leaf shut (the corridor's walls stand where they would)."""
+    corridor_angle_deg: tuple[float, float] = (0.0, 90.0)
+    """Angle between the corridor's axis and the gap's normal: 0 straight at the door, 90 a door in
+    the corridor's side wall."""
+    corridor_width: tuple[float, float] = (1.8, 2.4)
+    """Clear width between the corridor's walls, m (turning on the spot, the robot sweeps a circle 1.60 m across)."""
+    corridor_length: float = 7.0
+    """How far the corridor runs back from the door's wall, m (past the selection start, 4.5 m)."""
     marker_offset: float = robot.LENGTH_M / 2
     """m2 (m3) lies this far before (after) the wall's entrance (exit) face, on the gap's axis."""
     marker_spacing: float = 1.5
@@ -90,6 +100,10 @@ class DoorwayConfig:
             raise ConfigError("room must extend at least 3 m either side of the wall and 1 m sideways")
         if self.width[1] + 2 * self.frame_protrusion[1] >= (self.room_y[1] - self.room_y[0]) - 1.0:
             raise ConfigError("the opening does not fit in the room")
+        if not (0.0 <= self.corridor_angle_deg[0] and self.corridor_angle_deg[1] <= 90.0):
+            raise ConfigError(f"corridor_angle_deg must lie in 0-90, got {self.corridor_angle_deg}")
+        if self.corridor_width[0] < robot.WIDTH_M + 0.1 or self.corridor_length < 2.0:
+            raise ConfigError(f"corridor_width must be >= {robot.WIDTH_M + 0.1:.2f} m and corridor_length >= 2 m")
 
     def replace(self, **kw) -> "DoorwayConfig":
         return DoorwayConfig(**{**asdict(self), **kw})
@@ -134,6 +148,54 @@ def _building_features(c: DoorwayConfig, seed: int, dtype: str) -> dict:
     return out
 
 
+def _corridor(c: DoorwayConfig, seed: int) -> dict | None:
+    """The corridor leading to this doorway, from a stream of its own: ``angle`` (rad, from the
+    gap's normal), ``width`` (m, clear), ``side`` (+1: it comes from -y, -1: from +y) and ``gap``
+    (m of wall face between the opening's edge and the corridor's near wall); None without one."""
+    if not c.corridor_p:
+        return None
+    f = np.random.default_rng([seed, 9])
+    if f.random() >= c.corridor_p:
+        return None
+    return dict(angle=float(np.deg2rad(f.uniform(*c.corridor_angle_deg))), width=float(f.uniform(*c.corridor_width)),
+                side=1 if f.random() < 0.5 else -1, gap=float(f.uniform(*c.side_gap)))
+
+
+CORRIDOR_WALL = 0.08
+"""Thickness of a corridor's walls, m."""
+
+
+def corridor_frame(corridor: dict, t: float, y_in: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The corridor's travel direction ``d`` (2,), the unit normal ``q`` (2,) from its axis towards
+    its near wall (the one ending beside the opening), and the point (2,) where that wall's
+    corridor-side face meets the entrance face (x = -t/2) at y = ``y_in``."""
+    a, s = corridor["angle"], corridor["side"]
+    return (np.array([np.cos(a), s * np.sin(a)]), np.array([np.sin(a), -s * np.cos(a)]),
+            np.array([-t / 2, y_in]))
+
+
+def _corridor_boxes(corridor: dict, t: float, H: float, hole: float, g: float, yc: float, length: float) -> list:
+    """The corridor's two walls, rotated boxes of :data:`CORRIDOR_WALL`. Each ends where its
+    corridor-side face meets the entrance face: the near wall ``g`` beside the opening (its back
+    corner sinks into the wall's thickness), the far one ``width`` across (or, for a corridor
+    nearly along the wall, 1.5 m past the opening, where the corridor goes on)."""
+    a, s, wc = corridor["angle"], corridor["side"], corridor["width"]
+    d, q, f_in = corridor_frame(corridor, t, yc - s * (hole / 2 + g))
+    yaw = float(np.arctan2(d[1], d[0]))
+    far_end = wc * np.tan(a) if a < np.pi / 2 - 1e-6 else np.inf
+    past = (1.5 + hole + g - wc * np.cos(a)) / max(np.sin(a), 1e-9)
+    ends = {"corridor_near": (0.0, 0.0), "corridor_far": (-wc, min(far_end, max(past, 0.0)))}
+    boxes = []
+    for name, (z, u1) in ends.items():
+        z_mid = z + (CORRIDOR_WALL / 2 if z == 0.0 else -CORRIDOR_WALL / 2)
+        u_mid = (u1 - length) / 2
+        centre = f_in + q * z_mid + d * u_mid
+        tf = trimesh.transformations.rotation_matrix(yaw, [0, 0, 1])
+        tf[:3, 3] = [centre[0], centre[1], H / 2]
+        boxes.append((name, "wall", np.array([u1 + length, CORRIDOR_WALL, H]), tf, 0.5, None))
+    return boxes
+
+
 ARCHITRAVE_WIDTH = 0.07
 """Width of an architrave's trim on the wall's face, m."""
 
@@ -174,6 +236,10 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
     yc = float(rng.uniform(*c.gap_offset))
     prot = float(rng.uniform(*c.frame_protrusion)) if dtype == "frame" else 0.0
     b = _building_features(c, seed, dtype)
+    corridor = _corridor(c, seed)
+    if corridor is not None:  # its walls stand where these would
+        b.pop("side_obstacle", None)
+        b.pop("shut_leaf", None)
     stop = b.get("door_stop", 0.0)
     hole = (2 * width if "shut_leaf" in b else width) + 2 * prot + 2 * stop
     (x0, x1), (y0, y1) = c.room_x, c.room_y
@@ -227,6 +293,10 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
     if "shut_leaf" in b:  # the gap: the open half, between the shut leaf's edge and the far stop
         yc += (-1 if b["shut_leaf"] == "left" else 1) * (hole / 4 - stop / 2)
     params.update(b)
+    if corridor is not None:
+        boxes += _corridor_boxes(corridor, t, H, hole, (ARCHITRAVE_WIDTH if "architrave" in b else 0.0)
+                                 + corridor["gap"], yc, c.corridor_length)
+        params["corridor"] = corridor
     n_clutter = int(rng.integers(c.clutter[0], c.clutter[1] + 1))
     placed = 0
     for _ in range(50 * n_clutter):
@@ -238,15 +308,18 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
         cy = rng.uniform(y0 + sy / 2 + 0.1, y1 - sy / 2 - 0.1)
         if abs(cy - yc) - sy / 2 < c.clutter_clearance or abs(cx) - sx / 2 < max(t, 0.5):
             continue
+        if corridor is not None and cx < 0:  # the corridor is the whole approach
+            continue
         boxes.append(_box(f"clutter_{placed}", "clutter", (cx - sx / 2, cy - sy / 2, 0), (cx + sx / 2, cy + sy / 2, sz),
                           0.8))
         placed += 1
 
     centre = np.array([0.0, yc, 0.0])
     normal = np.array([1.0, 0.0, 0.0])
+    approach = normal if corridor is None else np.array([*corridor_frame(corridor, t, 0.0)[0], 0.0])
     m2 = centre - normal * (t / 2 + c.marker_offset)
     m3 = centre + normal * (t / 2 + c.marker_offset)
-    markers = np.stack([m2 - normal * c.marker_spacing, m2, m3, m3 + normal * c.marker_spacing])
+    markers = np.stack([m2 - approach * c.marker_spacing, m2, m3, m3 + normal * c.marker_spacing])
     meta = DoorwayMeta(
         gap_centre=tuple(centre), normal=tuple(normal), width=width,
         markers=tuple(map(tuple, markers)), door_type=dtype, seed=int(seed),

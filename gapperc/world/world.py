@@ -55,6 +55,14 @@ class DoorwayMeta:
     params: dict = field(default_factory=dict)
 
     @property
+    def approach(self) -> np.ndarray:
+        """Unit direction (3,) the robot comes from, m1 → m2: the normal, unless a corridor leads
+        to the door at an angle (or the markers do not say)."""
+        d = (np.asarray(self.markers[1], float) - np.asarray(self.markers[0], float)) * [1, 1, 0]
+        n = np.linalg.norm(d)
+        return d / n if n > 1e-9 else np.asarray(self.normal, float)
+
+    @property
     def tangent(self) -> np.ndarray:
         """Unit vector along the wall, (3,): the normal rotated +90° about z."""
         n = np.asarray(self.normal, float)
