@@ -97,19 +97,19 @@ def test_crop_matches_naive_reference():
 
 
 def test_crop_many_rasters_matches_naive_reference():
-    """Poses reading rasters of different shapes, origins and resolutions, in one call and in chunks."""
+    """Poses reading rasters of different shapes, origins and resolutions, in one call and one by one."""
     rng = np.random.default_rng(2)
     rasters = [Raster(rng.integers(0, 2, (50, 60)).astype(np.uint8), (-2.0, -3.0), 0.1),
                Raster(rng.integers(0, 2, (33, 21)).astype(np.uint8), (1.0, 0.5), 0.2),
                Raster(rng.integers(0, 2, (90, 70)).astype(np.uint8), (-4.5, -1.0), 0.05, fill=0)]
     which = rng.integers(0, 3, 40)
     poses = np.column_stack([rng.uniform(-4, 5, 40), rng.uniform(-4, 5, 40), rng.uniform(-4, 4, 40)])
-    for chunk in (32, 7):
-        got = crop_many(rasters, poses, which, chunk=chunk)
-        for p, w, g in zip(poses, which, got):
-            for i in range(0, 80, 9):
-                for j in range(0, 80, 9):
-                    assert g[i, j] == _naive_cell(rasters[w], p, i, j)
+    got = crop_many(rasters, poses, which)
+    assert np.array_equal(got, np.stack([crop(rasters[w], p[None])[0] for p, w in zip(poses, which)]))
+    for p, w, g in zip(poses, which, got):
+        for i in range(0, 80, 9):
+            for j in range(0, 80, 9):
+                assert g[i, j] == _naive_cell(rasters[w], p, i, j)
     with pytest.raises(ValueError):
         crop_many(rasters, poses, np.full(40, 3))
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from gapperc.grid import CELL_X, CELL_Y, GRID_SIZE
 
@@ -37,21 +38,19 @@ class Raster:
         return cache[pad]
 
 
-def crop(raster: Raster, poses: np.ndarray, *, chunk: int = 32) -> np.ndarray:
+def crop(raster: Raster, poses: np.ndarray) -> np.ndarray:
     """Sample robot-centric grids at ``poses`` (N, 3) of (x, y, yaw) → (N, 80, 80) of raster values.
 
-    Cells outside the raster read ``raster.fill``. Vectorised over poses: the world position of cell
-    (r, c) is separable, p + x_r u + y_c v, so each raster index is a broadcast sum of an (N, 80, 1)
-    and an (N, 1, 80) term; ``chunk`` poses at a time keep the temporaries in cache.
+    Cells outside the raster read ``raster.fill``. The world position of cell (r, c) is separable,
+    p + x_r u + y_c v, so each raster index is the sum of a row term and a column term per pose.
     """
-    return crop_many([raster], poses, chunk=chunk)
+    return crop_many([raster], poses)
 
 
-def crop_many(rasters: list[Raster], poses: np.ndarray, which: np.ndarray | None = None, *,
-              chunk: int = 32) -> np.ndarray:
+def crop_many(rasters: list[Raster], poses: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
     """:func:`crop` of ``rasters[which[i]]`` at ``poses[i]`` (N, 3) → (N, 80, 80), all poses in one
-    vectorised pass whatever raster each reads (``which`` (N,) int, default all 0): a vector env's
-    members, each in its own world, cropped at once. The same values as one :func:`crop` per raster."""
+    pass whatever raster each reads (``which`` (N,) int, default all 0): a vector env's members,
+    each in its own world, cropped at once. The same values as one :func:`crop` per raster."""
     poses = np.asarray(poses, np.float64).reshape(-1, 3)
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses must be finite")
@@ -60,45 +59,40 @@ def crop_many(rasters: list[Raster], poses: np.ndarray, which: np.ndarray | None
         raise ValueError(f"which must give one of the {len(rasters)} rasters for each of the {len(poses)} poses")
     if len({r.values.dtype for r in rasters}) > 1:
         raise ValueError("rasters cropped together must share a dtype")
-    padded = [r._padded_cache(int(np.ceil(_REACH / r.res + 1)) + 8) for r in rasters]
-    flat = [np.ascontiguousarray(p.values).reshape(-1) for p in padded]
-    meta = np.array([(*p.values.shape, *p.origin, p.res) for p in padded], np.float64)
-    nx, ny, ox, oy, res = meta[which].T
-    reach = _REACH / res + 1
+    out = np.empty((len(poses), GRID_SIZE, GRID_SIZE), rasters[0].values.dtype)
     cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    px = (poses[:, 0] - ox) / res
-    py = (poses[:, 1] - oy) / res
-    rc = res[:, None]
-    ax = (px[:, None] + cos[:, None] * CELL_X / rc).astype(np.float32)[:, :, None]
-    bx = (-sin[:, None] * CELL_Y / rc).astype(np.float32)[:, None, :]
-    ay = (py[:, None] + sin[:, None] * CELL_X / rc).astype(np.float32)[:, :, None]
-    by = (cos[:, None] * CELL_Y / rc).astype(np.float32)[:, None, :]
-    inside = (px > reach) & (px < nx - reach) & (py > reach) & (py < ny - reach)
-    hi_x, hi_y = (nx - 1).astype(np.float32)[:, None, None], (ny - 1).astype(np.float32)[:, None, None]
-    stride = ny.astype(np.int32)[:, None, None]
-    out = np.empty((len(poses), GRID_SIZE, GRID_SIZE), flat[0].dtype)
-    chunk = max(1, min(chunk, len(poses)))
-    gx = np.empty((chunk, GRID_SIZE, GRID_SIZE), np.float32)
-    gy, ix, iy = np.empty_like(gx), np.empty(gx.shape, np.int32), np.empty(gx.shape, np.int32)
-    for s in range(0, len(poses), chunk):
-        e = min(s + chunk, len(poses))
-        k = e - s
-        np.add(ax[s:e], bx[s:e], out=gx[:k])
-        np.add(ay[s:e], by[s:e], out=gy[:k])
-        if not inside[s:e].all():
-            np.clip(gx[:k], 0, hi_x[s:e], out=gx[:k])
-            np.clip(gy[:k], 0, hi_y[s:e], out=gy[:k])
-        ix[:k] = gx[:k]  # truncation is floor: every index is >= 0 in the padded raster
-        iy[:k] = gy[:k]
-        ix[:k] *= stride[s:e]
-        ix[:k] += iy[:k]
-        if len(rasters) == 1:
-            np.take(flat[0], ix[:k], out=out[s:e])
+    for r in (range(len(rasters)) if len(rasters) > 1 else (0,)):
+        sel = np.flatnonzero(which == r) if len(rasters) > 1 else np.arange(len(poses))
+        if not len(sel):
             continue
-        for r in np.unique(which[s:e]):
-            sel = np.flatnonzero(which[s:e] == r)
-            out[s + sel] = np.take(flat[r], ix[sel])
+        p = rasters[r]._padded_cache(int(np.ceil(_REACH / rasters[r].res + 1)) + 8)
+        v = np.ascontiguousarray(p.values)
+        _gather(v.reshape(-1), v.shape[0], v.shape[1], (poses[:, 0] - p.origin[0]) / p.res,
+                (poses[:, 1] - p.origin[1]) / p.res, cos, sin, p.res, sel, CELL_X, CELL_Y, out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _gather(flat, nx, ny, px, py, cos, sin, res, sel, cx, cy, out):
+    """out[i] for the poses ``sel``: raster cell (px, py) + (cos x_r - sin y_c, sin x_r + cos y_c) / res,
+    clamped to the padded raster, in float32 (indices in raster cells, px, py (N,) float64)."""
+    n = cx.shape[0]
+    ax, ay = np.empty(n, np.float32), np.empty(n, np.float32)
+    bx, by = np.empty(n, np.float32), np.empty(n, np.float32)
+    hi_x, hi_y, zero = np.float32(nx - 1), np.float32(ny - 1), np.float32(0.0)
+    for k in range(sel.shape[0]):
+        i = sel[k]
+        for a in range(n):
+            ax[a] = np.float32(px[i] + cos[i] * cx[a] / res)
+            ay[a] = np.float32(py[i] + sin[i] * cx[a] / res)
+        for b in range(cy.shape[0]):
+            bx[b] = np.float32(-sin[i] * cy[b] / res)
+            by[b] = np.float32(cos[i] * cy[b] / res)
+        for a in range(n):
+            for b in range(cy.shape[0]):
+                gx = min(max(ax[a] + bx[b], zero), hi_x)
+                gy = min(max(ay[a] + by[b], zero), hi_y)
+                out[i, a, b] = flat[np.int64(np.int32(gx)) * ny + np.int64(np.int32(gy))]
 
 
 def cell_centres(pose: np.ndarray) -> np.ndarray:

@@ -79,7 +79,8 @@ MAX_STEP_M = 0.5
 physics behind: MuJoCo's solver diverged."""
 
 
-_BAD_STATE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+_BAD_STATE = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+              int(mujoco.mjtWarning.mjWARN_BADQACC)]
 """MuJoCo's warnings that it found the state not finite (or huge) and reset it."""
 
 
@@ -115,6 +116,13 @@ class RobotSim:
         # load_left, load_right, robot_contacts, ground_*: one slice of sensordata, summed per physics step
         self._nsens = self.model.nsensordata - self._load
         assert self.model.sensor_adr[self.model.sensor("robot_contacts").id] == self._load + 2
+        # views into MjModel and MjData, made once: each attribute access of the bindings builds a new array
+        self._sens = self.data.sensordata[self._load:self._load + self._nsens]
+        self._qpos = self.data.qpos[self._qadr:self._qadr + 7]
+        self._warnings = self.data.warning.number
+        self._forcerange = self.model.actuator_forcerange[:3]
+        self._gainprm, self._biasprm = self.model.actuator_gainprm[:3, 0], self.model.actuator_biasprm[:3, 2]
+        self._frictionloss = self.model.dof_frictionloss[self._dadr + 5:self._dadr + 6]
         self.touched = self.diverged = False
         self._static_load = np.full(2, float(self.model.body_subtreemass[self._base]) * 9.81 / 2)
         self._load_mean = self._static_load
@@ -155,22 +163,23 @@ class RobotSim:
         ref = self.ref * (1 + d.noise * self.rng.standard_normal(2)) if d.noise > 0 else self.ref
         half = robot.WIDTH_M / 2
         left, right = ref[0] - ref[1] * half, ref[0] + ref[1] * half
-        self.data.ctrl[:3] = [left, right, 0.0]
+        ctrl = self.data.ctrl
+        ctrl[:3] = left, right, 0.0
         if self._belts:  # each belt turns at its track's commanded speed
-            self.data.ctrl[3:7] = np.array([left, left, right, right]) / robot.SPROCKET_RADIUS_M
+            ctrl[3:7] = np.array([left, left, right, right]) / robot.SPROCKET_RADIUS_M
         self._prev = self.pose6()
         if self.params.contact_traction:
             self._apply_limits(self.track_loads())
             self._load_mean = self._step_measuring_load()
         else:
             mujoco.mj_step(self.model, self.data, nstep=self._nsub)
-            self.touched = _touches(self.data.sensordata[self._load:self._load + self._nsens])
+            self.touched = _touches(self._sens)
         self.time += CONTROL_DT
         self._pose = None
         if not self.diverged:
             p = self.pose6()
-            self.diverged = bool(any(self.data.warning[k].number for k in _BAD_STATE)
-                                 or not np.all(np.isfinite(p)) or np.linalg.norm(p[:3] - self._prev[:3]) > MAX_STEP_M)
+            self.diverged = bool(self._warnings[_BAD_STATE].any() or not np.isfinite(p).all()
+                                 or np.linalg.norm(p[:3] - self._prev[:3]) > MAX_STEP_M)
 
     def track_loads(self) -> np.ndarray:
         """(2,) the ground's normal force on the left and right track, N, averaged over the last control
@@ -178,7 +187,7 @@ class RobotSim:
         contact's force chatters from one physics step to the next, its mean does not). The legacy
         model, which does not use it, reads the sensors at the last physics step."""
         if not self.params.contact_traction:
-            return self.data.sensordata[self._load:self._load + 2].copy()
+            return self._sens[:2].copy()
         if self._load_mean is None:
             return self._resting_load()
         return self._load_mean.copy()
@@ -187,35 +196,34 @@ class RobotSim:
         """Before the first step: the weight, shared, if anything is under the tracks now, else
         nothing (a first solve from rest reports only part of the weight)."""
         mujoco.mj_forward(self.model, self.data)
-        touching = self.data.sensordata[self._load:self._load + 2].sum() > 0
+        touching = self._sens[:2].sum() > 0
         return self._static_load.copy() if touching else np.zeros(2)
 
     def _step_measuring_load(self) -> np.ndarray:
         """One control step of physics steps; the mean of the two load sensors over them, N. Notes in
         :attr:`touched` whether the robot touched the world at any of them: the robot's contacts less
         those with the ground, summed over the steps, are positive exactly when one step had any."""
-        m, d, a, n = self.model, self.data, self._load, self._nsens
-        total = np.zeros(n)
+        m, d, sens = self.model, self.data, self._sens
+        total = np.zeros(len(sens))
         for _ in range(self._nsub):
             mujoco.mj_step(m, d)
-            total += d.sensordata[a:a + n]
+            total += sens
         self.touched = _touches(total)
         return total[:2] / self._nsub
 
     def _apply_limits(self, load) -> None:
         """The tracks' force ranges, servo gains and the yaw friction for ``load`` (2,), N."""
         lim = self.limits = track_limits(self.params, load)
-        m = self.model
-        force = np.array([*lim.traction, lim.lateral])
-        gain = np.array([*lim.gain, lim.lateral_gain])
-        m.actuator_forcerange[:3] = np.stack([-force, force], axis=1)
-        m.actuator_gainprm[:3, 0], m.actuator_biasprm[:3, 2] = gain, -gain
-        m.dof_frictionloss[self._dadr + 5] = lim.turn
+        force = np.array((*lim.traction, lim.lateral))
+        gain = np.array((*lim.gain, lim.lateral_gain))
+        self._forcerange[:, 0], self._forcerange[:, 1] = -force, force
+        self._gainprm[:], self._biasprm[:] = gain, -gain
+        self._frictionloss[0] = lim.turn
 
     def pose6(self) -> np.ndarray:
         """(6,) x, y, z, roll, pitch, yaw of base_link in map (cached until the next step)."""
         if self._pose is None:
-            q = self.data.qpos[self._qadr:self._qadr + 7]
+            q = self._qpos
             self._pose = np.concatenate([q[:3], quat_to_rpy(*q[3:])])
             self._pose2d = self._pose[[0, 1, 5]]
         return self._pose.copy()
