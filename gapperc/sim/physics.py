@@ -12,8 +12,8 @@ from gapperc import robot
 from gapperc.choices import Drive, Physics
 from gapperc.grid import wrap_scalar
 from gapperc.sensors.trajectory import quat_to_rpy
-from gapperc.sim.model import LEGACY, RobotParams, build_mjcf, track_limits
-from gapperc.world.world import World
+from gapperc.sim.model import GROUND, LEGACY, RobotParams, build_mjcf, track_limits
+from gapperc.world.world import PART_KINDS, World
 
 CONTROL_DT = 0.1
 """Seconds per control step (docs/paper.md: 180 steps of 0.1 s)."""
@@ -250,8 +250,8 @@ class RobotSim:
         """(n_leaves,) how far each leaf has swung from its initial angle, rad."""
         return np.array([self.data.qpos[self.model.jnt_qposadr[j]] for j in self.leaf_joints])
 
-    OBSTACLES = ("wall", "jamb", "leaf", "clutter", "lintel", "mesh")
-    """The world part kinds a contact with counts as touching (not floor or threshold)."""
+    OBSTACLES = tuple(k for k in PART_KINDS if k not in GROUND)
+    """The world part kinds a contact with counts as touching: all but the ground's."""
 
     def contacts_with(self, kinds: tuple[str, ...] = OBSTACLES) -> int:
         """Number of contacts between the robot and world parts of the given kinds."""

@@ -184,10 +184,11 @@ def _corridor_boxes(corridor: dict, t: float, H: float, hole: float, g: float, y
     yaw = float(np.arctan2(d[1], d[0]))
     far_end = wc * np.tan(a) if a < np.pi / 2 - 1e-6 else np.inf
     past = (1.5 + hole + g - wc * np.cos(a)) / max(np.sin(a), 1e-9)
-    ends = {"corridor_near": (0.0, 0.0), "corridor_far": (-wc, min(far_end, max(past, 0.0)))}
+    # each wall's corridor-side face (across the corridor, m), its end (along it, m), and the side its thickness lies on
+    ends = {"corridor_near": (0.0, 0.0, 1.0), "corridor_far": (-wc, min(far_end, max(past, 0.0)), -1.0)}
     boxes = []
-    for name, (z, u1) in ends.items():
-        z_mid = z + (CORRIDOR_WALL / 2 if z == 0.0 else -CORRIDOR_WALL / 2)
+    for name, (z, u1, outward) in ends.items():
+        z_mid = z + outward * CORRIDOR_WALL / 2
         u_mid = (u1 - length) / 2
         centre = f_in + q * z_mid + d * u_mid
         tf = trimesh.transformations.rotation_matrix(yaw, [0, 0, 1])

@@ -13,11 +13,15 @@ DOOR_TYPES = ("plain", "single", "double", "frame", "threshold")
 floor bump across it; ``single``/``double``: hinged leaves open at an angle."""
 
 
+PART_KINDS = ("floor", "wall", "jamb", "lintel", "leaf", "threshold", "clutter", "mesh")
+"""What a :class:`Part` can be."""
+
+
 @dataclass(frozen=True)
 class Part:
     """One named piece of the world: a box (generated worlds) or an arbitrary mesh (user worlds).
 
-    ``kind`` is one of floor, wall, jamb, lintel, leaf, threshold, clutter, mesh. ``size`` is the
+    ``kind`` is one of :data:`PART_KINDS`. ``size`` is the
     box's full extents (3,) in m, ``None`` for a mesh part. ``transform`` (4, 4) places the box
     centre (for a leaf: see ``hinge``). ``hinge`` is, for leaves, ``(point (3,), axis (3,),
     angle_rad)``: the leaf's closed pose rotated by ``angle_rad`` about the axis through the point.
