@@ -165,3 +165,15 @@ def test_cli_make_world_set(tmp_path):
     assert len(load_world_set(tmp_path / "w")) == 3
     r = cli("make-world", "--set", "smoke", "--out", str(tmp_path / "w"))
     assert r.returncode == 2  # refuses to overwrite without --overwrite
+
+
+def test_world_sets_taken_together_in_order(tmp_path, smoke_worlds):
+    """``train,train_building``: every command's world-set option takes several, a folder among them."""
+    from gapperc.world import world_set
+
+    save_world_set(smoke_worlds[:2], tmp_path / "two", info={"set": "two"})
+    got = world_set(f"smoke, {tmp_path / 'two'}")
+    assert [w.name for w in got] == [w.name for w in smoke_worlds] + [w.name for w in smoke_worlds[:2]]
+    assert np.array_equal(got[3].mesh.faces, smoke_worlds[0].mesh.faces)
+    with pytest.raises(WorldError, match="nowhere"):
+        world_set("smoke,nowhere")

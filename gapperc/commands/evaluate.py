@@ -21,7 +21,7 @@ class EvaluatePolicy(Conditioned):
     checkpoint: str = field(metadata={"argument": True})
     """A policy checkpoint (train gap-policy / train selector --rl) or a model's name (`gapperc models`)."""
     worlds: str = "test"
-    """World set (a name or a folder)."""
+    """World set (a name or a folder), or several comma-separated."""
     grid_source: str = "gt"
     """Grids the policy sees: gt, gt+noise, gt+view or lidar."""
     episodes: int = field(default=30, metadata={"min": 1})
@@ -125,7 +125,7 @@ class NoiseReport(Parallel):
     out: Path
     """Report folder: report.html, report.json, episodes.npz."""
     worlds: str = "test"
-    """World set (train, val, test, smoke, ...) or a world-set folder."""
+    """World set (train, val, test, smoke, ...) or a world-set folder, or several comma-separated."""
     episodes: Optional[int] = field(default=None, metadata={"min": 1})
     """Scripted episodes [default: one per world]."""
     max_steps: int = field(default=150, metadata={"min": 1})

@@ -32,9 +32,9 @@ CHUNK = 256
 
 
 def _worlds(spec: DatasetSpec):
-    from gapperc.world import SETS, load_world_set, make_world_set
+    from gapperc.world import world_set
 
-    return make_world_set(spec.world_set) if spec.world_set in SETS else load_world_set(spec.world_set)
+    return world_set(spec.world_set)
 
 
 def _episode_task(job: tuple[dict, int]) -> tuple[int, bytes]:

@@ -20,7 +20,7 @@ class DatasetSpec:
     """What ``build-dataset`` rolls out. Each episode is a pure function of the spec and its index."""
 
     world_set: str = "smoke"
-    """Named world set (train, test, smoke) or a world-set folder."""
+    """Named world set (train, test, smoke) or a world-set folder, or several comma-separated."""
     episodes: int = 6
     driver: str = "scripted"
     """Who moves the robot: ``scripted`` (τ = its label; the scripted gap behaviour while τ > 0.5,

@@ -501,7 +501,7 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
     drive move the robot in every episode and every model's rollouts (its lidar noise and
     odometry are the report's own variants; its start, the episodes')."""
     from gapperc.files import atomic_output, claim_output, write_json, write_text
-    from gapperc.world import SETS, load_world_set, make_world_set
+    from gapperc.world import world_set
 
     if condition != Condition(physics=condition.physics, drive=condition.drive):
         raise ConfigError("noise-report rolls out every lidar noise and odometry preset itself and starts where "
@@ -517,7 +517,7 @@ def run_noise_report(worlds_name: str, out: str | Path, *, episodes: int | None 
         from gapperc.evaluate.sim_to_real import real_comparison
 
         real_section, _, twin = real_comparison(real)
-    worlds = make_world_set(worlds_name) if worlds_name in SETS else load_world_set(worlds_name)
+    worlds = world_set(worlds_name)
     episodes = episodes or len(worlds)
     backend = backend or Backend()
     data = collect(worlds_name, worlds, episodes, max_steps, seed, backend, ablation=ablation, progress=progress,

@@ -35,6 +35,7 @@ from gapperc.sim.contact_log import ContactLog, contact_summary
 from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
 from gapperc.stats import wilson
+from gapperc.world import world_set
 
 MODES = ("stack", "manual", "auto")
 BEHAVIOURS = ("path_follow", "decollide", "orientation_correction", "gap_behaviour")
@@ -354,19 +355,12 @@ def _one(pair: tuple[str, int]) -> tuple[Trial, Trace]:
     return run_trial(_WORKER["env"], mode, chooser(mode, _WORKER["selector"]), k, derived_seed(cfg.seed, k), cfg)
 
 
-def load_worlds(spec: str) -> list:
-    """The worlds of comma-separated world sets, in order."""
-    from gapperc.world import world_set
-
-    return [w for part in spec.split(",") if part.strip() for w in world_set(part.strip())]
-
-
 def check_inputs(cfg: EvalConfig) -> Inputs:
     """Refuse what would fail later, before any trial runs: the worlds (and, for ``auto``, that one
     of them has a passable gap), the checkpoints and their kinds. Returns them loaded."""
     from gapperc.learn.policies import load_policy
 
-    worlds = load_worlds(cfg.worlds)
+    worlds = world_set(cfg.worlds)
     if not worlds:
         raise ConfigError(f"world set {cfg.worlds!r} holds no worlds")
     if "auto" in cfg.modes and not any(w.meta.passable for w in worlds):

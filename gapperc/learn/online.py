@@ -57,7 +57,7 @@ class OnlineConfig:
     task: str = "gap"
     """``gap`` (the gap behaviour) or ``selector`` (behaviour selection)."""
     worlds: str = "train"
-    """World set trained on: a named set or a world-set folder."""
+    """World set trained on: a named set or a world-set folder, or several comma-separated."""
     grid_source: str = "gt"
     """Training grids: gt, gt+noise, lidar, or mix (members in turn gt, gt+noise, lidar)."""
     steps: int = 300_000

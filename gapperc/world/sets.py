@@ -80,9 +80,9 @@ def make_world_set(name: str, config: DoorwayConfig = DoorwayConfig()) -> list[W
 
 
 def world_set(spec: str) -> list[World]:
-    """A named set (:data:`SETS`) or, for any other ``spec``, the worlds at that path."""
-    if spec in SETS:
-        return make_world_set(spec)
+    """A named set (:data:`SETS`) or, for any other ``spec``, the worlds at that path; several of
+    either, comma-separated (``train,train_building``), are taken together in order."""
     from gapperc.world.io import load_worlds
 
-    return load_worlds(spec)
+    parts = [p.strip() for p in spec.split(",") if p.strip()] or [spec]
+    return [w for p in parts for w in (make_world_set(p) if p in SETS else load_worlds(p))]
