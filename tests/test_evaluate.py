@@ -181,7 +181,7 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path):
     refused(cli("evaluate", "--out", out, "--modes", "stack,fly"), "unknown mode 'fly'")
     refused(cli("evaluate", "--out", out, "--worlds", "narrow", "--modes", "auto", "--grid-source", "gt"),
             "no passable gap")
-    refused(cli("evaluate", "--out", out, "--modes", "auto", "--selector", "policies/gap_policy_lidar.pt"),
+    refused(cli("evaluate", "--out", out, "--modes", "auto", "--selector", "policies/gap_policy_lidar_building.pt"),
             "expected a selector")
     refused(cli("evaluate", "--out", out, "--modes", "manual", "--gap-policy", "policies/selector_rl.pt"),
             "expected a gap_policy")
@@ -234,7 +234,8 @@ def test_auto_gets_past_the_open_leaf_where_decollide_and_path_follow_took_turns
     from gapperc.evaluate.trials import BEHAVIOURS, OSCILLATION_SWITCHES, _init, _one, check_inputs
 
     cfg = EvalConfig(modes=("auto",), worlds="test", grid_source="lidar", trials=30,
-                     gap_policy="policies/gap_policy_lidar.pt", selector="policies/selector_lidar.pt")  # Table I's
+                     gap_policy="policies/archive/gap_policy_lidar.pt",  # Table I's pair then
+                     selector="policies/archive/selector_lidar.pt")
     _init(cfg, check_inputs(cfg))
     row, trace = _one(("auto", 5))
     assert row.world == "test_005" and row.door_type == "double" and row.through_gap

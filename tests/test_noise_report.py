@@ -15,7 +15,7 @@ from test_evaluate import screenshot
 pytestmark = pytest.mark.slow
 
 
-OFFLINE, POLICY = "policies/selector_calibrated.pt", "policies/gap_policy_lidar.pt"
+OFFLINE, POLICY = "policies/selector_calibrated.pt", "policies/archive/gap_policy_lidar.pt"
 MODELS = ("--models", OFFLINE, "--models", POLICY)
 
 

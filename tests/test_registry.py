@@ -107,3 +107,16 @@ def test_models_lists_the_registry_and_shows_a_card():
     refused(cli("evaluate-policy", "selector_lidar", "--gap-policy", "selector_rl", "--worlds", "smoke"),
             "is a selector, not a gap_policy")
     refused(cli("evaluate-policy", "lidar", "--worlds", "smoke"), "name a model")
+
+
+def test_an_archived_selector_runs_over_its_gap_policy_where_that_was_archived_too():
+    """selector_lidar recorded ``policies/gap_policy_lidar.pt``; both are in policies/archive/ now."""
+    from gapperc.learn.registry import model, trained_over
+
+    ck = torch.load(model("selector_lidar").checkpoint, map_location="cpu", weights_only=True)
+    assert ck["train"]["gap_policy"] == "policies/gap_policy_lidar.pt" and not Path(ck["train"]["gap_policy"]).exists()
+    assert trained_over(ck) == str(model("gap_policy_lidar").checkpoint)
+    now = torch.load(recommended("selector", "lidar").checkpoint, map_location="cpu", weights_only=True)
+    assert trained_over(now) == now["train"]["gap_policy"] == "policies/gap_policy_lidar_building.pt"
+    r = cli("evaluate-policy", "selector_lidar", "--worlds", "smoke", "--episodes", "1", "--grid-source", "gt")
+    assert r.returncode == 0, r.stderr

@@ -56,7 +56,7 @@ def test_a_crafted_checkpoint_is_refused_by_every_loader_without_running(world_s
     o = tmp_path / "o"
     commands = [
         ("evaluate-policy", evil, "--worlds", "smoke", "--episodes", "1"),
-        ("evaluate-policy", "policies/selector_lidar.pt", "--gap-policy", evil, "--worlds", "smoke", "--episodes", "1"),
+        ("evaluate-policy", "selector_lidar_building", "--gap-policy", evil, "--worlds", "smoke", "--episodes", "1"),
         ("evaluate", "--modes", "manual", "--gap-policy", evil, "--worlds", "smoke", "--trials", "1", "--out", o / "1"),
         ("evaluate", "--modes", "auto", "--selector", evil, "--worlds", "smoke", "--trials", "1", "--out", o / "2"),
         ("noise-report", "--models", evil, "--worlds", "smoke", "--episodes", "1", "--no-ablation", "--out", o / "3"),

@@ -4,7 +4,7 @@ behaviour stack under a selector, a grid source) has changed since it was traine
 the training record stay as they were; the metrics gain a ``remeasured`` note of when, what and why,
 after any earlier ones.
 
-    .venv/bin/python tools/remeasure_card.py policies/selector_lidar.pt --why "..." [--workers 2] [--sources gt+noise]
+    .venv/bin/python tools/remeasure_card.py policies/STEM.pt --why "..." [--workers 2] [--sources gt+noise]
 """
 from __future__ import annotations
 

@@ -15,6 +15,7 @@ from gapperc.choices import GRID_SOURCES
 from gapperc.errors import ConfigError
 from gapperc.seeds import child_seed
 from gapperc.learn.policies import gap_behaviour, greedy_action, load_policy, sampled_action
+from gapperc.learn.registry import trained_over
 from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.conditions import Condition
 from gapperc.sim.contact_log import ContactLog, contact_summary
@@ -154,7 +155,7 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
     if episodes < 1:
         raise ConfigError(f"need at least one episode, got {episodes}")
     if ck["kind"] != "gap_policy":
-        gap_policy = gap_policy or ck["train"].get("gap_policy") or None
+        gap_policy = gap_policy or trained_over(ck)
         stack = stack or ck["train"].get("stack", "stack")
     check_env(ck["kind"], grid_source, stack)  # before any worker starts
     gap_net = load_policy(gap_policy, "gap_policy")[0] if ck["kind"] != "gap_policy" and gap_policy else None

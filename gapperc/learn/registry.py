@@ -84,6 +84,17 @@ def model(name: str) -> Model:
     raise ConfigError(f"no model {name!r} in the registry; `gapperc models` lists them")
 
 
+def trained_over(ck: dict) -> str | None:
+    """The gap policy an RL selector checkpoint was trained over (None: the scripted one): the path its
+    training recorded, or, where that file has moved since (its model archived), the registry's
+    checkpoint of the same name."""
+    path = ck["train"].get("gap_policy") or None
+    if path is None or Path(path).exists():
+        return path
+    found = [m for m in models() if m.name == Path(path).stem and m.role == "gap_policy" and m.checkpoint]
+    return str(found[0].checkpoint) if found else path
+
+
 STANDS_IN = {"gt+view": "lidar"}
 """Grid sources without models of their own, and the source whose recommended models they take."""
 
