@@ -61,11 +61,11 @@ def crop_many(rasters: list[Raster], poses: np.ndarray, which: np.ndarray | None
         raise ValueError("rasters cropped together must share a dtype")
     out = np.empty((len(poses), GRID_SIZE, GRID_SIZE), rasters[0].values.dtype)
     cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    for r in (range(len(rasters)) if len(rasters) > 1 else (0,)):
-        sel = np.flatnonzero(which == r) if len(rasters) > 1 else np.arange(len(poses))
+    for r, raster in enumerate(rasters):
+        sel = np.flatnonzero(which == r)
         if not len(sel):
             continue
-        p = rasters[r]._padded_cache(int(np.ceil(_REACH / rasters[r].res + 1)) + 8)
+        p = raster._padded_cache(int(np.ceil(_REACH / raster.res + 1)) + 8)
         v = np.ascontiguousarray(p.values)
         _gather(v.reshape(-1), v.shape[0], v.shape[1], (poses[:, 0] - p.origin[0]) / p.res,
                 (poses[:, 1] - p.origin[1]) / p.res, cos, sin, p.res, sel, CELL_X, CELL_Y, out)
