@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from gapperc.errors import ConfigError
 from gapperc.sim.conditions import SUITES, Condition
 from gapperc.sim.physics import DRIVE_PRESETS, PHYSICS_PRESETS, RobotSim
 from helpers import box_world, cli, refused
@@ -174,6 +175,39 @@ def test_randomised_episodes_draw_their_condition_within_its_ranges_reproducibly
     plain = GapBehaviourEnv(worlds=smoke_worlds)
     plain.reset(seed=0)
     assert plain.sim.params == nominal and plain.sim.drive == DRIVE_PRESETS["nominal"]
+
+
+def test_a_nominal_share_runs_that_share_of_episodes_nominal_with_the_sources_own_lidar(smoke_worlds):
+    """``nominal_share`` of the episodes run the nominal physics, drive and start whole, and give the
+    grid source back its own noise and odometry after a randomised episode changed them."""
+    from dataclasses import replace
+
+    from gapperc.sensors.noise import odometry_preset, preset
+    from gapperc.sim.conditions import RANDOMISATIONS, START_PRESETS, Randomisation
+    from gapperc.sim.envs import GapBehaviourEnv
+    from gapperc.sim.grid_source import LidarGridSource
+
+    dr = RANDOMISATIONS["suite"]
+    rng = np.random.default_rng(0)
+    draws = [dr.draw(rng) for _ in range(400)]
+    whole = [d for d in draws if d[0] == PHYSICS_PRESETS["nominal"] and d[1] == DRIVE_PRESETS["nominal"]]
+    assert 160 <= len(whole) <= 240  # binomial(400, 0.5): outside this with p < 1e-4
+    assert all(d[2] == START_PRESETS["nominal"] and d[3] is None and d[4] is None for d in whole)
+    assert all(d[3] is not None for d in draws if d not in whole)
+
+    own_noise, own_odo = preset("default"), odometry_preset("none")
+    always = replace(dr, noise=("harsh",), odometry=("harsh",), nominal_share=0.5)
+    env = GapBehaviourEnv(worlds=smoke_worlds, grid_source=LidarGridSource(warmup=1), randomise=always)
+    seen = set()
+    for s in range(8):
+        env.reset(seed=s)
+        nominal = env.sim.params == PHYSICS_PRESETS["nominal"] and env.sim.drive == DRIVE_PRESETS["nominal"]
+        lidar = (env.source.noise, env.source.odometry)
+        assert lidar == ((own_noise, own_odo) if nominal else (preset("harsh"), odometry_preset("harsh")))
+        seen.add(nominal)
+    assert seen == {True, False}
+    with pytest.raises(ConfigError, match="nominal_share"):
+        Randomisation(nominal_share=1.5)
 
 
 def test_a_randomised_training_config_reaches_every_member(smoke_worlds):

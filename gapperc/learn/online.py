@@ -123,9 +123,9 @@ class OnlineConfig:
     test_worlds: str = "test"
     """World set of the final test, on every grid source: the figures the card reports."""
     randomise: str = ""
-    """Domain randomisation: a name of :data:`gapperc.sim.conditions.RANDOMISATIONS` (``robust``)
-    whose ranges each training episode draws its physics, drive, lidar noise, odometry and start
-    from ("" = the nominal condition). Measurements stay nominal."""
+    """Domain randomisation: a name of :data:`gapperc.sim.conditions.RANDOMISATIONS` (``robust``,
+    ``suite``) whose ranges each training episode draws its physics, drive, lidar noise, odometry
+    and start from ("" = the nominal condition). Measurements stay nominal."""
     eval_sources: tuple[str, ...] = ("gt",)
     """Grid sources measured during training (at the end: :attr:`test_sources`)."""
     lidar_profile: str = "full"

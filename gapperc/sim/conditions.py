@@ -146,8 +146,13 @@ class Randomisation:
     """Odometry error presets."""
     start: tuple[str, ...] = ("nominal",)
     """Start distribution presets."""
+    nominal_share: float = 0.0
+    """Share of the episodes that run the nominal condition whole (nominal physics, drive and start,
+    the grid source's own noise and odometry), so that the policy keeps its nominal driving."""
 
     def __post_init__(self):
+        if not 0 <= self.nominal_share <= 1:
+            raise ConfigError(f"randomisation nominal_share: need 0 <= share <= 1, got {self.nominal_share}")
         for f in ("traction", "lateral_grip", "turn_resistance", "payload_mass_kg", "lag_s", "accel_scale"):
             lo, hi = getattr(self, f)
             if not 0 <= lo <= hi:
@@ -160,11 +165,13 @@ class Randomisation:
             _pick(START_PRESETS, name, "start")
 
     def draw(self, rng) -> tuple[RobotParams, DriveParams, StartConfig, NoiseConfig | None, OdometryNoise | None]:
-        """One episode's physics, drive, start, and lidar noise and odometry (None: unchanged)."""
+        """One episode's physics, drive, start, and lidar noise and odometry (None: the grid source's own)."""
         from dataclasses import replace
 
         u = lambda r: float(rng.uniform(*r))  # noqa: E731
         nominal, drive, heavy = PHYSICS_PRESETS["nominal"], DRIVE_PRESETS["nominal"], PHYSICS_PRESETS["heavy"]
+        if self.nominal_share > 0 and rng.uniform() < self.nominal_share:
+            return nominal, drive, START_PRESETS["nominal"], None, None
         mass = u(self.payload_mass_kg)
         share = (mass - nominal.payload_mass) / max(heavy.payload_mass - nominal.payload_mass, 1e-9)
         physics = replace(nominal, mu_long=nominal.mu_long * u(self.traction),
@@ -185,9 +192,14 @@ RANDOMISATIONS = {
                             payload_mass_kg=(0.5, 30.0), lag_s=(0.15, 0.6), accel_scale=(0.4, 1.0),
                             noise=("default", "harsh"), odometry=("none", "default", "harsh"),
                             start=("nominal", "close", "wide", "close-wide")),
+    "suite": Randomisation(traction=(0.4, 1.0), lateral_grip=(0.4, 1.0), turn_resistance=(1.0, 1.5),
+                           payload_mass_kg=(0.5, 30.0), lag_s=(0.2, 0.5), accel_scale=(0.5, 1.0),
+                           noise=("default", "harsh"), odometry=("none", "default", "harsh"),
+                           start=("nominal", "close", "wide", "close-wide"), nominal_share=0.5),
 }
 """Named randomisations for ``OnlineConfig.randomise``: ``robust`` spans (and goes past) every
-condition of the robustness suite."""
+condition of the robustness suite; ``suite`` spans the suite's conditions and no further, and runs
+half the episodes nominal."""
 
 
 def randomisation(name: str) -> Randomisation | None:

@@ -80,6 +80,7 @@ class _Base(gym.Env):
         self.worlds = _worlds(worlds)
         self.source = (make_grid_source(grid_source, **({"profile": lidar_profile} if grid_source == "lidar" else {}))
                        if isinstance(grid_source, str) else grid_source)
+        self._own_lidar = {k: getattr(self.source, k) for k in ("noise", "odometry") if hasattr(self.source, k)}
         self.drive = drive
         self.max_steps = max_steps or self.max_steps
         self.render_mode = render_mode
@@ -101,10 +102,9 @@ class _Base(gym.Env):
         """This episode's physics, drive, start, noise and odometry, from its own stream."""
         rng = np.random.default_rng(int(self.np_random.integers(2**63)))
         self.physics, self.drive, self.start, noise, odometry = self.randomise.draw(rng)
-        if noise is not None and hasattr(self.source, "noise"):
-            self.source.noise = noise
-        if odometry is not None and hasattr(self.source, "odometry"):
-            self.source.odometry = odometry
+        for k, drawn in (("noise", noise), ("odometry", odometry)):
+            if k in self._own_lidar:
+                setattr(self.source, k, self._own_lidar[k] if drawn is None else drawn)
 
     def _start(self, seed, options):
         super().reset(seed=seed)
