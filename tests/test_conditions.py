@@ -211,14 +211,16 @@ def test_a_nominal_share_runs_that_share_of_episodes_nominal_with_the_sources_ow
 
 
 def test_a_randomised_training_config_reaches_every_member(smoke_worlds):
-    """``randomise`` in the training config is the env's (every member of the rollout draws its own);
-    an unknown name is refused in one line."""
+    """``randomise`` (and ``success_bonus``) in the training config is the env's (every member of the
+    rollout draws its own); an unknown name is refused in one line."""
     from gapperc.learn.online import OnlineConfig, make_sampler
     from gapperc.sim.conditions import RANDOMISATIONS
 
-    sampler = make_sampler(OnlineConfig(worlds="smoke", envs=2, workers=1, randomise="robust"), smoke_worlds)
+    sampler = make_sampler(OnlineConfig(worlds="smoke", envs=2, workers=1, randomise="robust", success_bonus=5.0),
+                           smoke_worlds)
     try:
         assert [e.randomise for e in sampler.env.envs] == [RANDOMISATIONS["robust"]] * 2
+        assert [e.success_bonus for e in sampler.env.envs] == [5.0] * 2
     finally:
         sampler.close()
     nominal = make_sampler(OnlineConfig(worlds="smoke", envs=1, workers=1), smoke_worlds)

@@ -197,6 +197,37 @@ def test_gap_episode_succeeds_only_once_the_footprint_has_crossed_the_wall():
     assert successes >= 3
 
 
+def test_a_success_bonus_is_paid_once_on_the_step_that_gets_through():
+    """The same scripted drive with and without ``success_bonus``: the rewards are the paper's on
+    every step but the successful one, which carries the bonus on top; a negative bonus is refused."""
+    from gapperc.errors import ConfigError
+    from gapperc.learn.online import OnlineConfig
+
+    w = make_doorway(DoorwayConfig(width=(0.86, 0.86)), seed=3, door_type="plain")
+    m3 = np.asarray(w.meta.markers[2])
+
+    def drive(env):
+        env.reset(seed=1)
+        rewards, success = [], []
+        for _ in range(env.max_steps):
+            _, r, term, trunc, info = env.step(scripted_gap(None, Context(w, env.sim.pose2d(), m3[:2])))
+            rewards.append(r)
+            success.append(info["success"])
+            if term or trunc:
+                break
+        return np.array(rewards), np.array(success)
+
+    paper, ok = drive(GapBehaviourEnv(worlds=[w]))
+    bonus, ok2 = drive(GapBehaviourEnv(worlds=[w], success_bonus=20.0))
+    assert ok[-1] and ok.sum() == 1 and np.array_equal(ok, ok2)
+    np.testing.assert_array_equal(bonus[:-1], paper[:-1])
+    assert bonus[-1] == pytest.approx(paper[-1] + 20.0)
+    with pytest.raises(ConfigError, match="success_bonus"):
+        OnlineConfig(success_bonus=-1.0)
+    with pytest.raises(ConfigError, match="success_bonus"):
+        OnlineConfig(task="selector", success_bonus=5.0)
+
+
 def test_footprint_corners_match_rotation():
     pose = np.array([[1.0, 2.0, np.pi / 2]])
     c = robot.footprint_corners(pose)[0]

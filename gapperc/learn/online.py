@@ -94,6 +94,10 @@ class OnlineConfig:
     and acceleration limits hold state that the stacked rs_t do not show: a robot pressed against a
     jamb looks the same pushing as resting. An ``init`` policy without the input gets it, its
     weights from the command zero (:func:`~gapperc.learn.networks.with_command_input`)."""
+    success_bonus: float = 0.0
+    """Gap policy: reward added on the step an episode gets through (0: the paper's reward, which
+    has none). Under the paper's reward a robot wedged at the frame has already earned most of what
+    a pass earns: only the last metre through the gap is missing."""
     inference: str = "workers"
     """Where the policy runs during rollouts: ``workers`` (a copy in each worker process, next to its
     members: no round trip per step, the rollout about 1.5 times as fast on 2 cores) or ``learner`` (in the
@@ -154,6 +158,10 @@ class OnlineConfig:
                               f"({self.log_std_init}): it is a falling ceiling")
         if self.command_input and self.task != "gap":
             raise ConfigError("command_input is for the gap policy; the selector's network takes grid, state and goal")
+        if self.success_bonus and self.task != "gap":
+            raise ConfigError("success_bonus is for the gap policy; the selector's reward is its τ label")
+        if self.success_bonus < 0:
+            raise ConfigError(f"success_bonus must be >= 0, got {self.success_bonus}")
         if self.log_std_final is not None and self.task != "gap":
             raise ConfigError("log_std_final is for the gap policy's Gaussian actions; the selector's τ is Bernoulli")
         if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
@@ -253,6 +261,8 @@ def make_sampler(cfg: OnlineConfig, worlds, backend: Backend | None = None):
         kw["randomise"] = randomisation(cfg.randomise)
     if cfg.lidar_profile != "full":
         kw["lidar_profile"] = cfg.lidar_profile
+    if cfg.success_bonus:
+        kw["success_bonus"] = cfg.success_bonus
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     max_steps = cfg.n_steps if cfg.task == "gap" else None
     ray = backend is not None and backend.kind == "ray"

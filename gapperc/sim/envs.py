@@ -161,8 +161,10 @@ class _Base(gym.Env):
 class GapBehaviourEnv(_Base):
     """The gap behaviour (see the module docstring)."""
 
-    def __init__(self, worlds=None, grid_source="gt", **kw):
+    def __init__(self, worlds=None, grid_source="gt", success_bonus: float = 0.0, **kw):
+        """``success_bonus``: reward added on the step that gets through (the paper's reward has none)."""
         super().__init__(worlds, grid_source, **kw)
+        self.success_bonus = success_bonus
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def _start_pose(self):
@@ -196,7 +198,7 @@ class GapBehaviourEnv(_Base):
         success = self.target == GAP_EXIT and passed_gap(self.world, self.sim.pose2d()) and not self.sim.diverged
         terminated = bool(success or self._tipped() or self.sim.diverged)
         truncated = bool(not terminated and self.steps >= self.max_steps)
-        reward = 0.0 if self.sim.diverged else gap_reward(terms)
+        reward = 0.0 if self.sim.diverged else gap_reward(terms) + self.success_bonus * success
         return self._obs(), reward, terminated, truncated, self._info(terms, success)
 
 
