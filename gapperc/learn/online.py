@@ -96,8 +96,7 @@ class OnlineConfig:
     weights from the command zero (:func:`~gapperc.learn.networks.with_command_input`)."""
     success_bonus: float = 0.0
     """Gap policy: reward added on the step an episode gets through (0: the paper's reward, which
-    has none). Under the paper's reward a robot wedged at the frame has already earned most of what
-    a pass earns: only the progress from the frame to m3 is missing."""
+    pays only for progress, so a robot stuck at the frame keeps all that its approach earned)."""
     inference: str = "workers"
     """Where the policy runs during rollouts: ``workers`` (a copy in each worker process, next to its
     members: no round trip per step, the rollout about 1.5 times as fast on 2 cores) or ``learner`` (in the
