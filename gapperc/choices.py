@@ -110,6 +110,13 @@ class Drive(str, Enum):
     noisy = "noisy"
 
 
+class Recovery(str, Enum):
+    """The gap behaviour's watchdog (``gapperc.sim.recovery.RECOVERIES``): none, or back off when wedged."""
+
+    none = "none"
+    backoff = "backoff"
+
+
 class Start(str, Enum):
     """Where episodes start (``gapperc.sim.conditions.START_PRESETS``)."""
 

@@ -32,7 +32,8 @@ REQUIRED = object()
 """The default of a field without one: a required option or argument."""
 
 FIELD_CHOICES = {"physics": choices.Physics, "drive": choices.Drive, "noise": choices.LidarPreset,
-                 "odometry": choices.Preset, "start": choices.Start, "return_mode": choices.ReturnMode}
+                 "odometry": choices.Preset, "start": choices.Start, "return_mode": choices.ReturnMode,
+                 "recovery": choices.Recovery}
 """The choice of a config's ``str`` field, by the field's name, where the config keeps plain strings."""
 
 _NAMESPACE = {"Path": Path, "Optional": Optional, "Any": Any, **{name: getattr(choices, name) for name in dir(choices)

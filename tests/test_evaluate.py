@@ -157,6 +157,7 @@ def test_cli_writes_the_table_the_summary_matches_its_csv_and_the_page_renders(t
         assert contact["mean_contact_s"] == pytest.approx(np.mean([float(r["contact_s"]) for r in mine]))
     assert all(r.clean <= r.success for r in rows)
     assert summary["modes"]["stack"]["operator_actions"] == 1
+    assert summary["recovery"] == {"name": "none", "config": None}
     assert all(r.operator_actions == 3 for r in rows if r.mode == "manual" and r.through_gap)
     # paired: every mode faces the same starts
     assert [r.seed for r in rows if r.mode == "stack"] == [r.seed for r in rows if r.mode == "manual"]
@@ -199,7 +200,7 @@ def test_config_refuses_impossible_values():
     from gapperc.errors import ConfigError
 
     for bad in (dict(modes=()), dict(modes=("stack", "stack")), dict(trials=0), dict(grid_source="radar"),
-                dict(stall_s=0)):
+                dict(stall_s=0), dict(recovery="reverse")):
         with pytest.raises(ConfigError):
             replace(EvalConfig(), **bad)
     assert chooser("manual").actions == 1

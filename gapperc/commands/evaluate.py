@@ -34,6 +34,9 @@ class EvaluatePolicy(Conditioned):
     """Selector: the behaviour stack, stack or go_to_goal [default: its own]."""
     sampled: bool = False
     """Actions drawn from the policy (seeded per episode) instead of its mean or most likely τ."""
+    recovery: str = "none"
+    """A gap policy's watchdog: none, or backoff (back off and try again when it pushes and the robot does not
+    move)."""
     suite: Optional[Suite] = None
     """Run a fixed matrix of conditions instead (each alone, then all together): needs --out, writes suite.json
     and report.html."""
@@ -50,6 +53,7 @@ def evaluate_policy(a: EvaluatePolicy) -> None:
     from gapperc.learn.policy_eval import evaluate_policy as run
     from gapperc.learn.policy_eval import summary_lines, write_episodes
     from gapperc.sim.conditions import suite as suite_conditions
+    from gapperc.sim.recovery import recovery_preset
     from gapperc.world import world_set
 
     suite = a.suite.value if a.suite is not None else None
@@ -65,7 +69,8 @@ def evaluate_policy(a: EvaluatePolicy) -> None:
     if a.out is not None:
         claim_output(a.out, overwrite=a.overwrite, folder=True, what="--out")
     kw = dict(worlds=world_set(a.worlds), grid_source=a.grid_source, episodes=a.episodes, seed=a.seed,
-              backend=a.backend, gap_policy=a.gap_policy, stack=a.stack, sampled=a.sampled)
+              backend=a.backend, gap_policy=a.gap_policy, stack=a.stack, sampled=a.sampled,
+              recovery=recovery_preset(a.recovery))
     if suite is not None:
         from gapperc.evaluate.robustness import run_suite, suite_lines, write_suite
 
@@ -93,7 +98,7 @@ class Evaluate(Parallel):
     eval: EvalConfig = field(default_factory=EvalConfig, metadata={"flags": {
         "time_limit_s": "--time-limit", "stall_s": "--stall", "refuse_after_s": "--refuse-after"}, "only": (
         "modes", "worlds", "grid_source", "trials", "seed", "gap_policy", "selector", "time_limit_s", "stall_s",
-        "refuse_after_s", "condition")})
+        "refuse_after_s", "condition", "recovery")})
     overwrite: bool = False
     """Replace an earlier evaluation folder."""
 

@@ -34,6 +34,7 @@ from gapperc.sim.conditions import Condition
 from gapperc.sim.contact_log import ContactLog, contact_summary
 from gapperc.sim.labels import in_wall, through_gap, wall_depth
 from gapperc.sim.physics import CONTROL_DT
+from gapperc.sim.recovery import WithRecovery, recovery_preset
 from gapperc.stats import wilson
 from gapperc.world import world_set
 
@@ -77,6 +78,9 @@ class EvalConfig:
     which it backs out and stops, refusing the gap; 0 or None runs it unguarded, as the paper did."""
     condition: Condition = Condition()
     """Physics, drive, lidar noise, odometry and start of every trial (:mod:`gapperc.sim.conditions`)."""
+    recovery: str = "none"
+    """The gap behaviour's watchdog: none, or backoff (back off when it pushes and the robot does not
+    move; :mod:`gapperc.sim.recovery`)."""
 
     def __post_init__(self):
         if self.refuse_after_s == 0:
@@ -89,6 +93,7 @@ class EvalConfig:
         if self.grid_source not in GRID_SOURCES:
             raise ConfigError(f"unknown grid source {self.grid_source!r}; known: {', '.join(GRID_SOURCES)}")
         self.condition.check(self.grid_source)
+        recovery_preset(self.recovery)
         if self.trials < 1:
             raise ConfigError(f"need at least one trial, got {self.trials}")
         if not (self.time_limit_s > 0 and self.stall_s > 0 and self.progress_m >= 0) or \
@@ -172,6 +177,7 @@ class GapGuard:
 
     def reset(self) -> None:
         self.best, self.idle, self.back, self.refused = math.inf, 0, 0, False
+        getattr(self.behaviour, "reset", lambda: None)()
 
     def __call__(self, obs, ctx) -> np.ndarray:
         if self.refused:
@@ -259,8 +265,6 @@ def run_trial(env, mode: str, choose, trial: int, seed: int, cfg: EvalConfig) ->
     ``choose.tau(env, obs)`` (:func:`chooser`), its ``actions`` the operator's inputs."""
     obs, info = env.reset(seed=seed, options={"world_index": trial % len(env.worlds)})
     guard = env.gap_behaviour if isinstance(env.gap_behaviour, GapGuard) else None
-    if guard is not None:
-        guard.reset()
     world, m4 = env.world, np.asarray(env.world.meta.markers[3])[:2]
     m2_depth = float(wall_depth(world, world.meta.markers[GAP_ENTRY]))
     poses, names, log = [env.sim.pose2d()], [], ContactLog()
@@ -339,6 +343,8 @@ def _init(cfg: EvalConfig, inputs: Inputs) -> None:
 
     torch.set_num_threads(1)
     behaviour = scripted_gap if inputs.gap_net is None else PolicyController(inputs.gap_net)
+    if (recovery := recovery_preset(cfg.recovery)) is not None:
+        behaviour = WithRecovery(behaviour, recovery)
     if cfg.refuse_after_s is not None:
         behaviour = GapGuard(behaviour, cfg.refuse_after_s, cfg.progress_m)
     env = BehaviourSelectionEnv(worlds=inputs.worlds, gap_behaviour=behaviour,
@@ -420,7 +426,9 @@ def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
     out = {"grid_source": cfg.grid_source, "worlds": cfg.worlds, "trials": cfg.trials, "seed": cfg.seed,
            "gap_policy": _shown(cfg.gap_policy_path) or "scripted", "refuse_after_s": cfg.refuse_after_s,
            "selector": _shown(cfg.selector_path) if "auto" in cfg.modes else None, "time_limit_s": cfg.time_limit_s,
-           "stall_s": cfg.stall_s, "condition": cfg.condition.record(), "modes": {}}
+           "stall_s": cfg.stall_s, "condition": cfg.condition.record(),
+           "recovery": {"name": cfg.recovery, "config": (r.record() if (r := recovery_preset(cfg.recovery)) else None)},
+           "modes": {}}
     for mode in cfg.modes:
         mine = [r for r in rows if r.mode == mode]
         passable = [r for r in mine if r.passable]

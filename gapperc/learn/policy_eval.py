@@ -20,6 +20,7 @@ from gapperc.parallel import Backend, run_tasks
 from gapperc.sim.conditions import Condition
 from gapperc.sim.contact_log import ContactLog, contact_summary
 from gapperc.sim.physics import CONTROL_DT
+from gapperc.sim.recovery import Recovery, RecoveryConfig, WithRecovery
 
 STACKS = ("stack", "go_to_goal")
 """The behaviour stack under a selector: Hybrid A* with decollide and orientation correction, or a
@@ -52,6 +53,8 @@ class EpisodeResult:
     wedged_s: float
     clean: bool
     """A success with at most 0.5 s of contact; False for a failure."""
+    backoffs: int = 0
+    """Times the recovery watchdog backed the robot off (0 without one)."""
 
 
 def derived_seed(seed: int, index: int) -> int:
@@ -68,23 +71,30 @@ def check_env(kind: str, grid_source: str, stack: str | None) -> None:
 
 
 def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str = "stack",
-             condition: Condition = Condition()):
+             condition: Condition = Condition(), recovery: RecoveryConfig | None = None):
     """The environment a policy of ``kind`` is measured in, under ``condition`` (its noise and
     odometry shape the lidar grids); a selector's runs over the gap policy ``gap_policy`` (a
-    checkpoint or its loaded network; None: the scripted gap behaviour) and ``stack``."""
+    checkpoint or its loaded network; None: the scripted gap behaviour), with the ``recovery``
+    watchdog over it when given, and ``stack``."""
     from gapperc.sim.envs import BehaviourSelectionEnv, GapBehaviourEnv
 
     check_env(kind, grid_source, stack)
     kw = dict(worlds=worlds, **condition.env_kwargs(grid_source))
     if kind == "gap_policy":
         return GapBehaviourEnv(**kw)
-    return BehaviourSelectionEnv(**kw, gap_behaviour=gap_behaviour(gap_policy), behaviour_stack=stack)
+    behaviour = gap_behaviour(gap_policy)
+    if recovery is not None:
+        behaviour = WithRecovery(behaviour, recovery)
+    return BehaviourSelectionEnv(**kw, gap_behaviour=behaviour, behaviour_stack=stack)
 
 
-def run_episode(net, env, episode: int, seed: int, sampled: bool = False) -> EpisodeResult:
+def run_episode(net, env, episode: int, seed: int, sampled: bool = False,
+                recovery: RecoveryConfig | None = None) -> EpisodeResult:
     """One episode of ``net`` in ``env`` on world ``episode % len(env.worlds)``: deterministic
     actions, or with ``sampled`` actions drawn from the policy with a generator seeded by the
-    episode's seed (the same seed, the same draws)."""
+    episode's seed (the same seed, the same draws). A gap policy's actions pass through
+    ``recovery``'s watchdog (:mod:`gapperc.sim.recovery`) when one is given (a selector's env has
+    its own over its gap behaviour: :func:`make_env`)."""
     import torch
 
     s = derived_seed(seed, episode)
@@ -93,8 +103,10 @@ def run_episode(net, env, episode: int, seed: int, sampled: bool = False) -> Epi
     obs, info = env.reset(seed=s, options={"world_index": wi})
     trail, log, ret, gap_steps = [env.sim.pose2d()[:2]], ContactLog(), 0.0, 0
     term = trunc = False
+    watchdog = Recovery(recovery) if recovery is not None and net.kind == "gap_policy" else None
     while not (term or trunc):
-        obs, r, term, trunc, info = env.step(sampled_action(net, obs, gen) if sampled else greedy_action(net, obs))
+        a = sampled_action(net, obs, gen) if sampled else greedy_action(net, obs)
+        obs, r, term, trunc, info = env.step(a if watchdog is None else watchdog.filter(obs, a))
         ret += float(r)
         log.record(env.sim)
         gap_steps += bool(info.get("gap_behaviour", net.kind == "gap_policy"))
@@ -106,7 +118,14 @@ def run_episode(net, env, episode: int, seed: int, sampled: bool = False) -> Epi
     m, c = env.world.meta, log.stats()
     return EpisodeResult(episode, env.world.name, m.door_type, float(m.width), s, success, env.steps,
                          round(env.steps * CONTROL_DT, 1), cause, log.touching, ret, gap_steps, c.contact_s,
-                         c.peak_force_n, c.mean_slip, c.wedged_s, success and c.clean)
+                         c.peak_force_n, c.mean_slip, c.wedged_s, success and c.clean,
+                         _backoffs(env) if watchdog is None else watchdog.tries)
+
+
+def _backoffs(env) -> int:
+    """The back-offs of a selector env's gap behaviour this episode (0 without a watchdog)."""
+    watchdog = getattr(getattr(env, "gap_behaviour", None), "watchdog", None)
+    return 0 if watchdog is None else watchdog.tries
 
 
 def summarise(results: list[EpisodeResult]) -> dict:
@@ -128,21 +147,23 @@ _EVAL: dict = {}
 
 
 def _init_eval(net, kind: str, worlds, grid_source: str, gap_net, stack, seed: int, sampled: bool,
-               condition: Condition) -> None:
+               condition: Condition, recovery: RecoveryConfig | None = None) -> None:
     import torch
 
     torch.set_num_threads(1)
-    _EVAL.update(net=net, seed=seed, sampled=sampled,
-                 env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack, condition=condition))
+    _EVAL.update(net=net, seed=seed, sampled=sampled, recovery=recovery,
+                 env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack, condition=condition,
+                                 recovery=recovery))
 
 
 def _episode(e: int) -> EpisodeResult:
-    return run_episode(_EVAL["net"], _EVAL["env"], e, _EVAL["seed"], _EVAL["sampled"])
+    return run_episode(_EVAL["net"], _EVAL["env"], e, _EVAL["seed"], _EVAL["sampled"], _EVAL["recovery"])
 
 
 def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30, seed: int = 0, workers: int = 1,
                     gap_policy=None, stack: str | None = None, backend: Backend | None = None,
-                    progress=None, sampled: bool = False, condition: Condition = Condition()) -> dict:
+                    progress=None, sampled: bool = False, condition: Condition = Condition(),
+                    recovery: RecoveryConfig | None = None) -> dict:
     """Roll the policy in checkpoint ``path`` out for ``episodes`` episodes (episode k on world
     k mod len(worlds), seed from (``seed``, k)), deterministic actions (``sampled``: drawn from the
     policy, reproducibly per seed; a selector's gap policy stays deterministic). A selector runs over the
@@ -150,7 +171,8 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
     gap policy there: the scripted one). One task an episode, on ``backend`` (default: ``workers``
     local processes); the networks travel with the tasks, so a cluster needs none of the files.
     Every episode runs under ``condition`` (physics, drive, lidar noise, odometry, start), recorded
-    in the result. Returns the summary with every episode under ``"episodes"``."""
+    in the result. A gap policy's actions pass through the ``recovery`` watchdog when one is given
+    (recorded too). Returns the summary with every episode under ``"episodes"``."""
     net, ck = load_policy(path)
     if episodes < 1:
         raise ConfigError(f"need at least one episode, got {episodes}")
@@ -161,13 +183,15 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
     gap_net = load_policy(gap_policy, "gap_policy")[0] if ck["kind"] != "gap_policy" and gap_policy else None
     results: list = [None] * episodes
     with run_tasks(_episode, range(episodes), backend or Backend("local", workers), init=_init_eval,
-                   init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed, sampled, condition)) as done:
+                   init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed, sampled, condition,
+                                                                recovery)) as done:
         for e, r in done:
             results[e] = r
             if progress is not None:
                 progress(1)
     out = {"checkpoint": str(path), "kind": ck["kind"], "grid_source": grid_source, "seed": seed,
            "actions": "sampled" if sampled else "deterministic", "condition": condition.record(),
+           "recovery": None if recovery is None else recovery.record(),
            **summarise(results), "episodes": [asdict(r) for r in results]}
     return out
 

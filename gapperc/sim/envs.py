@@ -247,6 +247,7 @@ class BehaviourSelectionEnv(_Base):
 
     def reset(self, *, seed=None, options=None):
         self._start(seed, options)
+        getattr(self.gap_behaviour, "reset", lambda: None)()  # a behaviour with memory starts afresh
         return self._obs(), self._info()
 
     def step(self, action):

@@ -1,0 +1,141 @@
+"""The recovery watchdog in the real MuJoCo model: a robot pushing against a jamb backs off, a robot
+driving freely (even one slow to accelerate) never does, and the watchdog judges only by the speed
+the robot measures."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gapperc import robot
+from gapperc.errors import ConfigError
+from gapperc.sim.physics import DRIVE_PRESETS, RobotSim
+from gapperc.sim.recovery import Recovery, RecoveryConfig, WithRecovery, recovery_preset
+from helpers import box_world
+from test_track_physics import WALL_X, gap_world
+
+
+def drive(sim: RobotSim, action, seconds: float, watchdog: Recovery | None = None):
+    """Drive the constant normalised ``action`` for ``seconds``, through ``watchdog`` when given;
+    each step's x (m) and the [v, w] that reached the robot."""
+    xs, sent = [], []
+    for _ in range(int(round(seconds / 0.1))):
+        a = np.asarray(action, np.float32)
+        if watchdog is not None:
+            a = watchdog.filter({"state": sim.robot_state()[None]}, a)
+        sim.step(float(a[0]) * sim.drive.v_max, float(a[1]) * sim.drive.w_max)
+        xs.append(sim.pose2d()[0])
+        sent.append(a)
+    return np.array(xs), np.array(sent)
+
+
+def jamb_sim() -> RobotSim:
+    """The robot 0.8 m before a 1.08 m opening, 0.3 m off its centre line: driven straight, its front
+    left hub strikes the jamb and the robot stays pressed against it, half-turned."""
+    sim = RobotSim(gap_world(robot.WIDTH_M + 0.3))
+    sim.reset((WALL_X - robot.LENGTH_M / 2 - 0.8, 0.3, 0.0))
+    return sim
+
+
+def test_a_robot_pushing_against_a_jamb_backs_off_and_tries_again():
+    """Full forward into a jamb for 20 s. Alone, the robot stays pressed against it. With the
+    watchdog it backs off a back-off's worth (0.5 normalised for 1.5 s: at least 0.3 m) and drives in
+    again, as many times as ``max_tries`` allows and no more."""
+    cfg = RecoveryConfig(max_tries=3)
+    pressed, _ = drive(jamb_sim(), (1.0, 0.0), 20.0)
+    assert np.ptp(pressed[-100:]) < 0.02
+
+    watchdog = Recovery(cfg)
+    xs, sent = drive(jamb_sim(), (1.0, 0.0), 20.0, watchdog)
+    assert watchdog.tries == cfg.max_tries
+    starts = np.flatnonzero(np.diff((sent[:, 0] < 0).astype(int)) == 1) + 1
+    assert len(starts) == cfg.max_tries
+    for s in starts:
+        assert np.all(sent[s:s + cfg.back_steps, 0] == cfg.back_command)
+        assert xs[s - 1] - xs[s:s + cfg.back_steps + 5].min() > 0.3  # it moved back
+        assert xs[s + cfg.back_steps + 20] > xs[s:s + cfg.back_steps + 5].min() + 0.2  # and in again
+    assert np.all(sent[starts[-1] + cfg.back_steps:, 0] == 1.0)  # tries spent: the behaviour keeps it
+
+
+@pytest.mark.parametrize("drive_preset", ["nominal", "laggy"])
+def test_a_robot_driving_freely_never_backs_off(drive_preset):
+    """Full forward on an open floor from standstill, and a slow forward crawl: the robot moves as
+    commanded, so the watchdog never fires, even with half the acceleration and 0.5 s of lag."""
+    for action in ((1.0, 0.0), (0.35, 0.8)):
+        sim = RobotSim(box_world([]), drive=DRIVE_PRESETS[drive_preset])
+        sim.reset((-6.0, 0.0, 0.0))
+        watchdog = Recovery()
+        _, sent = drive(sim, action, 10.0, watchdog)
+        assert watchdog.tries == 0 and np.array_equal(sent, np.tile(np.float32(action), (len(sent), 1)))
+
+
+def test_the_back_off_turns_against_the_behaviours_turn():
+    """With ``back_turn`` the back-off steers opposite to the mean turn that led into the wall (here
+    an opening 0.5 cm narrower than the hull, straight ahead)."""
+    for w in (0.2, -0.2):
+        watchdog = Recovery(RecoveryConfig(back_turn=0.5))
+        sim = RobotSim(gap_world(robot.WIDTH_M - 0.005))
+        sim.reset((WALL_X - robot.LENGTH_M / 2 - 0.3, 0.0, 0.0))
+        _, sent = drive(sim, (1.0, w), 8.0, watchdog)
+        backing = sent[sent[:, 0] < 0]
+        assert watchdog.tries >= 1 and np.all(backing[:, 1] == -0.5 * np.sign(w))
+
+
+def test_impossible_recoveries_are_refused():
+    with pytest.raises(ConfigError, match="back_command"):
+        RecoveryConfig(back_command=0.5)
+    with pytest.raises(ConfigError, match="window_steps"):
+        RecoveryConfig(window_steps=0)
+    with pytest.raises(ConfigError, match="unknown recovery 'reverse'; known: none, backoff"):
+        recovery_preset("reverse")
+
+
+def test_under_a_selector_the_watch_starts_over_when_the_stack_drove_in_between():
+    """The selection env runs the gap behaviour only while τ > 0.5. Forced on at a gap too narrow
+    for the robot, the watched scripted behaviour backs off; a step of something else (the previous
+    command, ``obs["command"]``, not the watchdog's) drops any back-off under way and the window."""
+    from gapperc.sim.envs import BehaviourSelectionEnv
+    from gapperc.sim.scripted import scripted_gap
+    from gapperc.world import DoorwayConfig, make_doorway
+
+    world = make_doorway(DoorwayConfig(width=(0.72, 0.72), door_types=("plain",), clutter=(0, 0)), seed=5)
+    behaviour = WithRecovery(scripted_gap, RecoveryConfig(max_tries=2))
+    env = BehaviourSelectionEnv(worlds=[world], gap_behaviour=behaviour, max_steps=400)
+    env.reset(seed=1)
+    sent, xs = [], []
+    for _ in range(400):
+        _, _, term, trunc, info = env.step(np.ones(1, np.float32))
+        sent.append(info["command"])
+        xs.append(env.sim.pose2d()[0])
+        if term or trunc:
+            break
+    sent = np.array(sent)
+    assert behaviour.watchdog.tries == 2 and (sent[:, 0] == RecoveryConfig().back_command).sum() == 2 * 15
+    env.reset(seed=1)
+    assert behaviour.watchdog.tries == 0  # a new episode resets the behaviour's memory
+
+    watchdog = behaviour.watchdog
+    obs = {"state": np.zeros((5, 7), np.float32), "command": np.zeros(2, np.float32)}
+    for _ in range(RecoveryConfig().window_steps):
+        a = watchdog.filter(obs, np.array([1.0, 0.0], np.float32))
+        obs["command"] = a
+    assert watchdog.backing and a[0] < 0
+    obs["command"] = np.array([0.3, 0.1], np.float32)  # the stack drove the last step
+    assert np.array_equal(watchdog.filter(obs, np.array([1.0, 0.0], np.float32)), [1.0, 0.0])
+    assert not watchdog.backing
+
+
+def test_evaluate_policy_records_the_recovery_and_refuses_an_unknown_one(tmp_path, untrained):
+    import csv
+    import json
+
+    from helpers import cli, refused
+
+    out = tmp_path / "ev"
+    r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "2", "--recovery", "backoff",
+            "--out", out)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["recovery"] == RecoveryConfig().record()
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    assert [int(x["backoffs"]) for x in rows] == [e["backoffs"] for e in summary["episodes"]]
+    refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--recovery", "reverse"), "reverse")
