@@ -109,7 +109,7 @@ def test_the_robust_suite_runs_the_same_episodes_under_each_condition_and_render
             "--workers", "2")
     assert r.returncode == 0, r.stderr
     res = json.loads((out / "suite.json").read_text())
-    assert list(res["conditions"]) == list(SUITES["robust"])
+    assert list(res["conditions"]) == list(SUITES["robust"]) and res["recovery"] is None
     worlds = None
     for label, c in res["conditions"].items():
         runs = c["runs"]

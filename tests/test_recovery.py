@@ -139,3 +139,9 @@ def test_evaluate_policy_records_the_recovery_and_refuses_an_unknown_one(tmp_pat
     rows = list(csv.DictReader((out / "episodes.csv").open()))
     assert [int(x["backoffs"]) for x in rows] == [e["backoffs"] for e in summary["episodes"]]
     refused(cli("evaluate-policy", untrained, "--worlds", "smoke", "--recovery", "reverse"), "reverse")
+    suite = tmp_path / "suite"
+    r = cli("evaluate-policy", untrained, "--worlds", "smoke", "--episodes", "1", "--suite", "robust",
+            "--recovery", "backoff", "--out", suite)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((suite / "suite.json").read_text())["recovery"] == RecoveryConfig().record()
+    assert "Recovery watchdog: window_steps 20, " in (suite / "report.html").read_text()

@@ -35,7 +35,8 @@ def run_suite(path, name: str = "robust", *, progress=None, **kw) -> dict:
     out = {"suite": name, "checkpoint": str(path), "conditions": {}}
     for label, cond in conditions.items():
         res = evaluate_policy(path, condition=cond, progress=progress, **kw)
-        out.update(kind=res["kind"], grid_source=res["grid_source"], seed=res["seed"], actions=res["actions"])
+        out.update(kind=res["kind"], grid_source=res["grid_source"], seed=res["seed"], actions=res["actions"],
+                   recovery=res["recovery"])
         out["conditions"][label] = {**condition_summary(res), "unreached": cond.unreached(res["grid_source"])}
     return out
 
@@ -66,7 +67,8 @@ def suite_html(res: dict) -> str:
     for (i, j), v in np.ndenumerate(grid):
         if np.isfinite(v):
             ax.text(j, i, f"{v:.0%}", ha="center", va="center", fontsize=8)
-    ax.set_title(f"success, % ({res['grid_source']} grids, {res['actions']} actions)")
+    watch = "no recovery" if res.get("recovery") is None else "back-off recovery"
+    ax.set_title(f"success, % ({res['grid_source']} grids, {res['actions']} actions, {watch})")
     fig.colorbar(im, ax=ax, label="success %")
     fig.tight_layout()
     rows = [[lab, f"{c['success_rate']:.1%}", f"{c['interval_95'][0]:.1%}-{c['interval_95'][1]:.1%}",
@@ -80,11 +82,13 @@ def suite_html(res: dict) -> str:
                         "mean contact (s)", "mean wedged (s)", "peak force (N)",
                         f"not on {res['grid_source']} grids"], rows)
     title = f"Robustness suite '{res['suite']}': {res['checkpoint']}"
+    rec = res.get("recovery")
+    recovery = "none" if rec is None else html.escape(", ".join(f"{k} {v}" for k, v in rec.items()))
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
             "td,th{border:1px solid #999;padding:3px 8px}</style></head><body>"
             f"<h1>{html.escape(title)}</h1><p>Every condition runs the same episodes (worlds, seeds, start "
-            "draws); its presets and the fields they resolve to are in suite.json.</p>"
+            f"draws); its presets and the fields they resolve to are in suite.json. Recovery watchdog: {recovery}.</p>"
             f"{png_img(fig)}{table}</body></html>")
 
 
