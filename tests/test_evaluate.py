@@ -157,7 +157,7 @@ def test_cli_writes_the_table_the_summary_matches_its_csv_and_the_page_renders(t
         assert contact["mean_contact_s"] == pytest.approx(np.mean([float(r["contact_s"]) for r in mine]))
     assert all(r.clean <= r.success for r in rows)
     assert summary["modes"]["stack"]["operator_actions"] == 1
-    assert summary["recovery"] == {"name": "none", "config": None}
+    assert summary["recovery"] is None
     assert all(r.operator_actions == 3 for r in rows if r.mode == "manual" and r.through_gap)
     # paired: every mode faces the same starts
     assert [r.seed for r in rows if r.mode == "stack"] == [r.seed for r in rows if r.mode == "manual"]

@@ -427,7 +427,7 @@ def summarise(rows: list[Trial], cfg: EvalConfig) -> dict:
            "gap_policy": _shown(cfg.gap_policy_path) or "scripted", "refuse_after_s": cfg.refuse_after_s,
            "selector": _shown(cfg.selector_path) if "auto" in cfg.modes else None, "time_limit_s": cfg.time_limit_s,
            "stall_s": cfg.stall_s, "condition": cfg.condition.record(),
-           "recovery": {"name": cfg.recovery, "config": (r.record() if (r := recovery_preset(cfg.recovery)) else None)},
+           "recovery": r.record() if (r := recovery_preset(cfg.recovery)) else None,
            "modes": {}}
     for mode in cfg.modes:
         mine = [r for r in rows if r.mode == mode]

@@ -153,7 +153,7 @@ def _init_eval(net, kind: str, worlds, grid_source: str, gap_net, stack, seed: i
     torch.set_num_threads(1)
     _EVAL.update(net=net, seed=seed, sampled=sampled, recovery=recovery,
                  env=make_env(kind, worlds, grid_source, gap_policy=gap_net, stack=stack, condition=condition,
-                                 recovery=recovery))
+                              recovery=recovery))
 
 
 def _episode(e: int) -> EpisodeResult:
@@ -184,7 +184,7 @@ def evaluate_policy(path, *, worlds, grid_source: str = "gt", episodes: int = 30
     results: list = [None] * episodes
     with run_tasks(_episode, range(episodes), backend or Backend("local", workers), init=_init_eval,
                    init_args=(net, ck["kind"], worlds, grid_source, gap_net, stack, seed, sampled, condition,
-                                                                recovery)) as done:
+                              recovery)) as done:
         for e, r in done:
             results[e] = r
             if progress is not None:
