@@ -145,3 +145,16 @@ def test_evaluate_policy_records_the_recovery_and_refuses_an_unknown_one(tmp_pat
     assert r.returncode == 0, r.stderr
     assert json.loads((suite / "suite.json").read_text())["recovery"] == RecoveryConfig().record()
     assert "Recovery watchdog: window_steps 20, " in (suite / "report.html").read_text()
+
+
+def test_the_watch_spans_only_its_window():
+    """A robot that moved, then stopped while pushing, is wedged after ``window_steps`` steps of it,
+    whatever came before, for any window down to one step."""
+    for window in (1, 5):
+        watchdog = Recovery(RecoveryConfig(window_steps=window))
+        moving = {"state": np.full((5, 7), 1.0, np.float32)}
+        for _ in range(30):
+            assert watchdog.filter(moving, np.array([1.0, 0.0], np.float32))[0] == 1.0
+        still = {"state": np.zeros((5, 7), np.float32)}
+        sent = [watchdog.filter(still, np.array([1.0, 0.0], np.float32))[0] for _ in range(window)]
+        assert sent[-1] < 0 and all(v == 1.0 for v in sent[:-1]) and watchdog.tries == 1

@@ -9,6 +9,7 @@ sensing and no knowledge of the world.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -72,8 +73,9 @@ class Recovery:
         self._clear()
 
     def _clear(self) -> None:
-        self._pushes: list[tuple[float, float, float]] = []
-        """(forward command, turn command, measured forward speed m/s) of the steps since the last back-off."""
+        self._pushes: deque[tuple[float, float, float]] = deque(maxlen=self.config.window_steps)
+        """(forward command, turn command, measured forward speed m/s) of the window's steps since the
+        last back-off."""
 
     @property
     def backing(self) -> bool:
@@ -92,8 +94,7 @@ class Recovery:
     def _choose(self, obs: dict, action: np.ndarray) -> np.ndarray:
         c = self.config
         if not self._left:
-            self._pushes = self._pushes[-(c.window_steps - 1):] + [(float(action[0]), float(action[1]),
-                                                                    float(obs["state"][0, 0]))]
+            self._pushes.append((float(action[0]), float(action[1]), float(obs["state"][0, 0])))
             v, w, speed = np.mean(self._pushes, axis=0)
             if (self.tries == c.max_tries or len(self._pushes) < c.window_steps
                     or v <= c.min_command or speed >= c.max_speed):
