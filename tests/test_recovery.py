@@ -85,7 +85,7 @@ def test_impossible_recoveries_are_refused():
         RecoveryConfig(back_command=0.5)
     with pytest.raises(ConfigError, match="window_steps"):
         RecoveryConfig(window_steps=0)
-    with pytest.raises(ConfigError, match="unknown recovery 'reverse'; known: none, backoff"):
+    with pytest.raises(ConfigError, match="unknown recovery preset 'reverse'; known: none, backoff"):
         recovery_preset("reverse")
 
 

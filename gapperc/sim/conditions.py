@@ -36,7 +36,8 @@ START_PRESETS = {
 """Start distributions: the environment's own, a closer start, wider headings, both."""
 
 
-def _pick(table: dict, name: str, what: str):
+def pick_preset(table: dict, name: str, what: str):
+    """``table[name]``, or a ConfigError naming the ``what`` presets known."""
     if name not in table:
         raise ConfigError(f"unknown {what} preset {name!r}; known: {', '.join(table)}")
     return table[name]
@@ -68,15 +69,15 @@ class Condition:
 
     @property
     def robot_params(self) -> RobotParams:
-        return _pick(PHYSICS_PRESETS, self.physics, "physics")
+        return pick_preset(PHYSICS_PRESETS, self.physics, "physics")
 
     @property
     def drive_params(self) -> DriveParams:
-        return _pick(DRIVE_PRESETS, self.drive, "drive")
+        return pick_preset(DRIVE_PRESETS, self.drive, "drive")
 
     @property
     def start_config(self) -> StartConfig:
-        return _pick(START_PRESETS, self.start, "start")
+        return pick_preset(START_PRESETS, self.start, "start")
 
     @property
     def noise_config(self) -> NoiseConfig:
@@ -162,7 +163,7 @@ class Randomisation:
         for name in self.odometry:
             odometry_preset(name)
         for name in self.start:
-            _pick(START_PRESETS, name, "start")
+            pick_preset(START_PRESETS, name, "start")
 
     def draw(self, rng) -> tuple[RobotParams, DriveParams, StartConfig, NoiseConfig | None, OdometryNoise | None]:
         """One episode's physics, drive, start, and lidar noise and odometry (None: the grid source's own)."""
@@ -204,7 +205,7 @@ half the episodes nominal."""
 
 def randomisation(name: str) -> Randomisation | None:
     """The named randomisation; None for ""."""
-    return None if not name else _pick(RANDOMISATIONS, name, "randomisation")
+    return None if not name else pick_preset(RANDOMISATIONS, name, "randomisation")
 
 
 def _plain(d: dict) -> dict:
@@ -230,4 +231,4 @@ SUITES = {
 
 
 def suite(name: str) -> dict[str, Condition]:
-    return _pick(SUITES, name, "suite")
+    return pick_preset(SUITES, name, "suite")

@@ -16,6 +16,7 @@ import numpy as np
 
 from gapperc.choices import Recovery as RecoveryName
 from gapperc.errors import ConfigError
+from gapperc.sim.conditions import pick_preset
 
 
 @dataclass(frozen=True)
@@ -53,9 +54,7 @@ RECOVERIES = {RecoveryName.none.value: None, RecoveryName.backoff.value: Recover
 
 def recovery_preset(name: str) -> RecoveryConfig | None:
     """The recovery named ``name`` (None for ``none``); a ConfigError names the known ones."""
-    if name not in RECOVERIES:
-        raise ConfigError(f"unknown recovery {name!r}; known: {', '.join(RECOVERIES)}")
-    return RECOVERIES[name]
+    return pick_preset(RECOVERIES, name, "recovery")
 
 
 class Recovery:
