@@ -8,6 +8,7 @@ import pytest
 
 from gapperc import robot
 from gapperc.errors import ConfigError
+from gapperc.sim.envs import GapBehaviourEnv
 from gapperc.sim.physics import DRIVE_PRESETS, RobotSim
 from gapperc.sim.recovery import Recovery, RecoveryConfig, WithRecovery, recovery_preset
 from helpers import box_world
@@ -158,3 +159,43 @@ def test_the_watch_spans_only_its_window():
         still = {"state": np.zeros((5, 7), np.float32)}
         sent = [watchdog.filter(still, np.array([1.0, 0.0], np.float32))[0] for _ in range(window)]
         assert sent[-1] < 0 and all(v == 1.0 for v in sent[:-1]) and watchdog.tries == 1
+
+
+def test_in_the_training_env_a_back_off_is_one_step_with_the_rewards_it_drove(smoke_worlds):
+    """``GapBehaviourEnv(recovery=...)``, driven full forward into the wall beside the opening: the step
+    on which the watchdog fires runs the whole back-off inside it. A plain env given the same actions
+    as they reached the robot (forward, then ``back_steps`` of the back-off's command) lands on the
+    same pose at the same step count, and its rewards over those steps sum to the one step's."""
+    cfg = RecoveryConfig(max_tries=1)
+    w = smoke_worlds[0]
+    m2, approach = np.asarray(w.meta.markers[1])[:2], np.asarray(w.meta.approach)[:2]
+    side = np.array([-approach[1], approach[0]])
+    xy = m2 - 1.2 * approach + 1.0 * side
+    pose = (*xy, float(np.arctan2(approach[1], approach[0])))
+    watched, plain = GapBehaviourEnv([w], recovery=cfg), GapBehaviourEnv([w])
+    for env in (watched, plain):
+        env.reset(seed=1, options={"world_index": 0, "pose": pose})
+    forward, back = np.array([1.0, 0.0]), np.array([cfg.back_command, 0.0])
+    fired = 0
+    while watched.steps < 120:
+        _, reward, *_, info = watched.step(forward)
+        n = info.get("backoff_steps", 0)
+        fired += n > 0
+        expected = sum(plain.step(back if n else forward)[1] for _ in range(max(n, 1)))
+        assert plain.steps == watched.steps and np.allclose(plain.sim.pose2d(), watched.sim.pose2d())
+        assert reward == pytest.approx(expected)
+        if n:
+            assert n == cfg.back_steps and np.allclose(watched._obs()["command"], back)
+    assert fired == 1 and watched.watchdog.tries == 1
+    watched.reset(seed=1)
+    assert watched.watchdog.tries == 0
+
+
+def test_a_training_config_names_a_known_recovery_for_the_gap_policy():
+    from gapperc.learn.online import OnlineConfig
+
+    assert OnlineConfig(recovery="backoff").recovery == "backoff"
+    with pytest.raises(ConfigError, match="unknown recovery preset 'sometimes'"):
+        OnlineConfig(recovery="sometimes")
+    with pytest.raises(ConfigError, match="recovery is for the gap policy"):
+        OnlineConfig(task="selector", recovery="backoff")

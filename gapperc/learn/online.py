@@ -36,6 +36,7 @@ from gapperc.learn.policy_eval import STACKS, derived_seed
 from gapperc.parallel import Backend
 from gapperc.sim.conditions import randomisation
 from gapperc.sim.grid_source import LIDAR_PROFILES
+from gapperc.sim.recovery import recovery_preset
 
 TASKS = {"gap": "gap_policy", "selector": "selector_rl"}
 TRAIN_SOURCES = (*GRID_SOURCES, "mix")
@@ -46,7 +47,7 @@ RESUMABLE = ("steps", "checkpoint_s", "eval_every", "eval_episodes", "eval_sourc
 """Fields a resumed run may change: how long it runs, how often it saves and measures."""
 
 NEW_FIELDS = {"log_std_final": None, "sharpen_from": 0, "command_input": False, "inference": "learner",
-              "lidar_profile": "full"}
+              "lidar_profile": "full", "recovery": "none"}
 """Fields added after runs were saved, with the values that reproduce those runs: their checkpoints resume."""
 
 
@@ -97,6 +98,10 @@ class OnlineConfig:
     success_bonus: float = 0.0
     """Gap policy: reward added on the step an episode gets through (0: the paper's reward, which
     pays only for progress, so a robot stuck at the frame keeps all that its approach earned)."""
+    recovery: str = "none"
+    """Gap policy: a watchdog of :data:`gapperc.sim.recovery.RECOVERIES` as part of the training world
+    (``backoff``: when the policy pushes and the robot does not move, the back-off runs inside that
+    step, its rewards the policy's; ``none``: the policy alone). Measurements stay without it."""
     inference: str = "workers"
     """Where the policy runs during rollouts: ``workers`` (a copy in each worker process, next to its
     members: no round trip per step, the rollout about 1.5 times as fast on 2 cores) or ``learner`` (in the
@@ -159,6 +164,8 @@ class OnlineConfig:
             raise ConfigError("command_input is for the gap policy; the selector's network takes grid, state and goal")
         if self.success_bonus and self.task != "gap":
             raise ConfigError("success_bonus is for the gap policy; the selector's reward is its τ label")
+        if recovery_preset(self.recovery) is not None and self.task != "gap":
+            raise ConfigError("recovery is for the gap policy; under a selector it wraps the gap behaviour")
         if self.success_bonus < 0:
             raise ConfigError(f"success_bonus must be >= 0, got {self.success_bonus}")
         if self.log_std_final is not None and self.task != "gap":
@@ -262,6 +269,8 @@ def make_sampler(cfg: OnlineConfig, worlds, backend: Backend | None = None):
         kw["lidar_profile"] = cfg.lidar_profile
     if cfg.success_bonus:
         kw["success_bonus"] = cfg.success_bonus
+    if recovery_preset(cfg.recovery) is not None:
+        kw["recovery"] = recovery_preset(cfg.recovery)
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     max_steps = cfg.n_steps if cfg.task == "gap" else None
     ray = backend is not None and backend.kind == "ray"

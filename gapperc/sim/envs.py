@@ -43,6 +43,7 @@ from gapperc.sim.grid_source import GridSource, LidarProfile, make_grid_source
 from gapperc.sim.labels import aux_labels, passed_gap, polar, reached, sample_start
 from gapperc.sim.model import RobotParams
 from gapperc.sim.physics import DriveParams, RobotSim
+from gapperc.sim.recovery import Recovery, RecoveryConfig
 from gapperc.sim.rewards import gap_reward, gap_reward_terms
 from gapperc.sim.scripted import Context, go_to_goal, scripted_gap
 from gapperc.world.world import World
@@ -161,10 +162,15 @@ class _Base(gym.Env):
 class GapBehaviourEnv(_Base):
     """The gap behaviour (see the module docstring)."""
 
-    def __init__(self, worlds=None, grid_source="gt", success_bonus: float = 0.0, **kw):
-        """``success_bonus``: reward added on the step that gets through (the paper's reward has none)."""
+    def __init__(self, worlds=None, grid_source="gt", success_bonus: float = 0.0,
+                 recovery: RecoveryConfig | None = None, **kw):
+        """``success_bonus``: reward added on the step that gets through (the paper's reward has none).
+        ``recovery``: the back-off watchdog (:mod:`gapperc.sim.recovery`) as part of the world. When it
+        fires, the whole back-off runs inside that one step, its rewards summed, so the agent never
+        chooses (or is credited for) an action it did not drive; ``info["backoff_steps"]`` counts them."""
         super().__init__(worlds, grid_source, **kw)
         self.success_bonus = success_bonus
+        self.watchdog = None if recovery is None else Recovery(recovery)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def _start_pose(self):
@@ -177,6 +183,8 @@ class GapBehaviourEnv(_Base):
     def reset(self, *, seed=None, options=None):
         self._start(seed, options)
         self.target = GAP_ENTRY
+        if self.watchdog is not None:
+            self.watchdog.reset()
         return self._obs(), self._info()
 
     def _info(self, terms=None, success=False):
@@ -187,6 +195,22 @@ class GapBehaviourEnv(_Base):
         return info
 
     def step(self, action):
+        if self.watchdog is None:
+            return self._step(action)
+        tries = self.watchdog.tries
+        out = self._watched_step(action)
+        if self.watchdog.tries == tries:
+            return out
+        reward, n = out[1], 1
+        while self.watchdog.backing and not (out[2] or out[3]):
+            out = self._watched_step(action)
+            reward, n = reward + out[1], n + 1
+        return out[0], reward, out[2], out[3], {**out[4], "backoff_steps": n}
+
+    def _watched_step(self, action):
+        return self._step(self.watchdog.filter({"state": self.states, "command": self.command}, action))
+
+    def _step(self, action):
         prev_command = self.command
         a, prev_xy = self._drive(action)
         p = self.sim.pose6()
