@@ -98,6 +98,9 @@ class OnlineConfig:
     success_bonus: float = 0.0
     """Gap policy: reward added on the step an episode gets through (0: the paper's reward, which
     pays only for progress, so a robot stuck at the frame keeps all that its approach earned)."""
+    contact_penalty: float = 0.0
+    """Gap policy: reward taken from every step that touches a wall, jamb, leaf or clutter (0: the
+    paper's reward, which pays a rub of the frame as well as a clean pass)."""
     recovery: str = "none"
     """Gap policy: a watchdog of :data:`gapperc.sim.recovery.RECOVERIES` as part of the training world
     (``backoff``: when the policy pushes and the robot does not move, the back-off runs inside that
@@ -162,12 +165,13 @@ class OnlineConfig:
                               f"({self.log_std_init}): it is a falling ceiling")
         if self.command_input and self.task != "gap":
             raise ConfigError("command_input is for the gap policy; the selector's network takes grid, state and goal")
-        if self.success_bonus and self.task != "gap":
-            raise ConfigError("success_bonus is for the gap policy; the selector's reward is its τ label")
         if recovery_preset(self.recovery) is not None and self.task != "gap":
             raise ConfigError("recovery is for the gap policy; under a selector it wraps the gap behaviour")
-        if self.success_bonus < 0:
-            raise ConfigError(f"success_bonus must be >= 0, got {self.success_bonus}")
+        for name in ("success_bonus", "contact_penalty"):
+            if getattr(self, name) and self.task != "gap":
+                raise ConfigError(f"{name} is for the gap policy; the selector's reward is its τ label")
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.log_std_final is not None and self.task != "gap":
             raise ConfigError("log_std_final is for the gap policy's Gaussian actions; the selector's τ is Bernoulli")
         if min(self.steps, self.envs, self.workers, self.n_steps, self.epochs, self.minibatch, self.threads) < 1:
@@ -267,8 +271,9 @@ def make_sampler(cfg: OnlineConfig, worlds, backend: Backend | None = None):
         kw["randomise"] = randomisation(cfg.randomise)
     if cfg.lidar_profile != "full":
         kw["lidar_profile"] = cfg.lidar_profile
-    if cfg.success_bonus:
-        kw["success_bonus"] = cfg.success_bonus
+    for name in ("success_bonus", "contact_penalty"):
+        if getattr(cfg, name):
+            kw[name] = getattr(cfg, name)
     if recovery_preset(cfg.recovery) is not None:
         kw["recovery"] = recovery_preset(cfg.recovery)
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv

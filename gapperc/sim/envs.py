@@ -162,14 +162,16 @@ class _Base(gym.Env):
 class GapBehaviourEnv(_Base):
     """The gap behaviour (see the module docstring)."""
 
-    def __init__(self, worlds=None, grid_source="gt", success_bonus: float = 0.0,
+    def __init__(self, worlds=None, grid_source="gt", success_bonus: float = 0.0, contact_penalty: float = 0.0,
                  recovery: RecoveryConfig | None = None, **kw):
         """``success_bonus``: reward added on the step that gets through (the paper's reward has none).
+        ``contact_penalty``: reward taken from every step that touched the world (``RobotSim.touched``:
+        walls, jambs, leaves, clutter; not the floor), to ask for clean passes (the paper's has none).
         ``recovery``: the back-off watchdog (:mod:`gapperc.sim.recovery`) as part of the world. When it
         fires, the whole back-off runs inside that one step, its rewards summed, so the agent never
         chooses (or is credited for) an action it did not drive; ``info["backoff_steps"]`` counts them."""
         super().__init__(worlds, grid_source, **kw)
-        self.success_bonus = success_bonus
+        self.success_bonus, self.contact_penalty = success_bonus, contact_penalty
         self.watchdog = None if recovery is None else Recovery(recovery)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
@@ -222,7 +224,8 @@ class GapBehaviourEnv(_Base):
         success = self.target == GAP_EXIT and passed_gap(self.world, self.sim.pose2d()) and not self.sim.diverged
         terminated = bool(success or self._tipped() or self.sim.diverged)
         truncated = bool(not terminated and self.steps >= self.max_steps)
-        reward = 0.0 if self.sim.diverged else gap_reward(terms) + self.success_bonus * success
+        reward = 0.0 if self.sim.diverged else (gap_reward(terms) + self.success_bonus * success
+                                                 - self.contact_penalty * self.sim.touched)
         return self._obs(), reward, terminated, truncated, self._info(terms, success)
 
 
