@@ -12,6 +12,7 @@ import pytest
 from gapperc.errors import ConfigError
 from gapperc.sim.conditions import SUITES, Condition
 from gapperc.sim.physics import DRIVE_PRESETS, PHYSICS_PRESETS, RobotSim
+from gapperc.sim.recovery import RecoveryConfig
 from helpers import box_world, cli, refused
 from test_evaluate import screenshot
 
@@ -211,20 +212,21 @@ def test_a_nominal_share_runs_that_share_of_episodes_nominal_with_the_sources_ow
 
 
 def test_a_randomised_training_config_reaches_every_member(smoke_worlds):
-    """``randomise`` (and ``success_bonus``) in the training config is the env's (every member of the
-    rollout draws its own); an unknown name is refused in one line."""
+    """``randomise`` (and ``success_bonus``, ``contact_penalty``, ``recovery``) in the training config is
+    the env's (every member of the rollout draws its own); an unknown name is refused in one line."""
     from gapperc.learn.online import OnlineConfig, make_sampler
     from gapperc.sim.conditions import RANDOMISATIONS
 
-    sampler = make_sampler(OnlineConfig(worlds="smoke", envs=2, workers=1, randomise="robust", success_bonus=5.0),
-                           smoke_worlds)
+    sampler = make_sampler(OnlineConfig(worlds="smoke", envs=2, workers=1, randomise="robust", success_bonus=5.0,
+                                        contact_penalty=0.3, recovery="backoff"), smoke_worlds)
     try:
         assert [e.randomise for e in sampler.env.envs] == [RANDOMISATIONS["robust"]] * 2
-        assert [e.success_bonus for e in sampler.env.envs] == [5.0] * 2
+        assert [(e.success_bonus, e.contact_penalty) for e in sampler.env.envs] == [(5.0, 0.3)] * 2
+        assert [e.watchdog.config for e in sampler.env.envs] == [RecoveryConfig()] * 2
     finally:
         sampler.close()
     nominal = make_sampler(OnlineConfig(worlds="smoke", envs=1, workers=1), smoke_worlds)
-    assert nominal.env.envs[0].randomise is None
+    assert nominal.env.envs[0].randomise is None and nominal.env.envs[0].watchdog is None
     nominal.close()
 
 

@@ -228,6 +228,23 @@ def test_a_success_bonus_is_paid_once_on_the_step_that_gets_through():
         OnlineConfig(task="selector", success_bonus=5.0)
 
 
+def test_a_contact_penalty_is_taken_from_every_step_that_touches_the_world():
+    """Full forward from beside the opening into the wall, with and without ``contact_penalty``: the
+    rewards differ by the penalty on exactly the steps on which the robot touched the wall."""
+    w = make_doorway(DoorwayConfig(width=(0.82, 0.82)), seed=3, door_type="plain")
+    m2, approach = np.asarray(w.meta.markers[1])[:2], np.asarray(w.meta.approach)[:2]
+    xy = m2 - 1.2 * approach + 1.0 * np.array([-approach[1], approach[0]])
+    pose = (*xy, float(np.arctan2(approach[1], approach[0])))
+    runs = []
+    for penalty in (0.0, 0.3):
+        env = GapBehaviourEnv(worlds=[w], contact_penalty=penalty)
+        env.reset(seed=1, options={"pose": pose})
+        runs.append(np.array([(env.step([1.0, 0.0])[1], env.sim.touched) for _ in range(60)]))
+    (paper, touched), (penalised, touched2) = runs[0].T, runs[1].T
+    assert np.array_equal(touched, touched2) and 0 < touched.sum() < len(touched)
+    np.testing.assert_allclose(paper - penalised, 0.3 * touched)
+
+
 def test_footprint_corners_match_rotation():
     pose = np.array([[1.0, 2.0, np.pi / 2]])
     c = robot.footprint_corners(pose)[0]
