@@ -4,12 +4,16 @@ the traction the skid-steer moment predicts. Each test also runs the legacy mode
 where that model fails it, so the test shows it can fail."""
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from gapperc import robot
-from gapperc.sim.model import CAPSULE_X_M
+from gapperc.sim.model import CAPSULE_X_M, RobotParams
 from gapperc.sim.physics import PHYSICS_PRESETS, RobotSim
+from gapperc.world import world_set
 from helpers import box_world
 
 WALL_X = 0.0
@@ -191,3 +195,37 @@ def test_the_contact_log_counts_what_a_drive_into_a_wall_did():
     assert 0.7 * traction < wall.peak_force_n < 2.5 * traction and wall.mean_slip > 0.1
     assert free.contact_s == 0 and free.wedged_s == 0 and free.peak_force_n == 0 and free.clean
     assert free.mean_slip < 0.05
+
+
+def test_a_belt_limited_to_its_motor_cannot_power_a_rolled_jam():
+    """The state of a `val` episode in which a policy's approach jams the hull across the jambs of a
+    threshold door (tests/data/rolled_jam.json; tools/record_sim_state.py made it), then 4 s at full
+    forward command. With unlimited belt servos (today's default) a belt turn jammed on the jamb
+    drives the world's force on the hull past 20 kN and holds it there; with each servo limited to
+    its track's motor (motor_force × sprocket radius) it never gives more than that torque, and the
+    force the world holds the hull with stays under 20 kN."""
+    state = json.loads((Path(__file__).parent / "data" / "rolled_jam.json").read_text())
+    world = world_set(state["worlds"])[state["world_index"]]
+    cap = RobotParams().motor_force * robot.SPROCKET_RADIUS_M
+    for limit in (None, cap):
+        sim = RobotSim(world, RobotParams(belt_torque_limit=limit))
+        sim.reset((0.0, 0.0, 0.0))
+        sim.restore(state)
+        totals, belts = [], []
+        for _ in range(40):
+            sim.step(1.0, 0.0)
+            totals.append(sim.contact_report()[1])
+            belts.append(np.abs(sim.data.actuator_force[3:7]).max())
+        steady = float(np.median(totals[-20:]))
+        if limit is None:
+            assert steady > 20_000 and max(belts) > 10 * cap
+        else:
+            assert steady < 20_000 and max(belts) <= cap * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("limit", [0.0, -5.0, float("nan"), float("inf")])
+def test_a_belt_torque_limit_is_a_finite_positive_torque(limit):
+    from gapperc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="belt_torque_limit must be a finite torque > 0 or None"):
+        RobotParams(belt_torque_limit=limit)

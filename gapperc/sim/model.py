@@ -50,6 +50,12 @@ class RobotParams:
     belt_gain: float = 500.0
     """Velocity servo gain of each belt turn (a sprocket's roller), N m s/rad: the belt keeps its speed
     against what it drags (a 60 N m drag slows its surface by 2.4 cm/s)."""
+    belt_torque_limit: float | None = None
+    """Most torque each belt turn's servo gives, N m (None: unlimited, what it drags limited only by
+    the contact's friction). The track's own motor could give at most ``motor_force`` × the 0.20 m
+    sprocket radius, 120 N m; unlimited, a belt turn jammed against a jamb can drive the jam's force
+    past 100 kN (docs/experiments.md, "a rolled jam holds 110 kN"). None stays the default until the
+    figures are measured again under the limit."""
     contact_traction: bool = True
     """Traction, lateral grip and turning resistance from each track's normal load (False: the fixed
     limits below, the model the figures before 2026-12-20 were measured under)."""
@@ -117,6 +123,9 @@ class RobotParams:
         for f in ("mu_long", "mu_lat", "track_length", "turn_scale", "slip_speed", "motor_force", "impratio"):
             if not getattr(self, f) > 0:
                 raise ConfigError(f"physics {f} must be > 0, got {getattr(self, f)}")
+        if self.belt_torque_limit is not None and not 0 < self.belt_torque_limit < float("inf"):
+            raise ConfigError(f"physics belt_torque_limit must be a finite torque > 0 or None, "
+                              f"got {self.belt_torque_limit}")
 
 
 LEGACY = RobotParams(hull="box", contact_traction=False, impratio=1.0, cone="pyramidal",
@@ -250,12 +259,15 @@ def _hull(p: RobotParams) -> str:
 
 
 def _belt_servos(p: RobotParams) -> str:
-    """MJCF velocity servos of the belt turns (:data:`BELTS`). Unlimited: the drive holds a belt's
-    speed (what it drags is limited by the contact's friction), and a clamped servo would leave the
-    implicit integrator's damping and chatter."""
+    """MJCF velocity servos of the belt turns (:data:`BELTS`), their torque limited to
+    ``belt_torque_limit`` when it is set (``forcerange``: the control stays unclamped, so the
+    implicit integrator keeps the servo's damping)."""
     if p.hull == "box":
         return ""
-    return "".join(f'<velocity name="{b}" joint="{b}" kv="{p.belt_gain:g}" ctrllimited="false"/>' for b in BELTS)
+    t = p.belt_torque_limit
+    limit = "" if t is None else f' forcelimited="true" forcerange="{-t:g} {t:g}"'
+    return "".join(f'<velocity name="{b}" joint="{b}" kv="{p.belt_gain:g}" ctrllimited="false"{limit}/>'
+                   for b in BELTS)
 
 
 def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:

@@ -153,6 +153,24 @@ class RobotSim:
         self.time = 0.0
         self._prev = self.pose6()
 
+    def snapshot(self) -> dict:
+        """The state a later :meth:`restore` starts from (JSON-ready lists): MuJoCo's positions and
+        velocities, the drive's filtered command and the tracks' measured load."""
+        return {"qpos": self.data.qpos.tolist(), "qvel": self.data.qvel.tolist(), "ref": self.ref.tolist(),
+                "track_load": self.track_loads().tolist()}
+
+    def restore(self, state: dict) -> None:
+        """Continue from a :meth:`snapshot` (of a sim of the same world and hull)."""
+        if len(state["qpos"]) != self.model.nq or len(state["qvel"]) != self.model.nv:
+            raise ValueError(f"a snapshot of {len(state['qpos'])} positions does not fit this model's {self.model.nq}")
+        self.data.qpos[:], self.data.qvel[:] = state["qpos"], state["qvel"]
+        self.ref = np.asarray(state["ref"], float)
+        self._load_mean = np.asarray(state["track_load"], float)
+        mujoco.mj_forward(self.model, self.data)
+        self.touched = self.diverged = False
+        self._pose = None
+        self._prev = self.pose6()
+
     def step(self, v: float, w: float) -> None:
         """Advance 0.1 s with the commands filtered (lag, acceleration and speed limits, noise)."""
         d = self.drive
