@@ -100,6 +100,7 @@ class Physics(str, Enum):
     heavy = "heavy"
     box_hull = "box-hull"
     legacy = "legacy"
+    belt_limited = "belt-limited"
 
 
 class Drive(str, Enum):

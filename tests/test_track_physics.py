@@ -202,13 +202,13 @@ def test_a_belt_limited_to_its_motor_cannot_power_a_rolled_jam():
     threshold door (tests/data/rolled_jam.json; tools/record_sim_state.py made it), then 4 s at full
     forward command. With unlimited belt servos (today's default) a belt turn jammed on the jamb
     drives the world's force on the hull past 20 kN and holds it there; with each servo limited to
-    its track's motor (motor_force × sprocket radius) it never gives more than that torque, and the
-    force the world holds the hull with stays under 20 kN."""
+    its track's motor (motor_force × sprocket radius: the ``belt-limited`` physics) it never gives more
+    than that torque, and the force the world holds the hull with stays under 20 kN."""
     state = json.loads((Path(__file__).parent / "data" / "rolled_jam.json").read_text())
     world = world_set(state["worlds"])[state["world_index"]]
     cap = RobotParams().motor_force * robot.SPROCKET_RADIUS_M
-    for limit in (None, cap):
-        sim = RobotSim(world, RobotParams(belt_torque_limit=limit))
+    for limit, physics in ((None, "nominal"), (cap, "belt-limited")):
+        sim = RobotSim(world, PHYSICS_PRESETS[physics])
         sim.reset((0.0, 0.0, 0.0))
         sim.restore(state)
         totals, belts = [], []

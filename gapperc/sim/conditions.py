@@ -54,7 +54,8 @@ class Condition:
     physics: str = "nominal"
     """Robot physics: as modelled (traction from the contact, track modules and hubs), worn tracks, a
     slippery floor, a heavy high payload, box-hull (as modelled with a smooth box for a hull: the
-    figures of 2026-12-20 and 21), or legacy (the fixed-traction model of every figure before 2026-12-20)."""
+    figures of 2026-12-20 and 21), legacy (the fixed-traction model of every figure before 2026-12-20),
+    or belt-limited (as modelled, each belt servo limited to its motor's torque: the fix, not yet the default)."""
     drive: str = "nominal"
     """Command path: as modelled, 0.5 s lag and half the acceleration, 10 % noise."""
     noise: str = "default"
