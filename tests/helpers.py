@@ -42,6 +42,15 @@ def box_world(boxes, half: float = 8.0, reflectivity: float = 0.5):
     return assemble("boxes", parts, meta)
 
 
+def facing_the_wall_beside(world, before_m: float = 1.2, aside_m: float = 1.0) -> tuple[float, float, float]:
+    """A pose (x, y, yaw) ``before_m`` m before the gap's entrance marker along its approach and
+    ``aside_m`` m to its left, facing along the approach: driven straight, the robot meets the wall
+    beside the opening."""
+    m2, approach = np.asarray(world.meta.markers[1])[:2], np.asarray(world.meta.approach)[:2]
+    xy = m2 - before_m * approach + aside_m * np.array([-approach[1], approach[0]])
+    return (*xy, float(np.arctan2(approach[1], approach[0])))
+
+
 def sensor_frames(times, trajectory, sensor):
     """Reference (numpy, rotation matrices) for the compiled kernels: rotations (n, 3, 3) and origins
     (n, 3) of the ``velodyne`` frame in ``map`` at ``times`` (n,)."""

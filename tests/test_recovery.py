@@ -11,7 +11,7 @@ from gapperc.errors import ConfigError
 from gapperc.sim.envs import GapBehaviourEnv
 from gapperc.sim.physics import DRIVE_PRESETS, RobotSim
 from gapperc.sim.recovery import Recovery, RecoveryConfig, WithRecovery, recovery_preset
-from helpers import box_world
+from helpers import box_world, facing_the_wall_beside
 from test_track_physics import WALL_X, gap_world
 
 
@@ -168,10 +168,7 @@ def test_in_the_training_env_a_back_off_is_one_step_with_the_rewards_it_drove(sm
     same pose at the same step count, and its rewards over those steps sum to the one step's."""
     cfg = RecoveryConfig(max_tries=1)
     w = smoke_worlds[0]
-    m2, approach = np.asarray(w.meta.markers[1])[:2], np.asarray(w.meta.approach)[:2]
-    side = np.array([-approach[1], approach[0]])
-    xy = m2 - 1.2 * approach + 1.0 * side
-    pose = (*xy, float(np.arctan2(approach[1], approach[0])))
+    pose = facing_the_wall_beside(w)
     watched, plain = GapBehaviourEnv([w], recovery=cfg), GapBehaviourEnv([w])
     for env in (watched, plain):
         env.reset(seed=1, options={"world_index": 0, "pose": pose})

@@ -17,7 +17,7 @@ from gapperc.sim.rewards import COEFFS, gap_reward, gap_reward_terms
 from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.sim.vector import make_vector_env
 from gapperc.world import DoorwayConfig, make_doorway
-from helpers import box_world
+from helpers import box_world, facing_the_wall_beside
 
 
 @pytest.mark.parametrize("env_id", ["gapperc/GapBehaviour-v0", "gapperc/BehaviourSelection-v0"])
@@ -232,9 +232,7 @@ def test_a_contact_penalty_is_taken_from_every_step_that_touches_the_world():
     """Full forward from beside the opening into the wall, with and without ``contact_penalty``: the
     rewards differ by the penalty on exactly the steps on which the robot touched the wall."""
     w = make_doorway(DoorwayConfig(width=(0.82, 0.82)), seed=3, door_type="plain")
-    m2, approach = np.asarray(w.meta.markers[1])[:2], np.asarray(w.meta.approach)[:2]
-    xy = m2 - 1.2 * approach + 1.0 * np.array([-approach[1], approach[0]])
-    pose = (*xy, float(np.arctan2(approach[1], approach[0])))
+    pose = facing_the_wall_beside(w)
     runs = []
     for penalty in (0.0, 0.3):
         env = GapBehaviourEnv(worlds=[w], contact_penalty=penalty)

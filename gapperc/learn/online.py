@@ -274,8 +274,8 @@ def make_sampler(cfg: OnlineConfig, worlds, backend: Backend | None = None):
     for name in ("success_bonus", "contact_penalty"):
         if getattr(cfg, name):
             kw[name] = getattr(cfg, name)
-    if recovery_preset(cfg.recovery) is not None:
-        kw["recovery"] = recovery_preset(cfg.recovery)
+    if (recovery := recovery_preset(cfg.recovery)) is not None:
+        kw["recovery"] = recovery
     env_cls = GapBehaviourEnv if cfg.task == "gap" else BehaviourSelectionEnv
     max_steps = cfg.n_steps if cfg.task == "gap" else None
     ray = backend is not None and backend.kind == "ray"

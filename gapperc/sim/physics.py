@@ -147,13 +147,8 @@ class RobotSim:
         x, y, yaw = pose
         q = self.data.qpos
         q[self._qadr:self._qadr + 7] = [x, y, 0.0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-        mujoco.mj_forward(self.model, self.data)
-        self._load_mean = None  # until a step has measured it: see _resting_load
-        self.touched = self.diverged = False
-        self._pose = None
-        self.ref[:] = 0.0
+        self._settle(np.zeros(2), None)  # no load until a step has measured it: see _resting_load
         self.time = 0.0
-        self._prev = self.pose6()
 
     def snapshot(self) -> dict:
         """The state a later :meth:`restore` starts from (JSON-ready lists): MuJoCo's positions and
@@ -164,11 +159,16 @@ class RobotSim:
     def restore(self, state: dict) -> None:
         """Continue from a :meth:`snapshot` (of a sim of the same world and hull)."""
         if len(state["qpos"]) != self.model.nq or len(state["qvel"]) != self.model.nv:
-            raise ValueError(f"a snapshot of {len(state['qpos'])} positions does not fit this model's {self.model.nq}")
+            raise ValueError(f"a snapshot of {len(state['qpos'])} positions and {len(state['qvel'])} velocities "
+                             f"does not fit this model's {self.model.nq} and {self.model.nv}")
         self.data.qpos[:], self.data.qvel[:] = state["qpos"], state["qvel"]
-        self.ref = np.asarray(state["ref"], float)
-        self._load_mean = np.asarray(state["track_load"], float)
+        self._settle(np.asarray(state["ref"], float), np.asarray(state["track_load"], float))
+
+    def _settle(self, ref: np.ndarray, load_mean: np.ndarray | None) -> None:
+        """After MuJoCo's state was set: recompute what follows from it, start the drive's filter at
+        ``ref`` and the tracks' measured load at ``load_mean``."""
         mujoco.mj_forward(self.model, self.data)
+        self.ref, self._load_mean = ref, load_mean
         self.touched = self.diverged = False
         self._pose = None
         self._prev = self.pose6()
