@@ -101,6 +101,7 @@ class Physics(str, Enum):
     box_hull = "box-hull"
     legacy = "legacy"
     belt_limited = "belt-limited"
+    unlimited_belts = "unlimited-belts"
 
 
 class Drive(str, Enum):

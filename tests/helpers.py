@@ -51,6 +51,16 @@ def facing_the_wall_beside(world, before_m: float = 1.2, aside_m: float = 1.0) -
     return (*xy, float(np.arctan2(approach[1], approach[0])))
 
 
+def assert_stopped_at_face(sim, face_x: float) -> None:
+    """The robot, driven along +x at a wall whose entry face is at x = ``face_x``, is at the wall and not
+    through it: its centre before the face, every contact above the floor on the face (less than
+    1 cm into it), and not moving. Its nose may be up: the belts climb a wall they push."""
+    assert face_x - robot.LENGTH_M / 2 - 0.05 < sim.pose2d()[0] < face_x
+    on_wall = [c for c in sim.data.contact[: sim.data.ncon] if c.pos[2] > 0.05]
+    assert on_wall and all(c.pos[0] > face_x - 0.01 and c.dist > -0.01 for c in on_wall)
+    assert abs(sim.robot_state()[0]) < 0.05 and sim.touched
+
+
 def sensor_frames(times, trajectory, sensor):
     """Reference (numpy, rotation matrices) for the compiled kernels: rotations (n, 3, 3) and origins
     (n, 3) of the ``velodyne`` frame in ``map`` at ``times`` (n,)."""

@@ -11,6 +11,7 @@ import trimesh
 
 from gapperc import robot
 from gapperc.sim.physics import RobotSim
+from helpers import assert_stopped_at_face
 
 OPENING = (-0.5, 0.5)
 """The frame's clear opening along y, m; its face at x = 0, 0.2 m deep."""
@@ -51,9 +52,7 @@ def test_a_mesh_frame_stops_the_robot_at_its_post_and_lets_it_through_its_openin
     world, cache = frame_world
     assert len(world.parts) == 1 and world.parts[0].kind == "mesh"
     post = _drive_straight(world, y=0.8)  # the right half of the hull meets the post
-    front = post.pose2d()[0] + robot.LENGTH_M / 2
-    assert -0.03 < front < 0.01, front
-    assert post.touched and abs(post.robot_state()[0]) < 0.05
+    assert_stopped_at_face(post, 0.0)
     through = _drive_straight(world, y=0.0)  # 11 cm a side: the convex hull of the frame would block it
     assert through.pose2d()[0] - robot.LENGTH_M / 2 > 0.3
     assert not through.touched

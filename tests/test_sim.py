@@ -17,7 +17,7 @@ from gapperc.sim.rewards import COEFFS, gap_reward, gap_reward_terms
 from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.sim.vector import make_vector_env
 from gapperc.world import DoorwayConfig, make_doorway
-from helpers import box_world, facing_the_wall_beside
+from helpers import assert_stopped_at_face, box_world, facing_the_wall_beside
 
 
 @pytest.mark.parametrize("env_id", ["gapperc/GapBehaviour-v0", "gapperc/BehaviourSelection-v0"])
@@ -48,9 +48,7 @@ def test_drives_into_wall_and_stops():
     sim.reset((0.0, 0.0, 0.0))
     for _ in range(80):
         sim.step(1.0, 0.0)
-    front = sim.pose2d()[0] + robot.LENGTH_M / 2
-    assert wall_x - 0.05 < front < wall_x + 0.01  # at the wall, not through it
-    assert abs(sim.robot_state()[0]) < 0.05 and sim.touched
+    assert_stopped_at_face(sim, wall_x)
 
 
 def test_pure_yaw_rate_turns_on_the_spot():

@@ -5,13 +5,14 @@ where that model fails it, so the test shows it can fail."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gapperc import robot
-from gapperc.sim.model import CAPSULE_X_M, RobotParams
+from gapperc.sim.model import BELTS, CAPSULE_X_M, RobotParams
 from gapperc.sim.physics import PHYSICS_PRESETS, RobotSim
 from gapperc.world import world_set
 from helpers import box_world
@@ -108,30 +109,35 @@ def wall_force(sim: RobotSim) -> np.ndarray:
 
 
 @pytest.mark.parametrize("physics", ["nominal", "legacy"])
-def test_a_robot_pushing_a_wall_slips_its_tracks_at_the_traction_limit(physics):
-    """Against a wall at full command: the robot stops, each track spins about 1 m/s faster than the
-    ground moves, and its force is the traction μ_long × its load. The belt runs down the wall, so
-    the wall's friction holds part of the weight up (at most μ_wall × the push): load and that
-    friction carry the weight. The legacy box only slides on the wall: the floor carries it all."""
+def test_a_robot_pushing_a_wall_climbs_it_and_slips_its_tracks_at_the_traction_limit(physics):
+    """Against a wall at full command. The belt's front turn runs down the wall, and the wall's
+    friction on it lifts the nose: the robot climbs the wall until it rests on it, nose up, and stops.
+    Each track then spins about 1 m/s faster than the ground moves and pushes with its traction,
+    min(μ_long × its load, motor_force) (the load sensors under the sprockets count the front
+    capsule's contact with the wall: a track pressed on a wall grips it); the wall holds that push,
+    tilted with the hull. The legacy box only slides on the wall: it stays level and the floor
+    carries it all."""
     p = PHYSICS_PRESETS[physics]
     sim = RobotSim(box_world([((1.0, -4, 0), (1.2, 4, 2.5))]), p)
     sim.reset((0.0, 0.0, 0.0))
     drive(sim, 1.0, 0.0, 3.0)
-    loads, walls = [], []
-    for _ in range(20):  # one step's load chatters: means over 2 s
+    loads, walls, forces, pitches = [], [], [], []
+    for _ in range(20):  # one step's load chatters, and each step's traction is the last step's load's: means over 2 s
         sim.step(1.0, 0.0)
         loads.append(sim.track_loads())
         walls.append(wall_force(sim))
-    load, wall = np.mean(loads, axis=0), np.mean(walls, axis=0)
+        forces.append(sim.data.actuator_force[:2].copy())
+        pitches.append(sim.pose6()[4])
+    load, wall, force, pitch = (np.mean(a, axis=0) for a in (loads, walls, forces, pitches))
     weight = 9.81 * float(sim.model.body_subtreemass[sim._base])
     assert sim.robot_state()[0] == pytest.approx(0.0, abs=0.02)
     if physics == "legacy":
-        assert abs(wall[2]) < 0.05 * weight and load.sum() > 0.95 * weight
+        assert abs(wall[2]) < 0.05 * weight and load.sum() > 0.95 * weight and abs(pitch) < 0.01
         return
     assert np.all(sim.track_slip() > 0.9)
-    np.testing.assert_allclose(sim.data.actuator_force[:2], p.mu_long * sim.track_loads(), rtol=0.05)
-    assert 0.1 * weight < wall[2] <= p.wall_friction * -wall[0] * 1.05
-    assert load.sum() + wall[2] == pytest.approx(weight, rel=0.05)
+    assert pitch < -0.1 and np.std(pitches) < 0.005  # nose up, at rest on the wall
+    np.testing.assert_allclose(force, np.minimum(p.mu_long * load, p.motor_force), rtol=0.03)
+    assert -wall[0] == pytest.approx(force.sum() * np.cos(pitch), rel=0.03)
 
 
 @pytest.mark.parametrize("offset", [0.035, 0.005])
@@ -175,9 +181,10 @@ def test_turning_on_the_spot_draws_the_traction_the_skid_steer_moment_predicts(p
 
 
 def test_the_contact_log_counts_what_a_drive_into_a_wall_did():
-    """2 s of open floor, then 3 s pushing a wall at full command: 3 s of contact, nearly all of it
-    wedged, the peak force on the hull about the tracks' traction, and the tracks slipping; the same drive
-    without the wall is clean."""
+    """2 s of open floor, then 3 s pushing a wall at half command: 3 s of contact, part of it wedged
+    (the belts lift the nose up the wall and it drops back, so the hull rocks on the wall), a peak
+    force on the hull of at least the tracks' traction and under 20 kN, and the tracks slipping; the
+    same drive without the wall is clean."""
     from gapperc.sim.contact_log import ContactLog
 
     p = PHYSICS_PRESETS["nominal"]
@@ -191,8 +198,8 @@ def test_the_contact_log_counts_what_a_drive_into_a_wall_did():
             log.record(sim)
     wall, free = logs["wall"].stats(), logs["open"].stats()
     traction = 2 * p.mu_long * 9.81 * float(sim.model.body_subtreemass[sim._base]) / 2
-    assert 2.5 <= wall.contact_s <= 3.5 and wall.wedged_s >= wall.contact_s - 0.5 and not wall.clean
-    assert 0.7 * traction < wall.peak_force_n < 2.5 * traction and wall.mean_slip > 0.1
+    assert 2.5 <= wall.contact_s <= 3.5 and wall.wedged_s >= 0.5 and not wall.clean
+    assert 0.7 * traction < wall.peak_force_n < 20e3 and wall.mean_slip > 0.1
     assert free.contact_s == 0 and free.wedged_s == 0 and free.peak_force_n == 0 and free.clean
     assert free.mean_slip < 0.05
 
@@ -200,14 +207,16 @@ def test_the_contact_log_counts_what_a_drive_into_a_wall_did():
 def test_a_belt_limited_to_its_motor_cannot_power_a_rolled_jam():
     """The state of a `val` episode in which a policy's approach jams the hull across the jambs of a
     threshold door (tests/data/rolled_jam.json; tools/record_sim_state.py made it), then 4 s at full
-    forward command. With unlimited belt servos (today's default) a belt turn jammed on the jamb
-    drives the world's force on the hull past 20 kN and holds it there; with each servo limited to
-    its track's motor (motor_force × sprocket radius: the ``belt-limited`` physics) it never gives more
-    than that torque, and the force the world holds the hull with stays under 20 kN."""
+    forward command. With unlimited belt servos (the ``unlimited-belts`` physics, the default until
+    2026-12-21) a belt turn jammed on the jamb drives the world's force on the hull past 20 kN and
+    holds it there; with each servo limited to its track's motor (motor_force × sprocket radius:
+    nominal) it never gives more than that torque, and the force the world holds the hull with stays
+    under 20 kN."""
     state = json.loads((Path(__file__).parent / "data" / "rolled_jam.json").read_text())
     world = world_set(state["worlds"])[state["world_index"]]
     cap = RobotParams().motor_force * robot.SPROCKET_RADIUS_M
-    for limit, physics in ((None, "nominal"), (cap, "belt-limited")):
+    assert RobotParams().belt_torque_limit == pytest.approx(cap)
+    for limit, physics in ((None, "unlimited-belts"), (cap, "nominal")):
         sim = RobotSim(world, PHYSICS_PRESETS[physics])
         sim.reset((0.0, 0.0, 0.0))
         sim.restore(state)
@@ -229,3 +238,31 @@ def test_a_belt_torque_limit_is_a_finite_positive_torque(limit):
 
     with pytest.raises(ConfigError, match="belt_torque_limit must be a finite torque > 0 or None"):
         RobotParams(belt_torque_limit=limit)
+    if limit != 0:
+        with pytest.raises(ConfigError, match="belt_armature must be a finite inertia >= 0"):
+            RobotParams(belt_armature=limit)
+
+
+@pytest.mark.parametrize("armature", [5.0, 0.0])
+def test_a_torque_limited_belt_turns_at_its_track_speed_without_chatter(armature):
+    """Driving at 0.5 m/s on open floor, nothing touching the belts: at every physics step each belt
+    turn runs at the track's speed / sprocket radius, within 1 %. Without the drive train's inertia
+    (armature 0) the limited servo leaves MuJoCo's implicit damping whenever it saturates and swings
+    the bare roller by 120 N m × 0.01 s / 0.036 kg m² = 33 rad/s a step."""
+    import mujoco
+
+    sim = RobotSim(box_world([]), replace(PHYSICS_PRESETS["nominal"], belt_armature=armature))
+    sim.reset((0.0, 0.0, 0.0))
+    drive(sim, 0.5, 0.0, 2.0)
+    belts = [sim.model.jnt_dofadr[sim.model.joint(b).id] for b in BELTS]
+    speeds = []
+    for _ in range(20):
+        mujoco.mj_step(sim.model, sim.data)
+        speeds.append(sim.data.qvel[belts].copy())
+    target = sim.data.ctrl[3:7]
+    assert target == pytest.approx(0.5 / robot.SPROCKET_RADIUS_M, rel=0.01)
+    err = np.abs(np.array(speeds) - target).max()
+    if armature == 0:
+        assert err > 10
+    else:
+        assert err < 0.01 * target.max()

@@ -55,7 +55,8 @@ class Condition:
     """Robot physics: as modelled (traction from the contact, track modules and hubs), worn tracks, a
     slippery floor, a heavy high payload, box-hull (as modelled with a smooth box for a hull: the
     figures of 2026-12-20 and 21), legacy (the fixed-traction model of every figure before 2026-12-20),
-    or belt-limited (as modelled, each belt servo limited to its motor's torque: the fix, not yet the default)."""
+    unlimited-belts (as modelled but with belt servos of unlimited torque: every figure until
+    2026-12-21's belt fix), or belt-limited (the fix's name before it became nominal: nominal)."""
     drive: str = "nominal"
     """Command path: as modelled, 0.5 s lag and half the acceleration, 10 % noise."""
     noise: str = "default"

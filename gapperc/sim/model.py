@@ -50,12 +50,16 @@ class RobotParams:
     belt_gain: float = 500.0
     """Velocity servo gain of each belt turn (a sprocket's roller), N m s/rad: the belt keeps its speed
     against what it drags (a 60 N m drag slows its surface by 2.4 cm/s)."""
-    belt_torque_limit: float | None = None
-    """Most torque each belt turn's servo gives, N m (None: unlimited, what it drags limited only by
-    the contact's friction). The track's own motor could give at most ``motor_force`` × the 0.20 m
-    sprocket radius, 120 N m; unlimited, a belt turn jammed against a jamb can drive the jam's force
-    past 100 kN (docs/experiments.md, "a rolled jam holds 110 kN"). None stays the default until the
-    figures are measured again under the limit."""
+    belt_torque_limit: float | None = 600.0 * robot.SPROCKET_RADIUS_M
+    """Most torque each belt turn's servo gives, N m: the track's motor, ``motor_force`` × the 0.20 m
+    sprocket radius, 120 N m. None: unlimited, what a belt drags limited only by the contact's friction
+    (the model every figure until the belt fix of 2026-12-21 was measured under): a belt turn jammed against a jamb
+    then drives the jam's force past 100 kN (docs/experiments.md, "a rolled jam holds 110 kN")."""
+    belt_armature: float = 5.0
+    """Inertia each belt turn's hinge adds to its roller, kg m²: the drive train's (motor rotor and
+    gearbox) as the sprocket feels it. It keeps a torque-limited servo stable: saturated, the servo
+    leaves MuJoCo's implicit damping, and on the bare 0.036 kg m² roller one step of 120 N m swings
+    it by 33 rad/s, a chatter of ±33 rad/s (stable for armature > kv × timestep / 2 = 2.5)."""
     contact_traction: bool = True
     """Traction, lateral grip and turning resistance from each track's normal load (False: the fixed
     limits below, the model the figures before 2026-12-20 were measured under)."""
@@ -126,6 +130,8 @@ class RobotParams:
         if self.belt_torque_limit is not None and not 0 < self.belt_torque_limit < float("inf"):
             raise ConfigError(f"physics belt_torque_limit must be a finite torque > 0 or None, "
                               f"got {self.belt_torque_limit}")
+        if not 0 <= self.belt_armature < float("inf"):
+            raise ConfigError(f"physics belt_armature must be a finite inertia >= 0, got {self.belt_armature}")
 
 
 LEGACY = RobotParams(hull="box", contact_traction=False, impratio=1.0, cone="pyramidal",
@@ -237,6 +243,7 @@ def _hull(p: RobotParams) -> str:
               for end, x in (("front", L / 2 - r), ("rear", -L / 2 + r)))])
     R, xs, hub, proud = robot.SPROCKET_RADIUS_M, robot.SPROCKET_X_M, robot.HUB_SIZE_M, robot.HUB_PROTRUSION_M
     face, inner = W / 2 - proud, W / 2 - robot.TRACK_WIDTH_M
+    armature = f' armature="{p.belt_armature:g}"' if p.belt_armature else ""
     zc, yc, hw = _CLEAR_M + R, (face + inner) / 2, (face - inner) / 2
     out = [_geom("hull", "box", p, 0.5 * p.mass, size=f"{L / 2 - _HULL_INSET_M:.4f} {inner:.4f} {(H - r) / 2:.4f}",
                  pos=f"0 0 {r + (H - r) / 2:.4f}")]
@@ -252,7 +259,7 @@ def _hull(p: RobotParams) -> str:
                              pos=f"{sx * xs:.4f} {sy * (face + proud / 2):.4f} {zc:.4f}"))
             name = f"belt_{end}_{side}"
             out.append(f'<body name="{name}" pos="{sx * xs:.4f} {sy * yc:.4f} {zc:.4f}">'
-                       f'<joint name="{name}" type="hinge" axis="0 1 0"/>'
+                       f'<joint name="{name}" type="hinge" axis="0 1 0"{armature}/>'
                        + _geom(name, "cylinder", p, 0.02 * p.mass, size=R, fromto=f"0 {-hw:.4f} 0 0 {hw:.4f} 0")
                        + '</body>')
     return "".join(out)

@@ -54,15 +54,17 @@ PHYSICS_PRESETS = {
     Physics.heavy.value: replace(_NOMINAL, payload_mass=30.0, payload_z=robot.HEIGHT_M + 0.35),
     Physics.box_hull.value: replace(_NOMINAL, hull="box"),
     Physics.legacy.value: LEGACY,
-    Physics.belt_limited.value: replace(_NOMINAL, belt_torque_limit=_NOMINAL.motor_force * robot.SPROCKET_RADIUS_M),
+    Physics.belt_limited.value: _NOMINAL,
+    Physics.unlimited_belts.value: replace(_NOMINAL, belt_torque_limit=None, belt_armature=0.0),
 }
 """The robot's physics: as modelled; worn tracks (60 % of the longitudinal friction, half the
 lateral, a skid-steer moment 1.5 times what that grip gives: 75 % of nominal's, against 60 % of the
 traction); a slippery floor (40 % of both frictions); a heavy payload (30 kg, its centre 0.35 m
 above the hull); box-hull, the contact physics with the smooth box for a hull that the figures of
 2026-12-20 and 21 were measured under; legacy, the fixed-traction model the figures before
-2026-12-20 were measured under; belt-limited, as modelled with each belt servo limited to its track
-motor's torque (120 N m: the fix of the unlimited belts, not yet the default)."""
+2026-12-20 were measured under; unlimited-belts, the belt servos without a torque limit (and without
+the drive train's inertia), the model every figure until the belt fix of 2026-12-21 was measured under;
+belt-limited, the name nominal's belt limit was measured under before it was the default (now nominal)."""
 
 STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""
