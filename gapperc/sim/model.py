@@ -39,6 +39,11 @@ from gapperc.errors import ConfigError
 from gapperc.world.world import World
 
 
+MOTOR_FORCE_N = 600.0
+"""Most force each track's drive can push with, N: ``RobotParams.motor_force``, and through the
+0.20 m sprocket the belt turns' torque limit."""
+
+
 @dataclass(frozen=True)
 class RobotParams:
     """Every physical parameter of the robot model, documented in one place."""
@@ -50,7 +55,7 @@ class RobotParams:
     belt_gain: float = 500.0
     """Velocity servo gain of each belt turn (a sprocket's roller), N m s/rad: the belt keeps its speed
     against what it drags (a 60 N m drag slows its surface by 2.4 cm/s)."""
-    belt_torque_limit: float | None = 600.0 * robot.SPROCKET_RADIUS_M
+    belt_torque_limit: float | None = MOTOR_FORCE_N * robot.SPROCKET_RADIUS_M
     """Most torque each belt turn's servo gives, N m: the track's motor, ``motor_force`` × the 0.20 m
     sprocket radius, 120 N m. None: unlimited, what a belt drags limited only by the contact's friction
     (the model every figure until the belt fix of 2026-12-21 was measured under): a belt turn jammed against a jamb
@@ -74,7 +79,7 @@ class RobotParams:
     slip_speed: float = 0.03
     """Slip speed at which a track's traction (and the lateral grip) saturates, m/s: the slip model,
     traction = μ × load × min(1, slip / slip_speed)."""
-    motor_force: float = 600.0
+    motor_force: float = MOTOR_FORCE_N
     """Most force each track's drive can push with, N (on a good floor the ground limits it first)."""
     impratio: float = 50.0
     """MuJoCo's frictional-to-normal impedance ratio: high keeps a wedged hull from creeping."""
@@ -267,8 +272,8 @@ def _hull(p: RobotParams) -> str:
 
 def _belt_servos(p: RobotParams) -> str:
     """MJCF velocity servos of the belt turns (:data:`BELTS`), their torque limited to
-    ``belt_torque_limit`` when it is set (``forcerange``: the control stays unclamped, so the
-    implicit integrator keeps the servo's damping)."""
+    ``belt_torque_limit`` when it is set (``forcerange``; a saturated servo leaves the implicit
+    integrator's damping, and ``belt_armature`` keeps it from chattering then)."""
     if p.hull == "box":
         return ""
     t = p.belt_torque_limit
