@@ -51,14 +51,21 @@ def facing_the_wall_beside(world, before_m: float = 1.2, aside_m: float = 1.0) -
     return (*xy, float(np.arctan2(approach[1], approach[0])))
 
 
-def assert_stopped_at_face(sim, face_x: float) -> None:
-    """The robot, driven along +x at a wall whose entry face is at x = ``face_x``, is at the wall and not
-    through it: its centre before the face, every contact above the floor on the face (less than
-    1 cm into it), and not moving. Its nose may be up: the belts climb a wall they push."""
-    assert face_x - robot.LENGTH_M / 2 - 0.05 < sim.pose2d()[0] < face_x
-    on_wall = [c for c in sim.data.contact[: sim.data.ncon] if c.pos[2] > 0.05]
-    assert on_wall and all(c.pos[0] > face_x - 0.01 and c.dist > -0.01 for c in on_wall)
-    assert abs(sim.robot_state()[0]) < 0.05 and sim.touched
+def assert_stopped_at_face(sim, face_x: float, command: tuple[float, float]) -> None:
+    """The robot, driven along +x with ``command`` at a wall whose entry face is at x = ``face_x``,
+    is at the wall and not through it: for 2 s more of the same command its centre stays before the
+    face, every contact above the floor lies on the face (less than 1 cm into it), it touches the
+    wall, and it does not move. Its nose may be up (the belts climb a wall they push) and it may hop
+    on the wall, so a step's end need not find it touching."""
+    on_wall, speeds, touched = [], [], 0
+    for _ in range(20):
+        sim.step(*command)
+        assert face_x - robot.LENGTH_M / 2 - 0.05 < sim.pose2d()[0] < face_x
+        on_wall += [(float(c.pos[0]), float(c.dist)) for c in sim.data.contact[: sim.data.ncon] if c.pos[2] > 0.05]
+        speeds.append(sim.robot_state()[0])
+        touched += sim.touched
+    assert on_wall and all(x > face_x - 0.01 and dist > -0.01 for x, dist in on_wall)
+    assert abs(np.mean(speeds)) < 0.02 and touched >= 15
 
 
 def sensor_frames(times, trajectory, sensor):

@@ -52,7 +52,7 @@ def test_a_mesh_frame_stops_the_robot_at_its_post_and_lets_it_through_its_openin
     world, cache = frame_world
     assert len(world.parts) == 1 and world.parts[0].kind == "mesh"
     post = _drive_straight(world, y=0.8)  # the right half of the hull meets the post
-    assert_stopped_at_face(post, 0.0)
+    assert_stopped_at_face(post, 0.0, (0.5, 0.0))
     through = _drive_straight(world, y=0.0)  # 11 cm a side: the convex hull of the frame would block it
     assert through.pose2d()[0] - robot.LENGTH_M / 2 > 0.3
     assert not through.touched

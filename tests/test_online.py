@@ -247,6 +247,9 @@ def test_online_bad_input_is_one_line(tiny_policy, tiny_config, tmp_path):
 
 @pytest.mark.slow
 def test_short_run_on_an_easy_doorway_beats_the_untrained_policy(tmp_path):
+    """20 iterations on one wide doorway, at the trainer's learning rate, raise the mean episode
+    return by over 10. The run is seeded (seed 0), so this is one fixed run; in this budget 3 of the
+    seeds 0-3 clear the margin (seed 0 by 20), and at 3e-3 (this test's rate until 2026-12-22) none does."""
     from gapperc.learn.online import claim_run, train_online
     from gapperc.world import DoorwayConfig, make_doorway, save_world_set
 
@@ -254,7 +257,7 @@ def test_short_run_on_an_easy_doorway_beats_the_untrained_policy(tmp_path):
     save_world_set([easy], tmp_path / "easy", info={"name": "easy"})
     cfg = _tiny(tmp_path, worlds=str(tmp_path / "easy"), eval_worlds=str(tmp_path / "easy"),
                 test_worlds=str(tmp_path / "easy"), envs=4, n_steps=180,
-                minibatch=180, epochs=8, lr=3e-3, steps=4 * 180 * 20, threads=2)
+                minibatch=180, epochs=8, steps=4 * 180 * 20, threads=2)
     claim_run(tmp_path / "p", resume=False, overwrite=False)
     train_online(cfg, tmp_path / "p")
     hist = [json.loads(line) for line in (tmp_path / "p.run" / "history.jsonl").read_text().splitlines()]

@@ -48,7 +48,7 @@ def test_drives_into_wall_and_stops():
     sim.reset((0.0, 0.0, 0.0))
     for _ in range(80):
         sim.step(1.0, 0.0)
-    assert_stopped_at_face(sim, wall_x)
+    assert_stopped_at_face(sim, wall_x, (1.0, 0.0))
 
 
 def test_pure_yaw_rate_turns_on_the_spot():

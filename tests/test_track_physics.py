@@ -109,35 +109,82 @@ def wall_force(sim: RobotSim) -> np.ndarray:
 
 
 @pytest.mark.parametrize("physics", ["nominal", "legacy"])
-def test_a_robot_pushing_a_wall_climbs_it_and_slips_its_tracks_at_the_traction_limit(physics):
+def test_a_robot_pushing_a_wall_climbs_it_and_slips_its_tracks_at_the_traction_limit(physics, monkeypatch):
     """Against a wall at full command. The belt's front turn runs down the wall, and the wall's
-    friction on it lifts the nose: the robot climbs the wall until it rests on it, nose up, and stops.
-    Each track then spins about 1 m/s faster than the ground moves and pushes with its traction,
-    min(μ_long × its load, motor_force) (the load sensors under the sprockets count the front
-    capsule's contact with the wall: a track pressed on a wall grips it); the wall holds that push,
-    tilted with the hull. The legacy box only slides on the wall: it stays level and the floor
-    carries it all."""
+    friction on it lifts the nose: the robot climbs the wall until it leans on it, nose up, and stays,
+    hopping on it (it touches the wall at about one physics step in nine). Each track spins about 1 m/s
+    faster than the ground moves and pushes with its traction, min(μ_long × its load, motor_force),
+    its load the floor's alone; over the physics steps the wall holds that push, tilted with the hull.
+    The legacy box only slides on the wall: it stays level and the floor carries it all."""
+    import mujoco
+
     p = PHYSICS_PRESETS[physics]
     sim = RobotSim(box_world([((1.0, -4, 0), (1.2, 4, 2.5))]), p)
     sim.reset((0.0, 0.0, 0.0))
     drive(sim, 1.0, 0.0, 3.0)
-    loads, walls, forces, pitches = [], [], [], []
+    walls, step = [], mujoco.mj_step
+
+    def step_noting_the_wall(m, d, nstep=1):
+        for _ in range(nstep):
+            step(m, d)
+            walls.append(wall_force(sim))
+
+    monkeypatch.setattr(mujoco, "mj_step", step_noting_the_wall)
+    loads, forces, pitches, speeds = [], [], [], []
     for _ in range(20):  # one step's load chatters, and each step's traction is the last step's load's: means over 2 s
         sim.step(1.0, 0.0)
         loads.append(sim.track_loads())
-        walls.append(wall_force(sim))
         forces.append(sim.data.actuator_force[:2].copy())
         pitches.append(sim.pose6()[4])
-    load, wall, force, pitch = (np.mean(a, axis=0) for a in (loads, walls, forces, pitches))
+        speeds.append(sim.robot_state()[0])
+    load, wall, force, pitch, speed = (np.mean(a, axis=0) for a in (loads, walls, forces, pitches, speeds))
     weight = 9.81 * float(sim.model.body_subtreemass[sim._base])
-    assert sim.robot_state()[0] == pytest.approx(0.0, abs=0.02)
+    assert len(walls) == 20 * sim._nsub and speed == pytest.approx(0.0, abs=0.02)
     if physics == "legacy":
         assert abs(wall[2]) < 0.05 * weight and load.sum() > 0.95 * weight and abs(pitch) < 0.01
         return
     assert np.all(sim.track_slip() > 0.9)
-    assert pitch < -0.1 and np.std(pitches) < 0.005  # nose up, at rest on the wall
+    assert pitch < -0.1 and np.std(pitches) < 0.03  # nose up on the wall, rocking on it a little
     np.testing.assert_allclose(force, np.minimum(p.mu_long * load, p.motor_force), rtol=0.03)
     assert -wall[0] == pytest.approx(force.sum() * np.cos(pitch), rel=0.03)
+
+
+def ground_loads(sim: RobotSim) -> np.ndarray:
+    """(2,) the normal force of every contact between the robot and the floor, summed over the left
+    (y > 0 in base_link) and the right half of the robot, N: from MuJoCo's contact list."""
+    import mujoco
+
+    out, f = np.zeros(2), np.zeros(6)
+    ours, floor = sim._robot_geom, sim.model.geom("floor").id
+    rot, origin = sim.data.xmat[sim._base].reshape(3, 3), sim.data.xpos[sim._base]
+    for i, c in enumerate(sim.data.contact[: sim.data.ncon]):
+        if floor in (c.geom1, c.geom2) and (ours[c.geom1] or ours[c.geom2]):
+            mujoco.mj_contactForce(sim.model, sim.data, i, f)
+            out[0 if (rot.T @ (c.pos - origin))[1] > 0 else 1] += abs(f[0])
+    return out
+
+
+@pytest.mark.parametrize("physics", ["nominal", "belt-limited"])
+def test_a_wall_pushing_the_nose_up_is_no_load_on_the_tracks(physics):
+    """Nose up on a wall (as in the test above), at every step of 3 s: the load sensors read what the
+    floor's contacts press on each half of the robot, within 1 N, so the traction is μ_long × that.
+    The touch sensors of the ``belt-limited`` model (nominal until 2026-12-22) also count the wall's push on the front
+    capsule, which lies in their volume once the nose is up: they read over twice the floor's load,
+    and the tracks drove with up to the motor's 600 N."""
+    sim = RobotSim(box_world([((1.0, -4, 0), (1.2, 4, 2.5))]), PHYSICS_PRESETS[physics])
+    sim.reset((0.0, 0.0, 0.0))
+    drive(sim, 1.0, 0.0, 3.0)
+    read, true = [], []
+    for _ in range(30):
+        sim.step(1.0, 0.0)
+        read.append(sim._slice.loads(sim._sens))
+        true.append(ground_loads(sim))
+    read, true = np.array(read), np.array(true)
+    assert sim.pose6()[4] < -0.1 and true.sum(axis=1).min() > 100
+    if physics == "belt-limited":
+        assert np.all(read.sum(axis=1) > 2 * true.sum(axis=1))
+        return
+    np.testing.assert_allclose(read, true, atol=1.0)
 
 
 @pytest.mark.parametrize("offset", [0.035, 0.005])

@@ -56,7 +56,8 @@ class Condition:
     slippery floor, a heavy high payload, box-hull (as modelled with a smooth box for a hull: the
     figures of 2026-12-20 and 21), legacy (the fixed-traction model of every figure before 2026-12-20),
     unlimited-belts (as modelled but with belt servos of unlimited torque: every figure until
-    2026-12-21's belt fix), or belt-limited (the fix's name before it became nominal: nominal)."""
+    2026-12-21's belt fix), or belt-limited (the belt fix's model as its figures were measured,
+    2026-12-21: loads read by touch sensors that count a wall's push too)."""
     drive: str = "nominal"
     """Command path: as modelled, 0.5 s lag and half the acceleration, 10 % noise."""
     noise: str = "default"

@@ -20,8 +20,9 @@ torque on the body's yaw the skid-steer turning resistance. The floor contact it
 frictionless (the tracks' rolling is modelled by the servos).
 
 With ``contact_traction`` (the default) the servos' limits follow the ground: before every control
-step :func:`track_limits` turns the normal load MuJoCo reports under each track (a touch sensor
-over each half of the underside: the sprockets' contacts with floor and threshold) into its traction
+step :func:`track_limits` turns the normal load MuJoCo reports under each track (contact sensors
+``load_SIDE_PART``: the contacts with each floor and threshold inside a box over that half of the
+underside) into its traction
 (at most μ_long × load, reached at ``slip_speed`` of slip), the lateral grip (μ_lat × load) and the
 skid-steer moment (μ_lat × load × track length / 4; Wong, *Theory of Ground Vehicles*, ch. 7). A
 lifted robot has no traction. Friction uses an elliptic cone with ``impratio`` 50, so a wedged hull
@@ -68,6 +69,12 @@ class RobotParams:
     contact_traction: bool = True
     """Traction, lateral grip and turning resistance from each track's normal load (False: the fixed
     limits below, the model the figures before 2026-12-20 were measured under)."""
+    ground_load: bool = True
+    """A track's load is the normal force of the ground alone (floor and thresholds, :data:`GROUND`)
+    under its half of the robot. False: MuJoCo touch sensors over each half of the underside, which
+    count any contact there, so that a robot with its nose up a wall took the wall's push for load and
+    drove with up to the motor's traction (the model every figure until 2026-12-22 was measured under:
+    the ``belt-limited`` physics)."""
     mu_long: float = 0.9
     """Longitudinal friction coefficient of a track on the floor: its traction is at most μ_long × its load."""
     mu_lat: float = 0.6
@@ -139,7 +146,7 @@ class RobotParams:
             raise ConfigError(f"physics belt_armature must be a finite inertia >= 0, got {self.belt_armature}")
 
 
-LEGACY = RobotParams(hull="box", contact_traction=False, impratio=1.0, cone="pyramidal",
+LEGACY = RobotParams(hull="box", contact_traction=False, ground_load=False, impratio=1.0, cone="pyramidal",
                      wall_solimp=(0.95, 0.99, 0.001), floor_solref=None, leaf_mass=15.0, leaf_stiffness=15.0,
                      leaf_damping=20.0, leaf_friction=0.0)
 """The first model: a smooth box for a hull, fixed traction whatever the load, 40 N m of turning
@@ -218,6 +225,10 @@ GROUND = ("floor", "threshold")
 """The part kinds the robot stands and drives on; a contact with any other part is touching the world
 (the ``robot_contacts`` sensor counts the robot's contacts, one ``ground_PART`` sensor each those
 with a ground part)."""
+LOAD_SLOTS = 8
+"""Contacts each ``load_SIDE_PART`` sensor reports, the strongest first: a half of the underside has
+2 with a floor or threshold (one end of each capsule; measured on `val`'s threshold doors), more only
+where a track module or belt turn touches it too."""
 BELTS = ("belt_front_left", "belt_rear_left", "belt_front_right", "belt_rear_right")
 """The belt turns of a ``tracks`` hull: bodies, hinges and servos (actuators 3-6), in this order."""
 _CLEAR_M = 0.01
@@ -331,6 +342,11 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     if not any(part.kind == "floor" for part in world.parts):
         ground.append("floor")
     touch = "".join(f'<contact name="ground_{g}" subtree1="base_link" geom2="{g}" data="found"/>' for g in ground)
+    if p.ground_load:
+        load = "".join(f'<contact name="load_{side}_{g}" site="load_{side}" geom2="{g}" num="{LOAD_SLOTS}" '
+                       'data="force" reduce="maxforce"/>' for side in ("left", "right") for g in ground)
+    else:
+        load = '<touch name="load_left" site="load_left"/>\n    <touch name="load_right" site="load_right"/>'
     L, W, r = robot.LENGTH_M, robot.WIDTH_M, 0.10
     return f"""<mujoco model="gapperc_{world.name}">
   <compiler angle="radian"/>
@@ -363,8 +379,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     {_belt_servos(p)}
   </actuator>
   <sensor>
-    <touch name="load_left" site="load_left"/>
-    <touch name="load_right" site="load_right"/>
+    {load}
     <contact name="robot_contacts" subtree1="base_link" data="found"/>{touch}
   </sensor>
 </mujoco>

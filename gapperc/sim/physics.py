@@ -52,10 +52,10 @@ PHYSICS_PRESETS = {
                                 turn_scale=1.5),
     Physics.slippery.value: replace(_NOMINAL, mu_long=0.4 * _NOMINAL.mu_long, mu_lat=0.4 * _NOMINAL.mu_lat),
     Physics.heavy.value: replace(_NOMINAL, payload_mass=30.0, payload_z=robot.HEIGHT_M + 0.35),
-    Physics.box_hull.value: replace(_NOMINAL, hull="box"),
+    Physics.box_hull.value: replace(_NOMINAL, hull="box", ground_load=False),
     Physics.legacy.value: LEGACY,
-    Physics.belt_limited.value: _NOMINAL,
-    Physics.unlimited_belts.value: replace(_NOMINAL, belt_torque_limit=None, belt_armature=0.0),
+    Physics.belt_limited.value: replace(_NOMINAL, ground_load=False),
+    Physics.unlimited_belts.value: replace(_NOMINAL, belt_torque_limit=None, belt_armature=0.0, ground_load=False),
 }
 """The robot's physics: as modelled; worn tracks (60 % of the longitudinal friction, half the
 lateral, a skid-steer moment 1.5 times what that grip gives: 75 % of nominal's, against 60 % of the
@@ -64,7 +64,9 @@ above the hull); box-hull, the contact physics with the smooth box for a hull th
 2026-12-20 and 21 were measured under; legacy, the fixed-traction model the figures before
 2026-12-20 were measured under; unlimited-belts, the belt servos without a torque limit (and without
 the drive train's inertia), the model every figure until the belt fix of 2026-12-21 was measured under;
-belt-limited, the name nominal's belt limit was measured under before it was the default (now nominal)."""
+belt-limited, the belt fix as its figures were measured on 2026-12-21 (nominal until 2026-12-22: each
+track's load read by touch sensors that also counted a wall's push on the underside,
+``RobotParams.ground_load``). Each preset of an old model builds that model's MJCF byte for byte."""
 
 STATE_CLIP = np.array([2.0, np.pi, np.pi, np.pi, 3.0, 3.0, 3.0], np.float32)
 """Clip of the robot state rs_t: [v_x, roll, pitch, yaw, v_roll, v_pitch, v_yaw]."""
@@ -88,11 +90,35 @@ _BAD_STATE = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWAR
 """MuJoCo's warnings that it found the state not finite (or huge) and reset it."""
 
 
-def _touches(sensors) -> bool:
-    """Whether ``sensors`` (RobotSim's slice of sensordata: load_left, load_right, robot_contacts,
-    ground_*; one physics step's or a sum over several) show a contact with anything but the floor
-    and thresholds: the robot's contacts less those with the ground."""
-    return bool(sensors[2] > sensors[3:].sum())
+class _SensorSlice:
+    """Where RobotSim's sensors lie in its slice of sensordata (the load sensors, ``robot_contacts``,
+    ``ground_*``; :func:`gapperc.sim.model.build_mjcf`), and what a reading of it (one physics step's
+    or a sum over several) says."""
+
+    def __init__(self, model: mujoco.MjModel):
+        names = [model.sensor(i).name for i in range(model.nsensor)]
+        adr, dim = model.sensor_adr, model.sensor_dim
+        self.start = min(int(adr[i]) for i, n in enumerate(names) if n.startswith("load_"))
+        self.size = model.nsensordata - self.start
+
+        def at(i: int) -> list[int]:  # a touch sensor's one value, or each contact's normal force (3 per slot)
+            a = int(adr[i]) - self.start
+            return [a] if dim[i] == 1 else list(range(a, a + int(dim[i]), 3))
+
+        self.left, self.right = (np.array([k for i, n in enumerate(names)
+                                           if n == f"load_{side}" or n.startswith(f"load_{side}_") for k in at(i)])
+                                 for side in ("left", "right"))
+        self.contacts = int(adr[names.index("robot_contacts")]) - self.start
+        self.ground = np.array([int(adr[i]) - self.start for i, n in enumerate(names) if n.startswith("ground_")])
+
+    def loads(self, reading: np.ndarray) -> np.ndarray:
+        """(2,) the normal force under the left and right track, N (summed as ``reading`` is)."""
+        return np.array([np.abs(reading[self.left]).sum(), np.abs(reading[self.right]).sum()])
+
+    def touches(self, reading: np.ndarray) -> bool:
+        """Whether the robot touched anything but the floor and thresholds: its contacts less those
+        with the ground (summed over steps, positive exactly when one step had any)."""
+        return bool(reading[self.contacts] > reading[self.ground].sum())
 
 
 class RobotSim:
@@ -111,17 +137,14 @@ class RobotSim:
         self.data = mujoco.MjData(self.model)
         jid = self.model.joint("root").id
         self._qadr, self._dadr = self.model.jnt_qposadr[jid], self.model.jnt_dofadr[jid]
-        self._load = self.model.sensor_adr[self.model.sensor("load_left").id]
         self._base = self.model.body("base_link").id
         self._belts = params.hull == "tracks"
         # the robot's geoms: those of base_link and of its belt turns (bodies rooted at base_link)
         self._robot_geom = self.model.body_rootid[self.model.geom_bodyid] == self._base
         self._geoms_of: dict[tuple[str, ...], frozenset[int]] = {}
-        # load_left, load_right, robot_contacts, ground_*: one slice of sensordata, summed per physics step
-        self._nsens = self.model.nsensordata - self._load
-        assert self.model.sensor_adr[self.model.sensor("robot_contacts").id] == self._load + 2
+        self._slice = _SensorSlice(self.model)
         # views into MjModel and MjData, made once: each attribute access of the bindings builds a new array
-        self._sens = self.data.sensordata[self._load:self._load + self._nsens]
+        self._sens = self.data.sensordata[self._slice.start:self._slice.start + self._slice.size]
         self._qpos = self.data.qpos[self._qadr:self._qadr + 7]
         self._warnings = self.data.warning.number
         self._forcerange = self.model.actuator_forcerange[:3]
@@ -195,7 +218,7 @@ class RobotSim:
             self._load_mean = self._step_measuring_load()
         else:
             mujoco.mj_step(self.model, self.data, nstep=self._nsub)
-            self.touched = _touches(self._sens)
+            self.touched = self._slice.touches(self._sens)
         self.time += CONTROL_DT
         self._pose = None
         if not self.diverged:
@@ -205,11 +228,11 @@ class RobotSim:
 
     def track_loads(self) -> np.ndarray:
         """(2,) the ground's normal force on the left and right track, N, averaged over the last control
-        step (MuJoCo's ``load_left`` and ``load_right`` touch sensors under the sprockets: a sliding
-        contact's force chatters from one physics step to the next, its mean does not). The legacy
-        model, which does not use it, reads the sensors at the last physics step."""
+        step (MuJoCo's load sensors under each half of the robot, :class:`RobotParams`'s ``ground_load``:
+        a sliding contact's force chatters from one physics step to the next, its mean does not). The
+        legacy model, which does not use it, reads the sensors at the last physics step."""
         if not self.params.contact_traction:
-            return self._sens[:2].copy()
+            return self._slice.loads(self._sens)
         if self._load_mean is None:
             return self._resting_load()
         return self._load_mean.copy()
@@ -218,20 +241,19 @@ class RobotSim:
         """Before the first step: the weight, shared, if anything is under the tracks now, else
         nothing (a first solve from rest reports only part of the weight)."""
         mujoco.mj_forward(self.model, self.data)
-        touching = self._sens[:2].sum() > 0
+        touching = self._slice.loads(self._sens).sum() > 0
         return self._static_load.copy() if touching else np.zeros(2)
 
     def _step_measuring_load(self) -> np.ndarray:
-        """One control step of physics steps; the mean of the two load sensors over them, N. Notes in
-        :attr:`touched` whether the robot touched the world at any of them: the robot's contacts less
-        those with the ground, summed over the steps, are positive exactly when one step had any."""
+        """One control step of physics steps; the mean load under each track over them, N. Notes in
+        :attr:`touched` whether the robot touched the world at any of them."""
         m, d, sens = self.model, self.data, self._sens
         total = np.zeros(len(sens))
         for _ in range(self._nsub):
             mujoco.mj_step(m, d)
             total += sens
-        self.touched = _touches(total)
-        return total[:2] / self._nsub
+        self.touched = self._slice.touches(total)
+        return self._slice.loads(total) / self._nsub
 
     def _apply_limits(self, load) -> None:
         """The tracks' force ranges, servo gains and the yaw friction for ``load`` (2,), N."""
