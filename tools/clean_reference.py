@@ -13,8 +13,7 @@ import numpy as np
 
 from gapperc.files import write_text
 from gapperc.grid import GAP_EXIT
-from gapperc.learn.policy_eval import derived_seed
-from gapperc.sim.contact_log import ContactLog
+from gapperc.learn.policy_eval import play_episode
 from gapperc.sim.envs import GapBehaviourEnv
 from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.world import world_set
@@ -29,24 +28,18 @@ def main() -> None:
     args = ap.parse_args()
     worlds = world_set(args.worlds)
     env = GapBehaviourEnv(worlds=worlds)
-    success, clean, contact = [], [], []
-    for e in range(args.episodes):
-        env.reset(seed=derived_seed(args.seed, e), options={"world_index": e % len(worlds)})
-        log, done, info = ContactLog(), False, {}
-        while not done:
-            exit_xy = np.asarray(env.world.meta.markers[GAP_EXIT])[:2]
-            _, _, term, trunc, info = env.step(scripted_gap(None, Context(env.world, env.sim.pose2d(), exit_xy)))
-            log.record(env.sim)
-            done = term or trunc
-        stats = log.stats()
-        success.append(info["success"])
-        clean.append(info["success"] and stats.clean)
-        contact.append(stats.contact_s)
-    ok = sum(success)
+
+    def scripted(obs):
+        exit_xy = np.asarray(env.world.meta.markers[GAP_EXIT])[:2]
+        return scripted_gap(None, Context(env.world, env.sim.pose2d(), exit_xy))
+
+    results = [play_episode(scripted, env, e, args.seed) for e in range(args.episodes)]
+    ok = sum(r.success for r in results)
+    clean = sum(r.clean for r in results)
     line = json.dumps({"worlds": args.worlds, "episodes": args.episodes, "seed": args.seed,
-                       "success_rate": ok / args.episodes, "clean_success_rate": sum(clean) / args.episodes,
-                       "clean_share_of_successes": sum(clean) / ok if ok else None,
-                       "mean_contact_s": float(np.mean(contact))})
+                       "success_rate": ok / args.episodes, "clean_success_rate": clean / args.episodes,
+                       "clean_share_of_successes": clean / ok if ok else None,
+                       "mean_contact_s": float(np.mean([r.contact_s for r in results]))})
     print(line)
     if args.out:
         write_text(args.out, line + "\n")

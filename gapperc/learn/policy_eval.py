@@ -7,7 +7,7 @@ the wall); for a selector, ``BehaviourSelection-v0``'s (world m4 reached with th
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -90,26 +90,38 @@ def make_env(kind: str, worlds, grid_source: str, *, gap_policy=None, stack: str
 
 def run_episode(net, env, episode: int, seed: int, sampled: bool = False,
                 recovery: RecoveryConfig | None = None) -> EpisodeResult:
-    """One episode of ``net`` in ``env`` on world ``episode % len(env.worlds)``: deterministic
-    actions, or with ``sampled`` actions drawn from the policy with a generator seeded by the
-    episode's seed (the same seed, the same draws). A gap policy's actions pass through
-    ``recovery``'s watchdog (:mod:`gapperc.sim.recovery`) when one is given (a selector's env has
-    its own over its gap behaviour: :func:`make_env`)."""
+    """One episode of ``net`` in ``env`` (:func:`play_episode`): deterministic actions, or with
+    ``sampled`` actions drawn from the policy with a generator seeded by the episode's seed (the same
+    seed, the same draws). A gap policy's actions pass through ``recovery``'s watchdog
+    (:mod:`gapperc.sim.recovery`) when one is given (a selector's env has its own over its gap
+    behaviour: :func:`make_env`)."""
     import torch
 
+    gen = torch.Generator().manual_seed(derived_seed(seed, episode)) if sampled else None
+    watchdog = Recovery(recovery) if recovery is not None and net.kind == "gap_policy" else None
+
+    def act(obs):
+        a = sampled_action(net, obs, gen) if sampled else greedy_action(net, obs)
+        return a if watchdog is None else watchdog.filter(obs, a)
+
+    result = play_episode(act, env, episode, seed, gap_policy=net.kind == "gap_policy")
+    return result if watchdog is None else replace(result, backoffs=watchdog.tries)
+
+
+def play_episode(act, env, episode: int, seed: int, *, gap_policy: bool = True) -> EpisodeResult:
+    """One episode in ``env`` on world ``episode % len(env.worlds)``, seeded by ``seed`` and
+    ``episode``, each action ``act(obs)`` (a policy's, or a scripted behaviour reading ``env``), with
+    its contact log and why it ended. ``gap_policy``: every step is the gap behaviour's (a
+    selector's env says in ``info`` which are)."""
     s = derived_seed(seed, episode)
-    gen = torch.Generator().manual_seed(s) if sampled else None
-    wi = episode % len(env.worlds)
-    obs, info = env.reset(seed=s, options={"world_index": wi})
+    obs, info = env.reset(seed=s, options={"world_index": episode % len(env.worlds)})
     trail, log, ret, gap_steps = [env.sim.pose2d()[:2]], ContactLog(), 0.0, 0
     term = trunc = False
-    watchdog = Recovery(recovery) if recovery is not None and net.kind == "gap_policy" else None
     while not (term or trunc):
-        a = sampled_action(net, obs, gen) if sampled else greedy_action(net, obs)
-        obs, r, term, trunc, info = env.step(a if watchdog is None else watchdog.filter(obs, a))
+        obs, r, term, trunc, info = env.step(act(obs))
         ret += float(r)
         log.record(env.sim)
-        gap_steps += bool(info.get("gap_behaviour", net.kind == "gap_policy"))
+        gap_steps += bool(info.get("gap_behaviour", gap_policy))
         trail.append(env.sim.pose2d()[:2])
     success = bool(info["success"])
     moved = float(np.hypot(*(trail[-1] - trail[max(0, len(trail) - 1 - STUCK_WINDOW)])))
@@ -118,8 +130,7 @@ def run_episode(net, env, episode: int, seed: int, sampled: bool = False,
     m, c = env.world.meta, log.stats()
     return EpisodeResult(episode, env.world.name, m.door_type, float(m.width), s, success, env.steps,
                          round(env.steps * CONTROL_DT, 1), cause, log.touching, ret, gap_steps, c.contact_s,
-                         c.peak_force_n, c.mean_slip, c.wedged_s, success and c.clean,
-                         _backoffs(env) if watchdog is None else watchdog.tries)
+                         c.peak_force_n, c.mean_slip, c.wedged_s, success and c.clean, _backoffs(env))
 
 
 def _backoffs(env) -> int:
