@@ -1,7 +1,9 @@
 """Environment steps per second with ground-truth and lidar grids, single and vectorised, next to
 the raw ``mujoco.mj_step`` rate of the same model in the same run, and the gt vector env under the
-legacy (fixed-traction) physics, which steps MuJoCo ten physics steps a call instead of one, and
-under the box-hull physics (the smooth box in place of track modules, hubs and belt turns).
+legacy (fixed-traction) physics, which steps MuJoCo ten physics steps a call instead of one, under
+the box-hull physics (the smooth box in place of track modules, hubs and belt turns), and under the
+belt-limited physics (each track's load from two touch sensors, not a contact sensor per side and
+ground part).
 
     .venv/bin/python tools/bench_env.py [--envs 32] [--steps 200]
 """
@@ -63,7 +65,7 @@ def main() -> None:
         steps = args.steps if source != "lidar" else 10
         out[f"vector{k}_w{workers}_{source}_steps_per_s"] = rate(lambda: venv.step(acts), steps) * k
         venv.close()
-    for preset in ("legacy", "box-hull"):
+    for preset in ("legacy", "box-hull", "belt-limited"):
         venv = make_vector_env(args.envs, workers=2, worlds=worlds, grid_source="gt", physics=PHYSICS_PRESETS[preset])
         venv.reset(seed=0)
         acts = rng.uniform(-1, 1, (args.envs, 2))
@@ -76,6 +78,8 @@ def main() -> None:
                                               / out["vector32_w2_gt_legacy_physics_steps_per_s"])
     out["ratio_tracks_vs_box_hull"] = (out["vector32_w2_gt_steps_per_s"]
                                        / out["vector32_w2_gt_box_hull_physics_steps_per_s"])
+    out["ratio_ground_load_vs_touch"] = (out["vector32_w2_gt_steps_per_s"]
+                                         / out["vector32_w2_gt_belt_limited_physics_steps_per_s"])
     for k, v in out.items():
         if k != "bench":
             print(f"{k:38s} {v:12.3f}" if k.startswith("ratio") else f"{k:38s} {v:12,.0f}")
