@@ -124,7 +124,7 @@ def test_a_robot_pushing_a_wall_climbs_it_and_slips_its_tracks_at_the_traction_l
     drive(sim, 1.0, 0.0, 3.0)
     walls, step = [], mujoco.mj_step
 
-    def step_noting_the_wall(m, d, nstep=1):
+    def step_noting_the_wall(m, d, nstep=1):  # MuJoCo's own step, then a note of the wall's force
         for _ in range(nstep):
             step(m, d)
             walls.append(wall_force(sim))
