@@ -168,9 +168,9 @@ def ground_loads(sim: RobotSim) -> np.ndarray:
 def test_a_wall_pushing_the_nose_up_is_no_load_on_the_tracks(physics):
     """Nose up on a wall (as in the test above), at every step of 3 s: the load sensors read what the
     floor's contacts press on each half of the robot, within 1 N, so the traction is μ_long × that.
-    The touch sensors of the ``belt-limited`` model (nominal until 2026-12-22) also count the wall's push on the front
-    capsule, which lies in their volume once the nose is up: they read over twice the floor's load,
-    and the tracks drove with up to the motor's 600 N."""
+    The touch sensors of the ``belt-limited`` model (nominal until 2026-12-22) also count the wall's
+    push on the front capsule, which lies in their volume once the nose is up: they read over twice
+    the floor's load, and the tracks drove with up to the motor's 600 N."""
     sim = RobotSim(box_world([((1.0, -4, 0), (1.2, 4, 2.5))]), PHYSICS_PRESETS[physics])
     sim.reset((0.0, 0.0, 0.0))
     drive(sim, 1.0, 0.0, 3.0)

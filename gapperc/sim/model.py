@@ -341,7 +341,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
     ground = [part.name for part in world.parts if part.kind in GROUND and part.size is not None]
     if not any(part.kind == "floor" for part in world.parts):
         ground.append("floor")
-    touch = "".join(f'<contact name="ground_{g}" subtree1="base_link" geom2="{g}" data="found"/>' for g in ground)
+    on_ground = "".join(f'<contact name="ground_{g}" subtree1="base_link" geom2="{g}" data="found"/>' for g in ground)
     if p.ground_load:
         load = "".join(f'<contact name="load_{side}_{g}" site="load_{side}" geom2="{g}" num="{LOAD_SLOTS}" '
                        'data="force" reduce="maxforce"/>' for side in ("left", "right") for g in ground)
@@ -380,7 +380,7 @@ def build_mjcf(world: World, params: RobotParams = RobotParams()) -> str:
   </actuator>
   <sensor>
     {load}
-    <contact name="robot_contacts" subtree1="base_link" data="found"/>{touch}
+    <contact name="robot_contacts" subtree1="base_link" data="found"/>{on_ground}
   </sensor>
 </mujoco>
 """
