@@ -3,7 +3,9 @@ the raw ``mujoco.mj_step`` rate of the same model in the same run, and the gt ve
 legacy (fixed-traction) physics, which steps MuJoCo ten physics steps a call instead of one, under
 the box-hull physics (the smooth box in place of track modules, hubs and belt turns), and under the
 belt-limited physics (each track's load from two touch sensors, not a contact sensor per side and
-ground part).
+ground part). Each figure is the best of three runs. The raw bound's runs alternate with those of
+the 2-worker vector envs (gt, gt+noise, and gt under each older physics, all driven by the same
+actions), so that no ratio depends on when the machine was busy.
 
     .venv/bin/python tools/bench_env.py [--envs 32] [--steps 200]
 """
@@ -22,12 +24,29 @@ from gapperc.sim.vector import make_vector_env
 from gapperc.world import make_world_set
 
 
-def rate(step, n):
-    step()
-    t = time.perf_counter()
-    for _ in range(n):
+REPEATS = 3
+"""Each rate is the best of this many timed runs: a busy moment of the machine slows a run, never
+speeds one up."""
+
+
+def rate(step, n, repeats: int = REPEATS):
+    """Calls of ``step`` per second, the best of ``repeats`` runs of ``n`` after one warm-up call."""
+    return best_rates({"": (step, n)}, repeats)[""]
+
+
+def best_rates(steps: dict, repeats: int = REPEATS) -> dict:
+    """``{name: (step, n)}`` → ``{name: calls per second}``, the runs of the steps alternated so that
+    the machine's load falls on each alike, and each step's best run kept."""
+    for step, _ in steps.values():
         step()
-    return n / (time.perf_counter() - t)
+    best = dict.fromkeys(steps, 0.0)
+    for _ in range(repeats):
+        for name, (step, n) in steps.items():
+            t = time.perf_counter()
+            for _ in range(n):
+                step()
+            best[name] = max(best[name], n / (time.perf_counter() - t))
+    return best
 
 
 def main() -> None:
@@ -41,10 +60,7 @@ def main() -> None:
     sim = RobotSim(worlds[0])
     sim.reset((-3.0, 0.0, 0.0))
     sim.data.ctrl[:2] = 0.5
-    raw = rate(lambda: mujoco.mj_step(sim.model, sim.data), 20000)
     substeps = int(round(0.1 / sim.model.opt.timestep))
-    out["mj_step_per_s"] = raw
-    out["raw_env_steps_per_s_bound"] = raw / substeps
 
     rng = np.random.default_rng(0)
     for source, n in (("gt", args.steps * 5), ("gt+noise", args.steps * 2), ("lidar", args.steps // 2)):
@@ -57,21 +73,28 @@ def main() -> None:
                 env.reset()
 
         out[f"single_{source}_steps_per_s"] = rate(one, n)
-    for source, workers in (("gt", 1), ("gt", 2), ("gt+noise", 2), ("lidar", 2)):
-        k = args.envs if source != "lidar" else 4
+    for source, workers, k, steps in (("gt", 1, args.envs, args.steps), ("lidar", 2, 4, 10)):
         venv = make_vector_env(k, workers=workers, worlds=worlds, grid_source=source)
         venv.reset(seed=0)
-        acts = rng.uniform(-1, 1, (k, 2))
-        steps = args.steps if source != "lidar" else 10
+        acts = np.random.default_rng(0).uniform(-1, 1, (k, 2))
         out[f"vector{k}_w{workers}_{source}_steps_per_s"] = rate(lambda: venv.step(acts), steps) * k
         venv.close()
-    for preset in ("legacy", "box-hull", "belt-limited"):
-        venv = make_vector_env(args.envs, workers=2, worlds=worlds, grid_source="gt", physics=PHYSICS_PRESETS[preset])
+    # the raw bound, the 2-worker vector envs and the same under older physics, their runs alternated and
+    # each driven by the same actions, so that every ratio below compares figures of the same moments
+    acts = np.random.default_rng(0).uniform(-1, 1, (args.envs, 2))
+    venvs = {}
+    for source, preset in (("gt", "nominal"), ("gt+noise", "nominal"), ("gt", "legacy"), ("gt", "box-hull"),
+                           ("gt", "belt-limited")):
+        physics = "" if preset == "nominal" else f"_{preset.replace('-', '_')}_physics"
+        venvs[f"vector{args.envs}_w2_{source}{physics}_steps_per_s"] = venv = make_vector_env(
+            args.envs, workers=2, worlds=worlds, grid_source=source, physics=PHYSICS_PRESETS[preset])
         venv.reset(seed=0)
-        acts = rng.uniform(-1, 1, (args.envs, 2))
-        key = f"vector{args.envs}_w2_gt_{preset.replace('-', '_')}_physics_steps_per_s"
-        out[key] = rate(lambda: venv.step(acts), args.steps) * args.envs
+    rates = best_rates({"raw": (lambda: mujoco.mj_step(sim.model, sim.data), 20000),
+                        **{key: (lambda v=venv: v.step(acts), args.steps) for key, venv in venvs.items()}})
+    for venv in venvs.values():
         venv.close()
+    out["mj_step_per_s"], out["raw_env_steps_per_s_bound"] = rates["raw"], rates.pop("raw") / substeps
+    out.update({key: r * args.envs for key, r in rates.items()})
     out["ratio_vector_gt_noise_vs_gt"] = out["vector32_w2_gt+noise_steps_per_s"] / out["vector32_w2_gt_steps_per_s"]
     out["ratio_vector_gt_vs_raw_bound"] = out["vector32_w2_gt_steps_per_s"] / out["raw_env_steps_per_s_bound"]
     out["ratio_contact_vs_legacy_physics"] = (out["vector32_w2_gt_steps_per_s"]
