@@ -94,3 +94,43 @@ def test_the_building_set_has_every_feature_and_its_doorways_are_certified_passa
     assert all(0.80 <= w.meta.width <= 0.85 and w.meta.passable for w in worlds)
     assert all(certify(w) for w in worlds[:10])
     assert not certify(make_doorway(DoorwayConfig(width=(0.74, 0.74)), seed=1, door_type="plain"))
+
+
+def test_the_ajar_sets_open_each_leaf_60_to_90_degrees_single_and_double_in_turn():
+    """``train_ajar`` and ``val_ajar``: every leaf that is not bolted shut stands 60-90° from closed,
+    measured from its triangles: the angle between its axis, from its hinge end (the end nearer the
+    wall) to its free end, and the wall's direction towards the opening it closes. Their streams share
+    no world with the building sets, and the privileged manoeuvre passes them."""
+    from gapperc.sim.passability import certify
+
+    sets = {n: make_world_set(n) for n in ("train_ajar", "val_ajar", "train_building", "val_building", "building")}
+    assert [w.meta.door_type for w in sets["val_ajar"]] == ["single", "double"] * 15
+    names = list(sets)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert not {w.meta.seed for w in sets[a]} & {w.meta.seed for w in sets[b]}, (a, b)
+    for w in sets["val_ajar"] + sets["train_ajar"][:20]:
+        angles = leaf_angles_deg(w)
+        assert angles and all(60.0 - 0.5 <= a <= 90.0 + 0.5 for a in angles), (w.name, angles)
+    singles = [w for w in sets["building"] if w.meta.door_type == "single"]  # leaves open 60-150°
+    measured = [leaf_angles_deg(w)[0] for w in singles]
+    np.testing.assert_allclose(measured, [np.degrees(w.meta.params["leaf_angle"]) for w in singles], atol=0.5)
+    assert min(measured) < 90 < max(measured)
+    assert all(certify(w) for w in sets["val_ajar"][:6])
+
+
+def leaf_angles_deg(world) -> list[float]:
+    """How far each leaf of ``world`` is open from closed, degrees, from its triangles alone."""
+    n = np.asarray(world.meta.normal)[:2]
+    tangent, centre = np.array([-n[1], n[0]]), np.asarray(world.meta.gap_centre)[:2]
+    out = []
+    for p in (p for p in world.parts if p.kind == "leaf"):
+        xy = world.mesh.vertices[np.unique(world.mesh.faces[p.faces[0]:p.faces[0] + p.faces[1]])][:, :2]
+        axis = np.linalg.svd(xy - xy.mean(axis=0))[2][0]
+        t = (xy - xy.mean(axis=0)) @ axis
+        ends = [xy[t < t.min() + 0.05].mean(axis=0), xy[t > t.max() - 0.05].mean(axis=0)]
+        hinge, free = sorted(ends, key=lambda e: abs(float((e - centre) @ n)))
+        closed = -np.sign(float((hinge - centre) @ tangent)) * tangent
+        d = (free - hinge) / np.linalg.norm(free - hinge)
+        out.append(float(np.degrees(np.arccos(np.clip(d @ closed, -1.0, 1.0)))))
+    return out

@@ -15,7 +15,8 @@ class MakeWorld:
     """Output folder of the world set (written atomically)."""
     set_name: Optional[str] = field(default=None, metadata={"flag": "--set"})
     """Named world set: train (98), val (30), test (30), benchmark (100), building (100), corridor (100),
-    train_building (98), val_building (30), smoke (3), narrow (20 impassable), sweep (18, 0.78-0.95 m)."""
+    train_building (98), val_building (30), train_ajar (98), val_ajar (30: leaves open 60-90°), smoke (3),
+    narrow (20 impassable), sweep (18, 0.78-0.95 m)."""
     seed: int = 0
     """Seed of a custom world (or of the first of --count custom worlds)."""
     count: int = 1

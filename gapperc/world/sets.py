@@ -5,7 +5,8 @@ figures; ``smoke`` (3); and four beyond the paper: ``narrow`` (20 gaps of 0.70�
 to pass), ``sweep`` (18 gaps from 0.78 to 0.95 m, evenly spaced), ``building`` (100 doorways as
 buildings have them, :data:`BUILDING`) and ``corridor`` (100 of those reached down a corridor,
 :data:`CORRIDOR`); for training on such doorways without touching those two, ``train_building`` (98)
-and ``val_building`` (30) of :data:`TRAIN_BUILDING`."""
+and ``val_building`` (30) of :data:`TRAIN_BUILDING`, and ``train_ajar`` (98) and ``val_ajar`` (30) of
+:data:`AJAR`."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -30,6 +31,8 @@ SETS = {
     "corridor": (100, 20210009, tuple(DOOR_TYPES[i % len(DOOR_TYPES)] for i in range(100)), (0.80, 0.85)),
     "train_building": (98, 20210010, None, None),
     "val_building": (30, 20210011, None, None),
+    "train_ajar": (98, 20210012, tuple(("single", "double")[i % 2] for i in range(98)), None),
+    "val_ajar": (30, 20210013, tuple(("single", "double")[i % 2] for i in range(30)), None),
 }
 BUILDING = dict(leaf_angle_deg=(60.0, 150.0), side_obstacle_p=0.5, architrave_p=0.5, one_leaf_shut_p=0.5)
 """What the ``building`` set adds to the generator's doorways: leaves open only 60–150° (partly in
@@ -42,8 +45,12 @@ every figure measured on it, keeps its worlds)."""
 TRAIN_BUILDING = {**BUILDING, "corridor_p": 0.5}
 """``train_building`` and ``val_building``: the building's features, and a corridor to half the doors
 (where there is one, no side obstacle and no leaf shut)."""
+AJAR = {**BUILDING, "leaf_angle_deg": (60.0, 90.0)}
+"""``train_ajar`` and ``val_ajar``: the building's doors with leaves, each open leaf only 60–90° (ajar:
+its free edge in the robot's path, to be pushed open), in turn single and double. A third of the
+building's leaves are open this little; they are where the lidar gap policies fail most."""
 SET_CONFIG = {"building": BUILDING, "corridor": CORRIDOR, "train_building": TRAIN_BUILDING,
-              "val_building": TRAIN_BUILDING}
+              "val_building": TRAIN_BUILDING, "train_ajar": AJAR, "val_ajar": AJAR}
 UNCERTIFIED = {"corridor": (82,)}
 """Worlds of a set that the privileged manoeuvre (``sim.passability.certify``) does not pass, by
 index: marked ``passable: false`` (a cleverer manoeuvre may pass them; ``params["uncertified"]``
