@@ -90,8 +90,11 @@ def test_names_resolve_to_checkpoints_and_defaults_are_the_recommended_ones(tmp_
     assert Path(cfg.selector_path).stem == recommended("selector", "gt").name
     with pytest.raises(ConfigError, match="is a selector, not a gap_policy"):
         resolve("selector_lidar", "gap_policy")
-    with pytest.raises(ConfigError, match="neither a checkpoint file nor a model"):
+    with pytest.raises(ConfigError, match=r"nor a model in the registry; known: .* \(the recommended gap_policy\)"):
         resolve("no_such_model", "gap_policy")
+    with pytest.raises(ConfigError, match="neither a checkpoint file nor a model") as err:  # any role: names only
+        resolve("no_such_model", None)
+    assert "recommended" not in str(err.value)
 
 
 def test_models_lists_the_registry_and_shows_a_card():

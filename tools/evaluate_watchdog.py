@@ -13,6 +13,7 @@ import sys
 from dataclasses import fields, replace
 from pathlib import Path
 
+from gapperc.errors import ConfigError, GapperError
 from gapperc.files import claim_output
 from gapperc.learn.policy_eval import evaluate_policy, write_episodes
 from gapperc.parallel import Backend
@@ -31,8 +32,7 @@ def recovery(settings: list[str]) -> RecoveryConfig:
     for item in settings:
         name, _, value = item.partition("=")
         if name not in types:
-            sys.exit(print(f"evaluate_watchdog: no watchdog setting {name!r}; known: {', '.join(types)}",
-                           file=sys.stderr) or 2)
+            raise ConfigError(f"no watchdog setting {name!r}; known: {', '.join(types)}")
         out = replace(out, **{name: types[name](value)})
     return out
 
@@ -48,6 +48,14 @@ def main() -> None:
     ap.add_argument("--worst", action="store_true", help="under the suite's combined worst case")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="RecoveryConfig settings")
     a = ap.parse_args()
+    try:
+        print(run(a))
+    except (GapperError, ValueError) as err:  # a bad setting, an OUT that exists, an unknown policy or set
+        print(f"evaluate_watchdog: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+def run(a) -> str:
     rc = recovery(a.set)
     claim_output(a.out, overwrite=False, folder=True, what="OUT")
     res = evaluate_policy(a.policy, worlds=world_set(a.worlds), grid_source="lidar", episodes=a.episodes,
@@ -55,9 +63,8 @@ def main() -> None:
                           recovery=rc)
     write_episodes(res, a.out)
     clean = res["contact"]["clean_share_of_successes"]
-    print(f"{a.worlds}{' worst case' if a.worst else ''}, {rc}: success {res['success_rate']:.1%} of {a.episodes}, "
-          f"failures {res['failures']}, clean share {'-' if clean is None else f'{clean:.1%}'}")
-
+    return (f"{a.worlds}{' worst case' if a.worst else ''}, {rc}: success {res['success_rate']:.1%} of {a.episodes}, "
+            f"failures {res['failures']}, clean share {'-' if clean is None else f'{clean:.1%}'}")
 
 if __name__ == "__main__":
     main()

@@ -122,9 +122,9 @@ def resolve(spec: str | Path | None, role: str | None, grid_source: str = "lidar
     else:
         names = [x.name for x in models()]
         if str(spec) not in names:
+            sources = "" if role is None else f"{', '.join(values(GridSource))} (the recommended {role}) or "
             raise ConfigError(f"{spec!r} is neither a checkpoint file nor a model in the registry; known: "
-                              f"{', '.join(values(GridSource))} (the recommended {role}) or a name `gapperc models` "
-                              "lists")
+                              f"{sources}a name `gapperc models` lists")
         m = model(str(spec))
     if role is not None and m.role != role:
         raise ConfigError(f"model {m.name!r} is a {m.role}, not a {role}")
