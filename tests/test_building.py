@@ -68,6 +68,39 @@ def test_a_leaf_bolted_shut_blocks_its_half_and_the_gap_is_the_other():
     assert other.kind == "leaf"
 
 
+def test_a_frame_and_a_door_stop_each_leave_at_least_the_width_and_one_of_them_exactly_it():
+    """A frame door with door stops: the frame narrows the opening at the entrance face, the stops
+    behind, at two depths. A body driven through must clear both, so the narrower of the two spans is
+    ``width`` and the other is no narrower (the hole was once wider by both, 2-4 cm too wide)."""
+    frames = [make_doorway(ALL, seed=s, door_type="frame") for s in range(3, 8)]
+    for w in frames:
+        m, p = w.meta, w.meta.params
+        t, yc = m.wall_thickness, m.gap_centre[1]
+        lo, hi = clear_span(w, -t / 2 + 0.02, yc)  # through the frame, at the entrance face
+        at_frame = hi - lo
+        lo, hi = clear_span(w, t / 2 - 0.015, yc)  # level with the stops
+        at_stop = hi - lo
+        assert min(at_frame, at_stop) == pytest.approx(m.width, abs=2e-3), w.name
+        assert at_frame == pytest.approx(p["hole_width"] - 2 * p["protrusion"], abs=2e-3)
+        assert at_stop == pytest.approx(p["hole_width"] - 2 * p["door_stop"], abs=2e-3)
+    assert any(w.meta.params["protrusion"] > w.meta.params["door_stop"] for w in frames)
+
+
+def test_a_saved_building_set_loads_back_with_the_widths_it_was_made_with(tmp_path):
+    """Written by ``make-world`` and read back, every feature of the building sets passes the load's
+    width check (the mesh measured): a frame with door stops, a leaf bolted shut (beyond the wall's
+    face), leaves ajar across the opening (they swing, so they do not count), architraves, a side
+    obstacle."""
+    from gapperc.world.io import load_worlds, save_world_set
+
+    worlds = make_world_set("building")[:10] + make_world_set("val_ajar")[:4]
+    kinds = {k for w in worlds for k in w.meta.params}
+    assert {"protrusion", "door_stop", "shut_leaf", "side_obstacle", "leaf_angle", "leaf_angles"} <= kinds
+    back = load_worlds(save_world_set(worlds, tmp_path / "b", info={}))
+    assert [w.name for w in back] == [w.name for w in worlds]
+    assert [w.meta.width for w in back] == pytest.approx([w.meta.width for w in worlds], abs=1e-9)
+
+
 def test_the_side_obstacle_stands_its_gap_beside_the_opening_against_the_face():
     w = make_doorway(ALL, seed=5, door_type="plain")
     m, s = w.meta, w.meta.params["side_obstacle"]

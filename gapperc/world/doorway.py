@@ -242,7 +242,7 @@ def make_doorway(config: DoorwayConfig = DoorwayConfig(), *, seed: int, door_typ
         b.pop("side_obstacle", None)
         b.pop("shut_leaf", None)
     stop = b.get("door_stop", 0.0)
-    hole = (2 * width if "shut_leaf" in b else width) + 2 * prot + 2 * stop
+    hole = (2 * width if "shut_leaf" in b else width) + 2 * max(prot, stop)  # frame and stop: two depths
     (x0, x1), (y0, y1) = c.room_x, c.room_y
     H, hd, wt = c.wall_height, c.door_height, 0.15
     yl, yr = yc + hole / 2, yc - hole / 2  # left (+y) and right (-y) edges of the wall's hole
