@@ -167,3 +167,16 @@ def leaf_angles_deg(world) -> list[float]:
         d = (free - hinge) / np.linalg.norm(free - hinge)
         out.append(float(np.degrees(np.arccos(np.clip(d @ closed, -1.0, 1.0)))))
     return out
+
+
+@pytest.mark.slow
+def test_every_building_type_world_is_marked_passable_exactly_where_the_privileged_manoeuvre_passes():
+    """#35's contract: every world is certified passable, or marked impassable (``sets.UNCERTIFIED``),
+    in every set with the building's features, under today's physics."""
+    from gapperc.sim.passability import attempt_gap, certify_start
+
+    for name in ("building", "train_building", "val_building", "train_ajar", "val_ajar"):
+        worlds = make_world_set(name)
+        passed = [attempt_gap(w, start=certify_start(w)).success for w in worlds]
+        assert passed == [w.meta.passable for w in worlds], (name, [w.name for w, p in zip(worlds, passed)
+                                                                     if p != w.meta.passable])

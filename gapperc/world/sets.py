@@ -51,7 +51,7 @@ its free edge in the robot's path, to be pushed open), in turn single and double
 building's leaves are open this little; they are where the lidar gap policies fail most."""
 SET_CONFIG = {"building": BUILDING, "corridor": CORRIDOR, "train_building": TRAIN_BUILDING,
               "val_building": TRAIN_BUILDING, "train_ajar": AJAR, "val_ajar": AJAR}
-UNCERTIFIED = {"corridor": (82,)}
+UNCERTIFIED = {"corridor": (82,), "train_building": (89,)}
 """Worlds of a set that the privileged manoeuvre (``sim.passability.certify``) does not pass, by
 index: marked ``passable: false`` (a cleverer manoeuvre may pass them; ``params["uncertified"]``
 says so). ``tools/certify_worlds.py SET`` finds them; a test checks every corridor world."""
