@@ -17,11 +17,11 @@ from gapperc.errors import ConfigError, GapperError
 from gapperc.files import claim_output
 from gapperc.learn.policy_eval import evaluate_policy, write_episodes
 from gapperc.parallel import Backend
-from gapperc.sim.conditions import Condition
+from gapperc.sim.conditions import Condition, suite
 from gapperc.sim.recovery import RecoveryConfig
 from gapperc.world import world_set
 
-WORST = Condition(physics="worn", drive="laggy", noise="harsh", odometry="harsh", start="close-wide")
+WORST = suite("robust")["worst case"]
 """The robustness suite's combined worst case."""
 
 

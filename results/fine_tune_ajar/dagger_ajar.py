@@ -22,20 +22,13 @@ import gapperc  # noqa: F401  (before torch: its OpenMP wait policy)
 import torch
 from gapperc.grid import GAP_EXIT
 from gapperc.learn.checkpoint import read_checkpoint
-from gapperc.learn.networks import OBS_KEYS
-from gapperc.learn.policies import as_tensors, load_policy
+from gapperc.learn.policies import greedy_action, load_policy
 from gapperc.learn.policy_eval import derived_seed
 from gapperc.sim.envs import GapBehaviourEnv
 from gapperc.sim.scripted import Context, scripted_gap
 from gapperc.world import world_set
 
 START = "policies/gap_policy_lidar_belt.pt"
-
-
-def mean_action(net, obs: dict) -> np.ndarray:
-    with torch.no_grad():
-        dist = net.dist(as_tensors({k: obs[k] for k in OBS_KEYS if k in obs}, batched=False))[0]
-    return dist.mean[0].clamp(-1, 1).numpy()
 
 
 def collect(env, teacher, student, expert: bool, beta: float, episodes: int, seed: int):
@@ -52,10 +45,10 @@ def collect(env, teacher, student, expert: bool, beta: float, episodes: int, see
                 exit_xy = np.asarray(env.world.meta.markers[GAP_EXIT])[:2]
                 label = scripted_gap(None, Context(env.world, env.sim.pose2d(), exit_xy)).astype(np.float32)
             else:
-                label = mean_action(teacher, obs)
+                label = greedy_action(teacher, obs)
             xs.append({k: obs[k].copy() for k in ("grid", "state", "command")})
             ys.append(label)
-            action = label if rng.random() < beta else mean_action(student.eval(), obs)
+            action = label if rng.random() < beta else greedy_action(student.eval(), obs)
             obs, _, term, trunc, info = env.step(action)
             done = term or trunc
         ok += bool(info.get("success"))
