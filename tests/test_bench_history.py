@@ -46,3 +46,18 @@ def test_history_lines_carry_the_commit_and_load_and_only_a_real_drop_is_flagged
     assert not any(line.endswith("DROP") for line in quiet_then)  # busier now: not the code's fault
     same = bench_history.compare(entry, {**entry, "loadavg": entry["loadavg"] + 5})
     assert not any(line.endswith("DROP") for line in same)
+    # a host that took more of the CPU for other guests is busier, whatever the guest's load says
+    assert entry["steal"] is None or 0.0 <= entry["steal"] <= 1.0
+    stolen_now = {**entry, "steal": 0.30}
+    assert not any(line.endswith("DROP") for line in bench_history.compare(stolen_now, {**then, "steal": 0.0}))
+    quiet_host = bench_history.compare({**entry, "steal": 0.0}, {**then, "steal": 0.30})
+    assert all(line.endswith("DROP") for line in quiet_host)
+
+
+def test_the_stolen_share_is_read_from_the_kernels_counters():
+    before = bench_history.cpu_ticks()
+    if not Path("/proc/stat").exists():
+        assert before is None
+    else:
+        assert before[0] > before[1] >= 0  # all ticks since boot, of which some (or none) stolen
+    assert bench_history.steal_share((100, 10), (300, 60)) == 0.25

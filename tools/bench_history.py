@@ -4,7 +4,9 @@ last committed line of the same benchmark.
 
 Each benchmark runs until two of its runs agree within 10 % on every figure (at most ``--tries``
 runs); the better of those two is kept. A figure more than 15 % worse than the committed one is
-flagged when the machine is no busier than it was then (1-minute load average at the start).
+flagged when the machine is no busier than it was then: its 1-minute load average at the start no
+higher, and no larger a share of its CPU time taken by the hypervisor for other guests during the
+runs (Linux's steal time; a VM's load average does not show it).
 Which way is better comes from the figure's name: rates and ratios up, times, latencies and
 memory down; other figures are recorded and not compared.
 
@@ -29,6 +31,8 @@ DROP = 0.15
 """A figure this much worse than the committed one is flagged."""
 LOWER_BETTER = ("peak_rss", "_ms", "_s_per", "latency", "wall_s", "_mb")
 HIGHER_BETTER = ("per_s", "ratio", "real_time", "speedup")
+STEAL_MARGIN = 0.02
+"""A steal share this much above the committed line's counts as a busier host."""
 
 
 def direction(key: str) -> int:
@@ -89,6 +93,30 @@ def measure(script: Path, args: list[str], tries: int) -> tuple[dict, int]:
     return {**best, "agreed": False}, len(runs)
 
 
+def cpu_ticks() -> tuple[int, int] | None:
+    """(all, stolen) CPU ticks since boot from /proc/stat, or None where there is none."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return sum(fields[:8]), (fields[7] if len(fields) > 7 else 0)
+
+
+def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """The share of CPU time stolen between two :func:`cpu_ticks` readings (None without both)."""
+    if before is None or after is None or after[0] <= before[0]:
+        return None
+    return (after[1] - before[1]) / (after[0] - before[0])
+
+
+def busier(entry: dict, previous: dict) -> bool:
+    """Whether ``entry`` ran on a busier machine than ``previous``: a higher load average, or more
+    stolen time where both lines know it."""
+    steal, then = entry.get("steal"), previous.get("steal")
+    return entry["loadavg"] > previous["loadavg"] or (
+        steal is not None and then is not None and steal > then + STEAL_MARGIN)
+
+
 def committed_history(path: Path) -> list[dict]:
     """The history as committed at HEAD (empty outside git or before the first commit of it)."""
     try:
@@ -105,7 +133,7 @@ def compare(entry: dict, previous: dict | None) -> list[str]:
     machine no busier than then."""
     lines = []
     then = figures(previous["figures"]) if previous else {}
-    quieter = previous is not None and entry["loadavg"] <= previous["loadavg"]
+    quieter = previous is not None and not busier(entry, previous)
     for k, v in figures(entry["figures"]).items():
         if k not in then:
             lines.append(f"  {k}: {v:g} (no committed figure)")
@@ -137,18 +165,23 @@ def main(argv=None) -> int:
     a.history.parent.mkdir(parents=True, exist_ok=True)
     dropped = 0
     for script in scripts:
-        load = os.getloadavg()[0]
+        load, ticks = os.getloadavg()[0], cpu_ticks()
         line, runs = measure(script, [], a.tries)
+        steal = steal_share(ticks, cpu_ticks())
         entry = {"bench": line["bench"], "script": script.name, "commit": git("rev-parse", "HEAD") or "unknown",
                  "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
                  "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                 "loadavg": round(load, 2), "cpus": os.cpu_count(), "machine": platform.machine(),
+                 "loadavg": round(load, 2), "steal": None if steal is None else round(steal, 4),
+                 "cpus": os.cpu_count(), "machine": platform.machine(),
                  "runs": runs, "figures": line}
         previous = next((e for e in reversed(committed) if e["bench"] == entry["bench"]), None)
         report = compare(entry, previous)
         dropped += sum(r.endswith("DROP") for r in report)
         print(f"{entry['bench']} ({runs} runs, load {load:.2f}"
-              + (f", then {previous['loadavg']:.2f}" if previous else "") + "):")
+              + (f", then {previous['loadavg']:.2f}" if previous else "")
+              + ("" if steal is None else f"; {steal:.1%} of CPU time stolen"
+                 + (f", then {previous['steal']:.1%}" if previous and previous.get("steal") is not None else ""))
+              + "):")
         print("\n".join(report))
         with a.history.open("a") as f:
             f.write(json.dumps(entry) + "\n")
