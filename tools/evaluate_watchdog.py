@@ -66,5 +66,6 @@ def run(a) -> str:
     return (f"{a.worlds}{' worst case' if a.worst else ''}, {rc}: success {res['success_rate']:.1%} of {a.episodes}, "
             f"failures {res['failures']}, clean share {'-' if clean is None else f'{clean:.1%}'}")
 
+
 if __name__ == "__main__":
     main()
